@@ -1,0 +1,3 @@
+"""Dataset construction for aerial-ground place recognition: GNSS, tiles, synthtown."""
+
+__version__ = "0.1.0"

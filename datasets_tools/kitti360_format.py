@@ -1,0 +1,171 @@
+"""Readers and writers for the KITTI-360 raw file formats (poses, OXTS, timestamps, calibration).
+
+Layout (ARCHITECTURE.md §4), relative to a dataset root::
+
+    data_2d_raw/<seq>/image_00/data_rect/<frame:010>.png     + image_00/timestamps.txt
+    data_3d_raw/<seq>/velodyne_points/data/<frame:010>.bin   + velodyne_points/timestamps.txt
+    data_poses/<seq>/poses.txt                               frame index + 3x4 row-major IMU-to-world
+    data_poses/<seq>/oxts/data/<frame:010>.txt               30 OXTS values; oxts/timestamps.txt
+    calibration/calib_cam_to_pose.txt, calib_cam_to_velo.txt, perspective.txt
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+OXTS_FIELDS = (
+    "lat lon alt roll pitch yaw vn ve vf vl vu ax ay az af al au wx wy wz wf wl wu "
+    "pos_accuracy vel_accuracy navstat numsats posmode velmode orimode"
+).split()
+assert len(OXTS_FIELDS) == 30
+
+
+def image_path(seq: str, frame: int, camera: str = "image_00") -> str:
+    return f"data_2d_raw/{seq}/{camera}/data_rect/{frame:010d}.png"
+
+
+def velodyne_path(seq: str, frame: int) -> str:
+    return f"data_3d_raw/{seq}/velodyne_points/data/{frame:010d}.bin"
+
+
+def oxts_path(seq: str, frame: int) -> str:
+    return f"data_poses/{seq}/oxts/data/{frame:010d}.txt"
+
+
+def poses_path(seq: str) -> str:
+    return f"data_poses/{seq}/poses.txt"
+
+
+def atomic_write_bytes(path: Path | str, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: Path | str, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def format_timestamp(t: datetime) -> str:
+    """KITTI timestamp line: ``2013-05-28 08:46:02.990000000`` (nanosecond digits)."""
+    return t.strftime("%Y-%m-%d %H:%M:%S.") + f"{t.microsecond:06d}000"
+
+
+def parse_timestamp(line: str) -> datetime:
+    date, frac = line.strip().rsplit(".", 1)
+    return datetime.strptime(f"{date}.{frac[:6]}", "%Y-%m-%d %H:%M:%S.%f")
+
+
+def format_poses(frames: np.ndarray, poses: np.ndarray) -> str:
+    """``poses.txt`` text: one line per frame, its index and the 3x4 row-major pose."""
+    lines = []
+    for f, p in zip(frames, poses):
+        vals = " ".join(f"{v:.9f}" for v in np.asarray(p)[:3, :4].reshape(-1))
+        lines.append(f"{int(f)} {vals}")
+    return "\n".join(lines) + "\n"
+
+
+def read_poses(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
+    """``poses.txt`` -> (frame indices [N] int64, poses [N, 4, 4] float64)."""
+    path = Path(path)
+    try:
+        data = np.loadtxt(path, ndmin=2)
+    except ValueError as e:
+        raise ValueError(f"{path}: not a KITTI-360 poses file ({e})") from e
+    if data.shape[1] != 13:
+        raise ValueError(f"{path}: expected 13 columns (frame + 3x4 pose), found {data.shape[1]}")
+    poses = np.tile(np.eye(4), (len(data), 1, 1))
+    poses[:, :3, :4] = data[:, 1:].reshape(-1, 3, 4)
+    return data[:, 0].astype(np.int64), poses
+
+
+def format_oxts(values: np.ndarray | list[float]) -> str:
+    values = list(values)
+    if len(values) != 30:
+        raise ValueError(f"an OXTS packet has 30 values, got {len(values)}")
+    out = []
+    for name, v in zip(OXTS_FIELDS, values):
+        if name in ("navstat", "numsats", "posmode", "velmode", "orimode"):
+            out.append(str(int(v)))
+        elif name in ("lat", "lon"):
+            out.append(f"{v:.12f}")
+        else:
+            out.append(f"{v:.9g}")
+    return " ".join(out) + "\n"
+
+
+def read_oxts(path: Path | str) -> np.ndarray:
+    """One OXTS file -> [30] float64 (lat, lon, alt, roll, pitch, yaw, ...)."""
+    path = Path(path)
+    fields = path.read_text().split()
+    if len(fields) != 30:
+        raise ValueError(f"{path}: an OXTS packet has 30 values, found {len(fields)}")
+    try:
+        return np.array([float(v) for v in fields])
+    except ValueError as e:
+        raise ValueError(f"{path}: non-numeric OXTS value ({e})") from e
+
+
+def format_matrix_line(key: str | None, m: np.ndarray) -> str:
+    vals = " ".join(f"{v:.12e}" for v in np.asarray(m, dtype=np.float64).reshape(-1))
+    return f"{key}: {vals}" if key else vals
+
+
+def read_calib_file(path: Path | str) -> dict[str, np.ndarray]:
+    """A ``key: v v v`` calibration file -> {key: float array}; non-numeric entries are skipped."""
+    path = Path(path)
+    out: dict[str, np.ndarray] = {}
+    for line in path.read_text().splitlines():
+        if ":" not in line:
+            continue
+        key, vals = line.split(":", 1)
+        try:
+            out[key.strip()] = np.array([float(v) for v in vals.split()])
+        except ValueError:
+            continue  # e.g. "calib_time: 09-Jan-2012 14:00:00"
+    if not out:
+        raise ValueError(f"{path}: no calibration entries found")
+    return out
+
+
+def read_cam_to_pose(path: Path | str, camera: str = "image_00") -> np.ndarray:
+    """``calib_cam_to_pose.txt`` -> 4x4 camera-to-IMU transform of ``camera``."""
+    entries = read_calib_file(path)
+    if camera not in entries or entries[camera].size != 12:
+        raise ValueError(f"{path}: no 12-value entry for {camera}")
+    m = np.eye(4)
+    m[:3, :4] = entries[camera].reshape(3, 4)
+    return m
+
+
+def read_cam_to_velo(path: Path | str) -> np.ndarray:
+    """``calib_cam_to_velo.txt`` (12 numbers, one line) -> 4x4 camera-to-Velodyne transform."""
+    path = Path(path)
+    vals = path.read_text().split()
+    if len(vals) != 12:
+        raise ValueError(f"{path}: expected 12 values, found {len(vals)}")
+    m = np.eye(4)
+    m[:3, :4] = np.array([float(v) for v in vals]).reshape(3, 4)
+    return m
+
+
+def read_velodyne(path: Path | str) -> np.ndarray:
+    """A Velodyne ``.bin`` -> [N, 4] float32 (x, y, z, reflectance) in the sensor frame."""
+    path = Path(path)
+    raw = np.fromfile(path, dtype=np.float32)
+    if raw.size % 4:
+        raise ValueError(f"{path}: {raw.size} float32 values is not a multiple of 4 (x, y, z, reflectance)")
+    return raw.reshape(-1, 4)

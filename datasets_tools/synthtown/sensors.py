@@ -1,0 +1,111 @@
+"""The vehicle's sensor rig (KITTI-360-like) and the camera and LiDAR renderers.
+
+Frames: the pose/IMU frame is x forward, y left, z up (what ``poses.txt`` maps to the world); the camera
+frame is x right, y down, z forward; the Velodyne frame has the pose frame's axes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from .materials import MATERIAL_ID
+from .mesh import Scene
+from .shading import Lighting, lidar_reflectance, shade, sky
+
+# camera axes (right, down, forward) expressed in the pose frame (forward, left, up)
+_CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def _rigid(r: np.ndarray, t) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = r
+    m[:3, 3] = t
+    return m
+
+
+@dataclass(frozen=True)
+class Rig:
+    """Mounting of the sensors, and the camera intrinsics for an image of ``image_size`` (w, h)."""
+
+    image_size: tuple[int, int]
+    imu_height: float = 0.95  # pose origin above the road
+    cam_in_pose: tuple[float, float, float] = (1.57, 0.0, 0.70)
+    velo_in_pose: tuple[float, float, float] = (0.77, 0.0, 0.85)
+    focal_ratio: float = 552.554 / 1408.0  # KITTI-360's rectified fx over its image width
+    velo_fov_deg: tuple[float, float] = field(default=(2.0, -24.9))  # HDL-64E: +2 to -24.9 degrees
+
+    @property
+    def cam_to_pose(self) -> np.ndarray:
+        return _rigid(_CAM_AXES, self.cam_in_pose)
+
+    @property
+    def velo_to_pose(self) -> np.ndarray:
+        return _rigid(np.eye(3), self.velo_in_pose)
+
+    @property
+    def cam_to_velo(self) -> np.ndarray:
+        return np.linalg.inv(self.velo_to_pose) @ self.cam_to_pose
+
+    @property
+    def K(self) -> np.ndarray:
+        w, h = self.image_size
+        f = self.focal_ratio * w
+        return np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+@lru_cache(maxsize=8)
+def _camera_rays(rig: Rig) -> tuple[np.ndarray, np.ndarray]:
+    """Unit ray directions in the camera frame [h*w, 3] and the vignetting factor [h*w] (cached)."""
+    w, h = rig.image_size
+    k = rig.K
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    d = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones(u.shape)], -1).reshape(-1, 3)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r2 = (((u - k[0, 2]) / w) ** 2 + ((v - k[1, 2]) / w) ** 2).reshape(-1)
+    return d, 1.0 - 0.25 * r2
+
+
+def render_camera(scene: Scene, cam_to_world: np.ndarray, rig: Rig, light: Lighting, seed: int,
+                  rng: np.random.Generator) -> np.ndarray:
+    """A pinhole image [h, w, 3] uint8 of the scene from a camera pose (4x4, camera -> world)."""
+    w, h = rig.image_size
+    d_cam, vignette = _camera_rays(rig)
+    dirs = d_cam @ cam_to_world[:3, :3].T
+    origins = np.broadcast_to(cam_to_world[:3, 3], dirs.shape)
+    hit = scene.cast(origins, dirs)
+    ok = hit["prim"] >= 0
+    img = np.empty((len(dirs), 3))
+    img[~ok] = sky(dirs[~ok], light)
+    pts = origins[ok] + dirs[ok] * hit["t"][ok, None]
+    img[ok] = shade(scene, pts, hit["normal"][ok], dirs[ok], hit["prim"][ok], light, seed)
+    img *= vignette[:, None]
+    img += rng.normal(0.0, 0.012, img.shape)
+    return np.round(np.clip(img, 0, 1) * 255).astype(np.uint8).reshape(h, w, 3)
+
+
+def scan_lidar(scene: Scene, velo_to_world: np.ndarray, rig: Rig, beams: int, columns: int, max_range: float,
+               rng: np.random.Generator) -> np.ndarray:
+    """A 360-degree scan [N, 4] float32 (x, y, z, reflectance) in the Velodyne frame.
+
+    Range noise 2 cm; dropouts that grow at grazing incidence and on glass; no return past ``max_range``.
+    """
+    el = np.radians(np.linspace(rig.velo_fov_deg[0], rig.velo_fov_deg[1], beams))
+    az = np.arange(columns) * (2 * np.pi / columns)
+    ee, aa = np.meshgrid(el, az, indexing="ij")
+    d_sensor = np.stack([np.cos(ee) * np.cos(aa), np.cos(ee) * np.sin(aa), np.sin(ee)], -1).reshape(-1, 3)
+    dirs = d_sensor @ velo_to_world[:3, :3].T
+    origins = np.tile(velo_to_world[:3, 3], (len(dirs), 1))
+    hit = scene.cast(origins, dirs)
+    t = hit["t"]
+    ok = (hit["prim"] >= 0) & (t < max_range) & (t > 1.0)
+    mat = scene.mesh.material[np.where(ok, hit["prim"], 0)]
+    cos = np.abs((hit["normal"] * dirs).sum(1))
+    p_drop = 0.03 + 0.25 * (1 - cos) ** 3 + 0.6 * (mat == MATERIAL_ID["car_glass"])
+    ok &= rng.random(len(t)) >= p_drop
+    rng_noisy = t[ok] + rng.normal(0.0, 0.02, int(ok.sum()))
+    xyz = d_sensor[ok] * rng_noisy[:, None]
+    refl = lidar_reflectance(mat[ok]) * (0.55 + 0.45 * cos[ok]) * (1 + rng.normal(0.0, 0.05, int(ok.sum())))
+    return np.column_stack([xyz, np.clip(refl, 0.0, 1.0)]).astype(np.float32)

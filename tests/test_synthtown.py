@@ -1,0 +1,240 @@
+"""synthtown: the raw KITTI-360 layout parses back, sensors agree with the ground truth, determinism."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import mercantile
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import Point, shape
+from shapely.strtree import STRtree
+
+from datasets_tools.geodesy import KITTI360_FRAME
+from datasets_tools.kitti360_format import (
+    parse_timestamp,
+    read_calib_file,
+    read_cam_to_pose,
+    read_cam_to_velo,
+    read_oxts,
+    read_poses,
+    read_velodyne,
+)
+from datasets_tools.synthtown import PRESETS, SynthtownConfig, SynthtownError, generate
+from datasets_tools.synthtown.geojson import world_geojson
+from datasets_tools.synthtown.materials import ROADMAP_COLOURS
+from datasets_tools.synthtown.world import generate_world
+from datasets_tools.tiles import TILE_SIZE, tile_pixel_centres
+
+
+def _sequences(root: Path) -> list[str]:
+    return sorted(p.name for p in (root / "data_poses").iterdir())
+
+
+def _summary(root: Path) -> dict:
+    return json.loads((root / "synthtown.json").read_text())
+
+
+def test_raw_layout_parses_back(synthtown_tiny: Path):
+    root = synthtown_tiny
+    seqs = _sequences(root)
+    assert len(seqs) == PRESETS["tiny"].n_sequences
+    w, h = PRESETS["tiny"].image_size
+    calib = read_calib_file(root / "calibration/perspective.txt")
+    assert calib["P_rect_00"].size == 12 and tuple(calib["S_rect_00"]) == (w, h)
+    cam_to_pose = read_cam_to_pose(root / "calibration/calib_cam_to_pose.txt")
+    cam_to_velo = read_cam_to_velo(root / "calibration/calib_cam_to_velo.txt")
+    for m in (cam_to_pose, cam_to_velo):
+        np.testing.assert_allclose(m[:3, :3] @ m[:3, :3].T, np.eye(3), atol=1e-9)
+    for seq in seqs:
+        frames, poses = read_poses(root / f"data_poses/{seq}/poses.txt")
+        assert (np.loadtxt(root / f"data_poses/{seq}/poses.txt", ndmin=2).shape[1]) == 13
+        images = sorted((root / f"data_2d_raw/{seq}/image_00/data_rect").glob("*.png"))
+        scans = sorted((root / f"data_3d_raw/{seq}/velodyne_points/data").glob("*.bin"))
+        oxts = sorted((root / f"data_poses/{seq}/oxts/data").glob("*.txt"))
+        assert len(images) == len(scans) == len(oxts) == len(frames) > 20
+        assert [p.stem for p in images] == [f"{f:010d}" for f in frames]
+        for name in ("image_00", "velodyne_points"):
+            folder = "data_2d_raw" if name == "image_00" else "data_3d_raw"
+            stamps = (root / f"{folder}/{seq}/{name}/timestamps.txt").read_text().splitlines()
+            times = [parse_timestamp(s) for s in stamps]
+            assert len(times) == len(frames) and all(a < b for a, b in zip(times, times[1:]))
+        for k in (0, len(frames) // 2, len(frames) - 1):
+            img = cv2.imread(str(images[k]), cv2.IMREAD_UNCHANGED)
+            assert img is not None and img.shape == (h, w, 3) and img.dtype == np.uint8
+            raw = np.fromfile(scans[k], dtype=np.float32)
+            assert raw.size % 4 == 0
+            pts = read_velodyne(scans[k])
+            assert pts.shape[1] == 4 and len(pts) > 2000 and np.isfinite(pts).all()
+            assert (pts[:, 3] >= 0).all() and (pts[:, 3] <= 1).all()
+            assert read_oxts(oxts[k]).shape == (30,)
+
+
+def test_oxts_agree_with_poses(synthtown_tiny: Path):
+    """Without GNSS noise, lat/lon/yaw of the OXTS packets give back poses.txt (KITTI-360 convention)."""
+    for seq in _sequences(synthtown_tiny):
+        frames, poses = read_poses(synthtown_tiny / f"data_poses/{seq}/poses.txt")
+        for f, pose in zip(frames, poses):
+            o = read_oxts(synthtown_tiny / f"data_poses/{seq}/oxts/data/{f:010d}.txt")
+            x, y = KITTI360_FRAME.to_xy(o[0], o[1])
+            assert abs(x - pose[0, 3]) < 1e-4 and abs(y - pose[1, 3]) < 1e-4 and abs(o[2] - pose[2, 3]) < 1e-6
+            assert abs(np.arctan2(pose[1, 0], pose[0, 0]) - o[5]) < 1e-6
+
+
+def _ground_truth(root: Path):
+    feats = json.loads((root / "world.geojson").read_text())["features"]
+    s = _summary(root)
+    cx, cy = s["world_frame"]["town_centre_xy"]
+
+    def to_local(geom):
+        def f(lonlat: np.ndarray) -> np.ndarray:
+            x, y = KITTI360_FRAME.to_xy(lonlat[:, 1], lonlat[:, 0])
+            return np.stack([x - cx, y - cy], 1)
+
+        return shapely.transform(geom, f)
+
+    buildings = [to_local(shape(f["geometry"])) for f in feats if f["properties"]["kind"] == "building"]
+    trees = [(to_local(shape(f["geometry"])), f["properties"]) for f in feats if f["properties"]["kind"] == "tree"]
+    roads = [to_local(shape(f["geometry"])) for f in feats if f["properties"]["kind"] == "road"]
+    return buildings, trees, roads, (cx, cy), s["world_frame"]["road_altitude_m"]
+
+
+def test_lidar_above_2m_hits_buildings_or_trees(synthtown_tiny: Path):
+    """LiDAR points >2 m above the road, moved to the world with calibration and poses, lie inside a
+    building footprint or a tree canopy of world.geojson."""
+    root = synthtown_tiny
+    buildings, trees, _, (cx, cy), road_alt = _ground_truth(root)
+    solids = [b.buffer(0.15) for b in buildings] + [p.buffer(t["canopy_radius"] + 0.15) for p, t in trees]
+    tree_index = STRtree(solids)
+    velo_to_pose = read_cam_to_pose(root / "calibration/calib_cam_to_pose.txt") @ np.linalg.inv(
+        read_cam_to_velo(root / "calibration/calib_cam_to_velo.txt"))
+    n_high = 0
+    for seq in _sequences(root):
+        frames, poses = read_poses(root / f"data_poses/{seq}/poses.txt")
+        for k in range(0, len(frames), 10):
+            pts = read_velodyne(root / f"data_3d_raw/{seq}/velodyne_points/data/{frames[k]:010d}.bin")
+            m = poses[k] @ velo_to_pose
+            xyz = pts[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+            high = xyz[xyz[:, 2] - road_alt > 2.0]
+            n_high += len(high)
+            inside = np.zeros(len(high), bool)
+            hits = tree_index.query([Point(x - cx, y - cy) for x, y in high[:, :2]], predicate="intersects")
+            inside[np.unique(hits[0])] = True
+            assert inside.all(), f"{seq} frame {k}: {int((~inside).sum())} high points outside every solid"
+    assert n_high > 5000  # the check is not vacuous
+
+
+def _pixels_in(tiles_root: Path, polys, zoom: int, shrink: float, centre):
+    """Colours [N, 3] of the zoom-level tile pixels whose centres lie inside ``polys`` shrunk by ``shrink``."""
+    cx, cy = centre
+    out = []
+    for poly in polys:
+        inner = poly.buffer(-shrink)
+        if inner.is_empty:
+            continue
+        minx, miny, maxx, maxy = inner.bounds
+        lat0, lon0 = KITTI360_FRAME.to_latlon(minx + cx, miny + cy)
+        lat1, lon1 = KITTI360_FRAME.to_latlon(maxx + cx, maxy + cy)
+        for t in mercantile.tiles(float(lon0), float(lat0), float(lon1), float(lat1), zooms=[zoom]):
+            img = cv2.cvtColor(cv2.imread(str(tiles_root / f"{t.z}/{t.x}/{t.y}.png")), cv2.COLOR_BGR2RGB)
+            wx, wy = tile_pixel_centres(t)
+            x, _ = KITTI360_FRAME.from_web_mercator(wx, 0 * wx)
+            _, y = KITTI360_FRAME.from_web_mercator(0 * wy, wy)
+            xx, yy = np.meshgrid(x - cx, y - cy)
+            mask = shapely.contains_xy(inner, xx, yy)
+            out.append(img[mask])
+    return np.concatenate(out) if out else np.zeros((0, 3), np.uint8)
+
+
+def test_tiles_under_footprints_are_not_road(synthtown_tiny: Path):
+    root = synthtown_tiny
+    buildings, _, roads, centre, _ = _ground_truth(root)
+    zoom = max(_summary(root)["tiles"]["zooms"])
+    road_strips = [r.buffer(1.0) for r in roads]
+    # road map: every pixel well inside a footprint has the building fill; the road centre is road
+    rm_build = _pixels_in(root / "tiles/roadmap", buildings, zoom, 0.6, centre)
+    rm_road = _pixels_in(root / "tiles/roadmap", road_strips, zoom, 0.0, centre)
+    assert len(rm_build) > 1000 and len(rm_road) > 1000
+    assert (rm_build == ROADMAP_COLOURS["roof"]).all(axis=1).all()
+    assert (rm_road == ROADMAP_COLOURS["asphalt"]).all(axis=1).mean() > 0.9
+    # satellite: roofs are far from the asphalt colour seen along the road centres
+    sat_build = _pixels_in(root / "tiles/satellite", buildings, zoom, 0.6, centre).astype(float)
+    sat_road = _pixels_in(root / "tiles/satellite", road_strips, zoom, 0.0, centre).astype(float)
+    asphalt = np.median(sat_road, axis=0)
+    road_like = np.linalg.norm(sat_build - asphalt, axis=1) < 25.0
+    assert road_like.mean() < 0.02, f"{road_like.mean():.3f} of roof pixels look like asphalt {asphalt}"
+    assert (np.linalg.norm(sat_road - asphalt, axis=1) < 25.0).mean() > 0.5
+
+
+def _digest(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_same_bytes_and_resume(synthtown_tiny: Path, synthtown_tiny_config, tmp_path: Path):
+    """A second run (one process instead of two) gives identical files; so does resuming a broken run."""
+    again = tmp_path / "again"
+    generate(again, synthtown_tiny_config, progress=False, workers=1)
+    ref = _digest(synthtown_tiny)
+    assert _digest(again) == ref and len(ref) > 500
+    # break it: no completion mark, some frames and tiles gone -> a rerun restores the same bytes
+    (again / "synthtown.json").unlink()
+    seq = _sequences(again)[0]
+    for rel in (f"data_2d_raw/{seq}/image_00/data_rect/0000000003.png",
+                f"data_3d_raw/{seq}/velodyne_points/data/0000000004.bin"):
+        (again / rel).unlink()
+    shutil.rmtree(next((again / "tiles/satellite/20").iterdir()))
+    shutil.rmtree(again / "tiles/roadmap/19")
+    generate(again, synthtown_tiny_config, progress=False, workers=1)
+    assert _digest(again) == ref
+
+
+def test_rerun_reuses_and_refuses_other_parameters(synthtown_tiny: Path, synthtown_tiny_config):
+    assert generate(synthtown_tiny, synthtown_tiny_config, progress=False)["reused"] is True
+    with pytest.raises(SynthtownError, match="other parameters"):
+        generate(synthtown_tiny, SynthtownConfig(preset="tiny", seed=5), progress=False)
+
+
+def test_other_seed_other_town():
+    frame_ll = lambda x, y: (x, y)  # noqa: E731  (plain local coordinates suffice to compare)
+    a = world_geojson(generate_world(PRESETS["tiny"], 0), frame_ll)
+    b = world_geojson(generate_world(PRESETS["tiny"], 1), frame_ll)
+    assert a == world_geojson(generate_world(PRESETS["tiny"], 0), frame_ll)
+    assert a != b
+
+
+def test_pyramid_matches_mercantile(synthtown_tiny: Path):
+    """The pyramid holds exactly the children of the zoom-19 tiles covering the town plus its margin."""
+    s = _summary(synthtown_tiny)
+    w, south, e, n = s["tiles"]["bounds_lonlat"]
+    z19 = set(mercantile.tiles(w, south, e, n, zooms=[19]))
+    z20 = {c for t in z19 for c in mercantile.children(t)}
+    for style in ("satellite", "roadmap"):
+        for z, expected in ((19, z19), (20, z20)):
+            on_disk = {mercantile.Tile(int(p.parent.name), int(p.stem), z)
+                       for p in (synthtown_tiny / f"tiles/{style}/{z}").glob("*/*.png")}
+            assert on_disk == expected
+    t = next(iter(z20))
+    img = cv2.imread(str(synthtown_tiny / f"tiles/satellite/20/{t.x}/{t.y}.png"))
+    assert img.shape == (TILE_SIZE, TILE_SIZE, 3)
+
+
+def test_previews_written(synthtown_tiny: Path):
+    for seq in _sequences(synthtown_tiny):
+        img = cv2.imread(str(synthtown_tiny / f"previews/{seq}.png"))
+        assert img is not None and img.shape[1] == 768 and img.shape[0] > 256
+
+
+def test_cli_help_and_errors(tmp_path: Path, synthtown_tiny: Path):
+    env_cmd = [sys.executable, "-m", "datasets_tools", "synthtown"]
+    out = subprocess.run(env_cmd + ["--help"], capture_output=True, text=True, check=True).stdout
+    assert "--preset" in out and "tiny" in out and "KITTI-360" in out
+    res = subprocess.run(env_cmd + ["--out", str(synthtown_tiny), "--seed", "3"], capture_output=True, text=True)
+    assert res.returncode == 2 and str(synthtown_tiny) in res.stderr and "--force" in res.stderr
