@@ -1,10 +1,213 @@
-"""``python -m datasets_tools``: the dataset construction commands."""
+"""``python -m datasets_tools``: the dataset construction commands.
+
+    synthtown    generate the built-in synthetic town (KITTI-360 raw layout + XYZ tile pyramids)
+    build        raw driving log + tile source -> aerial-ground dataset (manifest.csv, meta.json, aerial/)
+    verify       check an aerial-ground dataset; non-zero exit on problems
+    serve-tiles  serve a local tile pyramid over HTTP on 127.0.0.1 (for the xyz source)
+"""
 
 from __future__ import annotations
 
 import argparse
+import ast
+import sys
+from pathlib import Path
 
 from .synthtown import cli as synthtown_cli
+
+EPILOG_SOURCES = """tile sources:
+  local   --tiles DIR            a <maptype>/{z}/{x}/{y}.png pyramid per map type (synthtown's tiles/)
+  xyz     --url TEMPLATE --user-agent UA [--attribution TEXT]
+          TEMPLATE holds {z} {x} {y} and may hold {maptype}. The provider's terms of use must allow
+          this use: many public tile servers forbid bulk downloads. Identify yourself in --user-agent.
+  google  [--google-endpoint URL] [--google-scale 1|2] [--google-margin PX] [--google-style STYLE]
+          Google Maps Static API; the key is read from $GOOGLE_MAPS_API_KEY and never written anywhere.
+          The logo band is removed by requesting PX extra rows above and below and cropping them.
+  wms     --wms-url URL --layers L [--wms-styles S] [--wms-format image/png]
+          OGC WMS 1.3.0 GetMap in EPSG:3857 (open orthophoto services); {maptype} allowed in --layers.
+
+exit status: 0 done; 1 tiles missing (see failures.csv; rerun to resume, or --allow-missing); 2 bad input.
+"""
+
+
+def _reader_option(text: str) -> tuple[str, object]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return key, value
+
+
+def _add_build(sub) -> None:
+    from .readers import READERS
+
+    p = sub.add_parser(
+        "build", help="raw driving log + tile source -> aerial-ground dataset",
+        description="Pair every ground frame of a raw driving log with north-up aerial tiles centred on its GNSS "
+                    "position. Writes manifest.csv, meta.json and aerial/<maptype>/<seq>/<frame>.png into --out; "
+                    "resumable (tiles already written are kept, source tiles are cached).",
+        epilog=EPILOG_SOURCES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", required=True, choices=sorted(READERS), help="raw log format")
+    p.add_argument("--root", type=Path, required=True, help="raw dataset root")
+    p.add_argument("--out", type=Path, required=True, help="output dataset folder")
+    p.add_argument("--source", required=True, choices=["google", "xyz", "wms", "local"], help="tile source")
+    p.add_argument("--maptypes", default="satellite,roadmap", help="comma-separated map types (default: %(default)s)")
+    p.add_argument("--zoom", type=int, default=20, help="web-map zoom level (default: %(default)s)")
+    p.add_argument("--size", type=int, default=320, help="tile side in pixels (default: %(default)s)")
+    p.add_argument("--sequences", nargs="+", help="only these sequences (default: all)")
+    p.add_argument("--train-ratio", type=float, default=0.85,
+                   help="per sequence, this first fraction of frames is train, the rest test (default: %(default)s)")
+    p.add_argument("--every", type=int, default=1, help="keep every N-th frame of each sequence")
+    p.add_argument("--grid", type=float, metavar="STRIDE_M",
+                   help="also a database of tiles on a regular metric grid over the drives (aerial_grid.csv)")
+    p.add_argument("--grid-margin", type=float, default=50.0, help="metres around the drives for --grid")
+    p.add_argument("--allow-missing", action="store_true", help="exit 0 even when some tiles could not be fetched")
+    p.add_argument("--reader-opt", type=_reader_option, action="append", default=[], metavar="KEY=VALUE",
+                   help="option for the dataset reader (e.g. camera=CAM_FRONT, version=v1.0-mini, tolerance_s=0.05)")
+    g = p.add_argument_group("fetching")
+    g.add_argument("--cache", type=Path, help="tile cache folder (default: OUT/.tile-cache)")
+    g.add_argument("--concurrency", type=int, default=4, help="parallel requests (default: %(default)s)")
+    g.add_argument("--rate", type=float, default=10.0, help="requests per second, 0 = unlimited (default: %(default)s)")
+    g.add_argument("--retries", type=int, default=5, help="retries per request (default: %(default)s)")
+    g.add_argument("--timeout", type=float, default=20.0, help="seconds per request (default: %(default)s)")
+    s = p.add_argument_group("source options (see below)")
+    s.add_argument("--tiles", type=Path, help="local: the pyramid folder")
+    s.add_argument("--url", help="xyz: URL template")
+    s.add_argument("--user-agent", help="xyz/wms: identifying User-Agent")
+    s.add_argument("--attribution", default="", help="xyz/wms/local: attribution recorded in meta.json")
+    s.add_argument("--google-endpoint", help="google: Static API endpoint (default: the official one)")
+    s.add_argument("--google-scale", type=int, default=1)
+    s.add_argument("--google-margin", type=int, default=30)
+    s.add_argument("--google-style", default="")
+    s.add_argument("--wms-url")
+    s.add_argument("--layers")
+    s.add_argument("--wms-styles", default="")
+    s.add_argument("--wms-format", default="image/png")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run_build)
+
+
+def _make_source(args):
+    from .sources import GoogleStaticSource, LocalSource, WMSSource, XYZSource
+    from .sources.google import DEFAULT_ENDPOINT
+
+    if args.source == "local":
+        if not args.tiles:
+            raise ValueError("--source local needs --tiles DIR")
+        return LocalSource(args.zoom, args.size, args.tiles, attribution=args.attribution or _local_attribution(args))
+    if args.source == "xyz":
+        if not args.url:
+            raise ValueError("--source xyz needs --url TEMPLATE")
+        return XYZSource(args.zoom, args.size, args.url, args.user_agent or "", attribution=args.attribution)
+    if args.source == "google":
+        return GoogleStaticSource(args.zoom, args.size, endpoint=args.google_endpoint or DEFAULT_ENDPOINT,
+                                  scale=args.google_scale, margin=args.google_margin, style=args.google_style)
+    if not args.wms_url:
+        raise ValueError("--source wms needs --wms-url URL and --layers L")
+    return WMSSource(args.zoom, args.size, args.wms_url, args.layers or "", styles=args.wms_styles,
+                     fmt=args.wms_format, user_agent=args.user_agent or "agplace", attribution=args.attribution)
+
+
+def _local_attribution(args) -> str:
+    """synthtown's attribution when the local pyramid is a synthtown's."""
+    import json
+
+    mark = Path(args.tiles).parent / "synthtown.json"
+    try:
+        return json.loads(mark.read_text()).get("attribution", "")
+    except (OSError, ValueError):
+        return ""
+
+
+def _run_build(args) -> int:
+    from .build import BuildConfig, BuildError, build
+    from .fetch import FetchPolicy, SourceUnreachable
+    from .readers import read_frames
+
+    progress = not args.quiet and sys.stderr.isatty()
+    try:
+        source = _make_source(args)
+        maptypes = [m.strip() for m in args.maptypes.split(",") if m.strip()]
+        cfg = BuildConfig(dataset=args.dataset, root=args.root, out=args.out, maptypes=maptypes, zoom=args.zoom,
+                          size=args.size, train_ratio=args.train_ratio, every=args.every, grid_stride=args.grid,
+                          grid_margin=args.grid_margin, allow_missing=args.allow_missing)
+        result = read_frames(args.dataset, args.root, args.sequences, **dict(args.reader_opt))
+        print(f"{args.dataset} at {args.root}: {result.summary()}")
+        policy = FetchPolicy(concurrency=args.concurrency, rate=args.rate, retries=args.retries, timeout=args.timeout)
+        report = build(cfg, result, source, policy, args.cache or args.out / ".tile-cache", progress=progress)
+    except (BuildError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except SourceUnreachable as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    st = report.fetch_stats
+    print(f"{args.out}: {report.frames} frames ({report.train} train, {report.test} test) x {len(maptypes)} map types; "
+          f"tiles written {report.written}, kept {report.reused}; source requests fetched {st.get('fetched', 0)}, "
+          f"cached {st.get('cached', 0)}, retried {st.get('retries', 0)}, failed {st.get('failed', 0)}"
+          + (f"; grid {report.grid_points} points" if report.grid_points else ""))
+    if report.missing:
+        print(f"{len(report.missing)} tiles missing: see {args.out / 'failures.csv'}"
+              + ("" if args.allow_missing else "; rerun to resume, or pass --allow-missing"), file=sys.stderr)
+        return 0 if args.allow_missing else 1
+    return 0
+
+
+def _add_verify(sub) -> None:
+    p = sub.add_parser("verify", help="check an aerial-ground dataset (non-zero exit on problems)",
+                       description="Check that every file the manifest lists is present and decodable, that "
+                                   "meta.json and manifest.csv follow the schema and that coordinates are plausible.")
+    p.add_argument("out", type=Path, help="dataset folder (holding manifest.csv and meta.json)")
+    p.add_argument("--no-raw", action="store_true", help="do not open the raw camera and LiDAR files")
+    p.add_argument("--max-problems", type=int, default=50, help="how many problems to print")
+    p.set_defaults(func=_run_verify)
+
+
+def _run_verify(args) -> int:
+    from .verify import verify
+
+    rep = verify(args.out, check_raw=not args.no_raw, progress=sys.stderr.isatty())
+    for msg in rep.problems[: args.max_problems]:
+        print(msg)
+    if len(rep.problems) > args.max_problems:
+        print(f"... and {len(rep.problems) - args.max_problems} more")
+    print(f"{args.out}: {rep.rows} frames, {rep.files_checked} files checked, {len(rep.problems)} problems")
+    return 1 if rep.problems else 0
+
+
+def _add_serve(sub) -> None:
+    p = sub.add_parser("serve-tiles", help="serve a local tile pyramid on 127.0.0.1 (for --source xyz)",
+                       description="Serve DIR/<maptype>/{z}/{x}/{y}.png at http://127.0.0.1:PORT/<maptype>/{z}/{x}/{y}.png "
+                                   "until interrupted.")
+    p.add_argument("dir", type=Path, help="folder holding one pyramid per map type (e.g. a synthtown's tiles/)")
+    p.add_argument("--port", type=int, default=8077, help="port; 0 picks a free one (default: %(default)s)")
+    p.add_argument("--port-file", type=Path, help="write the port number here once listening")
+    p.add_argument("--verbose", action="store_true", help="log every request")
+    p.set_defaults(func=_run_serve)
+
+
+def _run_serve(args) -> int:
+    from .kitti360_format import atomic_write_text
+    from .serve import make_server
+
+    try:
+        server = make_server(args.dir, args.port, quiet=not args.verbose)
+    except (FileNotFoundError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    port = server.server_address[1]
+    print(f"serving {args.dir} at http://127.0.0.1:{port}/<maptype>/{{z}}/{{x}}/{{y}}.png", flush=True)
+    if args.port_file:
+        atomic_write_text(args.port_file, f"{port}\n")
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -14,6 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     synthtown_cli.add_parser(sub)
+    _add_build(sub)
+    _add_verify(sub)
+    _add_serve(sub)
     return parser
 
 

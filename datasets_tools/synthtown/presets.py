@@ -38,7 +38,7 @@ PRESETS: dict[str, Preset] = {
     ),
     # several kilometres of driving in four overlapping sequences.
     "demo": Preset(
-        name="demo", extent_m=700.0, block_m=80.0, n_sequences=4, route_m=900.0, frame_spacing_m=1.8,
+        name="demo", extent_m=700.0, block_m=80.0, n_sequences=4, route_m=800.0, frame_spacing_m=2.0,
         image_size=(704, 188), lidar_beams=64, lidar_columns=1440, lidar_range_m=100.0,
     ),
 }

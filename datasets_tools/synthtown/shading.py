@@ -7,15 +7,13 @@ asphalt stains and roof patterns.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 from .materials import MATERIAL_ID, NOISE_AMP, NOISE_FREQ, REFLECTANCE
 from .mesh import Scene
 from .world import CURB_HEIGHT, FLOOR_HEIGHT
-
-_M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
-
 
 @dataclass(frozen=True)
 class Lighting:
@@ -39,31 +37,35 @@ class Lighting:
                 "sun_colour": list(self.sun_colour), "direct": self.direct, "ambient": self.ambient}
 
 
-def _hash(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
-    """Integer lattice -> uniform [0, 1) (splitmix-style mixing on uint64)."""
-    with np.errstate(over="ignore"):
-        h = (ix.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) ^ (
-            iy.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F)) ^ (
-            iz.astype(np.uint64) * np.uint64(0x165667B19E3779F9)) ^ np.uint64(seed * 0x27D4EB2F165667C5 & 0xFFFFFFFF)
-        h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9) & _M64
-        h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB) & _M64
-        h = h ^ (h >> np.uint64(31))
-    return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+_LATTICE = 128  # period of the noise lattice, in lattice units
+
+
+@lru_cache(maxsize=4)
+def _lattice(seed: int) -> np.ndarray:
+    """Random values on a periodic 128^3 lattice (flattened float32), one per seed."""
+    return np.random.default_rng([seed, 99]).random(_LATTICE**3, dtype=np.float32)
 
 
 def value_noise(p: np.ndarray, seed: int) -> np.ndarray:
-    """Smooth 3D value noise in [0, 1] at points [N, 3] (lattice spacing 1)."""
+    """Smooth 3D value noise in [0, 1] at points [N, 3] (lattice spacing 1, period 128), float32."""
+    lat = _lattice(seed)
     f = np.floor(p)
-    i = f.astype(np.int64)
-    w = p - f
+    i = f.astype(np.int64) & (_LATTICE - 1)
+    w = (p - f).astype(np.float32)
     w = w * w * (3 - 2 * w)
-    out = np.zeros(len(p))
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                wt = (w[:, 0] if dx else 1 - w[:, 0]) * (w[:, 1] if dy else 1 - w[:, 1]) * (
-                    w[:, 2] if dz else 1 - w[:, 2])
-                out += wt * _hash(i[:, 0] + dx, i[:, 1] + dy, i[:, 2] + dz, seed)
+    j = (i + 1) & (_LATTICE - 1)
+    ix = [i[:, 0] * _LATTICE * _LATTICE, j[:, 0] * _LATTICE * _LATTICE]
+    iy = [i[:, 1] * _LATTICE, j[:, 1] * _LATTICE]
+    iz = [i[:, 2], j[:, 2]]
+    wx = [1 - w[:, 0], w[:, 0]]
+    wy = [1 - w[:, 1], w[:, 1]]
+    wz = [1 - w[:, 2], w[:, 2]]
+    out = np.zeros(len(p), np.float32)
+    for a in (0, 1):
+        for b in (0, 1):
+            base = ix[a] + iy[b]
+            wab = wx[a] * wy[b]
+            out += wab * (wz[0] * lat[base + iz[0]] + wz[1] * lat[base + iz[1]])
     return out
 
 

@@ -1,0 +1,95 @@
+"""The frames table: one row per ground frame, the same for every driving log.
+
+Every GNSS reader (KITTI-360 / synthtown, nuScenes, Oxford RobotCar) yields :class:`FrameRecord` rows and
+reports the frames it had to skip; the dataset builder turns the rows into ``manifest.csv``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+
+import utm
+
+FRAME_COLUMNS = ("seq", "frame", "timestamp", "lat", "lon", "alt", "yaw", "image", "lidar",
+                 "utm_e", "utm_n", "utm_zone")
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One ground frame.
+
+    ``timestamp`` in seconds (the log's own clock: UNIX time for nuScenes and RobotCar, KITTI-360's
+    timestamps files otherwise); ``yaw`` the vehicle heading in radians in ENU (0 = east, counter-clockwise
+    positive); ``image`` and ``lidar`` paths relative to the raw dataset root (``lidar`` is ``""`` for a log
+    without a LiDAR); UTM coordinates in metres in ``utm_zone`` (e.g. ``"32U"``).
+    """
+
+    seq: str
+    frame: int
+    timestamp: float
+    lat: float
+    lon: float
+    alt: float
+    yaw: float
+    image: str
+    lidar: str
+    utm_e: float
+    utm_n: float
+    utm_zone: str
+
+    def as_row(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class SkippedFrame:
+    seq: str
+    frame: int | str
+    reason: str
+
+
+@dataclass
+class ReadResult:
+    """What a reader returns: the valid frames (sorted by seq, frame) and every frame it skipped, with why."""
+
+    frames: list[FrameRecord] = field(default_factory=list)
+    skipped: list[SkippedFrame] = field(default_factory=list)
+
+    def summary(self) -> str:
+        seqs = sorted({f.seq for f in self.frames})
+        return f"{len(self.frames)} frames in {len(seqs)} sequences, {len(self.skipped)} skipped"
+
+
+def gnss_problem(lat: float, lon: float) -> str | None:
+    """Why a GNSS fix is unusable (None when it is fine): NaN, out of range, or the (0, 0) of no fix."""
+    if lat is None or lon is None or not (math.isfinite(lat) and math.isfinite(lon)):
+        return "GNSS position missing or not finite"
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        return f"GNSS position out of range ({lat}, {lon})"
+    if not (-80.0 <= lat <= 84.0):
+        return f"latitude {lat} outside the UTM range"
+    if lat == 0.0 and lon == 0.0:
+        return "GNSS position is (0, 0): no fix"
+    return None
+
+
+def make_record(seq: str, frame: int, timestamp: float, lat: float, lon: float, alt: float, yaw: float,
+                image: str, lidar: str, zone: tuple[int, str] | None = None) -> FrameRecord:
+    """A record with its UTM coordinates; ``zone`` (number, letter) forces one zone for a whole dataset."""
+    if zone is None:
+        e, n, num, letter = utm.from_latlon(lat, lon)
+    else:
+        e, n, num, letter = utm.from_latlon(lat, lon, force_zone_number=zone[0], force_zone_letter=zone[1])
+    return FrameRecord(seq, int(frame), float(timestamp), float(lat), float(lon), float(alt), float(yaw),
+                       image, lidar, float(e), float(n), f"{num}{letter}")
+
+
+def utm_zone_of(lat: float, lon: float) -> tuple[int, str]:
+    """The UTM zone (number, letter) of a position; readers use the first frame's zone for all frames so
+    that every metric coordinate of a dataset lives in one frame."""
+    _, _, num, letter = utm.from_latlon(lat, lon)
+    return int(num), str(letter)
+
+
+assert tuple(f.name for f in fields(FrameRecord)) == FRAME_COLUMNS

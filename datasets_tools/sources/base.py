@@ -1,0 +1,121 @@
+"""The tile-source interface: what to request for one north-up crop, how to send it, how to assemble it.
+
+A source is built for one zoom and crop size. ``requests_for(lat, lon, maptype)`` lists the requests one
+crop needs (neighbouring frames share XYZ tiles, so the fetcher deduplicates them by ``key``);
+``send`` performs one request; ``assemble`` turns the fetched images into the crop.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import requests
+
+
+@dataclass(frozen=True)
+class TileRequest:
+    """One request. ``key`` is its identity for the cache: stable and free of secrets (no API key);
+    ``label`` is what logs, failures.csv and errors may show."""
+
+    key: str
+    label: str
+    url: str = ""
+    params: tuple[tuple[str, str], ...] = ()
+
+
+class FetchError(Exception):
+    """A failed request. ``retryable`` for timeouts, connection errors, 429 and 5xx; ``retry_after`` in
+    seconds when the server said so. The message never contains a secret."""
+
+    def __init__(self, message: str, retryable: bool, status: int | None = None,
+                 retry_after: float | None = None) -> None:
+        super().__init__(message)
+        self.retryable = retryable
+        self.status = status
+        self.retry_after = retry_after
+
+
+class TileSource(ABC):
+    """Base class of every aerial source. Subclasses set ``name`` and implement the three steps."""
+
+    name: str = ""
+    #: whether fetched bytes go to the disk cache (a local pyramid is read in place)
+    cacheable: bool = True
+
+    def __init__(self, zoom: int, size: int) -> None:
+        if not 0 <= zoom <= 23:
+            raise ValueError(f"zoom {zoom} outside 0..23")
+        if size <= 0:
+            raise ValueError(f"crop size must be positive, got {size}")
+        self.zoom = zoom
+        self.size = size
+
+    @abstractmethod
+    def requests_for(self, lat: float, lon: float, maptype: str) -> list[TileRequest]:
+        """The requests one crop centred on (lat, lon) needs."""
+
+    @abstractmethod
+    def send(self, session: requests.Session, request: TileRequest, timeout: float) -> bytes:
+        """Perform one request; return the image bytes or raise :class:`FetchError`."""
+
+    @abstractmethod
+    def assemble(self, lat: float, lon: float, maptype: str, images: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The [size, size, 3] uint8 RGB crop from the decoded images of its requests (by key)."""
+
+    @abstractmethod
+    def describe(self) -> dict:
+        """Source name and parameters for meta.json (never a secret)."""
+
+    @property
+    def scale(self) -> int:
+        return 1
+
+    @property
+    def attribution(self) -> str:
+        return ""
+
+
+def http_get(session: requests.Session, url: str, params, headers: dict, timeout: float, label: str) -> bytes:
+    """GET with the retry classification of :class:`FetchError`. ``label`` (secret-free) names the request
+    in every message: exceptions of ``requests`` quote the full URL, so they are never passed on."""
+    try:
+        resp = session.get(url, params=params, headers=headers, timeout=timeout)
+    except requests.Timeout:
+        raise FetchError(f"{label}: timed out after {timeout:g} s", retryable=True) from None
+    except requests.ConnectionError as e:
+        raise FetchError(f"{label}: connection error ({type(e).__name__})", retryable=True) from None
+    except requests.RequestException as e:
+        raise FetchError(f"{label}: request failed ({type(e).__name__})", retryable=False) from None
+    status = resp.status_code
+    if status == 200:
+        try:
+            return resp.content
+        except requests.RequestException as e:  # body cut off mid-read
+            raise FetchError(f"{label}: response body incomplete ({type(e).__name__})", retryable=True) from None
+    retry_after = _retry_after(resp.headers.get("Retry-After"))
+    if status == 429 or 500 <= status < 600:
+        raise FetchError(f"{label}: HTTP {status}", retryable=True, status=status, retry_after=retry_after)
+    raise FetchError(f"{label}: HTTP {status}", retryable=False, status=status)
+
+
+def _retry_after(value: str | None) -> float | None:
+    """Retry-After as seconds (delta-seconds or an HTTP date), None when absent or unreadable."""
+    if not value:
+        return None
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    from email.utils import parsedate_to_datetime
+    from datetime import datetime, timezone
+
+    try:
+        when = parsedate_to_datetime(value)
+    except (TypeError, ValueError):
+        return None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=timezone.utc)
+    return max(0.0, (when - datetime.now(timezone.utc)).total_seconds())

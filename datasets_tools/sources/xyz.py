@@ -1,0 +1,117 @@
+"""XYZ tile sources: a ``{z}/{x}/{y}`` URL template over HTTP, or a local ``{z}/{x}/{y}.png`` folder.
+
+A crop is mosaicked from the 256 px tiles around its centre (:func:`datasets_tools.tiles.crop_centered`).
+"""
+
+from __future__ import annotations
+
+import math
+from abc import abstractmethod
+from collections.abc import Mapping
+from pathlib import Path
+
+import mercantile
+import numpy as np
+import requests
+
+from ..tiles import TILE_SIZE, crop_centered, global_pixel
+from .base import FetchError, TileRequest, TileSource, http_get
+
+
+def _tiles_for_crop(lat: float, lon: float, zoom: int, size: int) -> list[mercantile.Tile]:
+    """The tiles :func:`crop_centered` reads for this crop (same arithmetic)."""
+    px, py = global_pixel(lat, lon, zoom)
+    x0, y0 = int(round(px - size / 2)), int(round(py - size / 2))
+    return [mercantile.Tile(tx, ty, zoom)
+            for ty in range(math.floor(y0 / TILE_SIZE), math.floor((y0 + size - 1) / TILE_SIZE) + 1)
+            for tx in range(math.floor(x0 / TILE_SIZE), math.floor((x0 + size - 1) / TILE_SIZE) + 1)]
+
+
+class _MosaicSource(TileSource):
+    @abstractmethod
+    def _key(self, maptype: str, t: mercantile.Tile) -> str:
+        """Cache key of one tile of one map type."""
+
+    def assemble(self, lat: float, lon: float, maptype: str, images: Mapping[str, np.ndarray]) -> np.ndarray:
+        return crop_centered(lat, lon, self.zoom, self.size, lambda t: images[self._key(maptype, t)])
+
+
+class XYZSource(_MosaicSource):
+    """Tiles from ``url`` with ``{z}``, ``{x}``, ``{y}`` (and optionally ``{maptype}``) placeholders.
+
+    ``user_agent`` is required: tile servers' usage policies ask for an identifying User-Agent. The
+    provider's terms must allow the use (bulk download is forbidden by many public tile servers).
+    """
+
+    name = "xyz"
+
+    def __init__(self, zoom: int, size: int, url: str, user_agent: str, attribution: str = "",
+                 maptype_names: Mapping[str, str] | None = None) -> None:
+        super().__init__(zoom, size)
+        for field in ("{z}", "{x}", "{y}"):
+            if field not in url:
+                raise ValueError(f"XYZ URL template {url!r} lacks {field}")
+        if not user_agent or not user_agent.strip():
+            raise ValueError("the xyz source needs an identifying --user-agent (e.g. 'myproject/1.0 you@lab.org')")
+        self.url = url
+        self.user_agent = user_agent
+        self._attribution = attribution
+        self.maptype_names = dict(maptype_names or {})
+
+    def _key(self, maptype: str, t: mercantile.Tile) -> str:
+        return f"xyz|{self.url}|{maptype}|{t.z}/{t.x}/{t.y}"
+
+    def requests_for(self, lat: float, lon: float, maptype: str) -> list[TileRequest]:
+        out = []
+        for t in _tiles_for_crop(lat, lon, self.zoom, self.size):
+            url = self.url.format(z=t.z, x=t.x, y=t.y, maptype=self.maptype_names.get(maptype, maptype))
+            out.append(TileRequest(self._key(maptype, t), f"xyz {maptype} {t.z}/{t.x}/{t.y}", url))
+        return out
+
+    def send(self, session: requests.Session, request: TileRequest, timeout: float) -> bytes:
+        return http_get(session, request.url, None, {"User-Agent": self.user_agent}, timeout, request.label)
+
+    def describe(self) -> dict:
+        return {"name": self.name, "url": self.url, "user_agent": self.user_agent, "zoom": self.zoom,
+                "tile_size": TILE_SIZE, "maptype_names": self.maptype_names}
+
+    @property
+    def attribution(self) -> str:
+        return self._attribution
+
+
+class LocalSource(_MosaicSource):
+    """A local pyramid ``<tiles>/<maptype>/{z}/{x}/{y}.png`` (synthtown's, or your own), read in place."""
+
+    name = "local"
+    cacheable = False
+
+    def __init__(self, zoom: int, size: int, tiles: Path | str, attribution: str = "") -> None:
+        super().__init__(zoom, size)
+        self.tiles = Path(tiles)
+        if not self.tiles.is_dir():
+            raise FileNotFoundError(f"{self.tiles}: tile folder not found")
+        self._attribution = attribution
+
+    def _key(self, maptype: str, t: mercantile.Tile) -> str:
+        return f"local|{maptype}|{t.z}/{t.x}/{t.y}"
+
+    def path(self, maptype: str, t: mercantile.Tile) -> Path:
+        return self.tiles / maptype / str(t.z) / str(t.x) / f"{t.y}.png"
+
+    def requests_for(self, lat: float, lon: float, maptype: str) -> list[TileRequest]:
+        return [TileRequest(self._key(maptype, t), f"local {maptype} {t.z}/{t.x}/{t.y}", str(self.path(maptype, t)))
+                for t in _tiles_for_crop(lat, lon, self.zoom, self.size)]
+
+    def send(self, session: requests.Session, request: TileRequest, timeout: float) -> bytes:
+        path = Path(request.url)
+        if not path.is_file():
+            raise FetchError(f"{path}: tile missing", retryable=False, status=404)
+        return path.read_bytes()
+
+    def describe(self) -> dict:
+        return {"name": self.name, "tiles": str(self.tiles), "zoom": self.zoom, "tile_size": TILE_SIZE}
+
+    @property
+    def attribution(self) -> str:
+        return self._attribution

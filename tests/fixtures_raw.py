@@ -1,0 +1,240 @@
+"""Small raw driving logs written in the real formats (KITTI-360, nuScenes, Oxford RobotCar) for reader tests.
+
+Each writer returns what it wrote (the truth the tests compare against); sensor payloads are tiny but of the
+right type (float32 point clouds), images are empty placeholder files since the readers only locate them.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from datetime import datetime, timedelta
+from pathlib import Path
+
+import numpy as np
+import utm
+
+from datasets_tools.geodesy import oxts_to_pose
+from datasets_tools.kitti360_format import (
+    format_oxts,
+    format_poses,
+    format_timestamp,
+    image_path,
+    oxts_path,
+    poses_path,
+    velodyne_path,
+)
+
+
+def _touch(path: Path, data: bytes = b"") -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+
+
+# ----------------------------------------------------------------------------------------------- KITTI-360
+KITTI_SEQ_OXTS = "2013_05_28_drive_0000_sync"
+KITTI_SEQ_POSES = "2013_05_28_drive_0002_sync"
+
+
+def kitti_packet(k: int) -> list[float]:
+    """A plausible OXTS packet near Karlsruhe for frame k (30 values)."""
+    lat, lon = 48.9843445 + 2e-5 * k, 8.4295857 + 3e-5 * k
+    vals = [lat, lon, 116.0 + 0.1 * k, 0.01, -0.02, -2.9 + 0.7 * k] + [0.0] * 18
+    return vals + [0.05, 0.02, 4, 11, 5, 5]
+
+
+def write_kitti360(root: Path) -> dict:
+    """Two sequences. ``KITTI_SEQ_OXTS`` (frames 0-9, OXTS route): frame 2 has no pose, frame 3 a corrupt
+    OXTS file (29 values), frame 4 no image, frame 5 OXTS (0, 0), frame 6 OXTS NaN latitude.
+    ``KITTI_SEQ_POSES`` (frames 0-4, no oxts/ folder): timestamps from image_00 with no line for frame 4."""
+    t0 = datetime(2013, 5, 28, 8, 46, 2, 990000)
+    packets = {k: kitti_packet(k) for k in range(10)}
+    packets[5][:2] = [0.0, 0.0]
+    packets[6][0] = math.nan
+    for k, p in packets.items():
+        text = format_oxts(p)  # frame 6 is written with "nan" as its latitude
+        if k == 3:
+            text = " ".join(text.split()[:29]) + "\n"
+        _touch(root / oxts_path(KITTI_SEQ_OXTS, k), text.encode())
+        if k != 4:
+            _touch(root / image_path(KITTI_SEQ_OXTS, k))
+        _touch(root / velodyne_path(KITTI_SEQ_OXTS, k), np.zeros((3, 4), np.float32).tobytes())
+    stamps = "".join(format_timestamp(t0 + timedelta(seconds=0.1 * k)) + "\n" for k in range(10))
+    _touch(root / f"data_poses/{KITTI_SEQ_OXTS}/oxts/timestamps.txt", stamps.encode())
+    posed = [k for k in range(10) if k != 2]
+    poses = [oxts_to_pose(*(packets[k] if k not in (5, 6) else kitti_packet(k))[:6]) for k in posed]
+    _touch(root / poses_path(KITTI_SEQ_OXTS), format_poses(np.array(posed), np.array(poses)).encode())
+
+    world = {k: (120.0 * k - 300.0, -45.5 * k + 80.0, 117.0 + k, 0.4 * k - 1.0) for k in range(5)}
+    pose_list = []
+    for k, (x, y, z, yaw) in world.items():
+        pose = np.eye(4)
+        c, s = math.cos(yaw), math.sin(yaw)
+        pose[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+        pose[:3, 3] = [x, y, z]
+        pose_list.append(pose)
+        _touch(root / image_path(KITTI_SEQ_POSES, k))
+        _touch(root / velodyne_path(KITTI_SEQ_POSES, k), np.zeros((3, 4), np.float32).tobytes())
+    _touch(root / poses_path(KITTI_SEQ_POSES), format_poses(np.arange(5), np.array(pose_list)).encode())
+    stamps = "".join(format_timestamp(t0 + timedelta(hours=1, seconds=0.1 * k)) + "\n" for k in range(4))
+    _touch(root / f"data_2d_raw/{KITTI_SEQ_POSES}/image_00/timestamps.txt", stamps.encode())
+    return {"packets": packets, "t0": t0, "world": world}
+
+
+# ----------------------------------------------------------------------------------------------- nuScenes
+NUSC_CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT",
+                "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+NUSC_CHANNELS = (*NUSC_CAMERAS, "LIDAR_TOP")
+
+
+def quat_z(yaw: float) -> list[float]:
+    """nuScenes quaternion (w, x, y, z) of a rotation by ``yaw`` about z."""
+    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+
+
+# scene name -> (log location, [(x, y, z, quaternion w x y z), ...] of the LIDAR_TOP keyframe ego poses)
+NUSC_SCENES = {
+    "scene-0061": ("singapore-onenorth", [(120.0, 250.0, 0.2, quat_z(0.0)),
+                                          (130.0, 252.0, 0.3, quat_z(math.pi / 2)),
+                                          (411.3, 1290.7, 0.1, quat_z(-3 * math.pi / 4))]),
+    "scene-0103": ("singapore-queenstown", [(800.0, 600.0, 1.5, quat_z(1.0)),
+                                            (805.0, 603.0, 1.6, [math.cos(math.pi / 8), 0.0, 0.0,
+                                                                 -math.sin(math.pi / 8)])]),  # yaw -pi/4
+    "scene-0999": ("mars-base", [(10.0, 10.0, 0.0, quat_z(0.0))]),
+}
+NUSC_MISSING = ("scene-0103", 1, "CAM_FRONT")  # this keyframe's camera file is not on disk
+
+
+def write_nuscenes(root: Path, version: str = "v1.0-mini") -> dict:
+    """A schema-true ``<version>/`` (scene, log, sample, sample_data, ego_pose, calibrated_sensor, sensor)
+    with :data:`NUSC_SCENES`: per sample seven keyframes and one LIDAR_TOP sweep (not a keyframe, other
+    pose) between samples; sample records are written out of order. Returns the sample timestamps."""
+    tables = {name: [] for name in ("scene", "log", "sample", "sample_data", "ego_pose",
+                                    "calibrated_sensor", "sensor", "map")}
+    for ch in NUSC_CHANNELS:
+        tables["sensor"].append({"token": f"sensor-{ch}", "channel": ch,
+                                 "modality": "lidar" if ch.startswith("LIDAR") else "camera"})
+        tables["calibrated_sensor"].append({
+            "token": f"cs-{ch}", "sensor_token": f"sensor-{ch}", "translation": [0.9, 0.0, 1.8],
+            "rotation": [1.0, 0.0, 0.0, 0.0],
+            "camera_intrinsic": [] if ch.startswith("LIDAR") else [[1266.4, 0, 816.3], [0, 1266.4, 491.5],
+                                                                    [0, 0, 1]]})
+    stamps: dict[tuple[str, int], int] = {}
+    last_sd: dict[str, dict] = {}
+    for si, (name, (location, poses)) in enumerate(NUSC_SCENES.items()):
+        log_token = f"log-{si}"
+        tables["log"].append({"token": log_token, "logfile": f"n015-2018-07-2{si}-11-58-53+0800",
+                              "vehicle": "n015", "date_captured": f"2018-07-2{si}", "location": location})
+        sample_tokens = [f"sample-{si}-{k}" for k in range(len(poses))]
+        tables["scene"].append({"token": f"scene-token-{si}", "name": name, "description": "fixture",
+                                "log_token": log_token, "nbr_samples": len(poses),
+                                "first_sample_token": sample_tokens[0],
+                                "last_sample_token": sample_tokens[-1]})
+        last_sd.clear()
+        for k, (x, y, z, q) in enumerate(poses):
+            t = 1532402927647951 + 10_000_000 * si + 500_000 * k
+            stamps[(name, k)] = t
+            tables["sample"].append({"token": sample_tokens[k], "timestamp": t,
+                                     "scene_token": f"scene-token-{si}",
+                                     "prev": sample_tokens[k - 1] if k else "",
+                                     "next": sample_tokens[k + 1] if k + 1 < len(poses) else ""})
+            for ch in NUSC_CHANNELS:
+                lidar = ch == "LIDAR_TOP"
+                folder, ext = ("samples", ".pcd.bin" if lidar else ".jpg")
+                token = f"sd-{si}-{k}-{ch}"
+                pose = {"token": token, "timestamp": t,
+                        "translation": [x, y, z] if lidar else [x + 0.7, y - 0.4, z],
+                        "rotation": q if lidar else quat_z(2.5)}
+                filename = f"{folder}/{ch}/{tables['log'][-1]['logfile']}__{ch}__{t}{ext}"
+                _add_sd(tables, last_sd, ch, token, f"sample-{si}-{k}", t, pose, filename, True)
+                if (name, k, ch) != NUSC_MISSING:
+                    data = np.zeros((4, 5), np.float32).tobytes() if lidar else b""
+                    _touch(root / filename, data)
+            if k + 1 < len(poses):  # a LIDAR_TOP sweep between keyframes, attached to the next sample
+                token = f"sd-{si}-{k}-sweep"
+                pose = {"token": token, "timestamp": t + 250_000, "translation": [x - 50.0, y + 50.0, z],
+                        "rotation": quat_z(3.0)}
+                _add_sd(tables, last_sd, "LIDAR_TOP", token, f"sample-{si}-{k + 1}", t + 250_000, pose,
+                        f"sweeps/LIDAR_TOP/sweep__{t + 250_000}.pcd.bin", False)
+    tables["sample"].reverse()  # readers must follow first_sample_token / next, not the file order
+    (root / version).mkdir(parents=True, exist_ok=True)
+    for name, rows in tables.items():
+        (root / version / f"{name}.json").write_text(json.dumps(rows, indent=0))
+    return {"stamps": stamps}
+
+
+def _add_sd(tables, last_sd, ch, token, sample_token, t, pose, filename, key):
+    tables["ego_pose"].append(pose)
+    sd = {"token": token, "sample_token": sample_token, "ego_pose_token": pose["token"],
+          "calibrated_sensor_token": f"cs-{ch}", "timestamp": t,
+          "fileformat": "pcd" if ch.startswith("LIDAR") else "jpg", "is_key_frame": key,
+          "height": 0 if ch.startswith("LIDAR") else 900, "width": 0 if ch.startswith("LIDAR") else 1600,
+          "filename": filename, "prev": last_sd[ch]["token"] if ch in last_sd else "", "next": ""}
+    if ch in last_sd:
+        last_sd[ch]["next"] = token
+    last_sd[ch] = sd
+    tables["sample_data"].append(sd)
+
+
+# ----------------------------------------------------------------------------------------------- RobotCar
+ROBOTCAR_MAIN = "2014-12-09-13-21-02"
+ROBOTCAR_SMALL = "2015-02-03-08-45-10"
+INS_HEADER = ["timestamp", "ins_status", "latitude", "longitude", "altitude", "northing", "easting", "down",
+              "utm_zone", "velocity_north", "velocity_east", "velocity_down", "roll", "pitch", "yaw"]
+
+
+def _write_ins(path: Path, t_us, lat, lon, yaw_ned, status) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(INS_HEADER)
+        for t, a, b, y, s in zip(t_us, lat, lon, yaw_ned, status):
+            e, n = utm.from_latlon(a, b)[:2] if math.isfinite(a) else (math.nan, math.nan)
+            w.writerow([int(t), s, f"{a:.10f}", f"{b:.10f}", "110.25", f"{n:.4f}", f"{e:.4f}", "-110.25",
+                        "30U", "1.2", "-0.3", "0.01", "0.002", "-0.004", f"{y:.9f}"])
+
+
+def write_robotcar(root: Path, seed: int = 0) -> dict:
+    """Two traversals. ``ROBOTCAR_MAIN``: INS at 50 Hz for 3 s (rows 60-79 INS_BAD_GPS_AGREEMENT), 40
+    jittered camera images at ~16 Hz plus one 3.6 s after the start (beyond the INS), ``lms_front`` scans at
+    50 Hz with jitter and a gap from 1.0 to 1.4 s, ``velodyne_left`` .png scans at 20 Hz; the INS row nearest
+    to camera image 5 has a NaN latitude. ``ROBOTCAR_SMALL``: no LiDAR folder. Returns the written arrays."""
+    rng = np.random.default_rng(seed)
+    t0 = 1418131262000000
+    ins_t = t0 + np.arange(151) * 20_000
+    lat = 51.7600 + 2e-6 * np.arange(151)
+    lon = -1.2600 + 3e-6 * np.arange(151)
+    yaw_ned = (0.05 * np.arange(151)) % (2 * math.pi) - math.pi
+    status = np.array(["INS_SOLUTION_GOOD"] * 151, dtype=object)
+    status[60:80] = "INS_BAD_GPS_AGREEMENT"
+    cam_t = t0 + np.arange(40) * 62_500 + rng.integers(-5000, 5000, 40)
+    cam_t = np.append(cam_t, t0 + 3_600_000)
+    nan_row = int(np.argmin(np.abs(ins_t - cam_t[5])))
+    lat[nan_row] = math.nan
+    yaw_ned[int(np.argmin(np.abs(ins_t - cam_t[0])))] = 0.0  # north -> ENU pi/2
+    yaw_ned[int(np.argmin(np.abs(ins_t - cam_t[1])))] = math.pi / 2  # east -> ENU 0
+    base = root / ROBOTCAR_MAIN
+    _write_ins(base / "gps" / "ins.csv", ins_t, lat, lon, yaw_ned, status)
+    for t in cam_t:
+        _touch(base / "stereo" / "centre" / f"{t}.png")
+    lms_t = t0 + np.arange(160) * 20_000 + rng.integers(-3000, 3000, 160)
+    lms_t = lms_t[(lms_t < t0 + 1_000_000) | (lms_t > t0 + 1_400_000)]
+    for t in lms_t:
+        _touch(base / "lms_front" / f"{t}.bin", np.zeros((3, 3), np.float64).tobytes())
+    velo_t = t0 + np.arange(64) * 50_000 + 1234
+    for t in velo_t:
+        _touch(base / "velodyne_left" / f"{t}.png")
+    _touch(base / "stereo" / "centre" / "notes.txt")  # not an image: ignored
+
+    small = root / ROBOTCAR_SMALL
+    t1 = 1422953110000000
+    s_ins_t = t1 + np.arange(10) * 20_000
+    _write_ins(small / "gps" / "ins.csv", s_ins_t, 51.7520 + 1e-6 * np.arange(10), -1.2450 + np.zeros(10),
+               np.full(10, 1.0), ["INS_SOLUTION_GOOD"] * 10)
+    s_cam_t = t1 + np.array([10_000, 70_000, 130_000])
+    for t in s_cam_t:
+        _touch(small / "stereo" / "centre" / f"{t}.png")
+    return {"ins_t": ins_t, "lat": lat, "lon": lon, "yaw_ned": yaw_ned, "status": status, "cam_t": cam_t,
+            "lms_t": np.sort(lms_t), "velo_t": velo_t, "nan_row": nan_row, "small_cam_t": s_cam_t,
+            "small_ins_t": s_ins_t}
