@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import math
 import os
 import subprocess
 import sys
@@ -23,7 +24,7 @@ from datasets_tools.build import BuildConfig, build, grid_points
 from datasets_tools.cli import main as cli_main
 from datasets_tools.fetch import FetchPolicy, Fetcher, RateLimiter, SourceUnreachable, decode_image
 from datasets_tools.readers import read_frames
-from datasets_tools.sources import GoogleStaticSource, LocalSource, XYZSource
+from datasets_tools.sources import GoogleStaticSource, LocalSource, WMSSource, XYZSource
 from datasets_tools.tiles import crop_centered, local_tile_reader
 from datasets_tools.verify import verify
 
@@ -42,6 +43,8 @@ class FaultServer:
         self.faults: dict[str, list[str]] = {}
         self.always: dict[str, str] = {}
         self.log: list[tuple[float, str, str]] = []  # (time, path, query)
+        self.wms_checks: list[tuple[float, float, int]] = []  # (m/px in x, m/px in y, zoom) per GetMap
+        self.refuse: list[dict] = []  # Static API requests whose parameters include one of these -> 403
         self.in_flight = 0
         self.max_in_flight = 0
         self.lock = threading.Lock()
@@ -59,6 +62,9 @@ class FaultServer:
                     outer.max_in_flight = max(outer.max_in_flight, outer.in_flight)
                     todo = outer.faults.get(url.path, [])
                     action = todo.pop(0) if todo else outer.always.get(url.path)
+                    q = {k: v[0] for k, v in parse_qs(url.query).items()}
+                    if any(all(q.get(k) == v for k, v in r.items()) for r in outer.refuse):
+                        action = "403"
                 try:
                     outer.handle(self, url, action)
                 finally:
@@ -81,6 +87,16 @@ class FaultServer:
             big = crop_centered(lat, lon, int(q["zoom"]), h, local_tile_reader(self.tiles / q["maptype"]))
             img = big[:, (h - w) // 2:(h - w) // 2 + w].copy()
             img[-self.margin + 5:] = (255, 0, 255)  # the "logo band"
+            return cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()
+        if url.path == "/wms":
+            q = {k: v[0] for k, v in parse_qs(url.query).items()}
+            assert (q["SERVICE"], q["VERSION"], q["REQUEST"], q["CRS"]) == ("WMS", "1.3.0", "GetMap", "EPSG:3857")
+            minx, miny, maxx, maxy = (float(v) for v in q["BBOX"].split(","))
+            w, h = int(q["WIDTH"]), int(q["HEIGHT"])
+            zoom = round(math.log2(2 * math.pi * 6378137.0 / ((maxx - minx) / w) / 256))
+            self.wms_checks.append(((maxx - minx) / w, (maxy - miny) / h, zoom))
+            lon, lat = mercantile.lnglat((minx + maxx) / 2, (miny + maxy) / 2)
+            img = crop_centered(lat, lon, zoom, w, local_tile_reader(self.tiles / q["LAYERS"]))
             return cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()
         path = self.tiles / url.path.lstrip("/")
         return path.read_bytes() if path.is_file() else None
@@ -170,6 +186,19 @@ def test_local_and_xyz_builds_identical(synthtown_tiny, frames, server, tmp_path
     assert verify(tmp_path / "xyz", progress=False).problems == []
 
 
+def test_wms_source(synthtown_tiny, frames, server, tmp_path):
+    """GetMap in EPSG:3857 with the zoom's pixel size; the tiles equal the XYZ crops of the same centre."""
+    src = WMSSource(20, 320, f"http://127.0.0.1:{server.port}/wms", layers="{maptype}")
+    sub = type(frames)(frames.frames[:12], [])
+    rep = build(_cfg(synthtown_tiny, tmp_path / "w"), sub, src, FAST, tmp_path / "wc", progress=False)
+    assert not rep.missing and len(server.wms_checks) == 24
+    px = 2 * math.pi * 6378137.0 / (256 * 2**20)
+    assert all(abs(a - px) < 1e-5 and abs(b - px) < 1e-5 and z == 20 for a, b, z in server.wms_checks)  # BBOX in mm
+    f0 = sub.frames[0]
+    tile = cv2.cvtColor(cv2.imread(str(tmp_path / f"w/aerial/roadmap/{f0.seq}/{f0.frame:010d}.png")), cv2.COLOR_BGR2RGB)
+    assert (tile == crop_centered(f0.lat, f0.lon, 20, 320, local_tile_reader(synthtown_tiny / "tiles/roadmap"))).all()
+
+
 def test_grid_database(frames, synthtown_tiny, tmp_path):
     pts = grid_points(frames.frames, 25.0, 50.0)
     e = [f.utm_e for f in frames.frames]
@@ -245,18 +274,9 @@ def test_google_source_logo_and_secret(synthtown_tiny, frames, server, tmp_path,
     src = GoogleStaticSource(20, 320, endpoint=f"http://127.0.0.1:{server.port}/staticmap", margin=30)
     sub = type(frames)(frames.frames[:30], [])
     f0 = sub.frames[0]
-    bad = src.requests_for(sub.frames[1].lat, sub.frames[1].lon, "roadmap")[0]
-    server.faults = {"/staticmap": []}
+    bad = dict(src.requests_for(sub.frames[1].lat, sub.frames[1].lon, "roadmap")[0].params)
+    server.refuse = [{"center": bad["center"], "maptype": "roadmap"}]  # refused with 403: never retried
     out, cache = tmp_path / "g", tmp_path / "gcache"
-    # one request refused with 403, the error recorded in failures.csv must not carry the key
-    orig_send = src.send
-
-    def send(session, request, timeout):
-        if request.key == bad.key:
-            server.faults["/staticmap"] = ["403"]
-        return orig_send(session, request, timeout)
-
-    src.send = send
     rep = build(_cfg(synthtown_tiny, out), sub, src, FAST, cache, progress=False)
     assert rep.missing == [("roadmap", sub.frames[1].seq, str(sub.frames[1].frame))]
     assert all(SECRET in q for _, p, q in server.log if p == "/staticmap")  # the key was sent...

@@ -1,0 +1,230 @@
+"""Positives and hard negatives from metric coordinates (CosPlace-style: thresholds are parameters).
+
+Nothing here is stored with a dataset: positives are radius queries on the positions (a ``cKDTree``), and
+hard negatives come from a cache of descriptors of random aerial tiles, refreshed as training moves on, the
+way the official AGPlace code mines them (1000 random tiles, refreshed every 4000 queries, the 10 nearest in
+descriptor space among those farther than 25 m from the query).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import Tensor
+
+__all__ = ["HardNegativeMiner", "nearest_positive", "positives_within"]
+
+
+def _as_xy(name: str, xy: Tensor | np.ndarray) -> np.ndarray:
+    arr = xy.detach().cpu().numpy() if isinstance(xy, Tensor) else np.asarray(xy)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise ValueError(f"{name} must have shape [N, 2] (metres), got {list(arr.shape)}")
+    arr = arr.astype(np.float64, copy=False)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} contains NaN or infinite positions")
+    return arr
+
+
+def positives_within(
+    query_xy: Tensor | np.ndarray, db_xy: Tensor | np.ndarray, radius: float
+) -> list[np.ndarray]:
+    """Database indices within ``radius`` metres (inclusive) of each query, nearest first.
+
+    Args:
+        query_xy: [Nq, 2] metric query positions.
+        db_xy: [Nd, 2] metric database positions.
+        radius: metres (training positives: 10; evaluation: 25).
+
+    Returns:
+        Nq int64 arrays; entry 0 of a non-empty array is the metrically nearest tile (ties by index).
+    """
+    q = _as_xy("query_xy", query_xy)
+    d = _as_xy("db_xy", db_xy)
+    if radius < 0:
+        raise ValueError(f"radius must be >= 0, got {radius}")
+    if len(q) == 0:
+        return []
+    if len(d) == 0:
+        return [np.empty(0, dtype=np.int64) for _ in range(len(q))]
+    hits = cKDTree(d).query_ball_point(q, r=radius)
+    out = []
+    for i, idx in enumerate(hits):
+        idx = np.asarray(idx, dtype=np.int64)
+        dist = np.linalg.norm(d[idx] - q[i], axis=1)
+        out.append(idx[np.lexsort((idx, dist))])
+    return out
+
+
+def nearest_positive(query_desc: Tensor, db_desc: Tensor, positives: Sequence[np.ndarray]) -> Tensor:
+    """The official "best positive": among each query's metric positives, the nearest in descriptor space.
+
+    Args:
+        query_desc: [B, C] query descriptors.
+        db_desc: [Nd, C] database descriptors (indexed by the entries of ``positives``).
+        positives: B index arrays, e.g. from :func:`positives_within` with the training radius.
+
+    Returns:
+        LongTensor [B] of database indices, on ``query_desc``'s device.
+    """
+    if query_desc.dim() != 2:
+        raise ValueError(f"query_desc must have shape [B, C], got {list(query_desc.shape)}")
+    if db_desc.dim() != 2 or db_desc.shape[1] != query_desc.shape[1]:
+        raise ValueError(f"db_desc must have shape [Nd, {query_desc.shape[1]}], got {list(db_desc.shape)}")
+    if len(positives) != query_desc.shape[0]:
+        raise ValueError(f"positives has {len(positives)} entries for {query_desc.shape[0]} queries")
+    best = torch.empty(len(positives), dtype=torch.long)
+    for i, pos in enumerate(positives):
+        pos = np.asarray(pos, dtype=np.int64)
+        if pos.size == 0:
+            raise ValueError(f"query {i} has no positive: no database tile within the positive radius")
+        if pos.min() < 0 or pos.max() >= db_desc.shape[0]:
+            raise IndexError(f"positives[{i}] holds an index outside the database of {db_desc.shape[0]}")
+        cand = db_desc[torch.from_numpy(pos).to(db_desc.device)].to(query_desc.device)
+        dist = torch.cdist(query_desc[i : i + 1].to(cand.dtype), cand)[0]
+        best[i] = int(pos[int(torch.argmin(dist))])
+    return best.to(query_desc.device)
+
+
+class HardNegativeMiner:
+    """Hard negatives from a periodically refreshed cache of random aerial tiles (official AGPlace mining).
+
+    The cache holds ``n_candidates`` random database indices (without replacement; all of them when the
+    database is smaller) and their descriptors from ``embed``. It is (re)built on the first :meth:`mine` call
+    and again at the first call after ``refresh_every`` or more queries have been mined since the last
+    refresh; :meth:`refresh` forces it. A query's negatives are the ``n_negatives`` cached tiles nearest in
+    descriptor space among those farther than ``exclusion_radius`` metres from it, nearest first; when fewer
+    cached tiles qualify, the rest are random (distinct where possible) database tiles beyond the radius.
+    Randomness comes from one ``torch.Generator`` seeded with ``seed``: the same seed, embeddings and
+    queries give the same negatives.
+
+    Args:
+        db_xy: [Nd, 2] metric positions of the aerial database.
+        embed: ``embed(indices: LongTensor[n]) -> Tensor[n, C]``, descriptors of those database tiles (the
+            caller runs the aerial model under ``no_grad`` / eval as it sees fit); the result is detached.
+        n_candidates: cache size (official: 1000).
+        refresh_every: queries between refreshes (official: 4000).
+        n_negatives: negatives per query (official: 10).
+        exclusion_radius: metres; no negative lies within it (official: 25).
+        seed: seed of the candidate draws and fills.
+    """
+
+    def __init__(
+        self,
+        db_xy: Tensor | np.ndarray,
+        embed: Callable[[Tensor], Tensor],
+        n_candidates: int = 1000,
+        refresh_every: int = 4000,
+        n_negatives: int = 10,
+        exclusion_radius: float = 25.0,
+        seed: int = 0,
+    ) -> None:
+        xy = _as_xy("db_xy", db_xy)
+        if len(xy) == 0:
+            raise ValueError("db_xy is empty: the aerial database has no tiles")
+        if n_candidates < 1 or refresh_every < 1 or n_negatives < 1:
+            raise ValueError(
+                f"n_candidates, refresh_every and n_negatives must be >= 1, got {n_candidates}, "
+                f"{refresh_every}, {n_negatives}"
+            )
+        if exclusion_radius < 0:
+            raise ValueError(f"exclusion_radius must be >= 0, got {exclusion_radius}")
+        if not callable(embed):
+            raise TypeError("embed must be a callable indices -> descriptors")
+        self.db_xy = torch.from_numpy(xy.copy())  # [Nd, 2] float64, CPU
+        self.embed = embed
+        self.n_candidates = min(int(n_candidates), len(xy))
+        self.refresh_every = int(refresh_every)
+        self.n_negatives = int(n_negatives)
+        self.exclusion_radius = float(exclusion_radius)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.candidate_indices: Tensor | None = None  # [M] long, CPU
+        self.candidate_desc: Tensor | None = None  # [M, C]
+        self.queries_since_refresh = 0
+        self.n_refreshes = 0
+
+    @property
+    def needs_refresh(self) -> bool:
+        """Whether the next :meth:`mine` call rebuilds the cache."""
+        return self.candidate_desc is None or self.queries_since_refresh >= self.refresh_every
+
+    def refresh(self) -> None:
+        """Draw a new random candidate set and embed it."""
+        idx = torch.randperm(len(self.db_xy), generator=self.generator)[: self.n_candidates]
+        desc = self.embed(idx)
+        if not isinstance(desc, Tensor) or desc.dim() != 2 or desc.shape[0] != len(idx):
+            shape = list(desc.shape) if isinstance(desc, Tensor) else type(desc).__name__
+            raise ValueError(f"embed(indices [{len(idx)}]) must return a Tensor [{len(idx)}, C], got {shape}")
+        self.candidate_indices = idx
+        self.candidate_desc = desc.detach()
+        self.queries_since_refresh = 0
+        self.n_refreshes += 1
+
+    @torch.no_grad()
+    def mine(self, query_desc: Tensor, query_xy: Tensor) -> Tensor:
+        """Hard negatives for a batch of queries.
+
+        Args:
+            query_desc: [B, C] query descriptors (any device).
+            query_xy: [B, 2] metric query positions.
+
+        Returns:
+            LongTensor [B, n_negatives] of database indices on ``query_desc``'s device.
+        """
+        if query_desc.dim() != 2:
+            raise ValueError(f"query_desc must have shape [B, C], got {list(query_desc.shape)}")
+        b = query_desc.shape[0]
+        if not isinstance(query_xy, Tensor) or query_xy.shape != (b, 2):
+            shape = list(query_xy.shape) if hasattr(query_xy, "shape") else type(query_xy).__name__
+            raise ValueError(f"query_xy must have shape [{b}, 2], got {shape}")
+        if self.needs_refresh:
+            self.refresh()
+        assert self.candidate_desc is not None and self.candidate_indices is not None
+        if query_desc.shape[1] != self.candidate_desc.shape[1]:
+            raise ValueError(
+                f"query_desc has width {query_desc.shape[1]} but the cached aerial descriptors have "
+                f"{self.candidate_desc.shape[1]}"
+            )
+        device = query_desc.device
+        q_xy = query_xy.detach().to(device="cpu", dtype=torch.float64)
+        cand = self.candidate_desc.to(device=device, dtype=query_desc.dtype)
+        feat = torch.cdist(query_desc.detach(), cand)  # [B, M]
+        place = torch.cdist(q_xy, self.db_xy[self.candidate_indices])  # [B, M], CPU float64
+        far = (place > self.exclusion_radius).to(device)
+        feat = feat.masked_fill(~far, float("inf"))
+        k = min(self.n_negatives, feat.shape[1])
+        order = torch.sort(feat, dim=1, stable=True).indices[:, :k]  # nearest first, invalid last
+        out = self.candidate_indices.to(device)[order]
+        n_valid = far.sum(1).clamp(max=k).cpu()
+        if k < self.n_negatives or bool((n_valid < k).any()):
+            out = self._fill(out, n_valid, q_xy)
+        self.queries_since_refresh += b
+        return out
+
+    def _fill(self, mined: Tensor, n_valid: Tensor, q_xy: Tensor) -> Tensor:
+        """Complete rows with random far database tiles: ``mined`` [B, k<=n_negatives] -> [B, n_negatives]."""
+        rows = []
+        mined_cpu = mined.cpu()
+        for i in range(mined_cpu.shape[0]):
+            keep = mined_cpu[i, : int(n_valid[i])]
+            missing = self.n_negatives - len(keep)
+            if missing == 0:
+                rows.append(keep)
+                continue
+            dist = torch.linalg.vector_norm(self.db_xy - q_xy[i], dim=1)
+            pool = torch.nonzero(dist > self.exclusion_radius).flatten()
+            if len(pool) == 0:
+                raise ValueError(
+                    f"query {i} at {q_xy[i].tolist()} has no database tile farther than "
+                    f"{self.exclusion_radius} m: no negative can be mined for it"
+                )
+            fresh = pool[~torch.isin(pool, keep)]
+            if len(fresh) >= missing:
+                extra = fresh[torch.randperm(len(fresh), generator=self.generator)[:missing]]
+            else:  # too few distinct far tiles: use them all, then repeat at random
+                reps = pool[torch.randint(len(pool), (missing - len(fresh),), generator=self.generator)]
+                extra = torch.cat([fresh[torch.randperm(len(fresh), generator=self.generator)], reps])
+            rows.append(torch.cat([keep, extra]))
+        return torch.stack(rows).to(mined.device)

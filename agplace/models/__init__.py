@@ -1,0 +1,22 @@
+"""Model components: backbones, fusion, aggregators (see ARCHITECTURE.md section 5)."""
+
+from agplace.models.aerial import AerialEncoder, AerialModel
+from agplace.models.fusion import (
+    AttentionUpdate,
+    FusionManifold,
+    MLPUpdate,
+    ODEUpdate,
+    ReLULinearField,
+    StateUpdate,
+)
+from agplace.models.ground import GroundModel, GroundOutput, build_ground_model, drop_image, drop_lidar
+from agplace.models.image_backbone import ImageBackbone
+from agplace.models.pooling import GeM2d
+from agplace.models.stage2 import Stage2
+from agplace.models.voxel_backbone import VoxelBackbone, VoxelBackboneOutput
+
+__all__ = [
+    "AerialEncoder", "AerialModel", "AttentionUpdate", "FusionManifold", "GeM2d", "GroundModel", "GroundOutput",
+    "ImageBackbone", "MLPUpdate", "ODEUpdate", "ReLULinearField", "Stage2", "StateUpdate", "VoxelBackbone",
+    "VoxelBackboneOutput", "build_ground_model", "drop_image", "drop_lidar",
+]

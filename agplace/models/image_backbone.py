@@ -1,0 +1,131 @@
+"""Image branch: a torchvision ResNet-18 cut after layer3 (AGPlace) or layer4, returning every block map.
+
+Weights never come from the network: a local state-dict file, torchvision's ImageNet file when it is
+already in the torch hub cache, or random initialisation (said once in the log).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+from urllib.parse import urlparse
+
+import torch
+import torchvision
+from torch import Tensor, nn
+from torchvision.models import ResNet18_Weights
+
+logger = logging.getLogger(__name__)
+
+RESNET18_WIDTHS = (64, 128, 256, 512)
+"""Output widths of ResNet-18's layer1..layer4."""
+
+IMAGENET = "imagenet"
+"""``weights`` value meaning torchvision's ``ResNet18_Weights.IMAGENET1K_V1`` from the hub cache."""
+
+_RESNET_PARTS = ("conv1", "bn1", "layer1", "layer2", "layer3", "layer4", "fc")
+
+
+def imagenet_cache_path() -> Path:
+    """Where torchvision keeps ``ResNet18_Weights.IMAGENET1K_V1`` once downloaded (not checked here)."""
+    name = Path(urlparse(ResNet18_Weights.IMAGENET1K_V1.url).path).name
+    return Path(torch.hub.get_dir()) / "checkpoints" / name
+
+
+def read_state_dict(path: Path) -> dict[str, Tensor]:
+    """Loads a plain state dict (``str -> Tensor``) from ``path`` onto the CPU; errors name the file."""
+    if not path.is_file():
+        raise FileNotFoundError(f"weights file {path} does not exist")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # unpickling errors come in many types; all mean "not a state dict file"
+        raise ValueError(f"weights file {path} is not a readable torch state dict: {err}") from err
+    if not isinstance(state, Mapping) or not all(
+        isinstance(k, str) and isinstance(v, Tensor) for k, v in state.items()
+    ):
+        raise ValueError(f"weights file {path} does not hold a state dict (a mapping of names to tensors)")
+    return dict(state)
+
+
+class ImageBackbone(nn.Module):
+    """ResNet-18 stem + ``layer1..layer{layers}``; forward returns the block maps, finest first.
+
+    Args:
+        weights: ``None`` (random init, logged), ``"imagenet"`` (torchvision's IMAGENET1K_V1 file if it is
+            already in the torch hub cache, else random init with a warning naming the expected path;
+            nothing is downloaded), or a path to a state dict of a torchvision ResNet-18 or of this module
+            (keys ``conv1.*, bn1.*, layerN.*``; ``fc`` and the layers this module lacks are ignored).
+        layers: how many residual stages to keep: 3 (AGPlace, widths 64/128/256) or 4 (adds 512).
+
+    Attributes:
+        level_channels: width of each returned map.
+        out_channels: width of the last map.
+        weights_source: what initialised the parameters: ``"random"`` or the file that was loaded.
+
+    Input images are expected ImageNet-normalised, [B, 3, H, W]; map ``l`` has stride ``4 * 2^l``.
+    """
+
+    def __init__(self, weights: str | Path | None = None, layers: int = 3) -> None:
+        super().__init__()
+        if layers not in (1, 2, 3, 4):
+            raise ValueError(f"layers must be 1..4 (ResNet-18 stages), got {layers}")
+        resnet = torchvision.models.resnet18(weights=None)
+        # torchvision's attribute names, so torchvision state dicts load without renaming.
+        self.conv1, self.bn1, self.relu, self.maxpool = resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool
+        self.num_layers = layers
+        for i in range(1, layers + 1):
+            self.add_module(f"layer{i}", getattr(resnet, f"layer{i}"))
+        self.level_channels = RESNET18_WIDTHS[:layers]
+        self.out_channels = self.level_channels[-1]
+        self.weights_source = self._initialise(weights)
+
+    def _stages(self) -> list[nn.Module]:
+        return [getattr(self, f"layer{i}") for i in range(1, self.num_layers + 1)]
+
+    def _initialise(self, weights: str | Path | None) -> str:
+        if weights is None:
+            logger.warning("ResNet-18 image backbone: random initialisation (no weights given)")
+            return "random"
+        if isinstance(weights, str) and weights == IMAGENET:
+            path = imagenet_cache_path()
+            if not path.is_file():
+                logger.warning(
+                    "ResNet-18 image backbone: random initialisation; ImageNet weights are not in the torch "
+                    "hub cache at %s and are never downloaded (put the file there or pass a path)",
+                    path,
+                )
+                return "random"
+        else:
+            path = Path(weights).expanduser()
+        self.load_weights(path)
+        logger.info("ResNet-18 image backbone: weights loaded from %s", path)
+        return str(path)
+
+    def load_weights(self, path: str | Path) -> None:
+        """Loads a ResNet-18 state dict file; raises naming the file when it is missing or does not fit."""
+        path = Path(path)
+        state = read_state_dict(path)
+        absent = set(_RESNET_PARTS) - {name for name, _ in self.named_children()}
+        state = {k: v for k, v in state.items() if k.split(".", 1)[0] not in absent}
+        try:
+            missing, unexpected = self.load_state_dict(state, strict=False)
+        except RuntimeError as err:  # shape mismatches
+            raise ValueError(f"weights file {path} does not match a ResNet-18: {err}") from err
+        if missing or unexpected:
+            raise ValueError(
+                f"weights file {path} does not match a ResNet-18 through layer{self.num_layers}: "
+                f"{len(missing)} missing keys (e.g. {missing[:3]}), "
+                f"{len(unexpected)} unexpected keys (e.g. {unexpected[:3]})"
+            )
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        """images [B, 3, H, W] -> maps [B, level_channels[l], H / 2^(l+2), W / 2^(l+2)], finest first."""
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be [B, 3, H, W], got shape {tuple(images.shape)}")
+        x = self.maxpool(self.relu(self.bn1(self.conv1(images))))
+        maps = []
+        for stage in self._stages():
+            x = stage(x)
+            maps.append(x)
+        return maps

@@ -1,0 +1,166 @@
+"""The LightningModule: AGPlace training (MVMM + triplet over mined hard negatives) and validation recall.
+
+Components are injected (ground model, aerial model, loss), so configs pick classes, not string switches.
+Training: each query's positive is the tile centred on its own GNSS position; negatives are mined from a
+cache of random training tiles (:class:`agplace.mining.HardNegativeMiner`). Validation: ground
+descriptors of the validation queries are searched among the aerial descriptors of the validation
+frames; R@1/5/10 at ``eval_threshold`` metres are logged as ``val/R@1`` ... (gathered over ranks). The
+test split is evaluated the same way (``test/R@K``) by ``train.py test``.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytorch_lightning as pl
+import torch
+from torch import nn
+
+from .evaluation import recall_at_k
+from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
+from .mining import HardNegativeMiner
+from .sparse import voxelize
+
+log = logging.getLogger(__name__)
+
+
+class AGPlaceModule(pl.LightningModule):
+    """Args:
+        ground: the ground model, ``forward(images [B,3,H,W], voxels) -> GroundOutput`` (descriptor,
+            emb_2d, emb_3d, emb_fuse; each [B, C]).
+        aerial: the aerial model, ``forward({maptype: [B,3,h,w]}) -> [B, C]`` (L2-normalised).
+        loss: :class:`AGPlaceLoss` (default MVMM(10 m, 25 m, 0.01) + triplet(0.1), alpha 1).
+        voxel_size / voxel_features: voxelisation of the clouds (on the model's device).
+        n_candidates / refresh_every / n_negatives / exclusion_radius: hard-negative mining
+            (official: 1000, 4000, 10, 25 m).
+        lr_image: image branch, fusion and stage-2 (official 1e-5); lr_voxel: voxel backbone (1e-4);
+            lr_aerial: aerial model (1e-5).
+        eval_threshold / ks: validation recall at K within this distance (25 m; 1, 5, 10).
+    """
+
+    def __init__(self, ground: nn.Module, aerial: nn.Module, loss: AGPlaceLoss | None = None,
+                 voxel_size: float = 0.5, voxel_features: tuple[str, ...] = ("ones",), n_candidates: int = 1000,
+                 refresh_every: int = 4000, n_negatives: int = 10, exclusion_radius: float = 25.0,
+                 lr_image: float = 1e-5, lr_voxel: float = 1e-4, lr_aerial: float = 1e-5, weight_decay: float = 0.0,
+                 eval_threshold: float = 25.0, ks: tuple[int, ...] = (1, 5, 10), mining_seed: int = 0) -> None:
+        super().__init__()
+        self.save_hyperparameters(ignore=["ground", "aerial", "loss"])
+        self.ground = ground
+        self.aerial = aerial
+        self.loss = loss if loss is not None else AGPlaceLoss(MVMMLoss(), TripletLoss())
+        self.miner: HardNegativeMiner | None = None
+        self._val: dict[int, list] = {0: [], 1: []}
+
+    # ------------------------------------------------------------------------------------------ helpers
+    def voxelize(self, points: list[torch.Tensor]):
+        return voxelize(points, self.hparams.voxel_size, tuple(self.hparams.voxel_features), device=self.device)
+
+    def ground_descriptors(self, batch: dict):
+        return self.ground(batch["image"], self.voxelize(batch["points"]))
+
+    def _train_tiles(self, indices: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Tiles of training frames ``indices`` [N] as {maptype: [N, 3, h, w]} on the model's device."""
+        ds = self.trainer.datamodule.train_tiles
+        items = [ds.tiles(int(i)) for i in indices.tolist()]
+        return {m: torch.stack([it[m] for it in items]).to(self.device) for m in ds.maptypes}
+
+    @torch.no_grad()
+    def _embed_train_tiles(self, indices: torch.Tensor, chunk: int = 64) -> torch.Tensor:
+        """Aerial descriptors [N, C] of training tiles (eval mode, no gradient), for the miner's cache."""
+        was_training = self.aerial.training
+        self.aerial.eval()
+        out = [self.aerial(self._train_tiles(indices[i:i + chunk])) for i in range(0, len(indices), chunk)]
+        self.aerial.train(was_training)
+        return torch.cat(out)
+
+    def on_fit_start(self) -> None:
+        dm = self.trainer.datamodule
+        hp = self.hparams
+        self._train_xy = torch.as_tensor(dm.train_xy, dtype=torch.float64)
+        self.miner = HardNegativeMiner(dm.train_xy, self._embed_train_tiles, n_candidates=hp.n_candidates,
+                                       refresh_every=hp.refresh_every, n_negatives=hp.n_negatives,
+                                       exclusion_radius=hp.exclusion_radius, seed=hp.mining_seed)
+
+    # ------------------------------------------------------------------------------------------ training
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        g = self.ground_descriptors(batch)
+        positive = self.aerial(batch["tiles"])
+        xy = batch["xy"].to(torch.float64)
+        neg_idx = self.miner.mine(g.descriptor.detach(), xy.cpu())  # [B, K] training-frame indices
+        uniq, inverse = torch.unique(neg_idx, return_inverse=True)
+        negatives = self.aerial(self._train_tiles(uniq))[inverse.to(self.device)]  # [B, K, C]
+        neg_xy = self._train_xy[neg_idx].to(xy.device)
+        out = self.loss(g.descriptor, g.emb_2d, g.emb_3d, xy, positive, xy, negatives, neg_xy)
+        bs = len(xy)
+        self.log("train/loss", out["loss"], prog_bar=True, batch_size=bs)
+        self.log("train/mvmm", out["mvmm"], batch_size=bs)
+        self.log("train/triplet", out["triplet"], batch_size=bs)
+        return out["loss"]
+
+    # ------------------------------------------------------------------------------------------ validation
+    # dataloader 0: ground queries of the split; dataloader 1: the aerial tiles of the same split's frames
+    def _eval_step(self, batch: dict, dataloader_idx: int) -> None:
+        if dataloader_idx == 0:
+            desc = self.ground_descriptors(batch).descriptor
+        else:
+            desc = self.aerial(batch["tiles"])
+        self._val[dataloader_idx].append((batch["index"], desc.detach(), batch["xy"].to(torch.float64)))
+
+    def _gathered(self, which: int) -> tuple[np.ndarray, np.ndarray]:
+        """(descriptors [N, C], positions [N, 2]) over all ranks, one row per dataset index."""
+        parts = self._val[which]
+        if not parts:
+            return np.zeros((0, 1), np.float32), np.zeros((0, 2))
+        idx = torch.cat([p[0] for p in parts]).to(self.device)
+        desc = torch.cat([p[1] for p in parts])
+        xy = torch.cat([p[2] for p in parts]).to(self.device)
+        if self.trainer.world_size > 1:
+            idx, desc, xy = (self.all_gather(t).flatten(0, 1) for t in (idx, desc, xy))
+        idx, desc, xy = idx.cpu().numpy(), desc.float().cpu().numpy(), xy.cpu().numpy()
+        _, first = np.unique(idx, return_index=True)  # DistributedSampler pads with repeats
+        order = first[np.argsort(idx[first])]
+        return desc[order], xy[order]
+
+    def _eval_end(self, prefix: str) -> None:
+        q, q_xy = self._gathered(0)
+        d, d_xy = self._gathered(1)
+        self._val = {0: [], 1: []}
+        if len(q) == 0 or len(d) == 0:
+            return
+        rec = recall_at_k(q, d, q_xy, d_xy, ks=tuple(self.hparams.ks), threshold=self.hparams.eval_threshold)
+        for k, v in rec.items():
+            self.log(f"{prefix}/R@{k}", float(v), prog_bar=k == 1, sync_dist=False, rank_zero_only=False)
+
+    def on_validation_epoch_start(self) -> None:
+        self._val = {0: [], 1: []}
+
+    def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._eval_step(batch, dataloader_idx)
+
+    def on_validation_epoch_end(self) -> None:
+        self._eval_end("val")
+
+    def on_test_epoch_start(self) -> None:
+        self._val = {0: [], 1: []}
+
+    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._eval_step(batch, dataloader_idx)
+
+    def on_test_epoch_end(self) -> None:
+        self._eval_end("test")
+
+    # ------------------------------------------------------------------------------------------ optimiser
+    def configure_optimizers(self):
+        hp = self.hparams
+        voxel = [p for p in self.ground.voxel_backbone.parameters() if p.requires_grad] \
+            if hasattr(self.ground, "voxel_backbone") else []
+        voxel_ids = {id(p) for p in voxel}
+        image_fusion = [p for p in self.ground.parameters() if p.requires_grad and id(p) not in voxel_ids]
+        groups = [{"params": image_fusion, "lr": hp.lr_image, "name": "image+fusion"},
+                  {"params": voxel, "lr": hp.lr_voxel, "name": "voxel"},
+                  {"params": [p for p in self.aerial.parameters() if p.requires_grad], "lr": hp.lr_aerial,
+                   "name": "aerial"},
+                  {"params": [p for p in self.loss.parameters() if p.requires_grad], "lr": hp.lr_image,
+                   "name": "loss"}]
+        return torch.optim.Adam([g for g in groups if g["params"]], weight_decay=hp.weight_decay)

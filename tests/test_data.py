@@ -1,0 +1,101 @@
+"""agplace.data: the AG contract reader, validation carving, transforms, bad-file errors, loaders."""
+
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from agplace.data import (
+    AGDataModule,
+    DatasetError,
+    ImageTransform,
+    SampleError,
+    TileTransform,
+    load_ag_dataset,
+    load_points,
+    load_rgb,
+)
+from agplace.data.transforms import IMAGENET_MEAN, IMAGENET_STD
+
+
+def test_splits_and_validation_carving(ag_tiny):
+    ds = load_ag_dataset(ag_tiny, val_ratio=0.1)
+    assert set(ds.maptypes) == {"satellite", "roadmap"}
+    for seq in {f.seq for f in ds.frames}:
+        fr = sorted((f for f in ds.frames if f.seq == seq), key=lambda f: f.frame)
+        labels = [f.split for f in fr]
+        n_test = labels.count("test")
+        n_train_orig = len(fr) - n_test
+        n_val = int(np.ceil(n_train_orig * 0.1))
+        # order within a sequence: train, then val (end of the training part), then test
+        assert labels == ["train"] * (n_train_orig - n_val) + ["val"] * n_val + ["test"] * n_test
+    assert all(f.image.is_file() and f.lidar.is_file() and f.tiles["satellite"].is_file() for f in ds.frames)
+    assert load_ag_dataset(ag_tiny, val_ratio=0.0).split("val") == []
+    with pytest.raises(DatasetError, match="not in this dataset"):
+        load_ag_dataset(ag_tiny, maptypes=["hybrid"])
+
+
+def test_transforms_hand_values():
+    img = np.zeros((188, 704, 3), np.uint8)
+    img[:] = (255, 0, 128)
+    x = ImageTransform(94)(img)
+    assert x.shape == (3, 94, 352)
+    np.testing.assert_allclose(x[:, 0, 0].numpy(), (np.array([1.0, 0.0, 128 / 255]) - IMAGENET_MEAN) / IMAGENET_STD,
+                               rtol=1e-5)
+    tile = np.arange(320 * 320 * 3, dtype=np.int64).reshape(320, 320, 3) % 251
+    t = TileTransform(256)(tile.astype(np.uint8))
+    assert t.shape == (3, 256, 256)
+    expect = (tile[32, 32, 0] / 255.0 - IMAGENET_MEAN[0]) / IMAGENET_STD[0]
+    assert float(t[0, 0, 0]) == pytest.approx(expect, rel=1e-5)
+    assert TileTransform(256, resize=128)(tile.astype(np.uint8)).shape == (3, 128, 128)
+
+
+def test_bad_files_name_the_file(tmp_path):
+    png = tmp_path / "bad.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    with pytest.raises(SampleError, match="bad.png: not a decodable image"):
+        load_rgb(png)
+    with pytest.raises(SampleError, match="missing"):
+        load_rgb(tmp_path / "none.png")
+    nan = tmp_path / "nan.bin"
+    np.full((10, 4), np.nan, np.float32).tofile(nan)
+    with pytest.raises(SampleError, match="nan.bin: no finite point"):
+        load_points(nan)
+    odd = tmp_path / "odd.bin"
+    np.zeros(7, np.float32).tofile(odd)
+    with pytest.raises(SampleError, match="not a multiple of 4"):
+        load_points(odd)
+    nus = tmp_path / "x.pcd.bin"
+    np.arange(20, dtype=np.float32).tofile(nus)  # 4 points of 5 values
+    assert load_points(nus).shape == (4, 4)
+    empty = tmp_path / "empty.bin"
+    empty.write_bytes(b"")
+    with pytest.raises(SampleError, match="empty"):
+        load_points(empty)
+
+
+def test_datamodule_batches(ag_tiny, tmp_path):
+    dm = AGDataModule(str(ag_tiny), image_short_side=64, tile_crop=256, tile_resize=64, batch_size=4,
+                      eval_batch_size=8, num_workers=0)
+    dm.setup("fit")
+    b = next(iter(dm.train_dataloader()))
+    assert b["image"].shape == (4, 3, 64, 235) and b["image"].dtype == torch.float32
+    assert len(b["points"]) == 4 and all(p.shape[1] == 4 and len(p) > 1000 for p in b["points"])
+    assert set(b["tiles"]) == {"satellite", "roadmap"} and b["tiles"]["roadmap"].shape == (4, 3, 64, 64)
+    assert b["xy"].dtype == torch.float64
+    ground, tiles = dm.val_dataloader()
+    assert len(ground.dataset) == len(tiles.dataset) == len(dm.frames["val"]) > 0
+    # a corrupt tile fails loudly, naming the file
+    bad = dm.frames["train"][0].tiles["satellite"]
+    shutil.copy(bad, tmp_path / "keep.png")
+    try:
+        bad.write_bytes(bad.read_bytes()[:64])
+        with pytest.raises(SampleError, match=str(bad)):
+            dm.train_tiles[0]
+    finally:
+        shutil.copy(tmp_path / "keep.png", bad)
+    assert cv2.imread(str(bad)) is not None

@@ -1,0 +1,143 @@
+"""Training end to end on synthtown tiny: the CLI config, DDP on two CPU processes, seeded
+reproducibility, and a short run that lowers the loss and beats the untrained model's recall."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import pytorch_lightning as pl
+import torch
+import yaml
+
+from agplace.callbacks import state_digest
+from agplace.data import AGDataModule
+from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, \
+    VoxelBackbone
+from agplace.module import AGPlaceModule
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL_CLI = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--data.batch_size", "4",
+             "--data.num_workers", "0", "--model.n_candidates", "50", "--model.n_negatives", "2"]
+
+
+def _small_module(seed: int = 0) -> AGPlaceModule:
+    """The AGPlace wiring with narrower voxel/fusion widths (the test is about training, not size)."""
+    torch.manual_seed(seed)
+    ground = GroundModel(ImageBackbone(), VoxelBackbone(1, planes=(32, 64, 128)),
+                         FusionManifold(channels_3d=(32, 64, 128), dim=128),
+                         Stage2(channels_3d=128, fusion_dim=128, out_dim=128), embedding_dim=128)
+    aerial = AerialModel({"satellite": AerialEncoder(out_dim=128), "roadmap": AerialEncoder(out_dim=128)})
+    return AGPlaceModule(ground, aerial, n_candidates=100, refresh_every=200, n_negatives=4, voxel_size=1.0,
+                         lr_image=3e-4, lr_aerial=3e-4, lr_voxel=1e-3)
+
+
+def _datamodule(ag_tiny: Path, val_ratio: float = 0.3) -> AGDataModule:
+    return AGDataModule(str(ag_tiny), image_short_side=48, tile_crop=256, tile_resize=64, batch_size=8,
+                        eval_batch_size=32, num_workers=0, val_ratio=val_ratio)
+
+
+def _trainer(**kw) -> pl.Trainer:
+    return pl.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, num_sanity_val_steps=0,
+                      enable_progress_bar=False, enable_model_summary=False, **kw)
+
+
+def _fixed_batch_loss(module: AGPlaceModule, dm: AGDataModule) -> float:
+    """The training loss on one fixed batch with fixed negatives (eval mode): a stationary yardstick,
+    unlike the logged loss whose hard negatives get harder as the model improves."""
+    ds = dm.train_tiles
+    gen = torch.Generator().manual_seed(1)
+    idx = torch.randperm(len(ds), generator=gen)[:8]
+    from agplace.data.datasets import TrainPairDataset, collate
+
+    pairs = TrainPairDataset(dm.ground("train"), ds)
+    batch = collate([pairs[int(i)] for i in idx])
+    xy = batch["xy"]
+    far = torch.cdist(xy, torch.as_tensor(dm.train_xy)) > 30.0
+    neg_idx = torch.stack([torch.nonzero(row)[:4, 0] for row in far])
+    module.eval()
+    with torch.no_grad():
+        g = module.ground_descriptors(batch)
+        pos = module.aerial(batch["tiles"])
+        neg_tiles = [ds.tiles(int(i)) for i in neg_idx.reshape(-1)]
+        neg = module.aerial({m: torch.stack([t[m] for t in neg_tiles]) for m in ds.maptypes}).reshape(8, 4, -1)
+        out = module.loss(g.descriptor, g.emb_2d, g.emb_3d, xy, pos, xy, neg,
+                          torch.as_tensor(dm.train_xy)[neg_idx])
+    module.train()
+    return float(out["loss"])
+
+
+def test_short_run_lowers_loss_and_beats_untrained(ag_tiny):
+    pl.seed_everything(0)
+    dm = _datamodule(ag_tiny)
+    module = _small_module()
+    trainer = _trainer(max_epochs=4)
+    before = trainer.validate(module, dm, verbose=False)[0]["val/R@1"]
+    dm.setup("fit")
+    loss_before = _fixed_batch_loss(module, dm)
+    trainer.fit(module, dm)
+    after = float(trainer.callback_metrics["val/R@1"])
+    loss_after = _fixed_batch_loss(module, dm)
+    assert loss_after < 0.8 * loss_before, (loss_before, loss_after)
+    assert after > before, (before, after)
+
+
+def test_seeded_runs_are_reproducible(ag_tiny):
+    digests = []
+    for _ in range(2):
+        pl.seed_everything(7)
+        module = _small_module(seed=7)
+        _trainer(max_steps=2, limit_val_batches=0).fit(module, _datamodule(ag_tiny))
+        digests.append(state_digest(module))
+    assert digests[0] == digests[1]
+
+
+def _cli(args: list[str], env_extra: dict | None = None, timeout: int = 600) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **(env_extra or {}))
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_ddp_two_cpu_processes_end_identical(ag_tiny, tmp_path):
+    """`--trainer.strategy ddp --trainer.devices 2` with the synthtown config: two gloo processes, two
+    steps, and both ranks end with identical weights."""
+    extra = tmp_path / "callbacks.yaml"
+    extra.write_text(yaml.safe_dump({"trainer": {"callbacks": [
+        {"class_path": "agplace.callbacks.WeightDigest", "init_args": {"dirpath": str(tmp_path / "digests")}}]}}))
+    res = _cli(["fit", "--config", "configs/synthtown.yaml", "--config", str(extra), "--data.root", str(ag_tiny),
+                *SMALL_CLI, "--trainer.accelerator", "cpu", "--trainer.strategy", "ddp", "--trainer.devices", "2",
+                "--trainer.max_steps", "2", "--trainer.limit_val_batches", "0",
+                "--trainer.default_root_dir", str(tmp_path / "run"), "--trainer.logger", "false"])
+    assert res.returncode == 0, res.stderr[-3000:]
+    ranks = [json.loads((tmp_path / f"digests/rank{r}.json").read_text()) for r in (0, 1)]
+    assert [r["world_size"] for r in ranks] == [2, 2] and [r["step"] for r in ranks] == [2, 2]
+    assert ranks[0]["digest"] == ranks[1]["digest"]
+
+
+def test_cli_config_trains_and_checkpoints(ag_tiny, tmp_path):
+    res = _cli(["fit", "--config", "configs/synthtown.yaml", "--data.root", str(ag_tiny), *SMALL_CLI,
+                "--trainer.accelerator", "cpu", "--trainer.max_steps", "3", "--trainer.limit_val_batches", "1",
+                "--trainer.val_check_interval", "3", "--trainer.default_root_dir", str(tmp_path),
+                "--trainer.logger.init_args.save_dir", str(tmp_path)])
+    assert res.returncode == 0, res.stderr[-3000:]
+    ckpts = sorted(tmp_path.rglob("*.ckpt"))
+    assert any(p.name == "last.ckpt" for p in ckpts) and any(p.name.startswith("best-") for p in ckpts)
+    assert (next(tmp_path.rglob("config.yaml"))).is_file()
+
+
+@pytest.mark.parametrize("ablation", ["no_stage1", "no_stage2", "no_mvmm", "update_mlp", "update_attention",
+                                      "first_to_last"])
+def test_ablation_configs_build(ablation, ag_tiny):
+    from pytorch_lightning.cli import LightningCLI
+
+    cli = LightningCLI(AGPlaceModule, AGDataModule, run=False, args=[
+        "--config", str(ROOT / "configs/synthtown.yaml"), "--config", str(ROOT / f"configs/ablations/{ablation}.yaml"),
+        "--data.root", str(ag_tiny), "--trainer.logger", "false"], save_config_callback=None)
+    g = cli.model.ground
+    assert (g.fusion is None) == (ablation == "no_stage1") and (g.stage2 is None) == (ablation == "no_stage2")
+    if ablation == "no_mvmm":
+        assert cli.model.loss.alpha == 0.0
