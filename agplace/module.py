@@ -85,17 +85,20 @@ class AGPlaceModule(pl.LightningModule):
     # ------------------------------------------------------------------------------------------ training
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         g = self.ground_descriptors(batch)
-        positive = self.aerial(batch["tiles"])
         xy = batch["xy"].to(torch.float64)
         neg_idx = self.miner.mine(g.descriptor.detach(), xy.cpu())  # [B, K] training-frame indices
         uniq, inverse = torch.unique(neg_idx, return_inverse=True)
-        negatives = self.aerial(self._train_tiles(uniq))[inverse.to(self.device)]  # [B, K, C]
+        neg_tiles = self._train_tiles(uniq)
+        # positives and negatives in ONE aerial forward: separate passes would give BatchNorm different
+        # batch statistics for each, a shortcut that tells them apart without looking at the place
+        b = len(xy)
+        aerial = self.aerial({m: torch.cat([batch["tiles"][m], neg_tiles[m]]) for m in batch["tiles"]})
+        positive, negatives = aerial[:b], aerial[b:][inverse.to(self.device)]  # [B, C], [B, K, C]
         neg_xy = self._train_xy[neg_idx].to(xy.device)
         out = self.loss(g.descriptor, g.emb_2d, g.emb_3d, xy, positive, xy, negatives, neg_xy)
-        bs = len(xy)
-        self.log("train/loss", out["loss"], prog_bar=True, batch_size=bs)
-        self.log("train/mvmm", out["mvmm"], batch_size=bs)
-        self.log("train/triplet", out["triplet"], batch_size=bs)
+        self.log("train/loss", out["loss"], prog_bar=True, batch_size=b)
+        self.log("train/mvmm", out["mvmm"], batch_size=b)
+        self.log("train/triplet", out["triplet"], batch_size=b)
         return out["loss"]
 
     # ------------------------------------------------------------------------------------------ validation

@@ -8,6 +8,15 @@ import torch
 from agplace.sparse import SparseTensor, voxelize
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: one thread is as fast, and immune to other load on a shared 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def test_sparse_tensor_helpers():
     coords = torch.tensor([[0, 1, 2, 3], [2, 0, 0, 0], [0, -1, 2, 3], [2, 1, 0, 0]], dtype=torch.int32)
     feats = torch.arange(8.0).reshape(4, 2)
@@ -107,3 +116,10 @@ def test_voxelize_bad_input_names_the_shape():
         voxelize([torch.zeros(7, 3)], 0.0)
     with pytest.raises(ValueError, match="at least one point cloud"):
         voxelize([], 0.5)
+
+
+def test_to_device_copies_with_a_fresh_manager():
+    x = SparseTensor(torch.tensor([[0, 1, 2, 3], [1, 0, 0, 0]]), torch.randn(2, 3), batch_size=3)
+    y = x.to("cpu")
+    assert torch.equal(y.coords, x.coords) and torch.equal(y.feats, x.feats)
+    assert y.batch_size == 3 and y.manager is not x.manager

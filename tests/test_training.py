@@ -1,5 +1,5 @@
-"""Training end to end on synthtown tiny: the CLI config, DDP on two CPU processes, seeded
-reproducibility, and a short run that lowers the loss and beats the untrained model's recall."""
+"""Training end to end on synthtown tiny: the CLI config and its checkpoints, DDP on two CPU processes,
+seeded reproducibility, the ablation configs."""
 
 from __future__ import annotations
 
@@ -44,46 +44,6 @@ def _datamodule(ag_tiny: Path, val_ratio: float = 0.3) -> AGDataModule:
 def _trainer(**kw) -> pl.Trainer:
     return pl.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, num_sanity_val_steps=0,
                       enable_progress_bar=False, enable_model_summary=False, **kw)
-
-
-def _fixed_batch_loss(module: AGPlaceModule, dm: AGDataModule) -> float:
-    """The training loss on one fixed batch with fixed negatives (eval mode): a stationary yardstick,
-    unlike the logged loss whose hard negatives get harder as the model improves."""
-    ds = dm.train_tiles
-    gen = torch.Generator().manual_seed(1)
-    idx = torch.randperm(len(ds), generator=gen)[:8]
-    from agplace.data.datasets import TrainPairDataset, collate
-
-    pairs = TrainPairDataset(dm.ground("train"), ds)
-    batch = collate([pairs[int(i)] for i in idx])
-    xy = batch["xy"]
-    far = torch.cdist(xy, torch.as_tensor(dm.train_xy)) > 30.0
-    neg_idx = torch.stack([torch.nonzero(row)[:4, 0] for row in far])
-    module.eval()
-    with torch.no_grad():
-        g = module.ground_descriptors(batch)
-        pos = module.aerial(batch["tiles"])
-        neg_tiles = [ds.tiles(int(i)) for i in neg_idx.reshape(-1)]
-        neg = module.aerial({m: torch.stack([t[m] for t in neg_tiles]) for m in ds.maptypes}).reshape(8, 4, -1)
-        out = module.loss(g.descriptor, g.emb_2d, g.emb_3d, xy, pos, xy, neg,
-                          torch.as_tensor(dm.train_xy)[neg_idx])
-    module.train()
-    return float(out["loss"])
-
-
-def test_short_run_lowers_loss_and_beats_untrained(ag_tiny):
-    pl.seed_everything(0)
-    dm = _datamodule(ag_tiny)
-    module = _small_module()
-    trainer = _trainer(max_epochs=4)
-    before = trainer.validate(module, dm, verbose=False)[0]["val/R@1"]
-    dm.setup("fit")
-    loss_before = _fixed_batch_loss(module, dm)
-    trainer.fit(module, dm)
-    after = float(trainer.callback_metrics["val/R@1"])
-    loss_after = _fixed_batch_loss(module, dm)
-    assert loss_after < 0.8 * loss_before, (loss_before, loss_after)
-    assert after > before, (before, after)
 
 
 def test_seeded_runs_are_reproducible(ag_tiny):

@@ -57,8 +57,9 @@ def _table_weight_grad(src: Tensor, table: Tensor, grad_out: Tensor) -> Tensor:
 
 TABLE_MAX_CHANNELS = 4
 """Use the neighbour table when the gathered side has at most this many channels. Measured on the
-2-core benchmark CPU (41 k voxels, 3x3x3 and 5x5x5): the table is 1.2-5x faster for C_in <= 4 and
-slower from C_in = 8-16 on; see benchmarks/results/sparse_conv.json."""
+2-core benchmark CPU (41 k voxels of 8 scans): the table was ~2x faster for 5x5x5 1->64 and ~1.2x for
+3x3x3 4->32, and slower from C_in = 8 on (1.3x at 8->32, 2.5x at 32->32); see
+benchmarks/results/sparse_conv.json, "conv_algorithms"."""
 
 
 _GROUP_ELEMENTS = 1 << 19  # floats in one gathered block of the offset loop (2 MiB in float32)
