@@ -1,0 +1,83 @@
+"""The LightningDataModule: an AG dataset on disk -> train / val / test loaders.
+
+Validation and test each give two loaders: the ground queries and the aerial database of the same split
+(tiles at the split's frames). The training set pairs each query with its own tiles; hard negatives are
+mined by the LightningModule from :attr:`train_tiles`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytorch_lightning as pl
+from torch.utils.data import DataLoader
+
+from .datasets import GroundDataset, TileDataset, TrainPairDataset, collate
+from .manifest import AGDataset, load_ag_dataset
+from .transforms import ImageTransform, PointTransform, TileTransform
+
+
+class AGDataModule(pl.LightningDataModule):
+    """Args:
+        root: the AG dataset folder (manifest.csv, meta.json).
+        maptypes: map types to load (default: all of the dataset's).
+        val_ratio: last fraction of each sequence's training frames used for validation.
+        image_short_side: query images are resized to this short side (AGPlace: 256).
+        tile_crop: centre crop of each tile (AGPlace: 256 of 320); tile_resize optionally shrinks it.
+        max_range / remove_ground: LiDAR filtering.
+        batch_size: training queries per batch (AGPlace: 16); eval_batch_size for extraction.
+        source_root: where the raw files are, when not at meta.json's source_root.
+    """
+
+    def __init__(self, root: str, maptypes: list[str] | None = None, val_ratio: float = 0.1,
+                 image_short_side: int = 256, tile_crop: int = 256, tile_resize: int | None = None,
+                 max_range: float = 100.0, remove_ground: bool = False, batch_size: int = 16,
+                 eval_batch_size: int = 32, num_workers: int = 2, source_root: str | None = None) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.root = Path(root)
+        self.image_tf = ImageTransform(image_short_side)
+        self.tile_tf = TileTransform(tile_crop, tile_resize)
+        self.point_tf = PointTransform(max_range=max_range, remove_ground=remove_ground)
+        self.dataset: AGDataset | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.dataset is not None:
+            return
+        hp = self.hparams
+        self.dataset = load_ag_dataset(self.root, hp.maptypes, hp.val_ratio, hp.source_root)
+        self.maptypes = self.dataset.maptypes
+        self.frames = {s: self.dataset.split(s) for s in ("train", "val", "test")}
+        self.train_tiles = TileDataset(self.frames["train"], self.maptypes, self.tile_tf)
+        self.train_xy = AGDataset.xy(self.frames["train"])
+
+    def ground(self, split: str) -> GroundDataset:
+        return GroundDataset(self.frames[split], self.image_tf, self.point_tf)
+
+    def tiles(self, split: str) -> TileDataset:
+        return TileDataset(self.frames[split], self.maptypes, self.tile_tf)
+
+    def _loader(self, ds, batch_size: int, shuffle: bool, drop_last: bool = False) -> DataLoader:
+        workers = self.hparams.num_workers
+        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, drop_last=drop_last, collate_fn=collate,
+                          num_workers=workers, persistent_workers=workers > 0)
+
+    def _require(self, split: str) -> None:
+        if not self.frames[split]:
+            raise ValueError(f"{self.root}: the {split} split is empty")
+
+    def train_dataloader(self) -> DataLoader:
+        self._require("train")
+        ds = TrainPairDataset(self.ground("train"), self.train_tiles)
+        return self._loader(ds, self.hparams.batch_size, shuffle=True, drop_last=len(ds) > self.hparams.batch_size)
+
+    def _eval_loaders(self, split: str) -> list[DataLoader]:
+        self._require(split)
+        bs = self.hparams.eval_batch_size
+        return [self._loader(self.ground(split), bs, False), self._loader(self.tiles(split), bs, False)]
+
+    def val_dataloader(self) -> list[DataLoader]:
+        return self._eval_loaders("val")
+
+    def test_dataloader(self) -> list[DataLoader]:
+        return self._eval_loaders("test")

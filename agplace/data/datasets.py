@@ -1,0 +1,82 @@
+"""torch Datasets over an AG dataset's frames: ground queries, aerial tiles, training pairs.
+
+A ground item holds the normalised image [3, H, W], the filtered cloud [N, 4] (voxelised later, on the
+model's device) and the frame's metric position [2]; an aerial item one tile per map type.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.utils.data import Dataset
+
+from .io import load_points, load_rgb
+from .manifest import Frame
+from .transforms import ImageTransform, PointTransform, TileTransform
+
+
+class GroundDataset(Dataset):
+    """Ground queries: camera image + LiDAR cloud of each frame."""
+
+    def __init__(self, frames: list[Frame], image_tf: ImageTransform, point_tf: PointTransform) -> None:
+        self.frames = frames
+        self.image_tf = image_tf
+        self.point_tf = point_tf
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict:
+        f = self.frames[i]
+        pts = load_points(f.lidar) if f.lidar is not None else torch.zeros(0, 4).numpy()
+        return {"image": self.image_tf(load_rgb(f.image)), "points": self.point_tf(pts),
+                "xy": torch.tensor(f.xy, dtype=torch.float64), "index": i}
+
+
+class TileDataset(Dataset):
+    """Aerial tiles of each frame, one per map type."""
+
+    def __init__(self, frames: list[Frame], maptypes: list[str], tile_tf: TileTransform) -> None:
+        self.frames = frames
+        self.maptypes = list(maptypes)
+        self.tile_tf = tile_tf
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def tiles(self, i: int) -> dict[str, torch.Tensor]:
+        return {m: self.tile_tf(load_rgb(self.frames[i].tiles[m])) for m in self.maptypes}
+
+    def __getitem__(self, i: int) -> dict:
+        return {"tiles": self.tiles(i), "xy": torch.tensor(self.frames[i].xy, dtype=torch.float64), "index": i}
+
+
+class TrainPairDataset(Dataset):
+    """A training query with its positive: the tiles centred on the query's own GNSS position."""
+
+    def __init__(self, ground: GroundDataset, tiles: TileDataset) -> None:
+        if ground.frames is not tiles.frames and ground.frames != tiles.frames:
+            raise ValueError("ground and tile datasets must cover the same frames")
+        self.ground = ground
+        self.tiles = tiles
+
+    def __len__(self) -> int:
+        return len(self.ground)
+
+    def __getitem__(self, i: int) -> dict:
+        item = self.ground[i]
+        item["tiles"] = self.tiles.tiles(i)
+        return item
+
+
+def collate(batch: list[dict]) -> dict:
+    """Stack images, tiles and positions; clouds stay a list (voxelised on the model's device)."""
+    out: dict = {"xy": torch.stack([b["xy"] for b in batch]), "index": torch.tensor([b["index"] for b in batch])}
+    if "image" in batch[0]:
+        shapes = {tuple(b["image"].shape) for b in batch}
+        if len(shapes) > 1:
+            raise ValueError(f"images of different sizes in one batch {sorted(shapes)}: resize them to one size")
+        out["image"] = torch.stack([b["image"] for b in batch])
+        out["points"] = [b["points"] for b in batch]
+    if "tiles" in batch[0]:
+        out["tiles"] = {m: torch.stack([b["tiles"][m] for b in batch]) for m in batch[0]["tiles"]}
+    return out

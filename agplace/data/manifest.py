@@ -1,0 +1,125 @@
+"""Reading an aerial-ground (AG) dataset: ``meta.json`` + ``manifest.csv`` (ARCHITECTURE.md §4).
+
+Metric positions are the manifest's UTM coordinates; positives are computed from them when a dataset is
+loaded (thresholds are parameters), never read from files. A validation split is carved from the
+training frames so that model selection never looks at the test split.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+REQUIRED_COLUMNS = ("seq", "frame", "split", "timestamp", "lat", "lon", "utm_e", "utm_n", "utm_zone", "image",
+                    "lidar")
+SPLITS = ("train", "val", "test")
+
+
+class DatasetError(ValueError):
+    """A dataset that does not follow the AG contract; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    seq: str
+    frame: int
+    split: str  # train / val / test (val carved from train by :func:`carve_validation`)
+    xy: tuple[float, float]  # UTM easting, northing in metres
+    image: Path  # absolute
+    lidar: Path | None  # absolute; None for a log without LiDAR
+    tiles: dict[str, Path] = field(hash=False)  # maptype -> absolute tile path
+
+
+@dataclass
+class AGDataset:
+    """An AG dataset on disk: its meta.json, and its frames with absolute paths."""
+
+    root: Path
+    meta: dict
+    frames: list[Frame]
+
+    @property
+    def maptypes(self) -> list[str]:
+        return list(self.meta["maptypes"])
+
+    def split(self, name: str) -> list[Frame]:
+        if name not in SPLITS:
+            raise ValueError(f"unknown split {name!r}; choose one of {SPLITS}")
+        return [f for f in self.frames if f.split == name]
+
+    @staticmethod
+    def xy(frames: list[Frame]) -> np.ndarray:
+        """[N, 2] float64 metric positions."""
+        return np.array([f.xy for f in frames], dtype=np.float64).reshape(-1, 2)
+
+
+def carve_validation(frames: list[Frame], val_ratio: float) -> list[Frame]:
+    """Relabel, per sequence, the last ``val_ratio`` of the training frames (in frame order) as ``val``."""
+    if not 0.0 <= val_ratio < 1.0:
+        raise ValueError(f"val_ratio must lie in [0, 1), got {val_ratio}")
+    by_seq: dict[str, list[Frame]] = {}
+    for f in frames:
+        if f.split == "train":
+            by_seq.setdefault(f.seq, []).append(f)
+    to_val = set()
+    for fs in by_seq.values():
+        fs.sort(key=lambda f: f.frame)
+        n_val = int(math.ceil(len(fs) * val_ratio)) if val_ratio > 0 else 0
+        to_val.update((f.seq, f.frame) for f in fs[len(fs) - n_val:])
+    return [Frame(f.seq, f.frame, "val", f.xy, f.image, f.lidar, f.tiles) if (f.seq, f.frame) in to_val else f
+            for f in frames]
+
+
+def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_ratio: float = 0.1,
+                    source_root: Path | str | None = None) -> AGDataset:
+    """Read ``root``'s meta.json and manifest.csv; raw paths resolve against meta's source root (or
+    ``source_root`` when the raw data has moved)."""
+    root = Path(root)
+    meta_path, man_path = root / "meta.json", root / "manifest.csv"
+    try:
+        meta = json.loads(meta_path.read_text())
+    except FileNotFoundError:
+        raise DatasetError(f"{meta_path}: missing (is {root} an AG dataset built by datasets_tools?)") from None
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{meta_path}: not valid JSON ({e})") from None
+    available = list(meta.get("maptypes", []))
+    maptypes = list(maptypes) if maptypes else available
+    absent = [m for m in maptypes if m not in available]
+    if absent:
+        raise DatasetError(f"{meta_path}: map type(s) {absent} not in this dataset (it has {available})")
+    src = Path(source_root) if source_root else Path(meta.get("source_root", root))
+    if not man_path.is_file():
+        raise DatasetError(f"{man_path}: missing")
+    with man_path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        cols = reader.fieldnames or []
+        missing = [c for c in (*REQUIRED_COLUMNS, *(f"aerial_{m}" for m in maptypes)) if c not in cols]
+        if missing:
+            raise DatasetError(f"{man_path}: columns missing: {', '.join(missing)}")
+        frames = []
+        zones = set()
+        for line, r in enumerate(reader, start=2):
+            zones.add(r["utm_zone"])
+            try:
+                xy = (float(r["utm_e"]), float(r["utm_n"]))
+                frame = int(r["frame"])
+            except ValueError as e:
+                raise DatasetError(f"{man_path}:{line}: bad number ({e})") from None
+            if not all(math.isfinite(v) for v in xy):
+                raise DatasetError(f"{man_path}:{line}: non-finite UTM position {xy}")
+            if r["split"] not in ("train", "test"):
+                raise DatasetError(f"{man_path}:{line}: split {r['split']!r} is neither train nor test")
+            frames.append(Frame(r["seq"], frame, r["split"], xy, src / r["image"],
+                                src / r["lidar"] if r["lidar"] else None,
+                                {m: root / r[f"aerial_{m}"] for m in maptypes}))
+    if not frames:
+        raise DatasetError(f"{man_path}: no frames")
+    if len(zones) > 1:
+        raise DatasetError(f"{man_path}: frames in several UTM zones {sorted(zones)}; metric positives need one")
+    meta = dict(meta, maptypes=maptypes)
+    return AGDataset(root, meta, carve_validation(frames, val_ratio))

@@ -1,0 +1,78 @@
+"""Sample transforms: query image resize + normalise, aerial tile centre crop + normalise, LiDAR
+filtering (range, optional ground removal with open3d's RANSAC plane)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+
+def to_tensor(img: np.ndarray) -> torch.Tensor:
+    """[H, W, 3] uint8 RGB -> [3, H, W] float32, ImageNet-normalised."""
+    x = (img.astype(np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
+    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
+
+
+@dataclass(frozen=True)
+class ImageTransform:
+    """Resize so the short side is ``short_side`` (AGPlace: 256), keep the aspect ratio."""
+
+    short_side: int = 256
+
+    def __call__(self, img: np.ndarray) -> torch.Tensor:
+        h, w = img.shape[:2]
+        s = self.short_side / min(h, w)
+        size = (max(1, int(round(w * s))), max(1, int(round(h * s))))
+        if size != (w, h):
+            img = cv2.resize(img, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+        return to_tensor(img)
+
+
+@dataclass(frozen=True)
+class TileTransform:
+    """Centre crop ``crop`` pixels (AGPlace: 256 of 320), optionally resize to ``resize``."""
+
+    crop: int = 256
+    resize: int | None = None
+
+    def __call__(self, img: np.ndarray) -> torch.Tensor:
+        h, w = img.shape[:2]
+        if self.crop > min(h, w):
+            raise ValueError(f"tile {w}x{h} is smaller than the crop {self.crop}")
+        y0, x0 = (h - self.crop) // 2, (w - self.crop) // 2
+        img = img[y0:y0 + self.crop, x0:x0 + self.crop]
+        if self.resize and self.resize != self.crop:
+            img = cv2.resize(img, (self.resize, self.resize), interpolation=cv2.INTER_AREA)
+        return to_tensor(img)
+
+
+@dataclass(frozen=True)
+class PointTransform:
+    """Keep points within ``max_range`` metres (horizontal) and above ``min_range``; optionally remove the
+    ground plane (open3d ``segment_plane``, RANSAC, inlier distance ``ground_threshold`` metres)."""
+
+    max_range: float = 100.0
+    min_range: float = 0.0
+    remove_ground: bool = False
+    ground_threshold: float = 0.2
+
+    def __call__(self, pts: np.ndarray) -> torch.Tensor:
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        pts = pts[(r <= self.max_range) & (r >= self.min_range)]
+        if self.remove_ground and len(pts) >= 3:
+            import open3d as o3d
+
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[:, :3].astype(np.float64)))
+            o3d.utility.random.seed(0)  # RANSAC: the same cloud always loses the same points
+            _, inliers = pcd.segment_plane(self.ground_threshold, 3, 100)
+            keep = np.ones(len(pts), bool)
+            keep[np.asarray(inliers, dtype=np.int64)] = False
+            pts = pts[keep]
+        return torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float32))
+
