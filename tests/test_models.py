@@ -465,3 +465,19 @@ def test_aerial_encoder_options_and_gradients():
     assert_all_grads(model)
     with pytest.raises(ValueError, match="same out_channels"):
         AerialModel({"satellite": enc, "roadmap": AerialEncoder()})
+
+
+def test_ground_model_under_cpu_autocast():
+    """Mixed precision: the sparse convs run in float32 inside autocast, the rest in bfloat16."""
+    from agplace.models import build_ground_model
+    from agplace.sparse import voxelize
+
+    torch.manual_seed(0)
+    model = build_ground_model()
+    images = torch.randn(2, 3, 64, 128)
+    clouds = [torch.randn(500, 4) * torch.tensor([10.0, 10.0, 2.0, 1.0]) for _ in range(2)]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(images, voxelize(clouds, 0.5))
+        out.descriptor.float().sum().backward()
+    assert out.descriptor.shape == (2, 256) and torch.isfinite(out.descriptor.float()).all()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())

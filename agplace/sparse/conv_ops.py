@@ -133,30 +133,37 @@ class _SparseConv(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None, None]:  # type: ignore[override]
-        feats, weight = ctx.saved_tensors
-        kmap: KernelMap = ctx.kmap
-        grad_out = grad_out.contiguous()
-        _, c_in, c_out = weight.shape
-        grad_in = grad_w = None
-        if ctx.needs_input_grad[0]:
-            if c_out <= TABLE_MAX_CHANNELS:
-                table, used = kmap.in_table()
-                grad_in = torch.zeros_like(feats)
-                if used.numel() and kmap.num_in and kmap.num_out:
-                    w_t = weight.index_select(0, used).transpose(1, 2).reshape(-1, c_in)  # [K' * C_out, C_in]
-                    grad_in = _table_gemm(grad_out, table, w_t)
-            else:
-                # The input gradient is the transposed conv of grad_out with W[k]^T.
-                grad_in = _offset_loop_forward(grad_out, weight.transpose(1, 2), kmap.transposed())
-        if ctx.needs_input_grad[1]:
-            if c_in <= TABLE_MAX_CHANNELS:
-                grad_w = torch.zeros_like(weight)
-                table, used = kmap.out_table()
-                if used.numel() and kmap.num_out:
-                    grad_w[used] = _table_weight_grad(feats, table, grad_out).view(-1, c_in, c_out)
-            else:
-                grad_w = _offset_loop_weight_grad(feats, grad_out, weight, kmap)
-        return grad_in, grad_w, None
+        # a backward pass inside an autocast region stays in the forward's dtype (see sparse_conv)
+        with torch.autocast(grad_out.device.type, enabled=False):
+            return _conv_backward(ctx, grad_out)
+
+
+def _conv_backward(ctx, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None, None]:
+    """Gradients of :class:`_SparseConv` for its input features and weight."""
+    feats, weight = ctx.saved_tensors
+    kmap: KernelMap = ctx.kmap
+    grad_out = grad_out.contiguous().to(feats.dtype)
+    _, c_in, c_out = weight.shape
+    grad_in = grad_w = None
+    if ctx.needs_input_grad[0]:
+        if c_out <= TABLE_MAX_CHANNELS:
+            table, used = kmap.in_table()
+            grad_in = torch.zeros_like(feats)
+            if used.numel() and kmap.num_in and kmap.num_out:
+                w_t = weight.index_select(0, used).transpose(1, 2).reshape(-1, c_in)  # [K' * C_out, C_in]
+                grad_in = _table_gemm(grad_out, table, w_t)
+        else:
+            # The input gradient is the transposed conv of grad_out with W[k]^T.
+            grad_in = _offset_loop_forward(grad_out, weight.transpose(1, 2), kmap.transposed())
+    if ctx.needs_input_grad[1]:
+        if c_in <= TABLE_MAX_CHANNELS:
+            grad_w = torch.zeros_like(weight)
+            table, used = kmap.out_table()
+            if used.numel() and kmap.num_out:
+                grad_w[used] = _table_weight_grad(feats, table, grad_out).view(-1, c_in, c_out)
+        else:
+            grad_w = _offset_loop_weight_grad(feats, grad_out, weight, kmap)
+    return grad_in, grad_w, None
 
 
 def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
@@ -172,6 +179,12 @@ def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
         )
     if feats.shape[0] != kmap.num_in:
         raise ValueError(f"feats has {feats.shape[0]} rows, the kernel map expects {kmap.num_in}")
+    device = feats.device.type
+    if torch.is_autocast_enabled(device):
+        # the gather / GEMM / scatter kernels write into preallocated buffers of one dtype: under
+        # mixed precision run them in float32 (the rest of the network keeps its autocast dtype)
+        with torch.autocast(device, enabled=False):
+            return _SparseConv.apply(feats.float(), weight.float(), kmap)
     return _SparseConv.apply(feats, weight, kmap)
 
 
