@@ -3,9 +3,9 @@
     python benchmarks/train_speed.py [--town DIR] [--steps 6] [--out benchmarks/results/train_speed.json]
 
 Two settings, measured in the same process on the same synthtown batches:
-  * synthtown: the CPU-sized inputs of configs/synthtown.yaml (96 px images, 128 px tiles, batch 8,
-    4 negatives);
-  * paper: the paper's inputs (256 px short side, 256 px tiles, batch 16, 10 negatives).
+  * synthtown: the CPU-sized inputs of configs/synthtown.yaml (64 px images, 96 px tiles, batch 8,
+    4 negatives, 1 m voxels);
+  * paper: the paper's inputs (256 px short side, 256 px tiles, batch 16, 10 negatives, 0.5 m voxels).
 Training throughput is queries per second over full steps (forward, MVMM + triplet, backward, Adam);
 latency is the ground model's forward per query at batch 1 and at batch 16 (eval mode, no grad).
 Peak memory: RSS high-water mark on CPU (ru_maxrss, whole process, so it grows monotonically over the
@@ -36,8 +36,8 @@ from agplace.models import AerialEncoder, AerialModel, build_ground_model  # noq
 from agplace.sparse import voxelize  # noqa: E402
 
 SETTINGS = {
-    "synthtown": {"image_short_side": 96, "tile_resize": 128, "batch": 8, "negatives": 4},
-    "paper": {"image_short_side": 256, "tile_resize": None, "batch": 16, "negatives": 10},
+    "synthtown": {"image_short_side": 64, "tile_resize": 96, "batch": 8, "negatives": 4, "voxel_size": 1.0},
+    "paper": {"image_short_side": 256, "tile_resize": None, "batch": 16, "negatives": 10, "voxel_size": 0.5},
 }
 
 
@@ -89,7 +89,7 @@ def measure(ag: Path, name: str, cfg: dict, steps: int, device: torch.device) ->
         torch.cuda.reset_peak_memory_stats()
 
     def step() -> None:
-        vox = voxelize([p.to(device) for p in batch["points"]], 0.5, device=device)
+        vox = voxelize([p.to(device) for p in batch["points"]], cfg["voxel_size"], device=device)
         g = ground(images, vox)
         pos = aerial(tiles)
         neg = aerial(neg_tiles).reshape(b, k, -1)
@@ -112,12 +112,12 @@ def measure(ag: Path, name: str, cfg: dict, steps: int, device: torch.device) ->
             idx = [i % b for i in range(bs)]
             im = images[idx]
             pts = [batch["points"][i].to(device) for i in idx]
-            ground(im, voxelize(pts, 0.5, device=device))
+            ground(im, voxelize(pts, cfg["voxel_size"], device=device))
             sync(device)
             reps = 5 if bs == 1 else 2
             t0 = time.perf_counter()
             for _ in range(reps):
-                ground(im, voxelize(pts, 0.5, device=device))
+                ground(im, voxelize(pts, cfg["voxel_size"], device=device))
             sync(device)
             lat[f"batch{bs}_ms_per_query"] = (time.perf_counter() - t0) / reps / bs * 1000
     res = {"setting": name, **cfg, "image_shape": list(images.shape[1:]), "tile_shape": list(
