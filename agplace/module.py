@@ -10,8 +10,6 @@ test split is evaluated the same way (``test/R@K``) by ``train.py test``.
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 import pytorch_lightning as pl
 import torch
@@ -21,8 +19,6 @@ from .evaluation import recall_at_k
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
 from .mining import HardNegativeMiner
 from .sparse import voxelize
-
-log = logging.getLogger(__name__)
 
 
 class AGPlaceModule(pl.LightningModule):

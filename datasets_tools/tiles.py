@@ -8,7 +8,7 @@ the north-west corner (x east, y south) and pixel (i, j) of tile (x, y) covers g
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -96,7 +96,3 @@ def local_tile_reader(root: Path | str) -> TileReader:
 
     return read
 
-
-def parent_tiles(tiles: Iterable[mercantile.Tile]) -> list[mercantile.Tile]:
-    """The distinct parents of ``tiles``, row-major."""
-    return sorted({mercantile.parent(t) for t in tiles}, key=lambda t: (t.y, t.x))
