@@ -99,3 +99,31 @@ def test_datamodule_batches(ag_tiny, tmp_path):
     finally:
         shutil.copy(tmp_path / "keep.png", bad)
     assert cv2.imread(str(bad)) is not None
+
+
+def test_grid_database(ag_tiny, tmp_path):
+    """load_grid reads aerial_grid.csv (one entry per grid point, tiles on disk, a 25 m lattice) and says
+    which file is wrong when the dataset has no grid or the grid file lacks a map type."""
+    import json
+
+    from agplace.data import load_grid
+
+    ds = load_ag_dataset(ag_tiny)
+    grid = load_grid(ds)
+    meta = json.loads((ag_tiny / "meta.json").read_text())
+    assert len(grid) == meta["counts"]["grid_points"] > 0
+    assert all(g.tiles["satellite"].is_file() and g.tiles["roadmap"].is_file() for g in grid)
+    xy = np.array([g.xy for g in grid])
+    steps = np.diff(np.unique(np.round(xy[:, 0], 3)))
+    assert np.allclose(steps, 25.0)
+    copy = tmp_path / "ag"
+    shutil.copytree(ag_tiny, copy, ignore=shutil.ignore_patterns("aerial"))
+    no_grid = dict(meta, grid=None)
+    (copy / "meta.json").write_text(json.dumps(no_grid))
+    with pytest.raises(DatasetError, match="no grid database"):
+        load_grid(load_ag_dataset(copy))
+    (copy / "meta.json").write_text(json.dumps(meta))
+    text = (copy / "aerial_grid.csv").read_text().replace("aerial_roadmap", "aerial_hybrid")
+    (copy / "aerial_grid.csv").write_text(text)
+    with pytest.raises(DatasetError, match="aerial_grid.csv: columns missing: aerial_roadmap"):
+        load_grid(load_ag_dataset(copy))

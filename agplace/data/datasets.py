@@ -10,7 +10,7 @@ import torch
 from torch.utils.data import Dataset
 
 from .io import load_points, load_rgb
-from .manifest import Frame
+from .manifest import Frame, GridTile
 from .transforms import ImageTransform, PointTransform, TileTransform
 
 
@@ -33,9 +33,9 @@ class GroundDataset(Dataset):
 
 
 class TileDataset(Dataset):
-    """Aerial tiles of each frame, one per map type."""
+    """Aerial tiles of each frame (or grid point: anything with ``xy`` and ``tiles``), one per map type."""
 
-    def __init__(self, frames: list[Frame], maptypes: list[str], tile_tf: TileTransform) -> None:
+    def __init__(self, frames: list[Frame] | list[GridTile], maptypes: list[str], tile_tf: TileTransform) -> None:
         self.frames = frames
         self.maptypes = list(maptypes)
         self.tile_tf = tile_tf

@@ -123,3 +123,43 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
         raise DatasetError(f"{man_path}: frames in several UTM zones {sorted(zones)}; metric positives need one")
     meta = dict(meta, maptypes=maptypes)
     return AGDataset(root, meta, carve_validation(frames, val_ratio))
+
+
+@dataclass(frozen=True)
+class GridTile:
+    """One entry of the deployment-style grid database (``aerial_grid.csv``): a position, its tiles."""
+
+    id: str
+    xy: tuple[float, float]  # UTM easting, northing in metres
+    tiles: dict[str, Path] = field(hash=False)  # maptype -> absolute tile path
+
+
+def load_grid(dataset: AGDataset) -> list[GridTile]:
+    """The grid database of ``dataset`` (meta.json ``grid``), for its selected map types.
+
+    Raises :class:`DatasetError` naming the file when the dataset was built without ``--grid`` or the grid
+    file lacks a map type's column."""
+    grid = dataset.meta.get("grid")
+    meta_path = dataset.root / "meta.json"
+    if not grid:
+        raise DatasetError(f"{meta_path}: this dataset has no grid database (rebuild it with "
+                           "`datasets_tools build ... --grid STRIDE_M`)")
+    path = dataset.root / grid.get("file", "aerial_grid.csv")
+    if not path.is_file():
+        raise DatasetError(f"{path}: grid file missing (named by {meta_path})")
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        cols = reader.fieldnames or []
+        missing = [c for c in ("id", "utm_e", "utm_n", *(f"aerial_{m}" for m in dataset.maptypes)) if c not in cols]
+        if missing:
+            raise DatasetError(f"{path}: columns missing: {', '.join(missing)}")
+        out = []
+        for line, r in enumerate(reader, start=2):
+            try:
+                xy = (float(r["utm_e"]), float(r["utm_n"]))
+            except ValueError as e:
+                raise DatasetError(f"{path}:{line}: bad number ({e})") from None
+            out.append(GridTile(r["id"], xy, {m: dataset.root / r[f"aerial_{m}"] for m in dataset.maptypes}))
+    if not out:
+        raise DatasetError(f"{path}: no grid points")
+    return out

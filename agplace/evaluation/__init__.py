@@ -1,6 +1,18 @@
 """Evaluation: retrieval (faiss with a torch fallback), recall metrics."""
 
-from .metrics import RecallResult, recall_at_k, recall_at_one_percent, recall_result
+from .metrics import (
+    RecallResult,
+    RecallTable,
+    ThresholdRecall,
+    average_recall_over_pairs,
+    chance_recall,
+    recall_at_k,
+    recall_at_one_percent,
+    recall_result,
+    recall_table,
+)
 from .retrieval import positives, search
 
-__all__ = ["RecallResult", "positives", "recall_at_k", "recall_at_one_percent", "recall_result", "search"]
+__all__ = ["RecallResult", "RecallTable", "ThresholdRecall", "average_recall_over_pairs", "chance_recall",
+           "positives",
+           "recall_at_k", "recall_at_one_percent", "recall_result", "recall_table", "search"]

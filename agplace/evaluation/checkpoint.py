@@ -1,0 +1,67 @@
+"""A trained run for evaluation: the config's model and data module, with the checkpoint's weights.
+
+The config (the YAML(s) ``train.py fit`` was given, plus any overrides) builds the model and the data
+module exactly as training did; the checkpoint must then fit that model key for key and shape for shape.
+A mismatch is an error that names the checkpoint, the config and the first differing keys, instead of a
+silently half-loaded model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from agplace.data import AGDataModule
+from agplace.module import AGPlaceModule
+
+
+class CheckpointMismatch(ValueError):
+    """The checkpoint's weights do not fit the model the config builds."""
+
+
+def build_from_config(configs: Sequence[str | Path], overrides: Sequence[str] = ()) -> tuple[AGPlaceModule,
+                                                                                          AGDataModule]:
+    """(module, datamodule) from LightningCLI configs and ``--key value`` overrides (no trainer is run)."""
+    from pytorch_lightning.cli import LightningCLI
+
+    for c in configs:
+        if not Path(c).is_file():
+            raise FileNotFoundError(f"{c}: config file not found")
+    args = [a for c in configs for a in ("--config", str(c))]
+    args += [*overrides, "--trainer.logger", "false", "--trainer.callbacks", "null"]
+    cli = LightningCLI(AGPlaceModule, AGDataModule, run=False, args=args, save_config_callback=None,
+                       seed_everything_default=0)
+    return cli.model, cli.datamodule
+
+
+def load_weights(module: AGPlaceModule, ckpt: str | Path, configs: Sequence[str | Path] = ()) -> dict:
+    """Load a Lightning checkpoint's ``state_dict`` into ``module`` (strict); returns the checkpoint's
+    other entries (epoch, global_step, hyper_parameters, ...)."""
+    ckpt = Path(ckpt)
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"{ckpt}: checkpoint not found")
+    try:
+        # Lightning checkpoints hold hyper-parameters and loop state besides tensors; they are the user's
+        # own training output, so the full unpickler is used
+        data = torch.load(ckpt, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means the file is unusable
+        raise CheckpointMismatch(f"{ckpt}: not a readable PyTorch checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(data, dict) or "state_dict" not in data:
+        raise CheckpointMismatch(f"{ckpt}: no 'state_dict' (is it a Lightning checkpoint of train.py?)")
+    theirs, ours = data["state_dict"], module.state_dict()
+    missing = sorted(set(ours) - set(theirs))
+    unexpected = sorted(set(theirs) - set(ours))
+    shapes = sorted(f"{k}: checkpoint {tuple(theirs[k].shape)} vs config {tuple(ours[k].shape)}"
+                    for k in set(ours) & set(theirs) if tuple(ours[k].shape) != tuple(theirs[k].shape))
+    if missing or unexpected or shapes:
+        cfg = ", ".join(str(c) for c in configs) or "the given config"
+        parts = []
+        for what, items in (("missing from the checkpoint", missing), ("not in the model", unexpected),
+                            ("with other shapes", shapes)):
+            if items:
+                parts.append(f"{len(items)} weights {what} (e.g. {'; '.join(items[:3])})")
+        raise CheckpointMismatch(f"{ckpt}: does not match the model built by {cfg}: " + ", ".join(parts))
+    module.load_state_dict(theirs, strict=True)
+    return {k: v for k, v in data.items() if k != "state_dict"}
