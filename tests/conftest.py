@@ -9,6 +9,7 @@ import pytest
 from datasets_tools.synthtown import SynthtownConfig, generate
 
 TINY = SynthtownConfig(preset="tiny", seed=0)
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="session")
@@ -26,15 +27,34 @@ def synthtown_tiny(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def ag_tiny(synthtown_tiny: Path, tmp_path_factory) -> Path:
-    """The aerial-ground dataset of synthtown tiny (satellite + roadmap, zoom 20, 320 px), from its
-    local pyramid."""
+    """The aerial-ground dataset of synthtown tiny (satellite + roadmap, zoom 20, 320 px, a 25 m grid
+    database), from its local pyramid."""
     from datasets_tools.build import BuildConfig, build
     from datasets_tools.fetch import FetchPolicy
     from datasets_tools.readers import read_frames
     from datasets_tools.sources import LocalSource
 
     out = tmp_path_factory.mktemp("ag") / "tiny"
-    cfg = BuildConfig(dataset="synthtown", root=synthtown_tiny, out=out, maptypes=["satellite", "roadmap"])
+    cfg = BuildConfig(dataset="synthtown", root=synthtown_tiny, out=out, maptypes=["satellite", "roadmap"],
+                       grid_stride=25.0)
     build(cfg, read_frames("synthtown", synthtown_tiny), LocalSource(20, 320, synthtown_tiny / "tiles"),
           FetchPolicy(), None, progress=False, log=lambda *a: None)
     return out
+
+
+TINY_TRAIN_CLI = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--data.batch_size", "4",
+                  "--data.num_workers", "0", "--model.n_candidates", "50", "--model.n_negatives", "2"]
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(ag_tiny: Path, tmp_path_factory) -> Path:
+    """last.ckpt of `train.py fit --config configs/synthtown.yaml` run for 3 steps on ag_tiny (small inputs:
+    48 px images, 64 px tiles; the model is the config's)."""
+    import train
+
+    out = tmp_path_factory.mktemp("run")
+    train.main(["fit", "--config", str(REPO / "configs/synthtown.yaml"), "--data.root", str(ag_tiny), *TINY_TRAIN_CLI,
+                "--trainer.accelerator", "cpu", "--trainer.max_steps", "3", "--trainer.limit_val_batches", "0",
+                "--trainer.enable_progress_bar", "false", "--trainer.default_root_dir", str(out),
+                "--trainer.logger.init_args.save_dir", str(out)])
+    return next(out.rglob("last.ckpt"))

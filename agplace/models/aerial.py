@@ -109,5 +109,11 @@ class AerialModel(nn.Module):
 
     def forward(self, tiles: Mapping[str, Tensor], maptypes: Sequence[str] | None = None) -> Tensor:
         """tiles: map type -> [B, 3, H, W]; -> fused unit descriptors [B, D] (one map type: its own)."""
-        per_type = self.descriptors(tiles, maptypes)
+        return self.combine(self.descriptors(tiles, maptypes))
+
+    def combine(self, per_type: Mapping[str, Tensor]) -> Tensor:
+        """Fuse per-map-type unit descriptors {maptype: [B, D]} -> [B, D] (the ``fuse`` rule: the
+        L2-normalised mean), so descriptors computed once per map type can be combined afterwards."""
+        if not per_type:
+            raise ValueError("combine needs at least one map type's descriptors")
         return F.normalize(torch.stack(list(per_type.values())).mean(dim=0), dim=-1)

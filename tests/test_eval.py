@@ -1,0 +1,147 @@
+"""eval.py end to end on a checkpoint trained a few steps on synthtown tiny: every artifact, the sensor
+drops and map types, the grid database, and clear errors for bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import eval as agp_eval
+from agplace.data import load_ag_dataset
+from agplace.evaluation import chance_recall, recall_result
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = str(ROOT / "configs/synthtown.yaml")
+SMALL = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--num-workers", "0", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def full_report(tiny_checkpoint, ag_tiny, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    metrics = agp_eval.main(["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data-root", str(ag_tiny),
+                             "--maptype", "satellite", "roadmap", "both", "--drop", "none", "image", "lidar",
+                             "--thresholds", "10", "25", "--embedding", "pca", "--out", str(out), *SMALL])
+    return out, metrics
+
+
+def test_eval_writes_every_artifact(full_report, ag_tiny, tiny_checkpoint):
+    out, metrics = full_report
+    for name in ("metrics.json", "per_query.csv", "recall_curve.png", "retrieval_examples.png", "embedding.png",
+                 "table.txt"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    for png in ("recall_curve.png", "retrieval_examples.png", "embedding.png"):
+        img = cv2.imread(str(out / png))
+        assert img is not None and img.shape[0] > 200 and img.shape[1] > 300, png
+    saved = json.loads((out / "metrics.json").read_text())
+    n_test = len(load_ag_dataset(ag_tiny, val_ratio=0.1).split("test"))
+    assert saved["split"] == "test" and saved["database"] == "frames" and saved["dataset"] == "synthtown"
+    assert saved["checkpoint"] == str(tiny_checkpoint.resolve()) and saved["thresholds_m"] == [10.0, 25.0]
+    assert saved["counts"]["queries"] == n_test == saved["counts"]["database"]
+    assert len(saved["git"]["commit"]) == 40
+    combos = {(r["maptype"], r["drop"]) for r in saved["results"]}
+    assert combos == {(m, d) for m in ("satellite", "roadmap", "both") for d in ("none", "image", "lidar")}
+    for r in saved["results"]:
+        for t in ("10", "25"):
+            rec = r["thresholds"][t]["recall"]
+            assert 0 <= rec["1"] <= rec["5"] <= rec["10"] <= 100
+        assert "AR@1" in r["cross_drive"]
+    assert metrics["results"][0]["thresholds"]["25"]["recall"][1] == saved["results"][0]["thresholds"]["25"]["recall"]["1"]
+    text = (out / "table.txt").read_text()
+    assert "camera failing" in text and "LiDAR failing" in text and "both" in text and "chance" in text
+    xy = np.array([f.xy for f in load_ag_dataset(ag_tiny, val_ratio=0.1).split("test")])
+    assert saved["chance"]["25"]["recall"]["5"] == pytest.approx(chance_recall(xy, xy, (5,), 25.0)[5])
+
+
+def test_per_query_csv_reproduces_the_recall(full_report):
+    """R@K recomputed from the CSV's first-match ranks equals metrics.json, per map type and drop."""
+    out, _ = full_report
+    saved = json.loads((out / "metrics.json").read_text())
+    rows = list(csv.DictReader((out / "per_query.csv").open()))
+    assert len(rows) == 9 * saved["counts"]["queries"]
+    for r in saved["results"]:
+        mine = [x for x in rows if x["maptype"] == r["maptype"] and x["drop"] == r["drop"]]
+        ranks = np.array([int(x["first_match_rank_25m"]) for x in mine])
+        nearest = np.array([float(x["nearest_db_distance_m"]) for x in mine])
+        counted = nearest <= 25.0
+        t = r["thresholds"]["25"]
+        assert t["queries"] == counted.sum()
+        for k in (1, 5, 10):
+            expect = 100.0 * ((ranks > 0) & (ranks <= k) & counted).sum() / counted.sum()
+            assert t["recall"][str(k)] == pytest.approx(expect)
+        top1 = np.array([float(x["top1_distance_m"]) for x in mine])
+        assert t["recall"]["1"] == pytest.approx(100.0 * (top1[counted] <= 25.0).mean(), abs=1e-6)
+
+
+def test_sensor_drops_change_the_descriptor(full_report):
+    """Zeroed camera and empty cloud are real inputs: their ground descriptors differ from the full ones,
+    so the three rankings cannot all coincide."""
+    out, _ = full_report
+    rows = list(csv.DictReader((out / "per_query.csv").open()))
+    by = {d: [x["top1_db_index"] for x in rows if x["maptype"] == "satellite" and x["drop"] == d]
+          for d in ("none", "image", "lidar")}
+    assert by["none"] != by["image"] or by["none"] != by["lidar"]
+
+
+def test_grid_database_and_single_maptype(tiny_checkpoint, ag_tiny, tmp_path):
+    metrics = agp_eval.main(["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data-root", str(ag_tiny),
+                             "--database", "grid", "--maptype", "roadmap", "--embedding", "pca",
+                             "--out", str(tmp_path), *SMALL])
+    n_grid = json.loads((ag_tiny / "meta.json").read_text())["counts"]["grid_points"]
+    assert metrics["database"] == "grid" and metrics["counts"]["database"] == n_grid > 0
+    assert [r["maptype"] for r in metrics["results"]] == ["roadmap"]
+    # the KD-tree counts: with a 25 m grid every query has a grid point within 25 m
+    assert metrics["results"][0]["thresholds"]["25"]["without_positive"] == 0
+    assert (tmp_path / "retrieval_examples.png").is_file()
+
+
+def test_recall_matches_metrics_function(full_report, tiny_checkpoint, ag_tiny):
+    """The table's R@K is agplace.evaluation's recall on the same descriptors (frames database)."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from agplace.data import collate
+    from agplace.evaluation.checkpoint import build_from_config, load_weights
+    from agplace.evaluation.extract import aerial_descriptors, fuse_aerial, ground_descriptors
+
+    module, dm = build_from_config([CFG], ["--data.root", str(ag_tiny), "--data.image_short_side", "48",
+                                           "--data.tile_resize", "64"])
+    load_weights(module, tiny_checkpoint)
+    dm.setup("test")
+    torch.manual_seed(0)
+    g = ground_descriptors(module, DataLoader(dm.ground("test"), 8, collate_fn=collate), progress=False)
+    a = aerial_descriptors(module, DataLoader(dm.tiles("test"), 8, collate_fn=collate), ["satellite", "roadmap"],
+                           progress=False)
+    xy = np.array([f.xy for f in dm.frames["test"]])
+    rec = recall_result(g, fuse_aerial(module, a, ["satellite", "roadmap"]), xy, xy).recall
+    both = next(r for r in full_report[1]["results"] if r["maptype"] == "both" and r["drop"] == "none")
+    assert both["thresholds"]["25"]["recall"] == pytest.approx(rec)
+
+
+def _fails(capsys, argv) -> str:
+    with pytest.raises(SystemExit) as e:
+        agp_eval.main(argv)
+    assert e.value.code not in (0, None)
+    return str(e.value.code) + capsys.readouterr().err
+
+
+def test_clear_errors(tiny_checkpoint, ag_tiny, tmp_path, capsys):
+    base = ["--config", CFG, "--data-root", str(ag_tiny), "--out", str(tmp_path), *SMALL]
+    # a checkpoint of the full model does not fit the "w/o stage 1" ablation's model
+    msg = _fails(capsys, [*base, "--config", str(ROOT / "configs/ablations/no_stage1.yaml"),
+                          "--ckpt", str(tiny_checkpoint)])
+    assert str(tiny_checkpoint) in msg and "does not match" in msg and "fusion." in msg
+    msg = _fails(capsys, [*base, "--ckpt", str(tmp_path / "nope.ckpt")])
+    assert "nope.ckpt" in msg and "not found" in msg
+    msg = _fails(capsys, [*base, "--ckpt", str(tiny_checkpoint), "--maptype", "hybrid"])
+    assert "hybrid" in msg and "satellite" in msg
+    msg = _fails(capsys, [*base, "--ckpt", str(tiny_checkpoint), "--split", "val", "--data.val_ratio", "0"])
+    assert "val split" in msg and "no frames" in msg
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    assert "not a readable" in _fails(capsys, [*base, "--ckpt", str(bad)])
+    assert "--bogus" in _fails(capsys, [*base, "--ckpt", str(tiny_checkpoint), "--bogus", "1"])
