@@ -136,6 +136,20 @@ def _status_kib(field: str) -> int | None:
     return None
 
 
+def reset_high_water() -> bool:
+    """Return freed heap to the OS and reset VmHWM to the current RSS (Linux); False where it cannot."""
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        return False
+    return True
+
+
 def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | None:
     """Peak memory rise during one call: RSS high-water mark on CPU, allocator peak on CUDA."""
     gc.collect()
@@ -146,13 +160,7 @@ def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | N
         fn()
         torch.cuda.synchronize()
         return (torch.cuda.max_memory_allocated() - base) / 2**20
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-    except OSError:
+    if not reset_high_water():
         return None
     base = _status_kib("VmRSS")
     fn()

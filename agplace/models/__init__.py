@@ -20,3 +20,4 @@ __all__ = [
     "ImageBackbone", "MLPUpdate", "ODEUpdate", "ReLULinearField", "Stage2", "StateUpdate", "VoxelBackbone",
     "VoxelBackboneOutput", "build_ground_model", "drop_image", "drop_lidar",
 ]
+from agplace.models.late_fusion import LateFusionModel, build_late_fusion_model  # noqa: F401 (re-export)
