@@ -2,7 +2,10 @@
 # what the paper's settings make slow, and says so here:
 #   - query images 64 px on the short side (paper: 256), tiles centre-cropped 256 of 320 then
 #     resized to 96 px (paper: 256), batch 8 queries (paper: 16), 4 hard negatives (paper: 10) mined
-#     from 200 candidates refreshed every 800 queries (paper: 1000 / 4000);
+#     from 200 candidates refreshed every 160 queries (paper: 1000 / 4000). From random initialisation
+#     and at these learning rates the model changes so fast that a cache kept for 800 queries holds
+#     stale descriptors whose "hard" negatives are easy (the triplet term drops to 0 within 20 steps and
+#     the ground descriptors collapse onto a few tiles); refreshing every 20 steps costs ~15 % more time;
 #   - voxels of 1 m (the official KITTI-360 clouds were pre-downsampled at 0.5 m, nuScenes at 2 m),
 #     LiDAR cropped to 60 m;
 #   - learning rates 10x the paper's (random initialisation, a few hundred steps instead of many
@@ -15,7 +18,7 @@ model:
   loss: model/loss_agplace.yaml
   voxel_size: 1.0
   n_candidates: 200
-  refresh_every: 800
+  refresh_every: 160
   n_negatives: 4
   exclusion_radius: 25.0
   lr_image: 1.0e-4

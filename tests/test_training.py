@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import pytorch_lightning as pl
 import torch
@@ -21,6 +22,7 @@ from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundMod
 from agplace.module import AGPlaceModule
 
 ROOT = Path(__file__).resolve().parents[1]
+EPOCHS_TO_LEARN = 6
 SMALL_CLI = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--data.batch_size", "4",
              "--data.num_workers", "0", "--model.n_candidates", "50", "--model.n_negatives", "2"]
 
@@ -101,3 +103,49 @@ def test_ablation_configs_build(ablation, ag_tiny):
     assert (g.fusion is None) == (ablation == "no_stage1") and (g.stage2 is None) == (ablation == "no_stage2")
     if ablation == "no_mvmm":
         assert cli.model.loss.alpha == 0.0
+
+
+@torch.no_grad()
+def _probe_loss(module: AGPlaceModule, dm: AGDataModule, n_queries: int = 24, n_neg: int = 4) -> float:
+    """AGPlace's loss (MVMM + triplet) on a fixed set of training queries with fixed negatives (seeded,
+    all > 25 m away), in eval mode: the same number before and after training measures learning, unlike
+    the logged loss whose mined negatives get harder as the model improves."""
+    from agplace.data import collate
+    from agplace.data.datasets import TrainPairDataset
+
+    module.eval()
+    ds = TrainPairDataset(dm.ground("train"), dm.train_tiles)
+    rng = np.random.default_rng(0)
+    picks = rng.choice(len(ds), n_queries, replace=False)
+    xy_all = torch.as_tensor(dm.train_xy)
+    losses = []
+    for chunk in np.array_split(picks, 3):
+        batch = collate([ds[int(i)] for i in chunk])
+        g = module.ground_descriptors(batch)
+        far = torch.cdist(batch["xy"], xy_all) > 25.0  # [B, N]
+        neg = torch.stack([torch.as_tensor(rng.choice(np.flatnonzero(f.numpy()), n_neg, replace=False))
+                           for f in far])
+        uniq, inv = torch.unique(neg, return_inverse=True)
+        tiles = module._train_tiles(uniq)
+        b = len(chunk)
+        aerial = module.aerial({m: torch.cat([batch["tiles"][m], tiles[m]]) for m in tiles})
+        out = module.loss(g.descriptor, g.emb_2d, g.emb_3d, batch["xy"], aerial[:b], batch["xy"],
+                          aerial[b:][inv], xy_all[neg])
+        losses.append(float(out["loss"]))
+    module.train()
+    return float(np.mean(losses))
+
+
+def test_short_run_learns(ag_tiny):
+    """A seeded short run on synthtown tiny lowers the training loss (fixed probe) and ends with a higher
+    validation R@1 than the untrained model."""
+    pl.seed_everything(0)
+    module, dm = _small_module(seed=0), _datamodule(ag_tiny)
+    trainer = _trainer(max_epochs=EPOCHS_TO_LEARN, limit_val_batches=1.0, check_val_every_n_epoch=EPOCHS_TO_LEARN)
+    r1_before = trainer.validate(module, dm, verbose=False)[0]["val/R@1"]
+    loss_before = _probe_loss(module, dm)
+    trainer.fit(module, dm)
+    r1_after = float(trainer.callback_metrics["val/R@1"])
+    loss_after = _probe_loss(module, dm)
+    assert loss_after < 0.8 * loss_before, (loss_before, loss_after)
+    assert r1_after > r1_before + 5.0, (r1_before, r1_after)
