@@ -1,5 +1,5 @@
 # agplace: the two commands of the README's Quick start, each setting itself up from nothing.
-#   make demo   synthetic town -> aerial-ground dataset through a local tile server -> training (later: evaluation)
+#   make demo   synthetic town -> aerial-ground dataset through a local tile server -> training -> evaluation
 #   make test   the test suite (pytest, fast tests; `make test-all` adds the slow ones)
 SHELL := /bin/bash
 .DEFAULT_GOAL := help
@@ -18,6 +18,7 @@ STAMP  := $(VENV)/.agplace-deps-$(DEPS_HASH)
 DEMO_DIR    ?= data/synthtown-demo
 DEMO_AG     ?= data/synthtown-demo-ag
 DEMO_RUN    ?= runs/synthtown-demo
+DEMO_REPORT ?= reports/synthtown-demo
 DEMO_PRESET ?= demo
 DEMO_SEED   ?= 0
 
@@ -25,6 +26,7 @@ DEMO_SEED   ?= 0
 
 help:
 	@echo "make demo      synthetic town ($(DEMO_DIR)) -> aerial-ground dataset ($(DEMO_AG)) through a local tile server"
+	@echo "               -> training ($(DEMO_RUN)) -> test-split evaluation ($(DEMO_REPORT))"
 	@echo "make test      run the test suite (fast tests)"
 	@echo "make test-all  run every test, the slow ones too"
 	@echo "make setup     only create $(VENV) and install what is missing"
@@ -86,6 +88,14 @@ demo: setup
 	    --trainer.default_root_dir $(DEMO_RUN) --trainer.logger.init_args.save_dir $(DEMO_RUN) \
 	    --trainer.enable_progress_bar $$([ -t 2 ] && echo true || echo false) && \
 	  ls -t $(DEMO_RUN)/logs/version_*/checkpoints/best-*.ckpt | head -n 1 > $(DEMO_RUN)/done; fi
+	@# the test split: satellite, road map and both; full sensors, camera failing, LiDAR failing. A report
+	@# newer than the training marker is reused.
+	@if [ $(DEMO_REPORT)/metrics.json -nt $(DEMO_RUN)/done ]; then \
+	  echo "[demo] evaluation already done:"; cat $(DEMO_REPORT)/table.txt; echo; echo "report: $(DEMO_REPORT)"; else \
+	  echo "[demo] evaluating $$(cat $(DEMO_RUN)/done) on the test split"; \
+	  $(PY) eval.py --config configs/synthtown.yaml --ckpt "$$(cat $(DEMO_RUN)/done)" --data.root $(DEMO_AG) \
+	    --split test --maptype satellite roadmap both --drop none image lidar --thresholds 10 25 \
+	    --out $(DEMO_REPORT) $$([ -t 2 ] || echo --quiet); fi
 
 test: setup
 	$(PY) -m pytest
