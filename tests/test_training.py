@@ -147,5 +147,6 @@ def test_short_run_learns(ag_tiny):
     trainer.fit(module, dm)
     r1_after = float(trainer.callback_metrics["val/R@1"])
     loss_after = _probe_loss(module, dm)
+    print(f"probe loss {loss_before:.4f} -> {loss_after:.4f}, val R@1 {r1_before:.1f} -> {r1_after:.1f}")
     assert loss_after < 0.8 * loss_before, (loss_before, loss_after)
     assert r1_after > r1_before + 5.0, (r1_before, r1_after)
