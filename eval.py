@@ -117,6 +117,18 @@ def _loader(ds, batch_size: int, workers: int) -> DataLoader:
     return DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=workers)
 
 
+def _model_selection(ckpt_info: dict, val_ratio: float) -> dict:
+    """How the checkpoint was chosen (ModelCheckpoint's monitor and best score): agplace selects on a
+    validation split carved from the training frames, never on the test split."""
+    out = {"val_ratio": val_ratio, "split_used": "val (last fraction of each drive's training frames)"}
+    for state in (ckpt_info.get("callbacks") or {}).values():
+        if isinstance(state, dict) and state.get("monitor"):
+            score = state.get("best_model_score")
+            out.update(monitor=state["monitor"], best_score=None if score is None else float(score))
+            break
+    return out
+
+
 def _default_out(ckpt: Path, split: str, database: str) -> Path:
     # runs/<name>/logs/version_0/checkpoints/best.ckpt -> reports/<name>-<ckpt stem>/<split>-<database>
     parts = ckpt.resolve().parts
@@ -241,6 +253,7 @@ def main(argv=None) -> dict:
         "dataset": ds.meta.get("dataset"), "dataset_root": str(ds.root), "split": args.split,
         "database": args.database, "checkpoint": str(args.ckpt.resolve()),
         "checkpoint_epoch": ckpt_info.get("epoch"), "checkpoint_step": ckpt_info.get("global_step"),
+        "model_selection": _model_selection(ckpt_info, dm.hparams.val_ratio),
         "config": [str(Path(c).resolve()) for c in args.config], "git": git_state(ROOT),
         "thresholds_m": thresholds, "ks": ks, "device": str(device), "search": {"backend": args.backend,
                                                                                "index": args.index},

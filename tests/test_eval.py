@@ -43,6 +43,7 @@ def test_eval_writes_every_artifact(full_report, ag_tiny, tiny_checkpoint):
     assert saved["checkpoint"] == str(tiny_checkpoint.resolve()) and saved["thresholds_m"] == [10.0, 25.0]
     assert saved["counts"]["queries"] == n_test == saved["counts"]["database"]
     assert len(saved["git"]["commit"]) == 40
+    assert saved["model_selection"]["val_ratio"] == 0.1
     combos = {(r["maptype"], r["drop"]) for r in saved["results"]}
     assert combos == {(m, d) for m in ("satellite", "roadmap", "both") for d in ("none", "image", "lidar")}
     for r in saved["results"]:
