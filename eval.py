@@ -37,6 +37,7 @@ from agplace.evaluation.checkpoint import CheckpointMismatch, build_from_config,
 from agplace.evaluation.extract import DROPS, aerial_descriptors, fuse_aerial, ground_descriptors
 from agplace.evaluation.plots import embed_2d, embedding_plot, recall_curve, retrieval_examples
 from agplace.evaluation.report import SENSORS, git_state, recall_table_text, write_json, write_per_query_csv
+from datasets_tools.kitti360_format import atomic_write_text
 
 ROOT = Path(__file__).resolve().parent
 CURVE_K = 25  # recall_curve.png: K = 1..25
@@ -136,59 +137,24 @@ def _default_out(ckpt: Path, split: str, database: str) -> Path:
     return ROOT / "reports" / f"{run}-{ckpt.stem}" / f"{split}-{database}"
 
 
-def main(argv=None) -> dict:
-    args, overrides = parse_args(argv)
-    t0 = time.time()
-    progress = not args.quiet
-    overrides += ["--data.root", args.data_root] if args.data_root else []
+def _load(args, overrides: list[str]):
+    """(module on its device, setup data module, checkpoint info) or SystemExit with a clear message."""
     try:
         module, dm = build_from_config(args.config, overrides)
         ckpt_info = load_weights(module, args.ckpt, args.config)
-    except (CheckpointMismatch, FileNotFoundError, ValueError) as e:
+        dm.setup("test")
+    except (CheckpointMismatch, FileNotFoundError, ValueError) as e:  # DatasetError names file + problem
         raise SystemExit(f"error: {e}") from None
     device = _device(args.device)
     module.to(device).eval()
-    try:
-        dm.setup("test")
-    except ValueError as e:  # DatasetError: names the file and the problem
-        raise SystemExit(f"error: {e}") from None
-    ds = dm.dataset
-    meta_path = ds.root / "meta.json"
-    queries = dm.frames[args.split]
-    if not queries:
-        raise SystemExit(f"error: {ds.root}: the {args.split} split has no frames")
-    sets = _maptype_sets(args.maptype, tuple(module.aerial.maptypes), dm.maptypes, meta_path)
-    needed = sorted({m for s in sets.values() for m in s}, key=list(module.aerial.maptypes).index)
-    if args.database == "grid":
-        try:
-            db_items = load_grid(ds)
-        except ValueError as e:
-            raise SystemExit(f"error: {e}") from None
-    else:
-        db_items = queries
-    bs = args.batch_size or dm.hparams.eval_batch_size
-    workers = dm.hparams.num_workers if args.num_workers is None else args.num_workers
-    thresholds = sorted(set(args.thresholds))
+    return module, dm, ckpt_info
+
+
+def _score(args, module, aerial: dict, ground: dict, sets: dict, queries, q_xy, d_xy, q_seq, thresholds, ks,
+           table_ks) -> tuple[list, list, dict]:
+    """Recall of every (map type, drop): (metrics rows, per-query CSV rows, {(label, drop): RecallTable})."""
+    rows, csv_rows, tables = [], [], {}
     main_t = thresholds[-1]
-    q_xy = np.array([f.xy for f in queries], np.float64)
-    d_xy = np.array([f.xy for f in db_items], np.float64)
-    q_seq = np.array([f.seq for f in queries])
-    ks = sorted(set(args.ks))
-    curve_k = min(CURVE_K, len(db_items))
-    table_ks = sorted(set(ks) | set(range(1, curve_k + 1)))
-
-    print(f"{args.split} split of {ds.root}: {len(queries)} queries in {len(set(q_seq))} drives; database "
-          f"{args.database}: {len(db_items)} tiles; device {device}", flush=True)
-    aerial = aerial_descriptors(module, _loader(TileDataset(db_items, needed, dm.tile_tf), bs, workers), needed,
-                                progress, desc=f"aerial ({args.database})")
-    ground_ds = GroundDataset(queries, dm.image_tf, dm.point_tf)
-    ground = {d: ground_descriptors(module, _loader(ground_ds, bs, workers), d, progress, desc=f"ground, drop {d}")
-              for d in args.drop}
-
-    rows, csv_rows, curves, tables = [], [], {}, {}
-    # what a random ranking gets on this database: the baseline to beat (high on consecutive frames)
-    k1 = max(1, int(np.floor(len(db_items) / 100.0 + 0.5)))
-    chance = {f"{t:g}": chance_recall(q_xy, d_xy, sorted(set(table_ks) | {k1}), t) for t in thresholds}
     for label, types in sets.items():
         db_desc = fuse_aerial(module, aerial, types)
         for drop in args.drop:
@@ -203,50 +169,100 @@ def main(argv=None) -> dict:
                 row["cross_drive"] = average_recall_over_pairs(ground[drop], db_desc, q_xy, d_xy, q_seq, q_seq,
                                                                threshold=main_t, backend=args.backend)
             rows.append(row)
-            mr = tab.results[main_t]
-            curves[f"{label}, {SENSORS[drop]}"] = np.array([mr.recall[k] for k in range(1, curve_k + 1)])
             for i, f in enumerate(queries):
                 csv_rows.append([label, drop, f.seq, f.frame, f"{f.xy[0]:.3f}", f"{f.xy[1]:.3f}",
                                  *(int(tab.results[t].first_match_rank[i]) for t in thresholds),
                                  int(tab.top1[i]), f"{tab.top1_distance[i]:.2f}", f"{tab.nearest_distance[i]:.2f}"])
+    return rows, csv_rows, tables
+
+
+def _examples(tab, queries, db_items, q_xy, d_xy, maptype: str, n: int, threshold: float) -> list[dict]:
+    """Evenly spaced queries with their top-5 tiles (path, metres from the query) for the examples figure."""
+    picks = np.unique(np.linspace(0, len(queries) - 1, max(1, min(n, len(queries)))).round().astype(int))
+    out = []
+    for i in picks:
+        f = queries[i]
+        rank = int(tab.results[threshold].first_match_rank[i])
+        top = [(db_items[j].tiles[maptype], float(np.linalg.norm(q_xy[i] - d_xy[j]))) for j in tab.topk[i, :5] if j >= 0]
+        out.append({"image": f.image, "lidar": f.lidar, "top": top,
+                    "label": f"{f.seq} #{f.frame} (rank {rank or '>' + str(tab.depth)})"})
+    return out
+
+
+def main(argv=None) -> dict:
+    args, overrides = parse_args(argv)
+    t0 = time.time()
+    progress = not args.quiet
+    overrides += ["--data.root", args.data_root] if args.data_root else []
+    module, dm, ckpt_info = _load(args, overrides)
+    ds = dm.dataset
+    queries = dm.frames[args.split]
+    if not queries:
+        raise SystemExit(f"error: {ds.root}: the {args.split} split has no frames")
+    sets = _maptype_sets(args.maptype, tuple(module.aerial.maptypes), dm.maptypes, ds.root / "meta.json")
+    needed = sorted({m for s in sets.values() for m in s}, key=list(module.aerial.maptypes).index)
+    q_seq = np.array([f.seq for f in queries])
+    seqs, counts = np.unique(q_seq, return_counts=True)
+    emb_seq = args.embedding_seq or str(seqs[np.argmax(counts)])
+    if emb_seq not in seqs:
+        raise SystemExit(f"error: --embedding-seq {emb_seq}: no {args.split} queries in that drive (drives: "
+                         f"{', '.join(map(str, seqs))})")
+    if args.database == "grid":
+        try:
+            db_items = load_grid(ds)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
+    else:
+        db_items = queries
+    bs = args.batch_size or dm.hparams.eval_batch_size
+    workers = dm.hparams.num_workers if args.num_workers is None else args.num_workers
+    thresholds = sorted(set(args.thresholds))
+    main_t = thresholds[-1]
+    q_xy = np.array([f.xy for f in queries], np.float64)
+    d_xy = np.array([f.xy for f in db_items], np.float64)
+    ks = sorted(set(args.ks))
+    curve_k = min(CURVE_K, len(db_items))
+    table_ks = sorted(set(ks) | set(range(1, curve_k + 1)))
+
+    print(f"{args.split} split of {ds.root}: {len(queries)} queries in {len(seqs)} drives; database "
+          f"{args.database}: {len(db_items)} tiles; device {module.device}", flush=True)
+    aerial = aerial_descriptors(module, _loader(TileDataset(db_items, needed, dm.tile_tf), bs, workers), needed,
+                                progress, desc=f"aerial ({args.database})")
+    ground_ds = GroundDataset(queries, dm.image_tf, dm.point_tf)
+    ground = {d: ground_descriptors(module, _loader(ground_ds, bs, workers), d, progress, desc=f"ground, drop {d}")
+              for d in args.drop}
+    rows, csv_rows, tables = _score(args, module, aerial, ground, sets, queries, q_xy, d_xy, q_seq, thresholds, ks,
+                                    table_ks)
+    first_label, first_drop = next(iter(sets)), args.drop[0]  # the figures show the first asked for
+    first = tables[(first_label, first_drop)]
+    # what a random ranking gets on this database: the baseline to beat (high on consecutive frames)
+    k1 = first.k_one_percent
+    chance = {f"{t:g}": chance_recall(q_xy, d_xy, sorted(set(table_ks) | {k1}), t) for t in thresholds}
+    chance_row = {"maptype": "chance", "drop": "random ranking", "thresholds": {
+        t: {"recall": {k: c[k] for k in ks}, "R@1%": c[k1], "queries": rows[0]["thresholds"][t]["queries"]}
+        for t, c in chance.items()}}
 
     out = args.out or _default_out(args.ckpt, args.split, args.database)
     out.mkdir(parents=True, exist_ok=True)
     title = f"{ds.meta.get('dataset', ds.root.name)} {args.split}, database {args.database} ({len(db_items)} tiles)"
-    chance_row = {"maptype": "chance", "drop": "random ranking", "thresholds": {
-        t: {"recall": {k: c[k] for k in ks}, "R@1%": c[k1], "queries": rows[0]["thresholds"][t]["queries"]}
-        for t, c in chance.items()}}
     text = "\n\n".join(recall_table_text([*rows, chance_row], ks, t, title) for t in thresholds)
     write_per_query_csv(out / "per_query.csv",
                         ["maptype", "drop", "seq", "frame", "utm_e", "utm_n",
                          *(f"first_match_rank_{t:g}m" for t in thresholds), "top1_db_index", "top1_distance_m",
                          "nearest_db_distance_m"], csv_rows)
+    curves = {f"{label}, {SENSORS[drop]}": np.array([tab.results[main_t].recall[k] for k in range(1, curve_k + 1)])
+              for (label, drop), tab in tables.items()}
     recall_curve(out / "recall_curve.png", curves, main_t, title,
                  chance=np.array([chance[f"{main_t:g}"][k] for k in range(1, curve_k + 1)]))
-
-    # figures of the first map type / drop asked for (normally the full-sensor one)
-    first_label, first_drop = next(iter(sets)), args.drop[0]
-    tab = tables[(first_label, first_drop)]
     shown_type = sets[first_label][0]
-    picks = np.unique(np.linspace(0, len(queries) - 1, max(1, min(args.examples, len(queries)))).round().astype(int))
-    examples = []
-    for i in picks:
-        f = queries[i]
-        top = [(db_items[j].tiles[shown_type], float(np.linalg.norm(q_xy[i] - d_xy[j]))) for j in tab.topk[i, :5]
-               if j >= 0]
-        examples.append({"image": f.image, "lidar": f.lidar, "top": top,
-                         "label": f"{f.seq} #{f.frame} (rank {int(tab.results[main_t].first_match_rank[i]) or '>' + str(tab.depth)})"})
-    retrieval_examples(out / "retrieval_examples.png", examples, dm.tile_tf.crop, main_t,
+    retrieval_examples(out / "retrieval_examples.png",
+                       _examples(first, queries, db_items, q_xy, d_xy, shown_type, args.examples, main_t),
+                       dm.tile_tf.crop, main_t,
                        f"top-5 {shown_type} tiles, {first_label} descriptor, {SENSORS[first_drop]}; "
                        f"green within {main_t:g} m")
-    seqs, counts = np.unique(q_seq, return_counts=True)
-    emb_seq = args.embedding_seq or str(seqs[np.argmax(counts)])
     sel = np.flatnonzero(q_seq == emb_seq)
-    if len(sel) == 0:
-        raise SystemExit(f"error: --embedding-seq {emb_seq}: no {args.split} queries in that drive (drives: "
-                         f"{', '.join(map(str, seqs))})")
-    frames_idx = np.array([queries[i].frame for i in sel])
-    embedding_plot(out / "embedding.png", embed_2d(ground[first_drop][sel], args.embedding), frames_idx,
+    embedding_plot(out / "embedding.png", embed_2d(ground[first_drop][sel], args.embedding),
+                   np.array([queries[i].frame for i in sel]),
                    f"{args.embedding.upper()} of ground descriptors, {emb_seq} ({len(sel)} frames)", args.embedding)
 
     metrics = {
@@ -255,19 +271,16 @@ def main(argv=None) -> dict:
         "checkpoint_epoch": ckpt_info.get("epoch"), "checkpoint_step": ckpt_info.get("global_step"),
         "model_selection": _model_selection(ckpt_info, dm.hparams.val_ratio),
         "config": [str(Path(c).resolve()) for c in args.config], "git": git_state(ROOT),
-        "thresholds_m": thresholds, "ks": ks, "device": str(device), "search": {"backend": args.backend,
-                                                                               "index": args.index},
+        "thresholds_m": thresholds, "ks": ks, "device": str(module.device),
+        "search": {"backend": args.backend, "index": args.index},
         "counts": {"queries": len(queries), "database": len(db_items), "drives": len(seqs),
-                   "database_within_threshold": {f"{t:g}": int(tables[(first_label, first_drop)].results[t].queries)
-                                                 for t in thresholds}},
+                   "queries_with_positive": {f"{t:g}": int(first.results[t].queries) for t in thresholds}},
         "results": rows, "chance": {t: {"recall": {k: c[k] for k in ks}, "R@1%": c[k1]} for t, c in chance.items()},
         "seconds": round(time.time() - t0, 1),
         "files": ["metrics.json", "per_query.csv", "recall_curve.png", "retrieval_examples.png", "embedding.png",
                   "table.txt"],
     }
     write_json(out / "metrics.json", metrics)
-    from datasets_tools.kitti360_format import atomic_write_text
-
     atomic_write_text(out / "table.txt", text + "\n")
     print(text)
     print(f"\nreport: {out}")

@@ -145,4 +145,6 @@ def test_clear_errors(tiny_checkpoint, ag_tiny, tmp_path, capsys):
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"not a checkpoint")
     assert "not a readable" in _fails(capsys, [*base, "--ckpt", str(bad)])
+    assert "no test queries in that drive" in _fails(capsys, [*base, "--ckpt", str(tiny_checkpoint),
+                                                             "--embedding-seq", "nope"])
     assert "--bogus" in _fails(capsys, [*base, "--ckpt", str(tiny_checkpoint), "--bogus", "1"])
