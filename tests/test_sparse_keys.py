@@ -8,13 +8,7 @@ import torch
 from agplace.sparse import CoordIndex, KeyPacker, kernel_offsets, submanifold_map
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one thread is as fast, and immune to other load on a shared 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_keys_are_unique_and_invert_for_300_items_at_100_km():

@@ -9,13 +9,7 @@ from agplace.models import VoxelBackbone, VoxelBackboneOutput
 from agplace.sparse import BasicBlock, voxelize
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one thread is as fast, and immune to other load on a shared 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 SMALL = {"planes": (8, 16, 32), "layers": (1, 1, 1)}
