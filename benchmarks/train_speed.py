@@ -91,8 +91,9 @@ def measure(ag: Path, name: str, cfg: dict, steps: int, device: torch.device) ->
     def step() -> None:
         vox = voxelize([p.to(device) for p in batch["points"]], cfg["voxel_size"], device=device)
         g = ground(images, vox)
-        pos = aerial(tiles)
-        neg = aerial(neg_tiles).reshape(b, k, -1)
+        # one aerial forward for positives and negatives, as AGPlaceModule.training_step does
+        both = aerial({m: torch.cat([tiles[m], neg_tiles[m]]) for m in tiles})
+        pos, neg = both[:b], both[b:].reshape(b, k, -1)
         out = loss_fn(g.descriptor, g.emb_2d, g.emb_3d, xy, pos, xy, neg, neg_xy)
         opt.zero_grad()
         out["loss"].backward()
