@@ -8,6 +8,7 @@ training frames so that model selection never looks at the test split.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -33,6 +34,7 @@ class Frame:
     image: Path  # absolute
     lidar: Path | None  # absolute; None for a log without LiDAR
     tiles: dict[str, Path] = field(hash=False)  # maptype -> absolute tile path
+    yaw: float = float("nan")  # heading in radians, ENU (0 = east, counter-clockwise); NaN when unknown
 
 
 @dataclass
@@ -71,8 +73,7 @@ def carve_validation(frames: list[Frame], val_ratio: float) -> list[Frame]:
         fs.sort(key=lambda f: f.frame)
         n_val = int(math.ceil(len(fs) * val_ratio)) if val_ratio > 0 else 0
         to_val.update((f.seq, f.frame) for f in fs[len(fs) - n_val:])
-    return [Frame(f.seq, f.frame, "val", f.xy, f.image, f.lidar, f.tiles) if (f.seq, f.frame) in to_val else f
-            for f in frames]
+    return [dataclasses.replace(f, split="val") if (f.seq, f.frame) in to_val else f for f in frames]
 
 
 def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_ratio: float = 0.1,
@@ -108,6 +109,7 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
             try:
                 xy = (float(r["utm_e"]), float(r["utm_n"]))
                 frame = int(r["frame"])
+                yaw = float(r["yaw"]) if r.get("yaw", "") not in ("", None) else float("nan")
             except ValueError as e:
                 raise DatasetError(f"{man_path}:{line}: bad number ({e})") from None
             if not all(math.isfinite(v) for v in xy):
@@ -116,7 +118,7 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
                 raise DatasetError(f"{man_path}:{line}: split {r['split']!r} is neither train nor test")
             frames.append(Frame(r["seq"], frame, r["split"], xy, src / r["image"],
                                 src / r["lidar"] if r["lidar"] else None,
-                                {m: root / r[f"aerial_{m}"] for m in maptypes}))
+                                {m: root / r[f"aerial_{m}"] for m in maptypes}, yaw))
     if not frames:
         raise DatasetError(f"{man_path}: no frames")
     if len(zones) > 1:
