@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["AGPlaceLoss", "MVMMLoss", "TripletLoss", "pairwise_distances", "row_distances"]
+__all__ = ["AGPlaceLoss", "InfoNCELoss", "MVMMLoss", "TripletLoss", "pairwise_distances", "row_distances"]
 
 _DEFAULT_EPS = 1e-12
 
@@ -229,6 +229,73 @@ class TripletLoss(nn.Module):
         return hinge.mean()
 
 
+class InfoNCELoss(nn.Module):
+    """Symmetric InfoNCE between ground queries and aerial tiles (Sample4Geo style), with label smoothing.
+
+    Ground -> aerial: query i's logits are its cosine similarities to every aerial descriptor of the batch
+    (each query's positive and the mined negatives) over ``temperature``; the target is its own positive.
+    Aerial -> ground: positive i's logits over the batch's ground descriptors, target query i. Entries
+    closer than ``exclusion_radius`` metres to the anchor, other than the target, are neither positive nor
+    negative (masked out): consecutive frames a few metres apart show nearly the same place. Unlike a
+    hinge, every negative keeps a gradient in proportion to how close it is, so the batch's other places
+    push each other apart from the first step; the triplet's mined negatives alone leave most of the
+    batch without a gradient once they are beaten by the margin.
+
+    Args:
+        temperature: softmax temperature on cosine similarities (0.1).
+        label_smoothing: as in ``F.cross_entropy`` (0.1, Sample4Geo's value).
+        exclusion_radius: metres; the masked band around each anchor (25, the negatives' threshold).
+    """
+
+    def __init__(self, temperature: float = 0.1, label_smoothing: float = 0.1, exclusion_radius: float = 25.0) -> None:
+        super().__init__()
+        if not temperature > 0:
+            raise ValueError(f"temperature must be positive, got {temperature}")
+        if not 0.0 <= label_smoothing < 1.0:
+            raise ValueError(f"label_smoothing must lie in [0, 1), got {label_smoothing}")
+        self.temperature = float(temperature)
+        self.label_smoothing = float(label_smoothing)
+        self.exclusion_radius = float(exclusion_radius)
+
+    def extra_repr(self) -> str:
+        return (f"temperature={self.temperature}, label_smoothing={self.label_smoothing}, "
+                f"exclusion_radius={self.exclusion_radius}")
+
+    def _ce(self, logits: Tensor, near: Tensor) -> Tensor:
+        """logits [N, M] with targets 0..N-1 on the diagonal; ``near`` [N, M] marks masked entries."""
+        n = logits.shape[0]
+        target = torch.arange(n, device=logits.device)
+        near = near.clone()
+        near[target, target] = False
+        logits = logits.masked_fill(near, float("-inf"))
+        if self.label_smoothing == 0.0:
+            return F.cross_entropy(logits, target)
+        # label smoothing spread over the unmasked entries only (F.cross_entropy would put mass on -inf)
+        logp = F.log_softmax(logits, dim=1)
+        valid = ~near
+        n_valid = valid.sum(1).to(logp.dtype)
+        smooth = -(logp.masked_fill(~valid, 0.0).sum(1)) / n_valid
+        nll = -logp[target, target]
+        return ((1.0 - self.label_smoothing) * nll + self.label_smoothing * smooth).mean()
+
+    def forward(self, ground: Tensor, ground_xy: Tensor, aerial: Tensor, aerial_xy: Tensor) -> Tensor:
+        """ground [B, C] at ground_xy [B, 2]; aerial [M >= B, C] at aerial_xy [M, 2], whose first B rows are
+        the queries' positives -> 0-d tensor."""
+        _check_matrix("ground", ground)
+        _check_matrix("aerial", aerial, ground.shape[1])
+        b = ground.shape[0]
+        if aerial.shape[0] < b:
+            raise ValueError(f"aerial must hold the {b} positives first, got {aerial.shape[0]} rows")
+        g, a = F.normalize(ground, dim=-1), F.normalize(aerial, dim=-1)
+        gxy = ground_xy.to(torch.float64)
+        axy = aerial_xy.to(device=gxy.device, dtype=torch.float64)
+        near_ga = (torch.cdist(gxy, axy) < self.exclusion_radius).to(g.device)  # [B, M]
+        near_ag = (torch.cdist(axy[:b], gxy) < self.exclusion_radius).to(g.device)  # [B, B]
+        g2a = self._ce(g @ a.T / self.temperature, near_ga)
+        a2g = self._ce(a[:b] @ g.T / self.temperature, near_ag)
+        return 0.5 * (g2a + a2g)
+
+
 class AGPlaceLoss(nn.Module):
     """AGPlace's training loss, eq. 16: ``alpha * MVMM + triplet`` from injected components.
 
@@ -239,16 +306,22 @@ class AGPlaceLoss(nn.Module):
         mvmm: the MVMM loss (its ``weight`` is the per-term 0.01).
         triplet: the triplet loss.
         alpha: factor on the MVMM loss (eq. 16's alpha).
+        contrastive: an optional :class:`InfoNCELoss` over the batch's ground and aerial descriptors, added
+            with weight ``beta`` (not in the paper; the demo recipe uses it, see configs/synthtown.yaml).
+        beta: factor on the contrastive term.
     """
 
-    def __init__(self, mvmm: MVMMLoss, triplet: TripletLoss, alpha: float = 1.0) -> None:
+    def __init__(self, mvmm: MVMMLoss, triplet: TripletLoss, alpha: float = 1.0,
+                 contrastive: InfoNCELoss | None = None, beta: float = 1.0) -> None:
         super().__init__()
         self.mvmm = mvmm
         self.triplet = triplet
         self.alpha = float(alpha)
+        self.contrastive = contrastive
+        self.beta = float(beta)
 
     def extra_repr(self) -> str:
-        return f"alpha={self.alpha}"
+        return f"alpha={self.alpha}, beta={self.beta}"
 
     def forward(
         self,
@@ -260,6 +333,8 @@ class AGPlaceLoss(nn.Module):
         positive_xy: Tensor,
         negatives: Tensor,
         negatives_xy: Tensor,
+        pool: Tensor | None = None,
+        pool_xy: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """Total loss and its parts.
 
@@ -268,10 +343,13 @@ class AGPlaceLoss(nn.Module):
             ground_xy: [B, 2] query positions (metres).
             positive: [B, C] descriptor of each query's positive aerial tile; ``positive_xy`` [B, 2].
             negatives: [B, K, C] mined negative aerial descriptors; ``negatives_xy`` [B, K, 2].
+            pool, pool_xy: the distinct negative tiles [U, C], [U, 2] (negatives may repeat a tile) for the
+                contrastive term; default: the negatives, flattened.
 
         Returns:
-            {"loss", "mvmm", "triplet", "mvmm_aa", "mvmm_g", "mvmm_g2d", "mvmm_g3d"}: 0-d tensors, the MVMM
-            terms already weighted (they sum to "mvmm"; "loss" = alpha * "mvmm" + "triplet").
+            {"loss", "mvmm", "triplet", "mvmm_aa", "mvmm_g", "mvmm_g2d", "mvmm_g3d"} (+ "contrastive" when
+            configured): 0-d tensors, the MVMM terms already weighted (they sum to "mvmm"; "loss" =
+            alpha * "mvmm" + "triplet" + beta * "contrastive").
         """
         _check_matrix("positive", positive)
         b, c = positive.shape
@@ -291,4 +369,13 @@ class AGPlaceLoss(nn.Module):
         triplet = self.triplet(ground, positive, negatives)
         out = {"loss": self.alpha * mvmm + triplet, "mvmm": mvmm, "triplet": triplet}
         out.update({f"mvmm_{key}": value for key, value in terms.items()})
+        if self.contrastive is not None:
+            if pool is None:
+                pool, pool_xy = negatives.reshape(b * k, c), negatives_xy.reshape(b * k, 2)
+            elif pool_xy is None or pool_xy.shape != (pool.shape[0], 2):
+                raise ValueError("pool_xy must give the [U, 2] positions of pool's U descriptors")
+            nce = self.contrastive(ground, ground_xy, torch.cat([positive, pool]),
+                                   torch.cat([positive_xy.to(torch.float64), pool_xy.to(positive_xy.device, torch.float64)]))
+            out["contrastive"] = nce
+            out["loss"] = out["loss"] + self.beta * nce
         return out

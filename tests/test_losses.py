@@ -240,3 +240,61 @@ def test_official_formulation_parity_at_batch_size():
     )
     got = MVMMLoss(exclude_self_pairs=False)(a, g, g2, g3, axy, gxy)
     assert got.item() == pytest.approx(expect.item(), abs=1e-6)
+
+
+def _ref_infonce(g, gxy, a, axy, temperature=0.1, smoothing=0.1, radius=25.0) -> float:
+    """Symmetric InfoNCE with explicit loops; masked entries (near, not the target) leave the softmax."""
+    def ce(anchors, anchors_xy, cands, cands_xy):
+        total = 0.0
+        for i, (x, px) in enumerate(zip(anchors, anchors_xy)):
+            keep = [j for j, py in enumerate(cands_xy) if j == i or math.dist(px, py) >= radius]
+            logits = [sum(u * v for u, v in zip(x, cands[j])) / temperature for j in keep]
+            m = max(logits)
+            lse = m + math.log(sum(math.exp(v - m) for v in logits))
+            logp = [v - lse for v in logits]
+            nll = -logp[keep.index(i)]
+            total += (1 - smoothing) * nll + smoothing * (-sum(logp) / len(logp))
+        return total / len(anchors)
+
+    g = torch.nn.functional.normalize(g, dim=1).tolist()
+    a = torch.nn.functional.normalize(a, dim=1).tolist()
+    b = len(g)
+    return 0.5 * (ce(g, gxy.tolist(), a, axy.tolist()) + ce(a[:b], axy[:b].tolist(), g, gxy.tolist()))
+
+
+def test_infonce_matches_loop_reference_and_masks_near_entries():
+    from agplace.losses import InfoNCELoss
+
+    gen = torch.Generator().manual_seed(3)
+    g, a = torch.randn(3, 5, generator=gen, dtype=torch.float64), torch.randn(5, 5, generator=gen, dtype=torch.float64)
+    gxy = torch.tensor([[0.0, 0.0], [40.0, 0.0], [80.0, 0.0]], dtype=torch.float64)
+    # aerial rows 0-2: the positives; row 3 lies 5 m from query 0 (masked for it), row 4 far from all
+    axy = torch.cat([gxy, torch.tensor([[5.0, 0.0], [200.0, 0.0]], dtype=torch.float64)])
+    loss = InfoNCELoss(temperature=0.1, label_smoothing=0.1)
+    assert loss(g, gxy, a, axy).item() == pytest.approx(_ref_infonce(g, gxy, a, axy), rel=1e-9)
+    # moving the masked tile changes nothing for query 0 as long as it stays within 25 m
+    axy2 = axy.clone()
+    axy2[3, 0] = -10.0  # still within 25 m of query 0 only
+    assert loss(g, gxy, a, axy2).item() == pytest.approx(loss(g, gxy, a, axy).item(), rel=1e-12)
+    # a perfect match of every query to its positive gives a lower loss than a shuffled one
+    perfect = torch.nn.functional.normalize(torch.eye(5, dtype=torch.float64), dim=1)
+    assert loss(perfect[:3], gxy, perfect, axy) < loss(perfect[[1, 2, 0]], gxy, perfect, axy)
+
+
+def test_agplace_loss_adds_contrastive_term_with_its_weight():
+    from agplace.losses import InfoNCELoss
+
+    gen = torch.Generator().manual_seed(4)
+    b, k, c = 3, 2, 6
+    g, g2, g3, pos = (torch.randn(b, c, generator=gen) for _ in range(4))
+    neg = torch.randn(b, k, c, generator=gen)
+    xy = torch.tensor([[0.0, 0.0], [50.0, 0.0], [100.0, 0.0]], dtype=torch.float64)
+    neg_xy = xy[:, None, :] + torch.tensor([300.0, 300.0], dtype=torch.float64)
+    neg_xy = neg_xy.expand(b, k, 2).clone()
+    plain = AGPlaceLoss(MVMMLoss(), TripletLoss())(g, g2, g3, xy, pos, xy, neg, neg_xy)
+    full = AGPlaceLoss(MVMMLoss(), TripletLoss(), contrastive=InfoNCELoss(), beta=0.5)(
+        g, g2, g3, xy, pos, xy, neg, neg_xy)
+    assert "contrastive" not in plain and full["contrastive"] > 0
+    expected = InfoNCELoss()(g, xy, torch.cat([pos, neg.reshape(-1, c)]), torch.cat([xy, neg_xy.reshape(-1, 2)]))
+    assert full["contrastive"].item() == pytest.approx(expected.item(), rel=1e-6)
+    assert full["loss"].item() == pytest.approx(plain["loss"].item() + 0.5 * expected.item(), rel=1e-6)

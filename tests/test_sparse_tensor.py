@@ -117,3 +117,14 @@ def test_to_device_copies_with_a_fresh_manager():
     y = x.to("cpu")
     assert torch.equal(y.coords, x.coords) and torch.equal(y.feats, x.feats)
     assert y.batch_size == 3 and y.manager is not x.manager
+
+
+def test_voxelize_position_feature_is_the_mean_point_in_tens_of_metres():
+    from agplace.sparse.voxelize import POSITION_SCALE
+
+    pts = torch.tensor([[12.2, -3.4, 0.6], [12.8, -3.2, 0.2], [-5.0, 7.0, 1.0]])
+    st = voxelize([pts], 1.0, ("ones", "position"))
+    assert st.feats.shape == (2, 4)
+    row = {tuple(c[1:].tolist()): f for c, f in zip(st.coords, st.feats)}
+    torch.testing.assert_close(row[(12, -4, 0)], torch.tensor([1.0, 12.5, -3.3, 0.4]) / torch.tensor(
+        [1.0, POSITION_SCALE, POSITION_SCALE, POSITION_SCALE]))

@@ -17,17 +17,22 @@ from agplace.sparse.keys import CoordIndex, KeyPacker
 from agplace.sparse.manager import CoordinateManager
 from agplace.sparse.tensor import SparseTensor
 
-VOXEL_FEATURES = ("ones", "reflectance", "offset")
+VOXEL_FEATURES = ("ones", "reflectance", "offset", "position")
 """Feature names: ``ones`` (1 column), ``reflectance`` (the point's 4th column, mean per voxel),
 ``offset`` (3 columns: mean point position in the voxel relative to its centre, in voxel units, in
-[-0.5, 0.5))."""
+[-0.5, 0.5)), ``position`` (3 columns: mean point position in metres divided by
+:data:`POSITION_SCALE`, i.e. where the voxel lies relative to the sensor: convolutions and global
+pooling are translation-invariant and cannot tell it otherwise)."""
+
+POSITION_SCALE = 10.0
+"""Metres per unit of the ``position`` feature (a scan's extent is tens of metres)."""
 
 _MAX_ABS_COORD = 2**40
 
 
 def _column_feature(features: tuple[str, ...], column: int) -> int:
     """Index in ``features`` of the feature that produces feature column ``column``."""
-    widths = [3 if f == "offset" else 1 for f in features]
+    widths = [3 if f in ("offset", "position") else 1 for f in features]
     for i, w in enumerate(widths):
         if column < w:
             return i
@@ -116,8 +121,10 @@ def voxelize(
             cols.append(torch.ones_like(p[:, :1]))
         elif name == "reflectance":
             cols.append(p[:, 3:4])
-        else:  # "offset"
+        elif name == "offset":
             cols.append(scaled - vox - 0.5)
+        else:  # "position"
+            cols.append(p[:, :3] / POSITION_SCALE)
     per_point = torch.cat(cols, dim=1)  # float64 [P, F]
 
     packer = KeyPacker(coords, batch_size, margin=2)
