@@ -15,6 +15,7 @@ import pytorch_lightning as pl
 import torch
 from torch import nn
 
+from .diagnostics import TrainingDiagnostics
 from .evaluation import recall_at_k
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
 from .mining import HardNegativeMiner
@@ -33,13 +34,17 @@ class AGPlaceModule(pl.LightningModule):
         lr_image: image branch, fusion and stage-2 (official 1e-5); lr_voxel: voxel backbone (1e-4);
             lr_aerial: aerial model (1e-5).
         eval_threshold / ks: validation recall at K within this distance (25 m; 1, 5, 10).
+        diagnostics: attach :class:`agplace.diagnostics.TrainingDiagnostics` (triplet activity, descriptor
+            spread, distinct top-1 tiles, chance recall, a warning when the descriptors collapse); a
+            ``TrainingDiagnostics`` in the trainer's callbacks takes its place with its own settings.
     """
 
     def __init__(self, ground: nn.Module, aerial: nn.Module, loss: AGPlaceLoss | None = None,
                  voxel_size: float = 0.5, voxel_features: tuple[str, ...] = ("ones",), n_candidates: int = 1000,
                  refresh_every: int = 4000, n_negatives: int = 10, exclusion_radius: float = 25.0,
                  lr_image: float = 1e-5, lr_voxel: float = 1e-4, lr_aerial: float = 1e-5, weight_decay: float = 0.0,
-                 eval_threshold: float = 25.0, ks: tuple[int, ...] = (1, 5, 10), mining_seed: int = 0) -> None:
+                 eval_threshold: float = 25.0, ks: tuple[int, ...] = (1, 5, 10), mining_seed: int = 0,
+                 diagnostics: bool = True) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["ground", "aerial", "loss"])
         self.ground = ground
@@ -47,6 +52,7 @@ class AGPlaceModule(pl.LightningModule):
         self.loss = loss if loss is not None else AGPlaceLoss(MVMMLoss(), TripletLoss())
         self.miner: HardNegativeMiner | None = None
         self._val: dict[int, list] = {0: [], 1: []}
+        self.last_eval: dict | None = None  # the last validation's descriptors and recall, for diagnostics
 
     # ------------------------------------------------------------------------------------------ helpers
     def voxelize(self, points: list[torch.Tensor]):
@@ -90,12 +96,22 @@ class AGPlaceModule(pl.LightningModule):
         b = len(xy)
         aerial = self.aerial({m: torch.cat([batch["tiles"][m], neg_tiles[m]]) for m in batch["tiles"]})
         positive, negatives = aerial[:b], aerial[b:][inverse.to(self.device)]  # [B, C], [B, K, C]
-        neg_xy = self._train_xy[neg_idx].to(xy.device)
-        out = self.loss(g.descriptor, g.emb_2d, g.emb_3d, xy, positive, xy, negatives, neg_xy)
+        neg_xy = self._train_xy[neg_idx.cpu()].to(xy.device)
+        out = self.loss(g.descriptor, g.emb_2d, g.emb_3d, xy, positive, xy, negatives, neg_xy,
+                        pool=aerial[b:], pool_xy=self._train_xy[uniq.cpu()].to(xy.device))
         self.log("train/loss", out["loss"], prog_bar=True, batch_size=b)
         self.log("train/mvmm", out["mvmm"], batch_size=b)
         self.log("train/triplet", out["triplet"], batch_size=b)
-        return out["loss"]
+        if "contrastive" in out:
+            self.log("train/contrastive", out["contrastive"], batch_size=b)
+        # what the diagnostics callback reads (agplace.diagnostics): the terms and the batch's descriptors
+        return {"loss": out["loss"], "terms": {k: v.detach() for k, v in out.items() if k != "loss"},
+                "ground": g.descriptor.detach(), "positive": positive.detach(), "negatives": negatives.detach()}
+
+    @property
+    def triplet_margin(self) -> float:
+        """The triplet margin of the loss (0.1 when the loss has none), for the diagnostics."""
+        return float(getattr(getattr(self.loss, "triplet", None), "margin", 0.1))
 
     # ------------------------------------------------------------------------------------------ validation
     # dataloader 0: ground queries of the split; dataloader 1: the aerial tiles of the same split's frames
@@ -125,9 +141,13 @@ class AGPlaceModule(pl.LightningModule):
         q, q_xy = self._gathered(0)
         d, d_xy = self._gathered(1)
         self._val = {0: [], 1: []}
+        self.last_eval = None
         if len(q) == 0 or len(d) == 0:
             return
         rec = recall_at_k(q, d, q_xy, d_xy, ks=tuple(self.hparams.ks), threshold=self.hparams.eval_threshold)
+        self.last_eval = {"queries": q, "database": d, "query_xy": q_xy, "db_xy": d_xy,
+                          "threshold": float(self.hparams.eval_threshold), "ks": tuple(self.hparams.ks),
+                          "recall": {int(k): float(v) for k, v in rec.items()}}
         for k, v in rec.items():
             self.log(f"{prefix}/R@{k}", float(v), prog_bar=k == 1, sync_dist=False, rank_zero_only=False)
 
@@ -148,6 +168,13 @@ class AGPlaceModule(pl.LightningModule):
 
     def on_test_epoch_end(self) -> None:
         self._eval_end("test")
+
+    def configure_callbacks(self):
+        if not self.hparams.diagnostics:
+            return []
+        if any(isinstance(c, TrainingDiagnostics) for c in self.trainer.callbacks):
+            return []
+        return [TrainingDiagnostics()]
 
     # ------------------------------------------------------------------------------------------ optimiser
     def configure_optimizers(self):

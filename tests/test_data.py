@@ -19,7 +19,7 @@ from agplace.data import (
     load_points,
     load_rgb,
 )
-from agplace.data.transforms import IMAGENET_MEAN, IMAGENET_STD
+from agplace.data.transforms import IMAGENET_MEAN, IMAGENET_STD, PointTransform
 
 
 def test_splits_and_validation_carving(ag_tiny):
@@ -127,3 +127,26 @@ def test_grid_database(ag_tiny, tmp_path):
     (copy / "aerial_grid.csv").write_text(text)
     with pytest.raises(DatasetError, match="aerial_grid.csv: columns missing: aerial_roadmap"):
         load_grid(load_ag_dataset(copy))
+
+
+def test_point_transform_north_up_and_square_crop():
+    # a point 10 m ahead and one 3 m to the left; the vehicle faces north (ENU yaw pi/2)
+    pts = np.array([[10.0, 0.0, 1.0, 0.5], [0.0, 3.0, 2.0, 0.1], [40.0, 0.0, 1.0, 0.0]], np.float32)
+    out = PointTransform(north_up=True)(pts, yaw=np.pi / 2).numpy()
+    np.testing.assert_allclose(out[0], [0.0, 10.0, 1.0, 0.5], atol=1e-5)  # ahead = north (+y)
+    np.testing.assert_allclose(out[1], [-3.0, 0.0, 2.0, 0.1], atol=1e-5)  # left of north-facing = west (-x)
+    # facing east (yaw 0) the frame is unchanged; the square crop keeps |x|, |y| <= 12.5 m
+    kept = PointTransform(north_up=True, square=12.5)(pts, yaw=0.0).numpy()
+    np.testing.assert_allclose(kept, pts[:2], atol=1e-6)
+    with pytest.raises(ValueError, match="heading"):
+        PointTransform(north_up=True)(pts, yaw=float("nan"))
+
+
+def test_datamodule_crops_to_the_tile_footprint(ag_tiny):
+    dm = AGDataModule(str(ag_tiny), image_short_side=48, tile_crop=256, tile_resize=64, num_workers=0,
+                      north_up=True, crop_to_tile=True, crop_margin=1.0)
+    dm.setup()
+    half = dm.footprint_half_width()
+    assert half == pytest.approx(0.5 * 256 * dm.dataset.meta["metres_per_pixel"])
+    item = dm.ground("train")[0]
+    assert len(item["points"]) > 0 and float(item["points"][:, :2].abs().max()) <= half + 1.0 + 1e-4

@@ -7,13 +7,14 @@ mined by the LightningModule from :attr:`train_tiles`.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytorch_lightning as pl
 from torch.utils.data import DataLoader
 
 from .datasets import GroundDataset, TileDataset, TrainPairDataset, collate
-from .manifest import AGDataset, load_ag_dataset
+from .manifest import AGDataset, DatasetError, load_ag_dataset
 from .transforms import ImageTransform, PointTransform, TileTransform
 
 
@@ -25,20 +26,29 @@ class AGDataModule(pl.LightningDataModule):
         image_short_side: query images are resized to this short side (AGPlace: 256).
         tile_crop: centre crop of each tile (AGPlace: 256 of 320); tile_resize optionally shrinks it.
         max_range / remove_ground: LiDAR filtering.
+        north_up: rotate each cloud by its frame's heading (manifest ``yaw``) so that it is north-up like
+            the tiles (off in the paper's configs: the paper leaves the rotation to the network).
+        crop_to_tile: keep only the points over the tile's footprint (the centre crop, ``tile_crop`` x
+            meta.json's ``metres_per_pixel``, in the north-up frame when ``north_up``) plus
+            ``crop_margin`` metres on each side: the geometry the scan and the tile both see.
+        cache_tiles: keep the transformed training tiles in memory (positives and mined negatives are read
+            many times; about 2 x 3 x tile_resize^2 x 4 bytes per frame per process).
         batch_size: training queries per batch (AGPlace: 16); eval_batch_size for extraction.
         source_root: where the raw files are, when not at meta.json's source_root.
     """
 
     def __init__(self, root: str, maptypes: list[str] | None = None, val_ratio: float = 0.1,
                  image_short_side: int = 256, tile_crop: int = 256, tile_resize: int | None = None,
-                 max_range: float = 100.0, remove_ground: bool = False, batch_size: int = 16,
+                 max_range: float = 100.0, remove_ground: bool = False, north_up: bool = False,
+                 crop_to_tile: bool = False, crop_margin: float = 0.0, cache_tiles: bool = False,
+                 batch_size: int = 16,
                  eval_batch_size: int = 32, num_workers: int = 2, source_root: str | None = None) -> None:
         super().__init__()
         self.save_hyperparameters()
         self.root = Path(root)
         self.image_tf = ImageTransform(image_short_side)
         self.tile_tf = TileTransform(tile_crop, tile_resize)
-        self.point_tf = PointTransform(max_range=max_range, remove_ground=remove_ground)
+        self.point_tf = PointTransform(max_range=max_range, remove_ground=remove_ground, north_up=north_up)
         self.dataset: AGDataset | None = None
 
     def setup(self, stage: str | None = None) -> None:
@@ -47,9 +57,18 @@ class AGDataModule(pl.LightningDataModule):
         hp = self.hparams
         self.dataset = load_ag_dataset(self.root, hp.maptypes, hp.val_ratio, hp.source_root)
         self.maptypes = self.dataset.maptypes
+        if hp.crop_to_tile:
+            self.point_tf = dataclasses.replace(self.point_tf, square=self.footprint_half_width() + hp.crop_margin)
         self.frames = {s: self.dataset.split(s) for s in ("train", "val", "test")}
-        self.train_tiles = TileDataset(self.frames["train"], self.maptypes, self.tile_tf)
+        self.train_tiles = TileDataset(self.frames["train"], self.maptypes, self.tile_tf, cache=hp.cache_tiles)
         self.train_xy = AGDataset.xy(self.frames["train"])
+
+    def footprint_half_width(self) -> float:
+        """Half the side, in metres, of the ground area a (centre-cropped) tile covers."""
+        mpp = self.dataset.meta.get("metres_per_pixel")
+        if not mpp or not mpp > 0:
+            raise DatasetError(f"{self.root / 'meta.json'}: no positive metres_per_pixel, which crop_to_tile needs")
+        return 0.5 * self.hparams.tile_crop * float(mpp)
 
     def ground(self, split: str) -> GroundDataset:
         return GroundDataset(self.frames[split], self.image_tf, self.point_tf)

@@ -6,10 +6,12 @@ model's device) and the frame's metric position [2]; an aerial item one tile per
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch.utils.data import Dataset
 
-from .io import load_points, load_rgb
+from .io import SampleError, load_points, load_rgb
 from .manifest import Frame, GridTile
 from .transforms import ImageTransform, PointTransform, TileTransform
 
@@ -28,23 +30,37 @@ class GroundDataset(Dataset):
     def __getitem__(self, i: int) -> dict:
         f = self.frames[i]
         pts = load_points(f.lidar) if f.lidar is not None else torch.zeros(0, 4).numpy()
-        return {"image": self.image_tf(load_rgb(f.image)), "points": self.point_tf(pts),
+        if self.point_tf.north_up and not math.isfinite(f.yaw):
+            raise SampleError(f"{f.lidar or f.image}: frame {f.seq}/{f.frame} has no yaw in the manifest, "
+                              "and north_up needs the heading (set data.north_up false)")
+        return {"image": self.image_tf(load_rgb(f.image)), "points": self.point_tf(pts, f.yaw),
                 "xy": torch.tensor(f.xy, dtype=torch.float64), "index": i}
 
 
 class TileDataset(Dataset):
-    """Aerial tiles of each frame (or grid point: anything with ``xy`` and ``tiles``), one per map type."""
+    """Aerial tiles of each frame (or grid point: anything with ``xy`` and ``tiles``), one per map type.
 
-    def __init__(self, frames: list[Frame] | list[GridTile], maptypes: list[str], tile_tf: TileTransform) -> None:
+    With ``cache``, each transformed tile is kept in memory after its first load (per process: every
+    DataLoader worker holds its own copy): mined negatives are read again and again during training, and
+    a decoded 64 px tile is 48 KB where decoding the 320 px PNG costs milliseconds."""
+
+    def __init__(self, frames: list[Frame] | list[GridTile], maptypes: list[str], tile_tf: TileTransform,
+                 cache: bool = False) -> None:
         self.frames = frames
         self.maptypes = list(maptypes)
         self.tile_tf = tile_tf
+        self._cache: dict[int, dict[str, torch.Tensor]] | None = {} if cache else None
 
     def __len__(self) -> int:
         return len(self.frames)
 
     def tiles(self, i: int) -> dict[str, torch.Tensor]:
-        return {m: self.tile_tf(load_rgb(self.frames[i].tiles[m])) for m in self.maptypes}
+        if self._cache is not None and i in self._cache:
+            return self._cache[i]
+        out = {m: self.tile_tf(load_rgb(self.frames[i].tiles[m])) for m in self.maptypes}
+        if self._cache is not None:
+            self._cache[i] = out
+        return out
 
     def __getitem__(self, i: int) -> dict:
         return {"tiles": self.tiles(i), "xy": torch.tensor(self.frames[i].xy, dtype=torch.float64), "index": i}

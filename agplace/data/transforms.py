@@ -1,5 +1,6 @@
 """Sample transforms: query image resize + normalise, aerial tile centre crop + normalise, LiDAR
-filtering (range, optional ground removal with open3d's RANSAC plane)."""
+filtering (range, optional ground removal with open3d's RANSAC plane, optional north-up rotation and
+square crop to the tile's footprint)."""
 
 from __future__ import annotations
 
@@ -54,15 +55,24 @@ class TileTransform:
 
 @dataclass(frozen=True)
 class PointTransform:
-    """Keep points within ``max_range`` metres (horizontal) and above ``min_range``; optionally remove the
-    ground plane (open3d ``segment_plane``, RANSAC, inlier distance ``ground_threshold`` metres)."""
+    """LiDAR filtering and framing: keep points within ``max_range`` metres (horizontal) and above
+    ``min_range``; optionally remove the ground plane (open3d ``segment_plane``, RANSAC, inlier distance
+    ``ground_threshold`` metres); optionally rotate the cloud north-up and crop it to a square.
+
+    ``north_up`` rotates x, y by the frame's heading (ENU yaw: 0 = east, counter-clockwise), so x points
+    east and y north, the axes of a north-up aerial tile: the rotation between the scan and the tile is
+    then given, not learned. ``square`` (metres) keeps the points with |x|, |y| <= square, in the north-up
+    frame when ``north_up``: the footprint an aerial tile of side 2 x square covers."""
 
     max_range: float = 100.0
     min_range: float = 0.0
     remove_ground: bool = False
     ground_threshold: float = 0.2
+    north_up: bool = False
+    square: float | None = None
 
-    def __call__(self, pts: np.ndarray) -> torch.Tensor:
+    def __call__(self, pts: np.ndarray, yaw: float | None = None) -> torch.Tensor:
+        """pts [N, >=3] (x forward, y left, z up, ...) -> float32 [M, same columns]."""
         r = np.hypot(pts[:, 0], pts[:, 1])
         pts = pts[(r <= self.max_range) & (r >= self.min_range)]
         if self.remove_ground and len(pts) >= 3:
@@ -74,5 +84,14 @@ class PointTransform:
             keep = np.ones(len(pts), bool)
             keep[np.asarray(inliers, dtype=np.int64)] = False
             pts = pts[keep]
+        if self.north_up:
+            if yaw is None or not np.isfinite(yaw):
+                raise ValueError(f"north_up needs the frame's heading, got yaw={yaw}")
+            c, s = np.cos(yaw), np.sin(yaw)
+            pts = np.array(pts, dtype=np.float32, copy=True)
+            x, y = pts[:, 0].copy(), pts[:, 1]
+            pts[:, 0] = c * x - s * y
+            pts[:, 1] = s * x + c * y
+        if self.square is not None:
+            pts = pts[(np.abs(pts[:, 0]) <= self.square) & (np.abs(pts[:, 1]) <= self.square)]
         return torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float32))
-
