@@ -10,9 +10,10 @@ from .metrics import (
     recall_at_one_percent,
     recall_result,
     recall_table,
+    recall_table_from_scores,
 )
 from .retrieval import positives, search
 
 __all__ = ["RecallResult", "RecallTable", "ThresholdRecall", "average_recall_over_pairs", "chance_recall",
-           "positives",
-           "recall_at_k", "recall_at_one_percent", "recall_result", "recall_table", "search"]
+           "positives", "recall_at_k", "recall_at_one_percent", "recall_result", "recall_table",
+           "recall_table_from_scores", "search"]

@@ -145,16 +145,45 @@ def recall_table(query_desc, db_desc, query_xy, db_xy, ks=(1, 5, 10), thresholds
     query_desc [Nq, C], db_desc [Nd, C], query_xy [Nq, 2], db_xy [Nd, 2], numpy or torch. With the exact
     index each threshold's result equals ``recall_result(..., threshold=t, extra_k=K_1%)``.
     """
-    ks = _check_ks(ks)
-    thresholds = tuple(float(t) for t in thresholds)
-    if not thresholds or any(not t >= 0 for t in thresholds):
-        raise ValueError(f"thresholds must be non-negative metres, got {thresholds}")
+    ks, thresholds = _check_ks(ks), _check_thresholds(thresholds)
     check_index(backend, index)
     _check_counts(query_desc, db_desc, query_xy, db_xy)
     q_xy, d_xy = as_xy(query_xy, "query_xy"), as_xy(db_xy, "db_xy")
+    idx = search(query_desc, db_desc, max(max(ks), _one_percent_k(len(d_xy))), backend=backend, index=index)
+    return _table_from_ranking(idx, q_xy, d_xy, ks, thresholds, backend, index)
+
+
+def recall_table_from_scores(scores, query_xy, db_xy, ks=(1, 5, 10), thresholds=(25.0,)) -> RecallTable:
+    """The :func:`recall_table` of a precomputed similarity matrix ``scores`` [Nq, Nd] (higher = better),
+    for matchers that score pairs instead of embedding them (e.g. ``agplace.baselines.geometric``).
+
+    Each query's database entries are ranked by descending score, ties by the lower database index (as the
+    exact descriptor search breaks them); NaN scores rank last. The table records backend ``"scores"``,
+    index ``"precomputed"``. Scores of -(squared) L2 descriptor distances give recall_table's table.
+    """
+    ks, thresholds = _check_ks(ks), _check_thresholds(thresholds)
+    q_xy, d_xy = as_xy(query_xy, "query_xy"), as_xy(db_xy, "db_xy")
+    s = np.asarray(_as_numpy(scores), dtype=np.float64)
+    if s.ndim != 2 or s.shape != (len(q_xy), len(d_xy)):
+        raise ValueError(f"scores must be [Nq, Nd] = [{len(q_xy)}, {len(d_xy)}], got shape {s.shape}")
+    depth = min(max(max(ks), _one_percent_k(len(d_xy))), len(d_xy))
+    key = np.where(np.isnan(s), np.inf, -s)  # ascending key: best first, NaN last
+    idx = np.argsort(key, axis=1, kind="stable")[:, :depth].astype(np.int64)
+    return _table_from_ranking(idx, q_xy, d_xy, ks, thresholds, "scores", "precomputed")
+
+
+def _check_thresholds(thresholds) -> tuple[float, ...]:
+    thresholds = tuple(float(t) for t in thresholds)
+    if not thresholds or any(not t >= 0 for t in thresholds):
+        raise ValueError(f"thresholds must be non-negative metres, got {thresholds}")
+    return thresholds
+
+
+def _table_from_ranking(idx: np.ndarray, q_xy: np.ndarray, d_xy: np.ndarray, ks: tuple[int, ...],
+                        thresholds: tuple[float, ...], backend: str, index: str) -> RecallTable:
+    """The :class:`RecallTable` of a ranking: idx [Nq, depth] database indices, best first (-1 = missing)."""
     n_q, n_db = len(q_xy), len(d_xy)
     k1 = _one_percent_k(n_db)
-    idx = search(query_desc, db_desc, max(max(ks), k1), backend=backend, index=index)
     top1 = idx[:, 0].copy() if idx.shape[1] else np.full(n_q, -1, np.int64)
     top1_dist = np.full(n_q, np.nan)
     ok = top1 >= 0
