@@ -3,6 +3,7 @@
     python eval.py --config configs/synthtown.yaml --ckpt runs/synthtown/.../best.ckpt \
         [--split test] [--maptype satellite roadmap both] [--drop none image lidar] \
         [--thresholds 5 10 25] [--database frames|grid] [--out DIR]
+    python eval.py --baseline geometric --config configs/synthtown.yaml --data.root DIR [--split test] ...
 
 Ground queries of the split (camera + LiDAR, or one of them failing: ``--drop image`` zeroes the
 camera, ``--drop lidar`` empties the cloud, the paper's Table 2) are searched among aerial descriptors
@@ -11,6 +12,13 @@ of the database: the tiles at the split's own frames (``frames``, as in the pape
 the dataset was built with (``grid``, deployment style). Several map types and drops in one call share
 the descriptor extraction. A query is found at K when one of its top-K tiles lies within the threshold
 (25 m in the paper); queries without any database entry that close are left out and counted.
+
+``--baseline geometric`` evaluates the non-learned geometric baseline (agplace.baselines.geometric: a LiDAR
+occupancy raster, rotated north-up with the manifest's heading, matched against each tile's edges by
+normalised cross-correlation over small shifts) on the same queries and database. Without ``--ckpt`` it
+is evaluated alone and needs only the config's data section; with ``--ckpt`` its rows join the model's
+table. It reads no camera (``--drop image`` is the same as ``none``) and has nothing to match without
+the LiDAR (``--drop lidar`` is skipped).
 
 Config overrides (``--data.val_ratio 0.2``, ``--model.voxel_size 0.5`` ...) are passed on as train.py
 takes them; they must leave the model the checkpoint was trained as.
@@ -31,8 +39,18 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from agplace.baselines.geometric import (
+    EDGE_MODES,
+    RASTER_MODES,
+    GeometricParams,
+    geometric_scores,
+    grid_for,
+    maptype_sets,
+    resolve_lidar_to_pose,
+    shift_summary,
+)
 from agplace.data import GroundDataset, TileDataset, collate, load_grid
-from agplace.evaluation import average_recall_over_pairs, chance_recall, recall_table
+from agplace.evaluation import average_recall_over_pairs, chance_recall, recall_table, recall_table_from_scores
 from agplace.evaluation.checkpoint import CheckpointMismatch, build_from_config, load_weights
 from agplace.evaluation.extract import DROPS, aerial_descriptors, fuse_aerial, ground_descriptors
 from agplace.evaluation.plots import embed_2d, embedding_plot, recall_curve, retrieval_examples
@@ -52,7 +70,10 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, list[str]]:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", action="append", required=True,
                    help="the training config(s) (repeat for override files, as with train.py)")
-    p.add_argument("--ckpt", required=True, type=Path, help="checkpoint written by train.py")
+    p.add_argument("--ckpt", type=Path, default=None,
+                   help="checkpoint written by train.py (optional with --baseline: the baseline alone)")
+    p.add_argument("--baseline", choices=("geometric",), default=None,
+                   help="also (or, without --ckpt, only) evaluate this non-learned baseline")
     p.add_argument("--split", default="test", choices=("test", "val", "train"), help="query split (default: test)")
     p.add_argument("--maptype", nargs="+", default=None,
                    help="map type(s) of the database descriptor: a map type, or 'both' for the fused one "
@@ -76,7 +97,25 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--embedding", default="tsne", choices=("tsne", "pca"), help="method of embedding.png")
     p.add_argument("--embedding-seq", default=None, help="drive of embedding.png (default: the split's longest)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    g = p.add_argument_group("geometric baseline (agplace.baselines.geometric)")
+    d = GeometricParams()
+    g.add_argument("--geo-search", type=float, default=d.search_m, metavar="M",
+                   help="shift search, +- metres east and north, 0 = none (default: %(default)s)")
+    g.add_argument("--geo-penalty", type=float, default=d.shift_penalty, metavar="P",
+                   help="score = max over shifts of NCC - P x shift in metres (default: %(default)s)")
+    g.add_argument("--geo-downsample", type=int, default=d.downsample, metavar="N",
+                   help="raster cell = N tile pixels (default: %(default)s)")
+    g.add_argument("--geo-z", type=float, nargs=2, default=(d.z_min, d.z_max), metavar=("MIN", "MAX"),
+                   help="height band above the ground, metres (default: %(default)s)")
+    g.add_argument("--geo-raster", choices=RASTER_MODES, default=d.raster, help="raster (default: %(default)s)")
+    g.add_argument("--geo-edge", choices=EDGE_MODES, default=d.edge, help="tile edges (default: %(default)s)")
+    g.add_argument("--geo-lidar-offset", default="auto", metavar="auto|none|FWD,LEFT",
+                   help="where the LiDAR sits relative to the GNSS position the tiles are centred on: auto (the "
+                        "KITTI-360 calibration of the raw log, when it has one), none, or metres forward,left "
+                        "(default: %(default)s)")
     args, rest = p.parse_known_args(argv)
+    if args.ckpt is None and args.baseline is None:
+        p.error("--ckpt is required (or --baseline geometric to evaluate the non-learned baseline alone)")
     bad = [a for a in rest if a.startswith("-") and not a.startswith(OVERRIDE_PREFIXES)]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)} (config overrides must start with "
@@ -189,8 +228,264 @@ def _examples(tab, queries, db_items, q_xy, d_xy, maptype: str, n: int, threshol
     return out
 
 
+# ---------------------------------------------------------------------------------- geometric baseline
+
+GEO_SENSORS = "geometric"  # the sensors column of the baseline's table rows
+GEO_USES = "LiDAR scan + heading (manifest yaw) vs tile edges; no camera, no training"
+
+
+def _geometric_params(args) -> GeometricParams:
+    try:
+        return GeometricParams(z_min=args.geo_z[0], z_max=args.geo_z[1], downsample=args.geo_downsample,
+                               search_m=args.geo_search, shift_penalty=args.geo_penalty, raster=args.geo_raster,
+                               edge=args.geo_edge)
+    except ValueError as e:
+        raise SystemExit(f"error: geometric baseline: {e}") from None
+
+
+def _lidar_offset(spec: str, source_root):
+    """--geo-lidar-offset -> (4x4 LiDAR-to-pose transform or None, description)."""
+    if spec not in ("auto", "none"):
+        try:
+            spec = [float(v) for v in spec.split(",")]
+        except ValueError:
+            spec = None
+        if spec is None or len(spec) != 2:
+            raise SystemExit("error: --geo-lidar-offset takes auto, none or FWD,LEFT (metres)")
+    try:
+        return resolve_lidar_to_pose(spec, source_root)
+    except (OSError, ValueError) as e:  # an unreadable calibration file
+        raise SystemExit(f"error: --geo-lidar-offset: {e}") from None
+
+
+def _yaml_section(value, base: Path, what: str) -> dict:
+    """A config's ``data`` entry: a mapping, a class_path/init_args mapping, or a path to a YAML file."""
+    import yaml
+
+    if isinstance(value, str):
+        path = next((q for q in (base / value, Path(value)) if q.is_file()), None)
+        if path is None:
+            raise SystemExit(f"error: {what}: {value} not found")
+        value = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(value, dict):
+        raise SystemExit(f"error: {what}: expected a mapping, got {type(value).__name__}")
+    return dict(value.get("init_args", {})) if "class_path" in value else dict(value)
+
+
+def _data_config(configs: list[str], overrides: list[str]) -> dict:
+    """The merged ``data`` section of the training config(s) with ``--data.*`` overrides applied (the
+    baseline needs no model, so ``--model.*`` overrides are ignored)."""
+    import yaml
+
+    data: dict = {}
+    for c in configs:
+        path = Path(c)
+        if not path.is_file():
+            raise SystemExit(f"error: {c}: config file not found")
+        cfg = yaml.safe_load(path.read_text()) or {}
+        if "data" in cfg:
+            data.update(_yaml_section(cfg["data"], path.parent, f"{c}: data"))
+    i = 0
+    while i < len(overrides):
+        arg = overrides[i]
+        if "=" in arg:
+            key, value = arg.split("=", 1)
+            i += 1
+        else:
+            key, value = arg, overrides[i + 1] if i + 1 < len(overrides) else None
+            i += 2
+        if key.startswith("--data."):
+            if value is None:
+                raise SystemExit(f"error: {key} needs a value")
+            data[key[len("--data."):]] = yaml.safe_load(value)
+    return data
+
+
+def _baseline_data(args, overrides: list[str]):
+    """The config's data module, set up (no model is built)."""
+    from agplace.data import AGDataModule
+
+    cfg = _data_config(args.config, overrides)
+    if "root" not in cfg:
+        raise SystemExit(f"error: {', '.join(args.config)}: no data.root (pass --data.root DIR)")
+    try:
+        dm = AGDataModule(**cfg)
+        dm.setup("test")
+    except TypeError as e:
+        raise SystemExit(f"error: {', '.join(args.config)}: data section: {e}") from None
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
+    return dm
+
+
+def _geometric(args, labels, available, queries, db_items, q_xy, d_xy, thresholds, ks, table_ks, crop: int,
+               meta: dict, source_root, progress: bool) -> tuple[list, list, dict, dict]:
+    """The baseline's (metrics rows, per-query CSV rows, {label: RecallTable}, description)."""
+    params = _geometric_params(args)
+    to_pose, placed = _lidar_offset(args.geo_lidar_offset, source_root)
+    print(f"geometric baseline: LiDAR offset {placed}", flush=True)
+    try:
+        grid = grid_for(meta, crop, params)
+        t0 = time.time()
+        res = geometric_scores(queries, db_items, labels, available, grid, params, progress, log=print,
+                               lidar_to_pose=to_pose)
+    except ValueError as e:
+        raise SystemExit(f"error: geometric baseline: {e}") from None
+    seconds = time.time() - t0
+    own = args.database == "frames"  # query i's own tile is database entry i
+    types = list(res.shifts)
+    own_shift = {t: shift_summary(res.shifts[t][np.arange(len(queries)), np.arange(len(queries))])
+                 for t in types} if own else None
+    rows, csv_rows, tables = [], [], {}
+    for label, scores in res.scores.items():
+        tab = recall_table_from_scores(scores, q_xy, d_xy, ks=table_ks, thresholds=thresholds)
+        tables[label] = tab
+        top1 = np.clip(tab.top1, 0, None)
+        row = {"maptype": label, "maptypes": list(maptype_sets([label], available)[label]), "method": "geometric",
+               "drop": "none", "sensors": "LiDAR + heading", "thresholds": {},
+               "best_shift_m": {"top1": {t: shift_summary(res.shifts[t][np.arange(len(queries)), top1])
+                                         for t in maptype_sets([label], available)[label]}}}
+        for t, r in tab.results.items():
+            row["thresholds"][f"{t:g}"] = {"recall": {k: r.recall[k] for k in ks}, "R@1%": r.recall_at_1_percent,
+                                           "queries": r.queries, "without_positive": r.without_positive}
+        rows.append(row)
+        for i, f in enumerate(queries):
+            csv_rows.append([label, "none", f.seq, f.frame, f"{f.xy[0]:.3f}", f"{f.xy[1]:.3f}",
+                             *(int(tab.results[t].first_match_rank[i]) for t in thresholds),
+                             int(tab.top1[i]), f"{tab.top1_distance[i]:.2f}", f"{tab.nearest_distance[i]:.2f}"])
+    info = {"name": "geometric", "uses": GEO_USES, "params": params.to_dict(), "lidar_offset": placed,
+            "lidar_to_pose": None if to_pose is None else np.asarray(to_pose).round(6).tolist(),
+            "grid": {"cell_m": grid.cell, "raster_cells": grid.n, "footprint_m": grid.footprint_m,
+                     "footprint_px": grid.crop, "search_m_used": grid.search_m, "search_cells": grid.search_cells,
+                     "metres_per_pixel": grid.mpp},
+            "fusion": "both = mean of the per-type NCC scores",
+            "best_shift_m": {"top1": {r["maptype"]: r["best_shift_m"]["top1"] for r in rows}, "own_tile": own_shift,
+                             "what": "magnitude of the best shift (metres) of each query's top-1 tile per label "
+                                     "and map type, and of its own tile (frames database)"},
+            "seconds": round(seconds, 1)}
+    return rows, csv_rows, tables, info
+
+
+def _source_root(dm):
+    """Where the raw log is (its calibration places the LiDAR): the config's data.source_root or meta.json's."""
+    return dm.hparams.get("source_root") or dm.dataset.meta.get("source_root")
+
+
+def _table_rows(rows: list[dict]) -> list[dict]:
+    """Rows as the text table shows them: the baseline's sensors column reads 'geometric'."""
+    return [dict(r, drop=GEO_SENSORS) if r.get("method") == "geometric" else r for r in rows]
+
+
+def _chance(q_xy, d_xy, thresholds, ks, table_ks, k1, counted: dict) -> tuple[dict, dict]:
+    """(chance per threshold {t: {k: %}}, its table row): what a random ranking gets on this database."""
+    chance = {f"{t:g}": chance_recall(q_xy, d_xy, sorted(set(table_ks) | {k1}), t) for t in thresholds}
+    row = {"maptype": "chance", "drop": "random ranking", "thresholds": {
+        t: {"recall": {k: c[k] for k in ks}, "R@1%": c[k1], "queries": counted[t]} for t, c in chance.items()}}
+    return chance, row
+
+
+def _drops_for_baseline(drops: list[str]) -> None:
+    """Explain the sensor drops that mean nothing to the baseline; error when none is left."""
+    if "image" in drops:
+        print("note: the geometric baseline never reads the camera: --drop image is the same as none, "
+              "reported once")
+    if "lidar" in drops:
+        print("note: --drop lidar skipped for the geometric baseline: it matches the LiDAR scan only, and with "
+              "the LiDAR failing there is nothing to match")
+    if drops == ["lidar"]:
+        raise SystemExit("error: --baseline geometric with only --drop lidar: nothing to evaluate (the baseline "
+                         "needs the LiDAR)")
+
+
+def _baseline_main(args, overrides: list[str]) -> dict:
+    """--baseline geometric without --ckpt: the baseline alone, from the config's data section."""
+    t0 = time.time()
+    progress = not args.quiet
+    overrides += ["--data.root", args.data_root] if args.data_root else []
+    ignored = [a for a in overrides if a.startswith(("--model.", "--seed_everything"))]
+    if ignored:
+        print(f"note: the geometric baseline builds no model; ignoring {' '.join(ignored)}")
+    _drops_for_baseline(args.drop)
+    dm = _baseline_data(args, overrides)
+    ds = dm.dataset
+    queries = dm.frames[args.split]
+    if not queries:
+        raise SystemExit(f"error: {ds.root}: the {args.split} split has no frames")
+    available = list(dm.maptypes)
+    labels = args.maptype or (["both"] if len(available) > 1 else [available[0]])
+    try:
+        maptype_sets(labels, available)
+    except ValueError as e:
+        raise SystemExit(f"error: --maptype: {ds.root / 'meta.json'}: {e}") from None
+    q_seq = np.array([f.seq for f in queries])
+    seqs = np.unique(q_seq)
+    if args.database == "grid":
+        try:
+            db_items = load_grid(ds)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
+    else:
+        db_items = queries
+    thresholds = sorted(set(args.thresholds))
+    main_t = thresholds[-1]
+    q_xy = np.array([f.xy for f in queries], np.float64)
+    d_xy = np.array([f.xy for f in db_items], np.float64)
+    ks = sorted(set(args.ks))
+    curve_k = min(CURVE_K, len(db_items))
+    table_ks = sorted(set(ks) | set(range(1, curve_k + 1)))
+    crop = int(dm.hparams.tile_crop)
+    print(f"{args.split} split of {ds.root}: {len(queries)} queries in {len(seqs)} drives; database "
+          f"{args.database}: {len(db_items)} tiles; geometric baseline (no model)", flush=True)
+    rows, csv_rows, tables, info = _geometric(args, labels, available, queries, db_items, q_xy, d_xy, thresholds,
+                                              ks, table_ks, crop, ds.meta, _source_root(dm), progress)
+    first = tables[labels[0]]
+    k1 = first.k_one_percent
+    chance, chance_row = _chance(q_xy, d_xy, thresholds, ks, table_ks, k1,
+                                 {f"{t:g}": rows[0]["thresholds"][f"{t:g}"]["queries"] for t in thresholds})
+    out = args.out or ROOT / "reports" / f"geometric-{ds.root.name}" / f"{args.split}-{args.database}"
+    out.mkdir(parents=True, exist_ok=True)
+    title = (f"{ds.meta.get('dataset', ds.root.name)} {args.split}, database {args.database} ({len(db_items)} "
+             f"tiles), geometric baseline (search +-{info['grid']['search_m_used']:.1f} m)")
+    text = "\n\n".join(recall_table_text([*_table_rows(rows), chance_row], ks, t, title) for t in thresholds)
+    write_per_query_csv(out / "per_query.csv",
+                        ["maptype", "drop", "seq", "frame", "utm_e", "utm_n",
+                         *(f"first_match_rank_{t:g}m" for t in thresholds), "top1_db_index", "top1_distance_m",
+                         "nearest_db_distance_m"], csv_rows)
+    curves = {f"geometric, {label}": np.array([tab.results[main_t].recall[k] for k in range(1, curve_k + 1)])
+              for label, tab in tables.items()}
+    recall_curve(out / "recall_curve.png", curves, main_t, title,
+                 chance=np.array([chance[f"{main_t:g}"][k] for k in range(1, curve_k + 1)]))
+    shown_type = maptype_sets([labels[0]], available)[labels[0]][0]
+    retrieval_examples(out / "retrieval_examples.png",
+                       _examples(first, queries, db_items, q_xy, d_xy, shown_type, args.examples, main_t),
+                       crop, main_t, f"top-5 {shown_type} tiles, geometric baseline ({labels[0]}); "
+                                     f"green within {main_t:g} m")
+    metrics = {
+        "dataset": ds.meta.get("dataset"), "dataset_root": str(ds.root), "split": args.split,
+        "database": args.database, "checkpoint": None, "baseline": info,
+        "config": [str(Path(c).resolve()) for c in args.config], "git": git_state(ROOT),
+        "thresholds_m": thresholds, "ks": ks, "device": "cpu", "search": {"backend": "scores", "index": "precomputed"},
+        "counts": {"queries": len(queries), "database": len(db_items), "drives": len(seqs),
+                   "queries_with_positive": {f"{t:g}": int(first.results[t].queries) for t in thresholds}},
+        "results": rows, "chance": {t: {"recall": {k: c[k] for k in ks}, "R@1%": c[k1]} for t, c in chance.items()},
+        "seconds": round(time.time() - t0, 1),
+        "files": ["metrics.json", "per_query.csv", "recall_curve.png", "retrieval_examples.png", "table.txt"],
+    }
+    write_json(out / "metrics.json", metrics)
+    atomic_write_text(out / "table.txt", text + "\n")
+    print(text)
+    b = info["best_shift_m"]
+    for t, v in (b["own_tile"] or {}).items():
+        print(f"geometric baseline, {t}: best shift on the query's own tile: median {v['median_m']:.2f} m, "
+              f"mean {v['mean_m']:.2f} m")
+    print(f"\nreport: {out}")
+    return metrics
+
+
 def main(argv=None) -> dict:
     args, overrides = parse_args(argv)
+    if args.ckpt is None:
+        return _baseline_main(args, overrides)
     t0 = time.time()
     progress = not args.quiet
     overrides += ["--data.root", args.data_root] if args.data_root else []
@@ -237,21 +532,30 @@ def main(argv=None) -> dict:
     first = tables[(first_label, first_drop)]
     # what a random ranking gets on this database: the baseline to beat (high on consecutive frames)
     k1 = first.k_one_percent
-    chance = {f"{t:g}": chance_recall(q_xy, d_xy, sorted(set(table_ks) | {k1}), t) for t in thresholds}
-    chance_row = {"maptype": "chance", "drop": "random ranking", "thresholds": {
-        t: {"recall": {k: c[k] for k in ks}, "R@1%": c[k1], "queries": rows[0]["thresholds"][t]["queries"]}
-        for t, c in chance.items()}}
+    chance, chance_row = _chance(q_xy, d_xy, thresholds, ks, table_ks, k1,
+                                 {f"{t:g}": rows[0]["thresholds"][f"{t:g}"]["queries"] for t in thresholds})
+    geo_rows, geo_tables, geo_info = [], {}, None
+    if args.baseline == "geometric":  # the non-learned floor on the same queries and database
+        geo_rows, geo_csv, geo_tables, geo_info = _geometric(args, list(sets), list(dm.maptypes), queries, db_items,
+                                                             q_xy, d_xy, thresholds, ks, table_ks,
+                                                             int(dm.hparams.tile_crop), ds.meta, _source_root(dm),
+                                                             progress)
 
     out = args.out or _default_out(args.ckpt, args.split, args.database)
     out.mkdir(parents=True, exist_ok=True)
     title = f"{ds.meta.get('dataset', ds.root.name)} {args.split}, database {args.database} ({len(db_items)} tiles)"
-    text = "\n\n".join(recall_table_text([*rows, chance_row], ks, t, title) for t in thresholds)
-    write_per_query_csv(out / "per_query.csv",
-                        ["maptype", "drop", "seq", "frame", "utm_e", "utm_n",
-                         *(f"first_match_rank_{t:g}m" for t in thresholds), "top1_db_index", "top1_distance_m",
-                         "nearest_db_distance_m"], csv_rows)
+    text = "\n\n".join(recall_table_text([*rows, *_table_rows(geo_rows), chance_row], ks, t, title)
+                        for t in thresholds)
+    csv_columns = ["maptype", "drop", "seq", "frame", "utm_e", "utm_n",
+                   *(f"first_match_rank_{t:g}m" for t in thresholds), "top1_db_index", "top1_distance_m",
+                   "nearest_db_distance_m"]
+    write_per_query_csv(out / "per_query.csv", csv_columns, csv_rows)
+    if geo_info:
+        write_per_query_csv(out / "per_query_geometric.csv", csv_columns, geo_csv)
     curves = {f"{label}, {SENSORS[drop]}": np.array([tab.results[main_t].recall[k] for k in range(1, curve_k + 1)])
               for (label, drop), tab in tables.items()}
+    curves.update({f"geometric, {label}": np.array([tab.results[main_t].recall[k] for k in range(1, curve_k + 1)])
+                   for label, tab in geo_tables.items()})
     recall_curve(out / "recall_curve.png", curves, main_t, title,
                  chance=np.array([chance[f"{main_t:g}"][k] for k in range(1, curve_k + 1)]))
     shown_type = sets[first_label][0]
@@ -280,6 +584,9 @@ def main(argv=None) -> dict:
         "files": ["metrics.json", "per_query.csv", "recall_curve.png", "retrieval_examples.png", "embedding.png",
                   "table.txt"],
     }
+    if geo_info:
+        metrics.update(baseline=geo_info, baseline_results=geo_rows)
+        metrics["files"].append("per_query_geometric.csv")
     write_json(out / "metrics.json", metrics)
     atomic_write_text(out / "table.txt", text + "\n")
     print(text)
