@@ -162,13 +162,53 @@ def _add_verify(sub) -> None:
     p.add_argument("out", type=Path, help="dataset folder (holding manifest.csv and meta.json)")
     p.add_argument("--no-raw", action="store_true", help="do not open the raw camera and LiDAR files")
     p.add_argument("--max-problems", type=int, default=50, help="how many problems to print")
+    a = p.add_argument_group(
+        "alignment", "--alignment also matches each frame's LiDAR scan (a raster of the points 1-6 m above the "
+                     "ground, north-up with the manifest's yaw) against its own tile with the geometric "
+                     "baseline's shift search (agplace.baselines.geometric) and reports, per sequence, the "
+                     "median and 90th percentile of the best shift: how far GNSS + tile are from where the "
+                     "LiDAR says the vehicle is. A sequence whose median exceeds --max-offset is a problem.")
+    a.add_argument("--alignment", action="store_true", help="run the LiDAR-to-tile alignment check")
+    a.add_argument("--search", type=float, default=8.0, metavar="M",
+                   help="shift search, +- metres east and north (default: %(default)s)")
+    a.add_argument("--max-offset", type=float, default=2.0, metavar="M",
+                   help="flag sequences whose median offset exceeds this many metres (default: %(default)s)")
+    a.add_argument("--maptype", default=None,
+                   help="tiles to align against (default: roadmap when the dataset has it, else satellite)")
+    a.add_argument("--every", type=int, default=1, metavar="N", help="only every N-th frame of each sequence")
+    a.add_argument("--downsample", type=int, default=2, metavar="N",
+                   help="raster cell = N tile pixels (default: %(default)s)")
+    a.add_argument("--min-structure", type=float, default=30.0, metavar="M",
+                   help="frames with fewer metres of occupied raster cells (open fields, parks) are left out "
+                        "(default: %(default)s)")
+    a.add_argument("--lidar-offset", default="auto", metavar="auto|none|FWD,LEFT",
+                   help="the LiDAR's position relative to the GNSS: auto (a KITTI-360 layout's calibration), none, "
+                        "or metres forward,left (default: %(default)s)")
     p.set_defaults(func=_run_verify)
 
 
 def _run_verify(args) -> int:
-    from .verify import verify
+    from .verify import alignment, verify
 
-    rep = verify(args.out, check_raw=not args.no_raw, progress=sys.stderr.isatty())
+    progress = sys.stderr.isatty()
+    rep = verify(args.out, check_raw=not args.no_raw, progress=progress)
+    if args.alignment:
+        try:
+            offset = args.lidar_offset
+            if offset not in ("auto", "none"):
+                offset = [float(v) for v in offset.split(",")]
+                if len(offset) != 2:
+                    raise ValueError(f"--lidar-offset {args.lidar_offset}: expected auto, none or FWD,LEFT")
+            al = alignment(args.out, search_m=args.search, max_median_m=args.max_offset, maptype=args.maptype,
+                           downsample=args.downsample, every=args.every, min_structure_m=args.min_structure,
+                           lidar_to_pose=offset, progress=progress)
+        except (ValueError, OSError) as e:  # agplace's DatasetError names the file
+            rep.add(f"alignment: {e}")
+        else:
+            print(al.text())
+            for s in al.flagged:
+                rep.add(f"{args.out}: sequence {s.seq}: median offset {s.median_m:.2f} m between the LiDAR and its "
+                        f"own {al.maptype} tiles exceeds {args.max_offset:g} m (GNSS, heading or tiles off?)")
     for msg in rep.problems[: args.max_problems]:
         print(msg)
     if len(rep.problems) > args.max_problems:
