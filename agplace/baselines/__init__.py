@@ -7,6 +7,7 @@ from .geometric import (
     blur_raster,
     edge_image,
     geometric_recall,
+    geometric_recall_frames,
     geometric_scores,
     grid_for,
     kitti360_lidar_to_pose,
@@ -20,5 +21,5 @@ from .geometric import (
 )
 
 __all__ = ["GeometricParams", "GeometricScores", "Grid", "blur_raster", "edge_image", "geometric_recall",
-           "geometric_scores", "grid_for", "kitti360_lidar_to_pose", "match", "ncc", "ncc_search", "ncc_surfaces",
-           "rasterise", "resolve_lidar_to_pose", "score_matrix"]
+           "geometric_recall_frames", "geometric_scores", "grid_for", "kitti360_lidar_to_pose", "match", "ncc",
+           "ncc_search", "ncc_surfaces", "rasterise", "resolve_lidar_to_pose", "score_matrix"]

@@ -396,7 +396,7 @@ def grid_for(meta: dict, crop: int | None, params: GeometricParams) -> Grid:
 def kitti360_lidar_to_pose(source_root: Path | str | None) -> np.ndarray | None:
     """The Velodyne-to-pose (IMU/GNSS) 4x4 transform of a raw log in the KITTI-360 layout (synthtown's too):
     ``calib_cam_to_pose @ inv(calib_cam_to_velo)``; None when its calibration files are absent."""
-    if source_root is None:
+    if not source_root:
         return None
     cal = Path(source_root) / "calibration"
     to_pose, to_velo = cal / "calib_cam_to_pose.txt", cal / "calib_cam_to_velo.txt"
@@ -506,6 +506,27 @@ def geometric_scores(queries: Sequence, database: Sequence, labels: Sequence[str
     return GeometricScores(scores, shifts, grid, params)
 
 
+def geometric_recall_frames(queries: Sequence, database: Sequence, meta: dict, maptypes: Sequence[str] = ("roadmap",),
+                            thresholds: Sequence[float] = (25.0,), ks: Sequence[int] = (1, 5, 10),
+                            params: GeometricParams = GeometricParams(), crop: int | None = 256,
+                            lidar_to_pose="auto", progress: bool = False) -> dict:
+    """{label: RecallTable} of the baseline for given query frames (agplace.data.Frame: LiDAR, yaw, xy)
+    against database items (frames or grid tiles: tiles, xy) of a dataset with ``meta`` (its meta.json:
+    metres_per_pixel, size_px, maptypes, source_root). ``maptypes``: map types or ``both``; ``crop``: the
+    footprint in tile pixels (the model's ``data.tile_crop``; None = the whole tile); ``lidar_to_pose``: see
+    :func:`resolve_lidar_to_pose` (default: the source root's KITTI-360 calibration when present)."""
+    from agplace.evaluation.metrics import recall_table_from_scores
+
+    grid = grid_for(meta, crop, params)
+    to_pose, _ = resolve_lidar_to_pose(lidar_to_pose, meta.get("source_root"))
+    res = geometric_scores(queries, database, list(maptypes), list(meta["maptypes"]), grid, params, progress,
+                           lidar_to_pose=to_pose)
+    q_xy = np.array([f.xy for f in queries], np.float64).reshape(-1, 2)
+    d_xy = np.array([f.xy for f in database], np.float64).reshape(-1, 2)
+    return {lab: recall_table_from_scores(s, q_xy, d_xy, ks=ks, thresholds=thresholds)
+            for lab, s in res.scores.items()}
+
+
 def geometric_recall(dataset_root: Path | str, split: str = "test", maptypes: Sequence[str] = ("roadmap",),
                      thresholds: Sequence[float] = (25.0,), ks: Sequence[int] = (1, 5, 10),
                      params: GeometricParams = GeometricParams(), crop: int | None = 256, val_ratio: float = 0.1,
@@ -513,26 +534,19 @@ def geometric_recall(dataset_root: Path | str, split: str = "test", maptypes: Se
                      lidar_to_pose="auto", progress: bool = False) -> dict:
     """The baseline's recall on a split of an AG dataset: {label: RecallTable} for each of ``maptypes``
     (map types or ``both``), the database being the split's own frames' tiles (``frames``, the paper's
-    protocol) or the dataset's grid (``grid``). ``crop`` is the footprint in tile pixels (the model's
-    ``data.tile_crop``; None = the whole tile); ``val_ratio`` carves the validation split as training does;
-    ``lidar_to_pose``: see :func:`resolve_lidar_to_pose` (default: the KITTI-360 calibration when present).
+    protocol) or the dataset's grid (``grid``). ``val_ratio`` carves the validation split as training
+    does; ``source_root``: the raw log when it has moved; the rest as :func:`geometric_recall_frames`.
     """
     from agplace.data.manifest import load_ag_dataset, load_grid
-    from agplace.evaluation.metrics import recall_table_from_scores
 
     ds = load_ag_dataset(dataset_root, None, val_ratio, source_root)
     queries = ds.split(split)
     if not queries:
         raise ValueError(f"{ds.root}: the {split} split has no frames")
     db = load_grid(ds) if database == "grid" else queries
-    grid = grid_for(ds.meta, crop, params)
-    to_pose, _ = resolve_lidar_to_pose(lidar_to_pose, source_root or ds.meta.get("source_root"))
-    res = geometric_scores(queries, db, list(maptypes), ds.maptypes, grid, params, progress,
-                           lidar_to_pose=to_pose)
-    q_xy = np.array([f.xy for f in queries], np.float64)
-    d_xy = np.array([f.xy for f in db], np.float64)
-    return {lab: recall_table_from_scores(s, q_xy, d_xy, ks=ks, thresholds=thresholds)
-            for lab, s in res.scores.items()}
+    meta = dict(ds.meta, source_root=source_root or ds.meta.get("source_root"))
+    return geometric_recall_frames(queries, db, meta, maptypes, thresholds, ks, params, crop, lidar_to_pose,
+                                   progress)
 
 
 def shift_summary(shifts: np.ndarray) -> dict:
