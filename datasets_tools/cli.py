@@ -158,7 +158,8 @@ def _run_build(args) -> int:
 def _add_verify(sub) -> None:
     p = sub.add_parser("verify", help="check an aerial-ground dataset (non-zero exit on problems)",
                        description="Check that every file the manifest lists is present and decodable, that "
-                                   "meta.json and manifest.csv follow the schema and that coordinates are plausible.")
+                                   "meta.json and manifest.csv follow the schema and that coordinates are plausible; "
+                                   "with --alignment, also that each LiDAR scan fits its own tile.")
     p.add_argument("out", type=Path, help="dataset folder (holding manifest.csv and meta.json)")
     p.add_argument("--no-raw", action="store_true", help="do not open the raw camera and LiDAR files")
     p.add_argument("--max-problems", type=int, default=50, help="how many problems to print")

@@ -2,6 +2,12 @@
 
 Every listed file present and decodable, the schema complete, coordinates plausible (finite, in range,
 UTM consistent with lat/lon, one UTM zone). Returns the problems found; the CLI exits non-zero on any.
+
+:func:`alignment` (``verify --alignment``) checks the geometry as well: it places each frame's LiDAR scan
+on its own tile with the shift search of ``agplace.baselines.geometric`` and reports, per drive, how far
+off the tile's centre the scan fits (median, 90th percentile, along and across the track). On synthtown
+(exact GNSS) the medians are 0; the 90th percentile also holds frames whose street looks the same a few
+metres along (the search cannot tell) and is large with a wide search.
 """
 
 from __future__ import annotations

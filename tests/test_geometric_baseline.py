@@ -18,6 +18,7 @@ from agplace.baselines.geometric import (
     Grid,
     edge_image,
     geometric_recall,
+    geometric_recall_frames,
     ground_height,
     match,
     ncc,
@@ -304,8 +305,12 @@ def test_eval_baseline_writes_a_report(ag_tiny, tmp_path, capsys):
     assert saved["chance"]["25"]["recall"]["1"] < saved["results"][1]["thresholds"]["25"]["recall"]["1"]
     text = (out / "table.txt").read_text()
     assert "geometric baseline" in text and "geometric" in text.splitlines()[3] and "chance" in text
-    # the API gives the report's numbers
-    api = geometric_recall(ag_tiny, "test", ["roadmap"], thresholds=(25,))["roadmap"].results[25.0]
+    # the frames API (what training diagnostics call with a data module's split) gives the report's numbers
+    from agplace.data import load_ag_dataset
+
+    ds = load_ag_dataset(ag_tiny, val_ratio=0.1)
+    api = geometric_recall_frames(ds.split("test"), ds.split("test"), ds.meta, ["roadmap"], thresholds=(25,))
+    api = api["roadmap"].results[25.0]
     assert api.recall[1] == pytest.approx(saved["results"][1]["thresholds"]["25"]["recall"]["1"])
     with pytest.raises(SystemExit, match="nothing to evaluate"):
         agp_eval.main(["--baseline", "geometric", "--config", CFG, "--data.root", str(ag_tiny), "--drop", "lidar",
@@ -332,6 +337,30 @@ def test_verify_alignment_on_tiny(ag_tiny, capsys):
     assert "alignment" in out and "median m" in out and "0 problems" in out
     assert dt_main(["verify", str(ag_tiny), "--alignment", "--every", "8", "--max-offset", "-1", "--no-raw"]) == 1
     assert "FLAGGED" in capsys.readouterr().out
+
+
+def test_verify_alignment_measures_a_displaced_tile(ag_tiny, tmp_path):
+    """Each frame paired with the next frame's road-map tile (centred ~1.5-2 m ahead): the check measures
+    that offset, behind the tile's centre along the track, and flags it at a 1 m threshold."""
+    import csv
+
+    rows = list(csv.DictReader((ag_tiny / "manifest.csv").open()))
+    out = []
+    for a, b in zip(rows, rows[1:]):
+        if a["seq"] == b["seq"]:
+            out.append(dict(a, aerial_roadmap=str(ag_tiny / b["aerial_roadmap"]),
+                            aerial_satellite=str(ag_tiny / b["aerial_satellite"])))
+    with (tmp_path / "manifest.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(out)
+    (tmp_path / "meta.json").write_text((ag_tiny / "meta.json").read_text())
+    step = np.median([math.hypot(float(a["utm_e"]) - float(b["utm_e"]), float(a["utm_n"]) - float(b["utm_n"]))
+                      for a, b in zip(rows, rows[1:]) if a["seq"] == b["seq"]])
+    rep = alignment(tmp_path, progress=False, max_median_m=1.0)
+    for s in rep.sequences:
+        print(s, step)
+        assert abs(s.median_m - step) < 0.6 and s.along_m < -0.6 * step and s.flagged
 
 
 def test_lidar_offset_from_calibration(synthtown_tiny):
