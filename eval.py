@@ -25,7 +25,10 @@ takes them; they must leave the model the checkpoint was trained as.
 
 Writes into --out (default: reports/<checkpoint run>/<split>-<database>): metrics.json, per_query.csv,
 recall_curve.png, retrieval_examples.png, embedding.png (t-SNE or PCA of one drive's descriptors
-coloured by frame index, the paper's Figure 6), table.txt.
+coloured by frame index, the paper's Figure 6), table.txt. The baseline alone writes the same but
+embedding.png (default: reports/geometric-<dataset>/<split>-<database>); next to a checkpoint it adds
+its rows to table.txt, metrics.json (``baseline``, ``baseline_results``) and recall_curve.png, and its
+per-query ranks to per_query_geometric.csv.
 """
 
 from __future__ import annotations
