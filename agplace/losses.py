@@ -309,19 +309,22 @@ class AGPlaceLoss(nn.Module):
         contrastive: an optional :class:`InfoNCELoss` over the batch's ground and aerial descriptors, added
             with weight ``beta`` (not in the paper; the demo recipe uses it, see configs/synthtown.yaml).
         beta: factor on the contrastive term.
+        modal_beta: factor on the same contrastive term applied to each modal embedding (e'_2D, e'_3D) in
+            place of the descriptor, the InfoNCE counterpart of the MVMM's D_G2D and D_G3D terms (0: off).
     """
 
     def __init__(self, mvmm: MVMMLoss, triplet: TripletLoss, alpha: float = 1.0,
-                 contrastive: InfoNCELoss | None = None, beta: float = 1.0) -> None:
+                 contrastive: InfoNCELoss | None = None, beta: float = 1.0, modal_beta: float = 0.0) -> None:
         super().__init__()
         self.mvmm = mvmm
         self.triplet = triplet
         self.alpha = float(alpha)
         self.contrastive = contrastive
         self.beta = float(beta)
+        self.modal_beta = float(modal_beta)
 
     def extra_repr(self) -> str:
-        return f"alpha={self.alpha}, beta={self.beta}"
+        return f"alpha={self.alpha}, beta={self.beta}, modal_beta={self.modal_beta}"
 
     def forward(
         self,
@@ -348,7 +351,7 @@ class AGPlaceLoss(nn.Module):
 
         Returns:
             {"loss", "mvmm", "triplet", "mvmm_aa", "mvmm_g", "mvmm_g2d", "mvmm_g3d"} (+ "contrastive" when
-            configured): 0-d tensors, the MVMM terms already weighted (they sum to "mvmm"; "loss" =
+            configured, and "contrastive_2d", "contrastive_3d" with ``modal_beta``): 0-d tensors, the MVMM terms already weighted (they sum to "mvmm"; "loss" =
             alpha * "mvmm" + "triplet" + beta * "contrastive").
         """
         _check_matrix("positive", positive)
@@ -374,8 +377,13 @@ class AGPlaceLoss(nn.Module):
                 pool, pool_xy = negatives.reshape(b * k, c), negatives_xy.reshape(b * k, 2)
             elif pool_xy is None or pool_xy.shape != (pool.shape[0], 2):
                 raise ValueError("pool_xy must give the [U, 2] positions of pool's U descriptors")
-            nce = self.contrastive(ground, ground_xy, torch.cat([positive, pool]),
-                                   torch.cat([positive_xy.to(torch.float64), pool_xy.to(positive_xy.device, torch.float64)]))
+            cand = torch.cat([positive, pool])
+            cand_xy = torch.cat([positive_xy.to(torch.float64), pool_xy.to(positive_xy.device, torch.float64)])
+            nce = self.contrastive(ground, ground_xy, cand, cand_xy)
             out["contrastive"] = nce
             out["loss"] = out["loss"] + self.beta * nce
+            if self.modal_beta:
+                for key, emb in (("contrastive_2d", ground_2d), ("contrastive_3d", ground_3d)):
+                    out[key] = self.contrastive(emb, ground_xy, cand, cand_xy)
+                    out["loss"] = out["loss"] + self.modal_beta * out[key]
         return out

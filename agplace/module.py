@@ -10,6 +10,8 @@ test split is evaluated the same way (``test/R@K``) by ``train.py test``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytorch_lightning as pl
 import torch
@@ -34,6 +36,12 @@ class AGPlaceModule(pl.LightningModule):
         lr_image: image branch, fusion and stage-2 (official 1e-5); lr_voxel: voxel backbone (1e-4);
             lr_aerial: aerial model (1e-5).
         eval_threshold / ks: validation recall at K within this distance (25 m; 1, 5, 10).
+        warmup_steps / cosine_schedule: a linear learning-rate warm-up over the first steps, then (with
+            ``cosine_schedule``) a cosine decay to zero at the last training step; off by default (the paper
+            trains at constant rates).
+        sensor_dropout: probability that a training query loses one sensor (the camera zeroed or the cloud
+            emptied, each half of the time, as eval's ``--drop`` does), so that each branch must carry the
+            place on its own and a failing sensor at test time is a condition seen in training (0: off).
         diagnostics: attach :class:`agplace.diagnostics.TrainingDiagnostics` (triplet activity, descriptor
             spread, distinct top-1 tiles, chance recall, a warning when the descriptors collapse); a
             ``TrainingDiagnostics`` in the trainer's callbacks takes its place with its own settings.
@@ -44,8 +52,13 @@ class AGPlaceModule(pl.LightningModule):
                  refresh_every: int = 4000, n_negatives: int = 10, exclusion_radius: float = 25.0,
                  lr_image: float = 1e-5, lr_voxel: float = 1e-4, lr_aerial: float = 1e-5, weight_decay: float = 0.0,
                  eval_threshold: float = 25.0, ks: tuple[int, ...] = (1, 5, 10), mining_seed: int = 0,
+                 warmup_steps: int = 0, cosine_schedule: bool = False, sensor_dropout: float = 0.0,
                  diagnostics: bool = True) -> None:
         super().__init__()
+        if not 0.0 <= sensor_dropout <= 1.0:
+            raise ValueError(f"sensor_dropout must lie in [0, 1], got {sensor_dropout}")
+        if warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps}")
         self.save_hyperparameters(ignore=["ground", "aerial", "loss"])
         self.ground = ground
         self.aerial = aerial
@@ -83,9 +96,26 @@ class AGPlaceModule(pl.LightningModule):
         self.miner = HardNegativeMiner(dm.train_xy, self._embed_train_tiles, n_candidates=hp.n_candidates,
                                        refresh_every=hp.refresh_every, n_negatives=hp.n_negatives,
                                        exclusion_radius=hp.exclusion_radius, seed=hp.mining_seed)
+        self._sensor_gen = torch.Generator().manual_seed(hp.mining_seed + 1)
 
     # ------------------------------------------------------------------------------------------ training
+    def _drop_sensors(self, batch: dict) -> dict:
+        """The batch with, per query and with probability ``sensor_dropout``, the camera zeroed or the cloud
+        emptied (half and half); draws from the module's own seeded generator."""
+        p = self.hparams.sensor_dropout
+        b = len(batch["points"])
+        drop = torch.rand(b, generator=self._sensor_gen) < p
+        camera = torch.rand(b, generator=self._sensor_gen) < 0.5
+        if not bool(drop.any()):
+            return batch
+        images = batch["image"].clone()
+        images[(drop & camera).to(images.device)] = 0.0
+        points = [pts[:0] if bool(d and not c) else pts for pts, d, c in zip(batch["points"], drop, camera)]
+        return dict(batch, image=images, points=points)
+
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        if self.hparams.sensor_dropout > 0:
+            batch = self._drop_sensors(batch)
         g = self.ground_descriptors(batch)
         xy = batch["xy"].to(torch.float64)
         neg_idx = self.miner.mine(g.descriptor.detach(), xy.cpu())  # [B, K] training-frame indices
@@ -189,4 +219,23 @@ class AGPlaceModule(pl.LightningModule):
                    "name": "aerial"},
                   {"params": [p for p in self.loss.parameters() if p.requires_grad], "lr": hp.lr_image,
                    "name": "loss"}]
-        return torch.optim.Adam([g for g in groups if g["params"]], weight_decay=hp.weight_decay)
+        groups = [g for g in groups if g["params"]]
+        # the fused kernel updates every parameter in one pass: on the CPU the per-tensor loop took ~1 s a
+        # step for AGPlace's 19 M parameters, about as long as the forward and backward passes together
+        fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point
+                    for g in groups for p in g["params"])
+        optimizer = torch.optim.Adam(groups, weight_decay=hp.weight_decay, fused=fused)
+        if not hp.warmup_steps and not hp.cosine_schedule:
+            return optimizer
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        warmup = min(hp.warmup_steps, total)
+
+        def factor(step: int) -> float:
+            if step < warmup:
+                return (step + 1) / warmup
+            if not hp.cosine_schedule:
+                return 1.0
+            return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
+
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

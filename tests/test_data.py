@@ -150,3 +150,23 @@ def test_datamodule_crops_to_the_tile_footprint(ag_tiny):
     assert half == pytest.approx(0.5 * 256 * dm.dataset.meta["metres_per_pixel"])
     item = dm.ground("train")[0]
     assert len(item["points"]) > 0 and float(item["points"][:, :2].abs().max()) <= half + 1.0 + 1e-4
+
+
+def test_square_symmetries_move_cloud_and_tile_together():
+    from agplace.data.datasets import N_DIHEDRAL, dihedral_points, dihedral_tile
+
+    # a tile 8 x 8 with one bright pixel north-north-east of the centre (row 1, column 5), and a
+    # point at the matching place in a north-up frame (x east, y north; 1 px = 1 m, centre at 4, 4)
+    tile = torch.zeros(1, 8, 8)
+    tile[0, 1, 5] = 1.0
+    pt = torch.tensor([[5.5 - 4.0, 4.0 - 1.5, 0.0, 0.3]])
+    seen = set()
+    for k in range(N_DIHEDRAL):
+        t, p = dihedral_tile(tile, k), dihedral_points(pt, k)
+        row, col = map(int, torch.nonzero(t[0])[0])
+        assert (col + 0.5 - 4.0, 4.0 - (row + 0.5)) == pytest.approx(tuple(p[0, :2].tolist()))
+        assert p[0, 2:].tolist() == pytest.approx([0.0, 0.3])
+        seen.add((row, col))
+    assert len(seen) == N_DIHEDRAL  # eight distinct symmetries
+    # a quarter turn counter-clockwise takes east to north
+    assert dihedral_points(torch.tensor([[5.0, 0.0, 1.0]]), 1)[0, :2].tolist() == pytest.approx([0.0, 5.0])

@@ -19,6 +19,7 @@ from agplace.callbacks import state_digest
 from agplace.data import AGDataModule
 from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, \
     VoxelBackbone
+from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss
 from agplace.module import AGPlaceModule
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -28,19 +29,24 @@ SMALL_CLI = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--dat
 
 
 def _small_module(seed: int = 0) -> AGPlaceModule:
-    """The AGPlace wiring with narrower voxel/fusion widths (the test is about training, not size)."""
+    """The demo recipe (configs/synthtown.yaml: voxel position features, MVMM + triplet + InfoNCE on the
+    descriptor and the modal embeddings, warm-up and cosine schedule, sensor dropout) with narrower
+    voxel/fusion widths (the test is about training, not size)."""
     torch.manual_seed(seed)
-    ground = GroundModel(ImageBackbone(), VoxelBackbone(1, planes=(32, 64, 128)),
+    ground = GroundModel(ImageBackbone(), VoxelBackbone(4, planes=(32, 64, 128)),
                          FusionManifold(channels_3d=(32, 64, 128), dim=128),
                          Stage2(channels_3d=128, fusion_dim=128, out_dim=128), embedding_dim=128)
     aerial = AerialModel({"satellite": AerialEncoder(out_dim=128), "roadmap": AerialEncoder(out_dim=128)})
-    return AGPlaceModule(ground, aerial, n_candidates=100, refresh_every=200, n_negatives=4, voxel_size=1.0,
-                         lr_image=3e-4, lr_aerial=3e-4, lr_voxel=1e-3)
+    loss = AGPlaceLoss(MVMMLoss(), TripletLoss(), contrastive=InfoNCELoss(), modal_beta=0.5)
+    return AGPlaceModule(ground, aerial, loss, voxel_features=("ones", "position"), n_candidates=100,
+                         refresh_every=80, n_negatives=2, voxel_size=1.0, lr_image=3e-4, lr_aerial=3e-4,
+                         lr_voxel=1e-3, warmup_steps=5, cosine_schedule=True, sensor_dropout=0.2)
 
 
 def _datamodule(ag_tiny: Path, val_ratio: float = 0.3) -> AGDataModule:
     return AGDataModule(str(ag_tiny), image_short_side=48, tile_crop=256, tile_resize=64, batch_size=8,
-                        eval_batch_size=32, num_workers=0, val_ratio=val_ratio)
+                        eval_batch_size=32, num_workers=0, val_ratio=val_ratio, north_up=True, crop_to_tile=True,
+                        grid_downsample=1.0, cache_tiles=True)
 
 
 def _trainer(**kw) -> pl.Trainer:
@@ -137,16 +143,40 @@ def _probe_loss(module: AGPlaceModule, dm: AGDataModule, n_queries: int = 24, n_
 
 
 def test_short_run_learns(ag_tiny):
-    """A seeded short run on synthtown tiny lowers the training loss (fixed probe) and ends with a higher
-    validation R@1 than the untrained model."""
+    """A seeded short run of the demo recipe on synthtown tiny lowers the training loss (fixed probe) and
+    ends with a validation recall well above the untrained model's and chance's, without collapse.
+
+    The tiny validation split (52 queries on 150 m of streets) is too small to hold the model to the
+    geometric baseline: chance there is R@1 32 % / R@5 87 % / R@10 99 %, and the baseline (printed)
+    gets R@1 ~85-88 % from 118 training frames' worth of nothing. So the stated margins are: R@1 at
+    least 20 points above chance and 10 above the untrained model, R@5 not below chance (R@10 of chance is
+    ~99 %, no room). The demo town's test table (README) holds the model to the baseline."""
+    from agplace.baselines.geometric import geometric_recall_frames
+    from agplace.diagnostics import TrainingDiagnostics
+    from agplace.evaluation import chance_recall
+
     pl.seed_everything(0)
     module, dm = _small_module(seed=0), _datamodule(ag_tiny)
-    trainer = _trainer(max_epochs=EPOCHS_TO_LEARN, limit_val_batches=1.0, check_val_every_n_epoch=EPOCHS_TO_LEARN)
-    r1_before = trainer.validate(module, dm, verbose=False)[0]["val/R@1"]
+    before = _trainer().validate(module, dm, verbose=False)[0]
+    diag = TrainingDiagnostics()
+    trainer = _trainer(max_epochs=EPOCHS_TO_LEARN, limit_val_batches=1.0, check_val_every_n_epoch=EPOCHS_TO_LEARN,
+                       callbacks=[diag])
     loss_before = _probe_loss(module, dm)
     trainer.fit(module, dm)
-    r1_after = float(trainer.callback_metrics["val/R@1"])
+    after = {k: float(trainer.callback_metrics[f"val/R@{k}"]) for k in (1, 5, 10)}
     loss_after = _probe_loss(module, dm)
-    print(f"probe loss {loss_before:.4f} -> {loss_after:.4f}, val R@1 {r1_before:.1f} -> {r1_after:.1f}")
+    val = dm.frames["val"]
+    val_xy = np.array([f.xy for f in val])
+    chance = chance_recall(val_xy, val_xy, (1, 5, 10), 25.0)
+    geo = geometric_recall_frames(val, val, dm.dataset.meta, ["both"], thresholds=(25.0,))["both"].results[25.0]
+    last_val = [h for h in diag.history if h.get("stage") == "val"][-1]
+    print(f"probe loss {loss_before:.4f} -> {loss_after:.4f}; val R@1/5/10 untrained "
+          f"{before['val/R@1']:.1f}/{before['val/R@5']:.1f}/{before['val/R@10']:.1f} -> trained "
+          f"{after[1]:.1f}/{after[5]:.1f}/{after[10]:.1f}; chance {chance[1]:.1f}/{chance[5]:.1f}/{chance[10]:.1f}; "
+          f"geometric baseline (both) {geo.recall[1]:.1f}/{geo.recall[5]:.1f}/{geo.recall[10]:.1f}; "
+          f"distinct top-1 {last_val.get('val_distinct_top1')}, warnings {diag.warnings}")
     assert loss_after < 0.8 * loss_before, (loss_before, loss_after)
-    assert r1_after > r1_before + 5.0, (r1_before, r1_after)
+    assert after[1] > before["val/R@1"] + 10.0, (before, after)
+    assert after[1] > chance[1] + 20.0, (chance, after)
+    assert after[5] >= chance[5], (chance, after)
+    assert not diag.warnings, diag.warnings

@@ -31,6 +31,10 @@ class AGDataModule(pl.LightningDataModule):
         crop_to_tile: keep only the points over the tile's footprint (the centre crop, ``tile_crop`` x
             meta.json's ``metres_per_pixel``, in the north-up frame when ``north_up``) plus
             ``crop_margin`` metres on each side: the geometry the scan and the tile both see.
+        grid_downsample: replace the points of each cell of this size (metres) by their mean in the loader
+            workers; set it to the model's ``voxel_size`` (same voxels, far fewer points to voxelise).
+        augment_symmetry: turn each training cloud and its tiles by a random symmetry of the square, and
+            each mined negative tile by another (needs ``north_up``: the cloud must be in the tile's frame).
         cache_tiles: keep the transformed training tiles in memory (positives and mined negatives are read
             many times; about 2 x 3 x tile_resize^2 x 4 bytes per frame per process).
         batch_size: training queries per batch (AGPlace: 16); eval_batch_size for extraction.
@@ -40,15 +44,19 @@ class AGDataModule(pl.LightningDataModule):
     def __init__(self, root: str, maptypes: list[str] | None = None, val_ratio: float = 0.1,
                  image_short_side: int = 256, tile_crop: int = 256, tile_resize: int | None = None,
                  max_range: float = 100.0, remove_ground: bool = False, north_up: bool = False,
-                 crop_to_tile: bool = False, crop_margin: float = 0.0, cache_tiles: bool = False,
+                 crop_to_tile: bool = False, crop_margin: float = 0.0, grid_downsample: float | None = None,
+                 cache_tiles: bool = False, augment_symmetry: bool = False,
                  batch_size: int = 16,
                  eval_batch_size: int = 32, num_workers: int = 2, source_root: str | None = None) -> None:
         super().__init__()
+        if augment_symmetry and not north_up:
+            raise ValueError("augment_symmetry needs north_up: true (the cloud must share the tiles' frame)")
         self.save_hyperparameters()
         self.root = Path(root)
         self.image_tf = ImageTransform(image_short_side)
         self.tile_tf = TileTransform(tile_crop, tile_resize)
-        self.point_tf = PointTransform(max_range=max_range, remove_ground=remove_ground, north_up=north_up)
+        self.point_tf = PointTransform(max_range=max_range, remove_ground=remove_ground, north_up=north_up,
+                                       grid=grid_downsample)
         self.dataset: AGDataset | None = None
 
     def setup(self, stage: str | None = None) -> None:
@@ -60,7 +68,8 @@ class AGDataModule(pl.LightningDataModule):
         if hp.crop_to_tile:
             self.point_tf = dataclasses.replace(self.point_tf, square=self.footprint_half_width() + hp.crop_margin)
         self.frames = {s: self.dataset.split(s) for s in ("train", "val", "test")}
-        self.train_tiles = TileDataset(self.frames["train"], self.maptypes, self.tile_tf, cache=hp.cache_tiles)
+        self.train_tiles = TileDataset(self.frames["train"], self.maptypes, self.tile_tf, cache=hp.cache_tiles,
+                                       augment=hp.augment_symmetry)
         self.train_xy = AGDataset.xy(self.frames["train"])
 
     def footprint_half_width(self) -> float:
@@ -87,7 +96,7 @@ class AGDataModule(pl.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         self._require("train")
-        ds = TrainPairDataset(self.ground("train"), self.train_tiles)
+        ds = TrainPairDataset(self.ground("train"), self.train_tiles, augment=self.hparams.augment_symmetry)
         return self._loader(ds, self.hparams.batch_size, shuffle=True, drop_last=len(ds) > self.hparams.batch_size)
 
     def _eval_loaders(self, split: str) -> list[DataLoader]:

@@ -37,6 +37,27 @@ class GroundDataset(Dataset):
                 "xy": torch.tensor(f.xy, dtype=torch.float64), "index": i}
 
 
+N_DIHEDRAL = 8
+"""The symmetries of a square: 4 quarter turns, each with or without an east-west mirror."""
+
+
+def dihedral_points(points: torch.Tensor, k: int) -> torch.Tensor:
+    """Symmetry ``k`` (0..7) of a north-up cloud [N, D] (x east, y north): ``k % 4`` quarter turns
+    counter-clockwise, then, for ``k >= 4``, the mirror x -> -x. The other columns are kept."""
+    out = points.clone()
+    x, y = points[:, 0], points[:, 1]
+    for _ in range(k % 4):
+        x, y = -y, x
+    out[:, 0], out[:, 1] = (-x if k >= 4 else x), y
+    return out
+
+
+def dihedral_tile(tile: torch.Tensor, k: int) -> torch.Tensor:
+    """The same symmetry ``k`` applied to a north-up tile [C, H, W] (rows run south, columns east)."""
+    out = torch.rot90(tile, k % 4, dims=(1, 2))  # counter-clockwise as displayed, north up
+    return torch.flip(out, dims=(2,)) if k >= 4 else out
+
+
 class TileDataset(Dataset):
     """Aerial tiles of each frame (or grid point: anything with ``xy`` and ``tiles``), one per map type.
 
@@ -45,42 +66,57 @@ class TileDataset(Dataset):
     a decoded 64 px tile is 48 KB where decoding the 320 px PNG costs milliseconds."""
 
     def __init__(self, frames: list[Frame] | list[GridTile], maptypes: list[str], tile_tf: TileTransform,
-                 cache: bool = False) -> None:
+                 cache: bool = False, augment: bool = False) -> None:
         self.frames = frames
         self.maptypes = list(maptypes)
         self.tile_tf = tile_tf
+        self.augment = augment
         self._cache: dict[int, dict[str, torch.Tensor]] | None = {} if cache else None
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def tiles(self, i: int) -> dict[str, torch.Tensor]:
+    def tiles(self, i: int, symmetry: int | None = None) -> dict[str, torch.Tensor]:
+        """The tiles of item ``i`` {maptype: [3, h, w]}; with ``augment`` (training), under a random square
+        symmetry (the same for every map type) unless ``symmetry`` names one (0: as they are)."""
         if self._cache is not None and i in self._cache:
-            return self._cache[i]
-        out = {m: self.tile_tf(load_rgb(self.frames[i].tiles[m])) for m in self.maptypes}
-        if self._cache is not None:
-            self._cache[i] = out
-        return out
+            out = self._cache[i]
+        else:
+            out = {m: self.tile_tf(load_rgb(self.frames[i].tiles[m])) for m in self.maptypes}
+            if self._cache is not None:
+                self._cache[i] = out
+        if symmetry is None:
+            symmetry = int(torch.randint(N_DIHEDRAL, ())) if self.augment else 0
+        return {m: dihedral_tile(t, symmetry) for m, t in out.items()} if symmetry else out
 
     def __getitem__(self, i: int) -> dict:
         return {"tiles": self.tiles(i), "xy": torch.tensor(self.frames[i].xy, dtype=torch.float64), "index": i}
 
 
 class TrainPairDataset(Dataset):
-    """A training query with its positive: the tiles centred on the query's own GNSS position."""
+    """A training query with its positive: the tiles centred on the query's own GNSS position.
 
-    def __init__(self, ground: GroundDataset, tiles: TileDataset) -> None:
+    With ``augment`` (north-up clouds only), the cloud and its tiles are turned by one random symmetry of
+    the square (a quarter turn and/or a mirror): the same street layout seen in another orientation is a
+    new place with the same correspondence, so the model must learn to match geometry rather than to
+    remember the training streets. The camera image is left as it is (its heading is not in the tile)."""
+
+    def __init__(self, ground: GroundDataset, tiles: TileDataset, augment: bool = False) -> None:
         if ground.frames is not tiles.frames and ground.frames != tiles.frames:
             raise ValueError("ground and tile datasets must cover the same frames")
         self.ground = ground
         self.tiles = tiles
+        self.augment = augment
 
     def __len__(self) -> int:
         return len(self.ground)
 
     def __getitem__(self, i: int) -> dict:
         item = self.ground[i]
-        item["tiles"] = self.tiles.tiles(i)
+        k = int(torch.randint(N_DIHEDRAL, ())) if self.augment else 0
+        item["tiles"] = self.tiles.tiles(i, symmetry=k)
+        if k:
+            item["points"] = dihedral_points(item["points"], k)
         return item
 
 

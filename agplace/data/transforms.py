@@ -53,6 +53,22 @@ class TileTransform:
         return to_tensor(img)
 
 
+def grid_mean(pts: np.ndarray, cell: float) -> np.ndarray:
+    """[N, D] points -> [M, D] float32, one row per occupied ``cell``-metre grid cell (x, y, z): the mean of
+    its points, every column averaged; rows in ascending cell order."""
+    if not cell > 0:
+        raise ValueError(f"grid cell must be positive, got {cell}")
+    q = np.floor(pts[:, :3].astype(np.float64) / cell).astype(np.int64)
+    q -= q.min(axis=0)
+    span = q.max(axis=0) + 1
+    keys = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]  # x-major, like the voxel keys
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    out = np.empty((len(counts), pts.shape[1]), np.float32)
+    for c in range(pts.shape[1]):
+        out[:, c] = np.bincount(inverse, weights=pts[:, c].astype(np.float64), minlength=len(counts)) / counts
+    return out
+
+
 @dataclass(frozen=True)
 class PointTransform:
     """LiDAR filtering and framing: keep points within ``max_range`` metres (horizontal) and above
@@ -62,7 +78,11 @@ class PointTransform:
     ``north_up`` rotates x, y by the frame's heading (ENU yaw: 0 = east, counter-clockwise), so x points
     east and y north, the axes of a north-up aerial tile: the rotation between the scan and the tile is
     then given, not learned. ``square`` (metres) keeps the points with |x|, |y| <= square, in the north-up
-    frame when ``north_up``: the footprint an aerial tile of side 2 x square covers."""
+    frame when ``north_up``: the footprint an aerial tile of side 2 x square covers. ``grid`` (metres)
+    replaces the points of each grid cell by their mean, in the DataLoader worker: with ``grid`` equal to
+    (or a divisor of) the model's voxel size, voxelising the result gives the same voxels with the same
+    mean features, from a few thousand points instead of ~100,000 (the mean of a cell's points lies in
+    the cell)."""
 
     max_range: float = 100.0
     min_range: float = 0.0
@@ -70,6 +90,7 @@ class PointTransform:
     ground_threshold: float = 0.2
     north_up: bool = False
     square: float | None = None
+    grid: float | None = None
 
     def __call__(self, pts: np.ndarray, yaw: float | None = None) -> torch.Tensor:
         """pts [N, >=3] (x forward, y left, z up, ...) -> float32 [M, same columns]."""
@@ -94,4 +115,6 @@ class PointTransform:
             pts[:, 1] = s * x + c * y
         if self.square is not None:
             pts = pts[(np.abs(pts[:, 0]) <= self.square) & (np.abs(pts[:, 1]) <= self.square)]
+        if self.grid is not None and len(pts):
+            pts = grid_mean(pts, self.grid)
         return torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float32))
