@@ -22,6 +22,7 @@ from .evaluation import recall_at_k
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
 from .mining import HardNegativeMiner
 from .sparse import voxelize
+from .sparse.voxelize import feature_width
 
 
 class AGPlaceModule(pl.LightningModule):
@@ -59,6 +60,11 @@ class AGPlaceModule(pl.LightningModule):
             raise ValueError(f"sensor_dropout must lie in [0, 1], got {sensor_dropout}")
         if warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps}")
+        backbone = getattr(ground, "voxel_backbone", None)
+        width = feature_width(voxel_features)
+        if backbone is not None and getattr(backbone, "in_channels", width) != width:
+            raise ValueError(f"voxel_features {list(voxel_features)} give {width} channels but the voxel backbone's "
+                             f"in_channels is {backbone.in_channels}: make them agree (e.g. in_channels: {width})")
         self.save_hyperparameters(ignore=["ground", "aerial", "loss"])
         self.ground = ground
         self.aerial = aerial

@@ -1,29 +1,39 @@
-# AGPlace on the built-in synthetic town (make demo). Runs on a laptop CPU in minutes, so it shrinks
-# what the paper's settings make slow, and says so here:
-#   - query images 64 px on the short side (paper: 256), tiles centre-cropped 256 of 320 then
-#     resized to 96 px (paper: 256), batch 8 queries (paper: 16), 4 hard negatives (paper: 10) mined
-#     from 200 candidates refreshed every 160 queries (paper: 1000 / 4000). From random initialisation
-#     and at these learning rates the model changes so fast that a cache kept for 800 queries holds
-#     stale descriptors whose "hard" negatives are easy (the triplet term drops to 0 within 20 steps and
-#     the ground descriptors collapse onto a few tiles); refreshing every 20 steps costs ~15 % more time;
-#   - voxels of 1 m (the official KITTI-360 clouds were pre-downsampled at 0.5 m, nuScenes at 2 m),
-#     LiDAR cropped to 60 m;
-#   - learning rates 10x the paper's (random initialisation, a few hundred steps instead of many
-#     epochs from ImageNet weights), 2 epochs.
-# The model itself is the paper's (configs/model/*.yaml).
+# AGPlace on the built-in synthetic town (make demo): the paper's model, trained from random
+# initialisation on a laptop CPU in about five minutes. What differs from the paper's recipe, and why
+# (measurements in docs/training.md):
+#   - the cloud is rotated north-up with the frame's heading and cropped to the tile's footprint
+#     (data.north_up, data.crop_to_tile): the network is given the rotation between scan and tile
+#     instead of having to learn it, and sees the geometry the tile shows;
+#   - each training cloud and its tiles are turned by a random symmetry of the square
+#     (data.augment_symmetry): ~1,200 training frames are few places; the symmetries make new ones with
+#     the same correspondence;
+#   - voxels carry their position relative to the sensor (model.voxel_features: position): sparse
+#     convolutions and global pooling cannot tell where around the vehicle a wall is otherwise;
+#   - a symmetric InfoNCE term over the batch and the mined negatives next to MVMM + triplet
+#     (configs/model/loss_agplace_infonce.yaml): every other place in the batch pushes back from the first
+#     step, where the triplet's few mined negatives leave most of the batch without gradient;
+#   - sensor dropout 0.2 (model.sensor_dropout): a fifth of the training queries lose the camera or the
+#     LiDAR, so each branch must carry the place on its own;
+#   - CPU sizes: 64 px query images (paper: 256 px), tiles centre-cropped 256 of 320 then resized to
+#     64 px (paper: 256), batch 16, 2 hard negatives (paper: 10) mined from 200 candidates refreshed every
+#     160 queries (paper: 1000 / 4000), 1 m voxels (the clouds are pre-averaged on the same 1 m grid in
+#     the loader workers), learning rates 10x the paper's, 3 epochs.
+# The model itself is the paper's (configs/model/*.yaml), with 4 voxel input channels.
 seed_everything: 0
 model:
-  ground: model/ground_agplace.yaml
+  ground: model/ground_agplace_position.yaml
   aerial: model/aerial_sat_road.yaml
-  loss: model/loss_agplace.yaml
+  loss: model/loss_agplace_infonce.yaml
   voxel_size: 1.0
+  voxel_features: [ones, position]
   n_candidates: 200
   refresh_every: 160
-  n_negatives: 4
+  n_negatives: 2
   exclusion_radius: 25.0
   lr_image: 1.0e-4
   lr_voxel: 1.0e-3
   lr_aerial: 1.0e-4
+  sensor_dropout: 0.2
   eval_threshold: 25.0
 data:
   root: data/synthtown-demo-ag
@@ -31,15 +41,21 @@ data:
   val_ratio: 0.1
   image_short_side: 64
   tile_crop: 256
-  tile_resize: 96
+  tile_resize: 64
   max_range: 60.0
-  batch_size: 8
+  north_up: true
+  crop_to_tile: true
+  crop_margin: 0.0
+  grid_downsample: 1.0
+  augment_symmetry: true
+  cache_tiles: true
+  batch_size: 16
   eval_batch_size: 32
   num_workers: 2
 trainer:
   accelerator: auto
   devices: 1
-  max_epochs: 2
+  max_epochs: 3
   gradient_clip_val: 1.0
   log_every_n_steps: 10
   num_sanity_val_steps: 0

@@ -30,6 +30,12 @@ POSITION_SCALE = 10.0
 _MAX_ABS_COORD = 2**40
 
 
+def feature_width(features: Sequence[str]) -> int:
+    """Number of feature columns ``voxelize`` produces for ``features`` (what the backbone's
+    ``in_channels`` must be)."""
+    return sum(3 if f in ("offset", "position") else 1 for f in features)
+
+
 def _column_feature(features: tuple[str, ...], column: int) -> int:
     """Index in ``features`` of the feature that produces feature column ``column``."""
     widths = [3 if f in ("offset", "position") else 1 for f in features]
