@@ -174,7 +174,7 @@ def test_short_run_learns(ag_tiny):
           f"{before['val/R@1']:.1f}/{before['val/R@5']:.1f}/{before['val/R@10']:.1f} -> trained "
           f"{after[1]:.1f}/{after[5]:.1f}/{after[10]:.1f}; chance {chance[1]:.1f}/{chance[5]:.1f}/{chance[10]:.1f}; "
           f"geometric baseline (both) {geo.recall[1]:.1f}/{geo.recall[5]:.1f}/{geo.recall[10]:.1f}; "
-          f"distinct top-1 {last_val.get('val_distinct_top1')}, warnings {diag.warnings}")
+          f"distinct top-1 {last_val.get('distinct_top1')}, warnings {diag.warnings}")
     assert loss_after < 0.8 * loss_before, (loss_before, loss_after)
     assert after[1] > before["val/R@1"] + 10.0, (before, after)
     assert after[1] > chance[1] + 20.0, (chance, after)
