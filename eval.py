@@ -160,6 +160,16 @@ def _loader(ds, batch_size: int, workers: int) -> DataLoader:
     return DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=workers)
 
 
+def _database(args, ds, queries: list) -> list:
+    """The database items: the split's own frames (``frames``) or the dataset's grid (``grid``)."""
+    if args.database != "grid":
+        return queries
+    try:
+        return load_grid(ds)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+
+
 def _model_selection(ckpt_info: dict, val_ratio: float) -> dict:
     """How the checkpoint was chosen (ModelCheckpoint's monitor and best score): agplace selects on a
     validation split carved from the training frames, never on the test split."""
@@ -422,13 +432,7 @@ def _baseline_main(args, overrides: list[str]) -> dict:
         raise SystemExit(f"error: --maptype: {ds.root / 'meta.json'}: {e}") from None
     q_seq = np.array([f.seq for f in queries])
     seqs = np.unique(q_seq)
-    if args.database == "grid":
-        try:
-            db_items = load_grid(ds)
-        except ValueError as e:
-            raise SystemExit(f"error: {e}") from None
-    else:
-        db_items = queries
+    db_items = _database(args, ds, queries)
     thresholds = sorted(set(args.thresholds))
     main_t = thresholds[-1]
     q_xy = np.array([f.xy for f in queries], np.float64)
@@ -505,13 +509,7 @@ def main(argv=None) -> dict:
     if emb_seq not in seqs:
         raise SystemExit(f"error: --embedding-seq {emb_seq}: no {args.split} queries in that drive (drives: "
                          f"{', '.join(map(str, seqs))})")
-    if args.database == "grid":
-        try:
-            db_items = load_grid(ds)
-        except ValueError as e:
-            raise SystemExit(f"error: {e}") from None
-    else:
-        db_items = queries
+    db_items = _database(args, ds, queries)
     bs = args.batch_size or dm.hparams.eval_batch_size
     workers = dm.hparams.num_workers if args.num_workers is None else args.num_workers
     thresholds = sorted(set(args.thresholds))
