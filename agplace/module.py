@@ -226,8 +226,8 @@ class AGPlaceModule(pl.LightningModule):
                   {"params": [p for p in self.loss.parameters() if p.requires_grad], "lr": hp.lr_image,
                    "name": "loss"}]
         groups = [g for g in groups if g["params"]]
-        # the fused kernel updates every parameter in one pass: on the CPU the per-tensor loop took ~1 s a
-        # step for AGPlace's 19 M parameters, about as long as the forward and backward passes together
+        # the fused kernel updates every parameter in one pass: for 19 M parameters on a 2-core CPU the
+        # per-tensor loop took 1.6 s an update and the fused kernel 0.08 s (micro-benchmark, machine loaded)
         fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point
                     for g in groups for p in g["params"])
         optimizer = torch.optim.Adam(groups, weight_decay=hp.weight_decay, fused=fused)
