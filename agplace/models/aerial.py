@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from agplace.models.image_backbone import ImageBackbone
-from agplace.models.pooling import GeM2d
+from agplace.models.pooling import GeM2d, grid_gem2d
 
 FUSE_MODES = ("mean",)
 
@@ -27,6 +27,9 @@ class AerialEncoder(nn.Module):
         layers: ResNet stages kept: 3 (through layer3, 256 channels, official) or 4 (layer4, 512).
         out_dim: descriptor width (256, the ground descriptor's).
         gem_p: initial GeM exponent (learnable).
+        grid: 1 (GeM over the whole map, the paper's) or G > 1: GeM over each cell of a G x G grid,
+            concatenated (C * G^2 wide) before the MLP, so the descriptor keeps the tile's layout; the
+            counterpart of :class:`agplace.models.FusionManifold`'s ``grid`` on the ground side.
 
     Attributes:
         out_channels: descriptor width.
@@ -38,22 +41,31 @@ class AerialEncoder(nn.Module):
         layers: int = 3,
         out_dim: int = 256,
         gem_p: float = 3.0,
+        grid: int = 1,
     ) -> None:
         super().__init__()
         if layers not in (3, 4):
             raise ValueError(f"AerialEncoder layers must be 3 or 4, got {layers}")
+        if grid < 1:
+            raise ValueError(f"AerialEncoder grid must be >= 1, got {grid}")
         self.backbone = ImageBackbone(weights, layers=layers)
         width = self.backbone.out_channels
         self.pool = GeM2d(width, p=gem_p)
+        self.grid = int(grid)
         # Official MLP: the first Linear already maps to out_dim.
         self.mlp = nn.Sequential(
-            nn.Linear(width, out_dim), nn.LayerNorm(out_dim), nn.ReLU(), nn.Linear(out_dim, out_dim)
+            nn.Linear(width * self.grid**2, out_dim), nn.LayerNorm(out_dim), nn.ReLU(), nn.Linear(out_dim, out_dim)
         )
         self.out_channels = int(out_dim)
 
     def forward(self, tiles: Tensor) -> Tensor:
         """tiles [B, 3, H, W] (ImageNet-normalised) -> unit descriptors [B, out_dim]."""
-        return F.normalize(self.mlp(self.pool(self.backbone(tiles)[-1])), dim=-1)
+        features = self.backbone(tiles)[-1]
+        if self.grid == 1:
+            pooled = self.pool(features)
+        else:
+            pooled = grid_gem2d(features, self.pool.p, self.grid, self.pool.eps)
+        return F.normalize(self.mlp(pooled), dim=-1)
 
 
 class AerialModel(nn.Module):

@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from torchdiffeq import odeint, odeint_adjoint
 
 from agplace.models.pooling import projection
-from agplace.sparse import SparseTensor, global_avg_pool
+from agplace.sparse import SparseTensor, global_avg_pool, grid_avg_pool
 
 FIXED_STEP_METHODS = ("euler", "midpoint", "heun2", "heun3", "rk4", "explicit_adams", "implicit_adams")
 """torchdiffeq solvers on a fixed grid: they take ``step_size``."""
@@ -194,6 +194,12 @@ class FusionManifold(nn.Module):
         dim: fusion width C (official: 256).
         direction: ``"last_to_first"`` (the paper, L -> 1) or ``"first_to_last"``; fixed into
             :attr:`order` at construction.
+        grid: the 3D side's pooling: 1 (the paper's eq. 6, global average) or G > 1, the average over
+            each cell of a G x G grid on the ground around the sensor (:func:`agplace.sparse.grid_avg_pool`),
+            so the 3D chart sees where structures lie (its input is then C_l * G^2 wide). Meant for
+            north-up clouds cropped to the tile's footprint, whose layout the aerial tile shares.
+        grid_half_width: half the side of the gridded square, in metres (the tile footprint's half width).
+        voxel_size: the voxel edge in metres (the module's ``voxel_size``), to place the grid.
 
     Attributes:
         order: level indices in processing order; e_fuse is the end state of ``order[-1]``.
@@ -208,8 +214,21 @@ class FusionManifold(nn.Module):
         update: Callable[[int], StateUpdate] | Sequence[StateUpdate] = ODEUpdate,
         dim: int = 256,
         direction: str = "last_to_first",
+        grid: int = 1,
+        grid_half_width: float | None = None,
+        voxel_size: float | None = None,
     ) -> None:
         super().__init__()
+        self.grid = int(grid)
+        if self.grid < 1:
+            raise ValueError(f"grid must be >= 1, got {grid}")
+        if self.grid > 1 and not (grid_half_width and grid_half_width > 0 and voxel_size and voxel_size > 0):
+            raise ValueError(
+                f"grid {self.grid} needs a positive grid_half_width (metres) and voxel_size, "
+                f"got {grid_half_width} and {voxel_size}"
+            )
+        self.grid_half_width = float(grid_half_width) if grid_half_width else None
+        self.voxel_size = float(voxel_size) if voxel_size else None
         self.channels_2d = tuple(int(c) for c in channels_2d)
         self.channels_3d = tuple(int(c) for c in channels_3d)
         if not self.channels_2d or len(self.channels_2d) != len(self.channels_3d):
@@ -221,7 +240,7 @@ class FusionManifold(nn.Module):
         self.direction = direction
         self.order = level_order(len(self.channels_2d), direction)
         self.charts_2d = nn.ModuleList(projection(c, self.dim) for c in self.channels_2d)
-        self.charts_3d = nn.ModuleList(projection(c, self.dim) for c in self.channels_3d)
+        self.charts_3d = nn.ModuleList(projection(c * self.grid**2, self.dim) for c in self.channels_3d)
         self.updates = nn.ModuleList(self._build_updates(update))
 
     def _build_updates(self, update: Callable[[int], StateUpdate] | Sequence[StateUpdate]) -> list[nn.Module]:
@@ -271,12 +290,19 @@ class FusionManifold(nn.Module):
         state: Tensor | None = None
         for level in self.order:
             f_2d = maps_2d[level].mean(dim=(2, 3))  # eq. 6, global average pooling
-            f_3d = global_avg_pool(maps_3d[level])
+            f_3d = self._pool_3d(maps_3d[level])
             charts = torch.stack([self.charts_2d[level](f_2d), self.charts_3d[level](f_3d)], dim=1)
             momentum = charts.sum(dim=1)  # eq. 5
             start = momentum if state is None else momentum + state  # eq. 4
             state = self.updates[level](start, charts)  # eq. 8
         return state
 
+    def _pool_3d(self, x: SparseTensor) -> Tensor:
+        """[B, C] (global average) or [B, C * grid^2] (per ground cell)."""
+        if self.grid == 1:
+            return global_avg_pool(x)
+        return grid_avg_pool(x, self.grid, self.grid_half_width / self.voxel_size)
+
     def extra_repr(self) -> str:
-        return f"dim={self.dim}, direction={self.direction!r}, order={self.order}"
+        grid = f", grid={self.grid}, grid_half_width={self.grid_half_width}" if self.grid > 1 else ""
+        return f"dim={self.dim}, direction={self.direction!r}, order={self.order}{grid}"

@@ -38,6 +38,17 @@ def gem2d(x: Tensor, p: Tensor | float, eps: float = 1e-6) -> Tensor:
     return pooled.to(x.dtype)
 
 
+def grid_gem2d(x: Tensor, p: Tensor | float, grid: int, eps: float = 1e-6) -> Tensor:
+    """GeM over each cell of a ``grid`` x ``grid`` partition of the map, [B, C * grid^2].
+
+    The output is the [B, C, grid, grid] map flattened (rows top to bottom, as the image); ``grid=1``
+    is :func:`gem2d`. Computed in float32 at least, as :func:`gem2d`.
+    """
+    work = x.to(torch.promote_types(x.dtype, torch.float32))
+    pooled = nn.functional.adaptive_avg_pool2d(work.clamp(min=eps).pow(p), grid).pow(1.0 / p)
+    return pooled.flatten(1).to(x.dtype)
+
+
 class GeM2d(nn.Module):
     """GeM pooling of a 2D map with a learnable exponent, optionally projected to ``out_channels``.
 

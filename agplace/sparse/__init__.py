@@ -31,6 +31,8 @@ from agplace.sparse.nn import (
     global_avg_pool,
     global_max_pool,
     global_sum_pool,
+    grid_avg_pool,
+    grid_cells,
 )
 from agplace.sparse.tensor import SparseTensor
 from agplace.sparse.voxelize import VOXEL_FEATURES, voxelize
@@ -62,6 +64,8 @@ __all__ = [
     "global_avg_pool",
     "global_max_pool",
     "global_sum_pool",
+    "grid_avg_pool",
+    "grid_cells",
     "kernel_offsets",
     "sparse_conv",
     "strided_map",

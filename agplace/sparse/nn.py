@@ -91,6 +91,40 @@ def gem_pool(x: SparseTensor, p: Tensor | float, eps: float = 1e-6) -> Tensor:
     return torch.where(present, root, torch.zeros_like(root))
 
 
+def grid_cells(x: SparseTensor, grid: int, half_width: float) -> Tensor:
+    """Cell of each voxel in a ``grid`` x ``grid`` partition of the square [-half_width, half_width]^2
+    (x east, y north, in input-voxel units, centred on the sensor), int64 [N] in ``[0, grid^2)``.
+
+    Cells are numbered row-major from the north-west corner, rows north to south and columns west to
+    east: a north-up image's order, so cell k of a cloud and cell k of its aerial tile cover the same
+    ground. Voxels outside the square fall into the nearest border cell.
+    """
+    if grid < 1:
+        raise ValueError(f"grid must be >= 1, got {grid}")
+    if not half_width > 0:
+        raise ValueError(f"half_width must be positive, got {half_width}")
+    s = x.stride
+    centre = x.coords[:, 1:3].to(torch.float64) * s + 0.5 * s  # voxel centres, input-voxel units
+    cell = ((centre + half_width) * (grid / (2.0 * half_width))).floor().long().clamp(0, grid - 1)
+    row = grid - 1 - cell[:, 1]
+    return row * grid + cell[:, 0]
+
+
+def grid_avg_pool(x: SparseTensor, grid: int, half_width: float) -> Tensor:
+    """Mean of the features per item and ground cell (:func:`grid_cells`), [B, C * grid^2].
+
+    The output is the [B, C, grid, grid] map (a north-up image's layout) flattened; an empty cell is
+    zeros. ``grid=1`` is :func:`global_avg_pool`. Global pooling forgets where around the vehicle a
+    structure is; a coarse grid keeps the layout that an aerial tile shows.
+    """
+    cells = grid * grid
+    index = x.batch_index * cells + grid_cells(x, grid, half_width)
+    sums = x.feats.new_zeros(x.batch_size * cells, x.num_channels).index_add(0, index, x.feats)
+    counts = torch.bincount(index, minlength=x.batch_size * cells).to(x.feats.dtype)
+    means = sums / counts.clamp(min=1)[:, None]  # [B * cells, C]
+    return means.view(x.batch_size, cells, x.num_channels).transpose(1, 2).reshape(x.batch_size, -1)
+
+
 class GlobalAvgPool(nn.Module):
     def forward(self, x: SparseTensor) -> Tensor:
         return global_avg_pool(x)
