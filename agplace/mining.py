@@ -109,6 +109,11 @@ class HardNegativeMiner:
         n_negatives: negatives per query (official: 10).
         exclusion_radius: metres; no negative lies within it (official: 25).
         seed: seed of the candidate draws and fills.
+        n_near: extra negatives per query drawn at random among the database tiles between
+            ``exclusion_radius`` and ``exclusion_radius + near_band`` metres away, appended after the mined
+            ones (0: none, the official mining). A random cache seldom holds the tiles just beyond the
+            radius, along the same street, which are the ones a coarse descriptor confuses with the query.
+        near_band: width in metres of the ring the near negatives come from.
     """
 
     def __init__(
@@ -120,6 +125,8 @@ class HardNegativeMiner:
         n_negatives: int = 10,
         exclusion_radius: float = 25.0,
         seed: int = 0,
+        n_near: int = 0,
+        near_band: float = 15.0,
     ) -> None:
         xy = _as_xy("db_xy", db_xy)
         if len(xy) == 0:
@@ -129,6 +136,8 @@ class HardNegativeMiner:
                 f"n_candidates, refresh_every and n_negatives must be >= 1, got {n_candidates}, "
                 f"{refresh_every}, {n_negatives}"
             )
+        if n_near < 0 or not near_band > 0:
+            raise ValueError(f"n_near must be >= 0 and near_band positive, got {n_near} and {near_band}")
         if exclusion_radius < 0:
             raise ValueError(f"exclusion_radius must be >= 0, got {exclusion_radius}")
         if not callable(embed):
@@ -139,6 +148,7 @@ class HardNegativeMiner:
         self.refresh_every = int(refresh_every)
         self.n_negatives = int(n_negatives)
         self.exclusion_radius = float(exclusion_radius)
+        self.n_near, self.near_band = int(n_near), float(near_band)
         self.generator = torch.Generator().manual_seed(int(seed))
         self.candidate_indices: Tensor | None = None  # [M] long, CPU
         self.candidate_desc: Tensor | None = None  # [M, C]
@@ -171,7 +181,8 @@ class HardNegativeMiner:
             query_xy: [B, 2] metric query positions.
 
         Returns:
-            LongTensor [B, n_negatives] of database indices on ``query_desc``'s device.
+            LongTensor [B, n_negatives + n_near] of database indices on ``query_desc``'s device: the mined
+            negatives, then the near ones.
         """
         if query_desc.dim() != 2:
             raise ValueError(f"query_desc must have shape [B, C], got {list(query_desc.shape)}")
@@ -200,8 +211,23 @@ class HardNegativeMiner:
         n_valid = far.sum(1).clamp(max=k).cpu()
         if k < self.n_negatives or bool((n_valid < k).any()):
             out = self._fill(out, n_valid, q_xy)
+        if self.n_near:
+            out = torch.cat([out, self._near(q_xy).to(device)], dim=1)
         self.queries_since_refresh += b
         return out
+
+    def _near(self, q_xy: Tensor) -> Tensor:
+        """[B, n_near] random database tiles in the ring (exclusion_radius, exclusion_radius + near_band]
+        around each query; where the ring is empty, the nearest tiles beyond the radius instead."""
+        dist = torch.cdist(q_xy, self.db_xy)  # [B, Nd]
+        far = dist > self.exclusion_radius
+        ring = far & (dist <= self.exclusion_radius + self.near_band)
+        # a random key per tile; tiles outside the ring sort after it by distance, the excluded ones last
+        key = torch.rand(dist.shape, generator=self.generator, dtype=torch.float64)
+        key = torch.where(ring, key, torch.where(far, 1.0 + dist, torch.full_like(dist, float("inf"))))
+        if bool((~far).all(dim=1).any()):
+            raise ValueError(f"a query has no database tile farther than {self.exclusion_radius} m: no near negative")
+        return torch.topk(key, min(self.n_near, key.shape[1]), dim=1, largest=False).indices
 
     def _fill(self, mined: Tensor, n_valid: Tensor, q_xy: Tensor) -> Tensor:
         """Complete rows with random far database tiles: ``mined`` [B, k<=n_negatives] -> [B, n_negatives]."""

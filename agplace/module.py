@@ -40,6 +40,10 @@ class AGPlaceModule(pl.LightningModule):
         warmup_steps / cosine_schedule: a linear learning-rate warm-up over the first steps, then (with
             ``cosine_schedule``) a cosine decay to zero at the last training step; off by default (the paper
             trains at constant rates).
+        n_near_negatives / near_band: per query, this many more negatives drawn at random from the training
+            tiles between ``exclusion_radius`` and ``exclusion_radius + near_band`` metres away (the miner's
+            ``n_near``): the same street just beyond the radius, which the random candidate cache seldom
+            holds (0: off, the paper's mining).
         sensor_dropout: probability that a training query loses one sensor (the camera zeroed or the cloud
             emptied, each half of the time, as eval's ``--drop`` does), so that each branch must carry the
             place on its own and a failing sensor at test time is a condition seen in training (0: off).
@@ -54,7 +58,7 @@ class AGPlaceModule(pl.LightningModule):
                  lr_image: float = 1e-5, lr_voxel: float = 1e-4, lr_aerial: float = 1e-5, weight_decay: float = 0.0,
                  eval_threshold: float = 25.0, ks: tuple[int, ...] = (1, 5, 10), mining_seed: int = 0,
                  warmup_steps: int = 0, cosine_schedule: bool = False, sensor_dropout: float = 0.0,
-                 diagnostics: bool = True) -> None:
+                 n_near_negatives: int = 0, near_band: float = 15.0, diagnostics: bool = True) -> None:
         super().__init__()
         if not 0.0 <= sensor_dropout <= 1.0:
             raise ValueError(f"sensor_dropout must lie in [0, 1], got {sensor_dropout}")
@@ -65,6 +69,10 @@ class AGPlaceModule(pl.LightningModule):
         if backbone is not None and getattr(backbone, "in_channels", width) != width:
             raise ValueError(f"voxel_features {list(voxel_features)} give {width} channels but the voxel backbone's "
                              f"in_channels is {backbone.in_channels}: make them agree (e.g. in_channels: {width})")
+        fusion = getattr(ground, "fusion", None)
+        if getattr(fusion, "grid", 1) > 1 and abs(fusion.voxel_size - voxel_size) > 1e-9:
+            raise ValueError(f"the fusion manifold's grid is placed with voxel_size {fusion.voxel_size} but the "
+                             f"module voxelises at {voxel_size}: make them agree")
         self.save_hyperparameters(ignore=["ground", "aerial", "loss"])
         self.ground = ground
         self.aerial = aerial
@@ -101,7 +109,8 @@ class AGPlaceModule(pl.LightningModule):
         self._train_xy = torch.as_tensor(dm.train_xy, dtype=torch.float64)
         self.miner = HardNegativeMiner(dm.train_xy, self._embed_train_tiles, n_candidates=hp.n_candidates,
                                        refresh_every=hp.refresh_every, n_negatives=hp.n_negatives,
-                                       exclusion_radius=hp.exclusion_radius, seed=hp.mining_seed)
+                                       exclusion_radius=hp.exclusion_radius, seed=hp.mining_seed,
+                                       n_near=hp.n_near_negatives, near_band=hp.near_band)
         self._sensor_gen = torch.Generator().manual_seed(hp.mining_seed + 1)
 
     # ------------------------------------------------------------------------------------------ training

@@ -148,3 +148,33 @@ def test_miner_shape_errors():
         )
     with pytest.raises(ValueError, match="db_xy"):
         HardNegativeMiner(np.zeros((5, 3)), _Embed(5))
+
+
+def test_near_negatives_come_from_the_ring_beyond_the_radius():
+    xy = torch.stack([torch.arange(200.0) * 2.0, torch.zeros(200)], 1).double()  # a straight street, 2 m apart
+    miner = HardNegativeMiner(xy, lambda i: torch.randn(len(i), 8), n_candidates=30, n_negatives=2,
+                              exclusion_radius=25.0, n_near=3, near_band=10.0, seed=0)
+    queries = [0, 100, 199]
+    out = miner.mine(torch.randn(3, 8), xy[queries])
+    assert out.shape == (3, 5)
+    dist = (xy[out] - xy[queries][:, None]).norm(dim=-1)
+    assert (dist > 25.0).all()
+    near = dist[:, 2:]
+    assert (near <= 35.0).all() and len(set(out[1, 2:].tolist())) == 3
+    # another draw picks other tiles of the ring (random, not always the nearest), seeded
+    draws = {tuple(miner.mine(torch.randn(3, 8), xy[queries])[1, 2:].tolist()) for _ in range(5)}
+    assert len(draws) > 1
+    again = HardNegativeMiner(xy, lambda i: torch.zeros(len(i), 8), n_candidates=30, n_negatives=2,
+                              n_near=3, near_band=10.0, seed=0)
+    first = HardNegativeMiner(xy, lambda i: torch.zeros(len(i), 8), n_candidates=30, n_negatives=2,
+                              n_near=3, near_band=10.0, seed=0)
+    assert torch.equal(again.mine(torch.zeros(3, 8), xy[queries]), first.mine(torch.zeros(3, 8), xy[queries]))
+
+
+def test_near_negatives_fall_back_to_the_nearest_far_tiles():
+    xy = torch.tensor([[0.0, 0.0], [1.0, 0.0], [60.0, 0.0], [80.0, 0.0]]).double()  # empty ring around 0
+    miner = HardNegativeMiner(xy, lambda i: torch.randn(len(i), 4), n_candidates=4, n_negatives=1,
+                              n_near=1, near_band=10.0)
+    assert miner.mine(torch.randn(1, 4), xy[:1])[0, 1].item() == 2
+    with pytest.raises(ValueError, match="n_near"):
+        HardNegativeMiner(xy, lambda i: i, n_near=-1)
