@@ -89,12 +89,13 @@ demo: setup
 	    --trainer.enable_progress_bar $$([ -t 2 ] && echo true || echo false) && \
 	  ls -t $(DEMO_RUN)/logs/version_*/checkpoints/best-*.ckpt | head -n 1 > $(DEMO_RUN)/done; fi
 	@# the test split: satellite, road map and both; full sensors, camera failing, LiDAR failing; next to
-	@# chance and the non-learned geometric baseline. A report newer than the training marker is reused.
-	@if [ $(DEMO_REPORT)/metrics.json -nt $(DEMO_RUN)/done ]; then \
+	@# chance and the non-learned geometric baseline; each cloud and tile described under the 8 symmetries
+	@# of the square (--tta dihedral). A report newer than the training marker and this Makefile is reused.
+	@if [ $(DEMO_REPORT)/metrics.json -nt $(DEMO_RUN)/done ] && [ $(DEMO_REPORT)/metrics.json -nt Makefile ]; then \
 	  echo "[demo] evaluation already done:"; cat $(DEMO_REPORT)/table.txt; echo; echo "report: $(DEMO_REPORT)"; else \
 	  echo "[demo] evaluating $$(cat $(DEMO_RUN)/done) on the test split"; \
 	  $(PY) eval.py --config configs/synthtown.yaml --ckpt "$$(cat $(DEMO_RUN)/done)" --data.root $(DEMO_AG) \
-	    --split test --maptype satellite roadmap both --drop none image lidar --thresholds 10 25 --baseline geometric \
+	    --split test --maptype satellite roadmap both --drop none image lidar --thresholds 10 25 --baseline geometric --tta dihedral \
 	    --out $(DEMO_REPORT) $$([ -t 2 ] || echo --quiet); fi
 
 test: setup

@@ -13,6 +13,11 @@ the dataset was built with (``grid``, deployment style). Several map types and d
 the descriptor extraction. A query is found at K when one of its top-K tiles lies within the threshold
 (25 m in the paper); queries without any database entry that close are left out and counted.
 
+``--tta dihedral`` describes each north-up cloud and each tile under the 8 symmetries of the square
+(quarter turns, with and without a mirror; the transforms ``data.augment_symmetry`` trains with) and joins
+the descriptors, so a pair's score is the mean of its 8 scores: test-time augmentation, 8x the extraction
+time (agplace.evaluation.extract).
+
 ``--baseline geometric`` evaluates the non-learned geometric baseline (agplace.baselines.geometric: a LiDAR
 occupancy raster, rotated north-up with the manifest's heading, matched against each tile's edges by
 normalised cross-correlation over small shifts) on the same queries and database. Without ``--ckpt`` it
@@ -55,7 +60,7 @@ from agplace.baselines.geometric import (
 from agplace.data import GroundDataset, TileDataset, collate, load_grid
 from agplace.evaluation import average_recall_over_pairs, chance_recall, recall_table, recall_table_from_scores
 from agplace.evaluation.checkpoint import CheckpointMismatch, build_from_config, load_weights
-from agplace.evaluation.extract import DROPS, aerial_descriptors, fuse_aerial, ground_descriptors
+from agplace.evaluation.extract import DROPS, TTA_SYMMETRIES, aerial_descriptors, fuse_aerial, ground_descriptors
 from agplace.evaluation.plots import embed_2d, embedding_plot, recall_curve, retrieval_examples
 from agplace.evaluation.report import SENSORS, git_state, recall_table_text, write_json, write_per_query_csv
 from datasets_tools.kitti360_format import atomic_write_text
@@ -83,6 +88,10 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, list[str]]:
                         "(default: both when the model has several, else its only one)")
     p.add_argument("--drop", nargs="+", default=["none"], choices=DROPS,
                    help="sensor failure: none, image (camera zeroed), lidar (empty cloud); several allowed")
+    p.add_argument("--tta", default="none", choices=tuple(TTA_SYMMETRIES),
+                   help="test-time symmetries: none, or dihedral (each north-up cloud and each tile described "
+                        "under the 8 symmetries of the square and the descriptors joined, 8x the extraction "
+                        "time; for models trained with data.augment_symmetry; default: none)")
     p.add_argument("--thresholds", nargs="+", type=float, default=[25.0],
                    help="positive distances in metres (default: 25); tables and plots use the largest")
     p.add_argument("--ks", nargs="+", type=int, default=[1, 5, 10], help="K of recall@K (default: 1 5 10)")
@@ -509,6 +518,10 @@ def main(argv=None) -> dict:
     if emb_seq not in seqs:
         raise SystemExit(f"error: --embedding-seq {emb_seq}: no {args.split} queries in that drive (drives: "
                          f"{', '.join(map(str, seqs))})")
+    symmetries = TTA_SYMMETRIES[args.tta]
+    if len(symmetries) > 1 and not dm.point_tf.north_up:
+        raise SystemExit(f"error: --tta {args.tta} needs north-up clouds (data.north_up: true): turning a cloud in "
+                         "the vehicle frame and a north-up tile alike changes how they correspond")
     db_items = _database(args, ds, queries)
     bs = args.batch_size or dm.hparams.eval_batch_size
     workers = dm.hparams.num_workers if args.num_workers is None else args.num_workers
@@ -523,9 +536,10 @@ def main(argv=None) -> dict:
     print(f"{args.split} split of {ds.root}: {len(queries)} queries in {len(seqs)} drives; database "
           f"{args.database}: {len(db_items)} tiles; device {module.device}", flush=True)
     aerial = aerial_descriptors(module, _loader(TileDataset(db_items, needed, dm.tile_tf), bs, workers), needed,
-                                progress, desc=f"aerial ({args.database})")
+                                progress, desc=f"aerial ({args.database})", symmetries=symmetries)
     ground_ds = GroundDataset(queries, dm.image_tf, dm.point_tf)
-    ground = {d: ground_descriptors(module, _loader(ground_ds, bs, workers), d, progress, desc=f"ground, drop {d}")
+    ground = {d: ground_descriptors(module, _loader(ground_ds, bs, workers), d, progress, desc=f"ground, drop {d}",
+                                    symmetries=symmetries)
               for d in args.drop}
     rows, csv_rows, tables = _score(args, module, aerial, ground, sets, queries, q_xy, d_xy, q_seq, thresholds, ks,
                                     table_ks)
@@ -545,6 +559,8 @@ def main(argv=None) -> dict:
     out = args.out or _default_out(args.ckpt, args.split, args.database)
     out.mkdir(parents=True, exist_ok=True)
     title = f"{ds.meta.get('dataset', ds.root.name)} {args.split}, database {args.database} ({len(db_items)} tiles)"
+    if len(symmetries) > 1:
+        title += f", test-time symmetries: {args.tta} ({len(symmetries)})"
     text = "\n\n".join(recall_table_text([*rows, *_table_rows(geo_rows), chance_row], ks, t, title)
                         for t in thresholds)
     csv_columns = ["maptype", "drop", "seq", "frame", "utm_e", "utm_n",
@@ -578,6 +594,7 @@ def main(argv=None) -> dict:
         "config": [str(Path(c).resolve()) for c in args.config], "git": git_state(ROOT),
         "thresholds_m": thresholds, "ks": ks, "device": str(module.device),
         "search": {"backend": args.backend, "index": args.index},
+        "test_time_symmetries": {"name": args.tta, "symmetries": list(symmetries)},
         "counts": {"queries": len(queries), "database": len(db_items), "drives": len(seqs),
                    "queries_with_positive": {f"{t:g}": int(first.results[t].queries) for t in thresholds}},
         "results": rows, "chance": {t: {"recall": {k: c[k] for k in ks}, "R@1%": c[k1]} for t, c in chance.items()},

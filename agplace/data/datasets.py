@@ -53,9 +53,10 @@ def dihedral_points(points: torch.Tensor, k: int) -> torch.Tensor:
 
 
 def dihedral_tile(tile: torch.Tensor, k: int) -> torch.Tensor:
-    """The same symmetry ``k`` applied to a north-up tile [C, H, W] (rows run south, columns east)."""
-    out = torch.rot90(tile, k % 4, dims=(1, 2))  # counter-clockwise as displayed, north up
-    return torch.flip(out, dims=(2,)) if k >= 4 else out
+    """The same symmetry ``k`` applied to a north-up tile [C, H, W] or a batch of them [B, C, H, W]
+    (rows run south, columns east)."""
+    out = torch.rot90(tile, k % 4, dims=(-2, -1))  # counter-clockwise as displayed, north up
+    return torch.flip(out, dims=(-1,)) if k >= 4 else out
 
 
 class TileDataset(Dataset):

@@ -1,5 +1,13 @@
 """Descriptor extraction for evaluation: ground queries (optionally with a failed sensor) and aerial tiles
-(one descriptor set per map type, fused afterwards), in dataset order, with progress bars."""
+(one descriptor set per map type, fused afterwards), in dataset order, with progress bars.
+
+Test-time symmetries (``symmetries``, e.g. :data:`TTA_SYMMETRIES` ``["dihedral"]``): each north-up cloud
+and each tile is described once per symmetry of the square (:func:`agplace.data.datasets.dihedral_points`
+and ``dihedral_tile``, the same transforms ``data.augment_symmetry`` trains with), and the unit
+descriptors are concatenated and divided by sqrt(n). The inner product of two such descriptors is the mean,
+over the symmetries, of the plain descriptors' inner products for the query and the tile turned alike;
+with the whole group, turning a query and its tile together leaves their score unchanged.
+"""
 
 from __future__ import annotations
 
@@ -11,33 +19,54 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
+from agplace.data.datasets import N_DIHEDRAL, dihedral_points, dihedral_tile
 from agplace.models import drop_image, drop_lidar
 
 if TYPE_CHECKING:  # agplace.module imports agplace.evaluation
     from agplace.module import AGPlaceModule
 
 DROPS = ("none", "image", "lidar")
+TTA_SYMMETRIES = {"none": (0,), "dihedral": tuple(range(N_DIHEDRAL))}
+"""Test-time symmetry sets by name: none, or the 8 symmetries of the square."""
+
+
+def _check_symmetries(symmetries: Sequence[int]) -> tuple[int, ...]:
+    out = tuple(int(k) for k in symmetries)
+    if not out or any(not 0 <= k < N_DIHEDRAL for k in out) or len(set(out)) != len(out):
+        raise ValueError(f"symmetries must be distinct integers in [0, {N_DIHEDRAL}), got {list(symmetries)}")
+    return out
+
+
+def _join(parts: list[torch.Tensor]) -> torch.Tensor:
+    """Per-symmetry descriptors [B, D] each -> [B, n D] / sqrt(n) (unit norm when each part is)."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1) / len(parts) ** 0.5
 
 
 @torch.no_grad()
 def ground_descriptors(module: AGPlaceModule, loader: DataLoader, drop: str = "none", progress: bool = True,
-                       desc: str = "ground") -> np.ndarray:
-    """Ground descriptors [N, D] float32 of every query in ``loader`` (row i = dataset index i).
+                       desc: str = "ground", symmetries: Sequence[int] = (0,)) -> np.ndarray:
+    """Ground descriptors [N, D x len(symmetries)] float32 of every query in ``loader`` (row i = dataset
+    index i).
 
     drop: ``"image"`` zeroes the camera, ``"lidar"`` empties the cloud (the paper's Table 2 sensor failure).
+    symmetries: the test-time symmetries of the (north-up) cloud, see the module docstring; (0,) = none.
     """
     if drop not in DROPS:
         raise ValueError(f"unknown drop {drop!r}; choose one of {DROPS}")
+    symmetries = _check_symmetries(symmetries)
     module.eval()
     out: np.ndarray | None = None
     for batch in tqdm(loader, desc=desc, disable=not progress, leave=False):
         images = batch["image"].to(module.device)
-        voxels = module.voxelize(batch["points"])
         if drop == "image":
             images = drop_image(images)
-        elif drop == "lidar":
-            voxels = drop_lidar(voxels)
-        d = module.ground(images, voxels).descriptor.float().cpu().numpy()
+        parts = []
+        for k in symmetries:
+            voxels = module.voxelize([dihedral_points(p, k) for p in batch["points"]] if k else batch["points"])
+            if drop == "lidar":
+                voxels = drop_lidar(voxels)
+            parts.append(module.ground(images, voxels).descriptor)
+        d = _join(parts).float().cpu().numpy()
         if out is None:
             out = np.zeros((len(loader.dataset), d.shape[1]), np.float32)
         out[batch["index"].numpy()] = d
@@ -48,13 +77,17 @@ def ground_descriptors(module: AGPlaceModule, loader: DataLoader, drop: str = "n
 
 @torch.no_grad()
 def aerial_descriptors(module: AGPlaceModule, loader: DataLoader, maptypes: Sequence[str], progress: bool = True,
-                       desc: str = "aerial") -> dict[str, np.ndarray]:
-    """Per-map-type unit descriptors {maptype: [N, D]} of every tile set in ``loader``."""
+                       desc: str = "aerial", symmetries: Sequence[int] = (0,)) -> dict[str, np.ndarray]:
+    """Per-map-type descriptors {maptype: [N, D x len(symmetries)]} of every tile set in ``loader``: the unit
+    descriptor of each symmetry of the tile, joined as the module docstring says ((0,) = none)."""
+    symmetries = _check_symmetries(symmetries)
     module.eval()
     out: dict[str, np.ndarray] = {}
     for batch in tqdm(loader, desc=desc, disable=not progress, leave=False):
         tiles = {m: batch["tiles"][m].to(module.device) for m in maptypes}
-        per_type = module.aerial.descriptors(tiles, maptypes)
+        turned = [module.aerial.descriptors({m: dihedral_tile(t, k) for m, t in tiles.items()}, maptypes)
+                  for k in symmetries]
+        per_type = {m: _join([p[m] for p in turned]) for m in maptypes}
         idx = batch["index"].numpy()
         for m, d in per_type.items():
             if m not in out:
@@ -66,6 +99,15 @@ def aerial_descriptors(module: AGPlaceModule, loader: DataLoader, maptypes: Sequ
 
 
 def fuse_aerial(module: AGPlaceModule, per_type: dict[str, np.ndarray], maptypes: Sequence[str]) -> np.ndarray:
-    """The aerial model's fusion of ``maptypes`` (e.g. satellite + road map, Table 6) -> [N, D]."""
-    fused = module.aerial.combine({m: torch.from_numpy(per_type[m]) for m in maptypes})
-    return fused.numpy().astype(np.float32)
+    """The aerial model's fusion of ``maptypes`` (e.g. satellite + road map, Table 6) -> [N, D x n].
+
+    Descriptors of n test-time symmetries ([N, D x n], from :func:`aerial_descriptors`) are fused per
+    symmetry (each block of D as the model fuses its own), then joined again."""
+    width = int(module.aerial.out_channels)
+    n = per_type[maptypes[0]].shape[1] // width
+    if n < 1 or per_type[maptypes[0]].shape[1] != n * width:
+        raise ValueError(f"aerial descriptors of width {per_type[maptypes[0]].shape[1]} are not a whole number "
+                         f"of the model's {width}-wide descriptors")
+    blocks = [module.aerial.combine({m: torch.from_numpy(per_type[m][:, j * width:(j + 1) * width]) for m in maptypes})
+              for j in range(n)]
+    return _join(blocks).numpy().astype(np.float32)
