@@ -4,14 +4,53 @@ Everything (model components, data, trainer, callbacks) comes from the YAML conf
 e.g. ``--trainer.max_epochs 5``, ``--trainer.strategy ddp --trainer.devices 2``, ``--data.root DIR``.
 ``python train.py fit --help`` lists every option; ``--print_config`` shows the resolved config.
 Checkpoints are selected on the validation split (``val/R@1``), never on the test split.
+A checkpoint given with ``--ckpt_path`` is loaded weights-only (``agplace.checkpoint_io``): a crafted file
+cannot run code, it is refused in one line.
 """
 
 from __future__ import annotations
 
+import sys
+
 from pytorch_lightning.cli import LightningCLI
 
+from agplace.checkpoint_io import UnsafeCheckpoint, allow_checkpoint_classes, load_checkpoint
 from agplace.data import AGDataModule
 from agplace.module import AGPlaceModule
+
+
+class AGPlaceCLI(LightningCLI):
+    """LightningCLI whose subcommands load ``--ckpt_path`` weights-only, after checking it with
+    :func:`agplace.checkpoint_io.load_checkpoint` (one line naming the file when it is refused)."""
+
+    def parse_arguments(self, parser, args) -> None:
+        super().parse_arguments(parser, args)
+        sub = self.config.get("subcommand")
+        ckpt = self.config[sub].get("ckpt_path") if sub else None
+        if ckpt:
+            if self.config[sub].get("weights_only") is False:
+                sys.exit(f"error: --weights_only false: {ckpt} is loaded weights-only (a checkpoint must not "
+                         "run code when it is read)")
+            try:
+                load_checkpoint(ckpt)
+            except (FileNotFoundError, UnsafeCheckpoint) as e:
+                sys.exit(f"error: --ckpt_path: {e}")
+
+    def _run(self, name: str, model, datamodule=None, **kwargs) -> None:
+        kwargs["weights_only"] = True
+        getattr(self.trainer, name)(model, datamodule=datamodule, **kwargs)
+
+    def fit(self, model, datamodule=None, **kwargs) -> None:
+        self._run("fit", model, datamodule, **kwargs)
+
+    def validate(self, model, datamodule=None, **kwargs) -> None:
+        self._run("validate", model, datamodule, **kwargs)
+
+    def test(self, model, datamodule=None, **kwargs) -> None:
+        self._run("test", model, datamodule, **kwargs)
+
+    def predict(self, model, datamodule=None, **kwargs) -> None:
+        self._run("predict", model, datamodule, **kwargs)
 
 
 def report(cli: LightningCLI) -> None:
@@ -30,8 +69,9 @@ def report(cli: LightningCLI) -> None:
 
 
 def main(args=None) -> LightningCLI:
-    cli = LightningCLI(AGPlaceModule, AGDataModule, seed_everything_default=0, args=args,
-                       save_config_kwargs={"overwrite": True})
+    allow_checkpoint_classes()
+    cli = AGPlaceCLI(AGPlaceModule, AGDataModule, seed_everything_default=0, args=args,
+                     save_config_kwargs={"overwrite": True})
     report(cli)
     return cli
 

@@ -1,9 +1,14 @@
 """``datasets_tools serve-tiles``: serve a local ``<maptype>/{z}/{x}/{y}.png`` pyramid over HTTP on
-127.0.0.1, so the ``xyz`` source (fetcher, retries, cache) runs for real against synthtown's tiles."""
+127.0.0.1, so the ``xyz`` source (fetcher, retries, cache) runs for real against synthtown's tiles.
+
+Only files inside the folder are served: every path is resolved (symbolic links followed) and refused
+unless it still lies under the folder. A client that hangs up before its tile is sent is one log line.
+"""
 
 from __future__ import annotations
 
 import re
+import sys
 import threading
 from functools import partial
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -13,25 +18,41 @@ _TILE = re.compile(r"^/(?P<maptype>[A-Za-z0-9_-]+)/(?P<z>\d+)/(?P<x>\d+)/(?P<y>\
 
 
 class TileHandler(BaseHTTPRequestHandler):
-    """GET /<maptype>/<z>/<x>/<y>.png -> the file, 404 when absent; nothing else is served."""
+    """GET /<maptype>/<z>/<x>/<y>.png -> the file, 404 when absent or outside the folder; nothing else is
+    served."""
 
     def __init__(self, *args, root: Path, quiet: bool = True, **kwargs) -> None:
-        self.root = root
+        self.root = root.resolve()
         self.quiet = quiet
         super().__init__(*args, **kwargs)
 
+    def tile_path(self, url_path: str) -> Path | None:
+        """The file a request names, resolved, or None when it is malformed, absent or leaves the folder
+        (a symbolic link inside it pointing out of it)."""
+        m = _TILE.match(url_path.split("?", 1)[0])
+        if not m:
+            return None
+        path = (self.root / m["maptype"] / m["z"] / m["x"] / f"{m['y']}.png").resolve()
+        if not path.is_relative_to(self.root) or not path.is_file():
+            return None
+        return path
+
     def do_GET(self) -> None:  # noqa: N802 (http.server's naming)
-        m = _TILE.match(self.path.split("?", 1)[0])
-        path = self.root / m["maptype"] / m["z"] / m["x"] / f"{m['y']}.png" if m else None
-        if path is None or not path.is_file():
+        path = self.tile_path(self.path)
+        if path is None:
             self.send_error(404, "no such tile")
             return
         data = path.read_bytes()
-        self.send_response(200)
-        self.send_header("Content-Type", "image/png")
-        self.send_header("Content-Length", str(len(data)))
-        self.end_headers()
-        self.wfile.write(data)
+        try:
+            self.send_response(200)
+            self.send_header("Content-Type", "image/png")
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+        except (BrokenPipeError, ConnectionResetError) as e:
+            self.close_connection = True
+            sys.stderr.write(f"serve-tiles: {self.client_address[0]}:{self.client_address[1]} disconnected before "
+                             f"{self.path} was sent ({type(e).__name__})\n")
 
     def log_message(self, fmt: str, *args) -> None:
         if not self.quiet:

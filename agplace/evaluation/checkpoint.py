@@ -11,8 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import torch
-
+from agplace.checkpoint_io import UnsafeCheckpoint, load_checkpoint
 from agplace.data import AGDataModule
 from agplace.module import AGPlaceModule
 
@@ -40,14 +39,11 @@ def load_weights(module: AGPlaceModule, ckpt: str | Path, configs: Sequence[str 
     """Load a Lightning checkpoint's ``state_dict`` into ``module`` (strict); returns the checkpoint's
     other entries (epoch, global_step, hyper_parameters, ...)."""
     ckpt = Path(ckpt)
-    if not ckpt.is_file():
-        raise FileNotFoundError(f"{ckpt}: checkpoint not found")
     try:
-        # Lightning checkpoints hold hyper-parameters and loop state besides tensors; they are the user's
-        # own training output, so the full unpickler is used
-        data = torch.load(ckpt, map_location="cpu", weights_only=False)
-    except Exception as e:  # noqa: BLE001 - any unpickling failure means the file is unusable
-        raise CheckpointMismatch(f"{ckpt}: not a readable PyTorch checkpoint ({type(e).__name__}: {e})") from None
+        # weights only: a crafted pickle cannot run code (agplace.checkpoint_io)
+        data = load_checkpoint(ckpt)
+    except UnsafeCheckpoint as e:
+        raise CheckpointMismatch(str(e)) from None
     if not isinstance(data, dict) or "state_dict" not in data:
         raise CheckpointMismatch(f"{ckpt}: no 'state_dict' (is it a Lightning checkpoint of train.py?)")
     theirs, ours = data["state_dict"], module.state_dict()

@@ -1,0 +1,128 @@
+"""Nothing runs that should not: checkpoints are loaded weights-only, serve-tiles stays inside its folder."""
+
+from __future__ import annotations
+
+import os
+import socket
+import struct
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+import torch
+
+from agplace.checkpoint_io import UnsafeCheckpoint, load_checkpoint
+from agplace.evaluation.checkpoint import CheckpointMismatch, load_weights
+from datasets_tools.serve import serve_in_thread
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class _CreatesFile:
+    """Unpickling this calls ``open(path, 'w')``: a stand-in for any code a crafted checkpoint could run."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (open, (str(self.path), "w"))
+
+
+@pytest.fixture()
+def evil_ckpt(tmp_path) -> tuple[Path, Path]:
+    marker = tmp_path / "pwned"
+    path = tmp_path / "evil.ckpt"
+    torch.save({"state_dict": {"weight": torch.zeros(1, 1), "bias": torch.zeros(1)}, "x": _CreatesFile(marker)},
+               path)
+    return path, marker
+
+
+def test_crafted_checkpoint_is_refused_by_eval_loading(evil_ckpt):
+    path, marker = evil_ckpt
+    with pytest.raises(CheckpointMismatch, match="refused.*io.open") as e:
+        load_weights(torch.nn.Linear(1, 1), path)
+    assert "\n" not in str(e.value) and str(path) in str(e.value)
+    assert not marker.exists()
+    with pytest.raises(UnsafeCheckpoint):
+        load_checkpoint(path)
+    assert not marker.exists()
+
+
+def test_crafted_checkpoint_is_refused_by_train_resume(evil_ckpt, ag_tiny):
+    import train
+
+    path, marker = evil_ckpt
+    with pytest.raises(SystemExit) as e:
+        train.main(["fit", "--config", str(ROOT / "configs/synthtown.yaml"), "--data.root", str(ag_tiny),
+                    "--trainer.logger", "false", "--ckpt_path", str(path)])
+    assert "refused" in str(e.value.code) and str(path) in str(e.value.code)
+    assert not marker.exists()
+
+
+def test_real_checkpoint_still_loads(tiny_checkpoint):
+    data = load_checkpoint(tiny_checkpoint)
+    assert "state_dict" in data and data["global_step"] == 3
+
+
+def _get(port: int, path: str) -> int:
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=5) as r:
+            r.read()
+            return r.status
+    except urllib.error.HTTPError as e:
+        return e.code
+
+
+def test_serve_tiles_does_not_follow_links_out_of_its_folder(tmp_path):
+    root = tmp_path / "tiles"
+    (root / "satellite/20/1").mkdir(parents=True)
+    (root / "satellite/20/1/2.png").write_bytes(b"\x89PNG inside")
+    secret = tmp_path / "secret.txt"
+    secret.write_text("not for the web")
+    (root / "satellite/20/1/3.png").symlink_to(secret)  # a link to a file outside the folder
+    (root / "evil").symlink_to(tmp_path)  # a map-type folder that is a link out of it
+    (tmp_path / "20/1").mkdir(parents=True)
+    (tmp_path / "20/1/4.png").write_bytes(b"outside")
+    (root / "roadmap").symlink_to(root / "satellite")  # a link that stays inside is fine
+    server, _ = serve_in_thread(root)
+    port = server.server_address[1]
+    try:
+        assert _get(port, "/satellite/20/1/2.png") == 200
+        assert _get(port, "/roadmap/20/1/2.png") == 200
+        assert _get(port, "/satellite/20/1/3.png") == 404
+        assert _get(port, "/evil/20/1/4.png") == 404
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def test_serve_tiles_logs_an_early_disconnect_in_one_line(tmp_path):
+    root = tmp_path / "tiles"
+    (root / "satellite/20/1").mkdir(parents=True)
+    (root / "satellite/20/1/2.png").write_bytes(os.urandom(8 << 20))  # large enough to outlast the client
+    port_file = tmp_path / "port"
+    proc = subprocess.Popen([sys.executable, "-m", "datasets_tools", "serve-tiles", str(root), "--port", "0",
+                             "--port-file", str(port_file)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not (port_file.is_file() and port_file.read_text().strip()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        port = int(port_file.read_text())
+        s = socket.create_connection(("127.0.0.1", port))
+        s.sendall(b"GET /satellite/20/1/2.png HTTP/1.1\r\nHost: x\r\n\r\n")
+        s.recv(1024)  # the response has started
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # close with a reset
+        s.close()
+        time.sleep(0.5)
+        assert _get(port, "/satellite/20/1/2.png") == 200  # still serving
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+    assert "Traceback" not in err, err
+    lines = [ln for ln in err.splitlines() if "disconnected" in ln]
+    assert len(lines) == 1 and "/satellite/20/1/2.png" in lines[0], err
