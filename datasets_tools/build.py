@@ -4,6 +4,13 @@ Writes (ARCHITECTURE.md §4) ``manifest.csv``, ``meta.json`` and ``aerial/<mapty
 with ``grid`` also ``aerial_grid.csv`` and ``aerial/<maptype>/_grid/<id>.png``; ``failures.csv`` when
 something could not be fetched and ``skipped_frames.csv`` for frames the reader rejected. Tiles already
 written are kept (a rerun resumes); fetched source tiles live in a cache keyed by the request.
+
+Every tile records what it was made from (:mod:`datasets_tools.provenance`) and meta.json the build's
+parameters and fingerprints. A rebuild into a folder that holds another build's dataset (other source,
+map types, zoom, size, scale, ``every``, frames, split or grid) is refused, unless ``force``, which rewrites
+the tiles that differ and removes the ones the new build does not list. One build writes into a folder at
+a time (:class:`datasets_tools.files.OutputLock`); a rerun first removes the temporary files a killed run
+left behind.
 """
 
 from __future__ import annotations
@@ -24,9 +31,10 @@ import utm
 from tqdm import tqdm
 
 from . import __version__
+from . import provenance
 from .fetch import Failure, Fetcher, FetchPolicy, decode_image
+from .files import OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
 from .frames import FrameRecord, ReadResult
-from .kitti360_format import atomic_write_bytes, atomic_write_text
 from .sources.base import TileSource
 from .tiles import metres_per_pixel
 
@@ -54,6 +62,7 @@ class BuildConfig:
     grid_margin: float = 50.0  # metres around the drives' bounding box
     allow_missing: bool = False
     recommended_crop: int = 256  # what agplace.data centre-crops from each tile
+    force: bool = False  # rebuild a folder holding a dataset built with other parameters, rewriting what differs
 
 
 @dataclass
@@ -64,6 +73,8 @@ class BuildReport:
     skipped_frames: int = 0
     written: int = 0
     reused: int = 0
+    removed: int = 0  # tiles of another build that the new one does not list (force)
+    temporaries: int = 0  # stale temporary files of an interrupted run, removed
     missing: list[tuple[str, str, str]] = field(default_factory=list)  # (maptype, seq, frame or grid id)
     grid_points: int = 0
     fetch_stats: dict = field(default_factory=dict)
@@ -122,10 +133,14 @@ def grid_points(frames: list[FrameRecord], stride: float, margin: float) -> list
     return pts
 
 
-def _valid_tile(path: Path, size: int) -> bool:
+def _reusable(path: Path, size: int, expected: dict) -> bool:
+    """A tile already written by this very build: its provenance matches and it decodes at ``size``."""
     if not path.is_file():
         return False
-    img = decode_image(path.read_bytes())
+    data = path.read_bytes()
+    if not provenance.matches(provenance.read_bytes(data), expected):
+        return False
+    img = decode_image(data)
     return img is not None and img.shape[:2] == (size, size)
 
 
@@ -158,11 +173,12 @@ class _TileCache:
 
 
 def _render_tiles(items: list[tuple[str, float, float, Path]], maptype: str, source: TileSource, fetcher: Fetcher,
-                  size: int, progress: bool, report: BuildReport) -> tuple[set[str], list[Failure]]:
-    """Fetch and write the tiles of ``items`` = [(name, lat, lon, out path)]; returns (names missing, failures)."""
+                  size: int, params: dict, progress: bool, report: BuildReport) -> tuple[set[str], list[Failure]]:
+    """Fetch and write the tiles of ``items`` = [(name, lat, lon, out path)], each with its provenance
+    (``params``: :func:`provenance.tile_params`); returns (names missing, failures)."""
     todo = []
     for name, lat, lon, path in items:
-        if _valid_tile(path, size):
+        if _reusable(path, size, provenance.record(params, lat, lon)):
             report.reused += 1
         else:
             todo.append((name, lat, lon, path))
@@ -177,7 +193,7 @@ def _render_tiles(items: list[tuple[str, float, float, Path]], maptype: str, sou
             missing.add(name)
             continue
         crop = source.assemble(lat, lon, maptype, cache)
-        atomic_write_bytes(path, _png(crop))
+        atomic_write_bytes(path, provenance.embed(_png(crop), provenance.record(params, lat, lon)))
         report.written += 1
     return missing, failures
 
@@ -198,11 +214,72 @@ def _created() -> str:
     return t.replace(microsecond=0).isoformat()
 
 
+def build_params(cfg: BuildConfig, source: TileSource) -> dict:
+    """What a dataset is made from, besides the raw frames themselves: recorded in meta.json
+    (``fingerprint.params``) and compared on a rebuild."""
+    return {"dataset": cfg.dataset, "source_root": str(Path(cfg.root).resolve()), "tile_source": source.identity(),
+            "maptypes": list(cfg.maptypes), "zoom": int(cfg.zoom), "size_px": int(cfg.size),
+            "scale": int(source.scale), "every": int(cfg.every), "train_ratio": float(cfg.train_ratio),
+            "grid": {"stride_m": cfg.grid_stride, "margin_m": cfg.grid_margin} if cfg.grid_stride else None}
+
+
+def _param_changes(meta_path: Path, params: dict) -> list[str]:
+    """How ``params`` differ from those of the dataset already in the folder (meta.json), in words; empty
+    when there is no meta.json or it predates fingerprints (its tiles, having no provenance, are rewritten)."""
+    try:
+        old = json.loads(meta_path.read_text()).get("fingerprint", {}).get("params")
+    except (OSError, ValueError, AttributeError):
+        return []
+    if not isinstance(old, dict):
+        return []
+    return [f"{k} {json.dumps(old.get(k))} -> {json.dumps(params[k])}" for k in params if old.get(k) != params[k]]
+
+
+def _check_folder(out: Path, params: dict, planned: dict[Path, dict], force: bool, report: BuildReport,
+                  log) -> None:
+    """Refuse (unless ``force``) a folder holding another build's dataset: other parameters in meta.json,
+    tiles recorded as made from other parameters or centres, tiles this build does not list. With
+    ``force`` the tiles not listed are removed (the differing ones are rewritten as the build goes)."""
+    changes = _param_changes(out / "meta.json", params)
+    conflicts = []
+    for path, expected in planned.items():
+        if path.is_file():
+            found = provenance.read(path)
+            if found is not None and not provenance.matches(found, expected):
+                conflicts.append((path, provenance.differences(found, expected)))
+    aerial = out / "aerial"
+    unlisted = sorted(p for p in aerial.rglob("*.png") if p not in planned) if aerial.is_dir() else []
+    if not (changes or conflicts or unlisted):
+        return
+    what = []
+    if changes:
+        what.append("meta.json's parameters differ (" + "; ".join(changes) + ")")
+    if conflicts:
+        path, diff = conflicts[0]
+        what.append(f"{len(conflicts)} tiles were made from other parameters (e.g. {path}: {', '.join(diff)})")
+    if unlisted:
+        what.append(f"{len(unlisted)} tiles are not part of this build (e.g. {unlisted[0]})")
+    if not force:
+        raise BuildError(f"{out} holds a dataset built with other parameters: " + "; ".join(what)
+                         + ". Choose another --out, or pass --force to rewrite what differs")
+    log(f"--force: rebuilding {out}: " + "; ".join(what))
+    for name in ("meta.json", "manifest.csv"):  # until the rebuild ends, the folder is no dataset at all
+        (out / name).unlink(missing_ok=True)
+    for p in unlisted:
+        p.unlink(missing_ok=True)
+    report.removed = len(unlisted)
+    for d in sorted((d for d in aerial.rglob("*") if d.is_dir()), key=lambda d: len(d.parts), reverse=True):
+        if not any(d.iterdir()):
+            d.rmdir()
+
+
 def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: FetchPolicy, cache_dir: Path | None,
           progress: bool = True, log=print) -> BuildReport:
-    """Build the dataset in ``cfg.out`` from the reader's ``result``; see the module docstring."""
+    """Build the dataset in ``cfg.out`` from the reader's ``result``; see the module docstring.
+
+    Raises :class:`BuildError` for bad input or a folder holding another build's dataset (without
+    ``cfg.force``), :class:`datasets_tools.files.FolderLocked` while another build writes into it."""
     out = Path(cfg.out)
-    report = BuildReport(skipped_frames=len(result.skipped))
     frames = subsample(sorted(result.frames, key=lambda f: (f.seq, f.frame)), cfg.every)
     if not frames:
         raise BuildError(f"{cfg.root}: the {cfg.dataset} reader found no usable frames "
@@ -210,17 +287,40 @@ def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: Fetc
     if not cfg.maptypes:
         raise BuildError("no map types given (--maptypes)")
     out.mkdir(parents=True, exist_ok=True)
+    with OutputLock(out, "build") as lock:
+        if lock.stale:
+            log(f"{lock.path}: taking over the lock of an earlier build that is no longer running ({lock.stale})")
+        report = BuildReport(skipped_frames=len(result.skipped), temporaries=clean_stale_temporaries(out))
+        if report.temporaries:
+            log(f"{out}: removed {report.temporaries} temporary files left by an interrupted run")
+        return _build_locked(cfg, result, frames, source, policy, cache_dir, progress, log, report)
+
+
+def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord], source: TileSource,
+                  policy: FetchPolicy, cache_dir: Path | None, progress: bool, log, report: BuildReport) -> BuildReport:
+    out = Path(cfg.out)
+    params = build_params(cfg, source)
+    tparams = {m: provenance.tile_params(source.identity(), m, cfg.zoom, cfg.size, source.scale) for m in cfg.maptypes}
+    pts = grid_points(frames, cfg.grid_stride, cfg.grid_margin) if cfg.grid_stride else []
+    planned = {out / tile_relpath(m, f.seq, f.frame): provenance.record(tparams[m], f.lat, f.lon)
+               for m in cfg.maptypes for f in frames}
+    planned.update({out / tile_relpath(m, GRID_DIR, p["id"]): provenance.record(tparams[m], p["lat"], p["lon"])
+                    for m in cfg.maptypes for p in pts})
+    _check_folder(out, params, planned, cfg.force, report, log)
     if result.skipped:
         atomic_write_text(out / "skipped_frames.csv", _csv_text(
             ("seq", "frame", "reason"), [{"seq": s.seq, "frame": s.frame, "reason": s.reason} for s in result.skipped]))
         log(f"{len(result.skipped)} frames skipped by the reader: see {out / 'skipped_frames.csv'}")
+    else:
+        (out / "skipped_frames.csv").unlink(missing_ok=True)
     splits = split_frames(frames, cfg.train_ratio)
     fetcher = Fetcher(source, cache_dir, policy, progress)
     missing_frames: set[tuple[str, int]] = set()
     failure_rows = []
     for maptype in cfg.maptypes:
         items = [(f"{f.seq}/{f.frame}", f.lat, f.lon, out / tile_relpath(maptype, f.seq, f.frame)) for f in frames]
-        missing, failures = _render_tiles(items, maptype, source, fetcher, cfg.size, progress, report)
+        missing, failures = _render_tiles(items, maptype, source, fetcher, cfg.size, tparams[maptype], progress,
+                                          report)
         for name in sorted(missing):
             seq, frame = name.rsplit("/", 1)
             missing_frames.add((seq, int(frame)))
@@ -230,11 +330,11 @@ def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: Fetc
 
     grid_rows = []
     if cfg.grid_stride:
-        pts = grid_points(frames, cfg.grid_stride, cfg.grid_margin)
         report.grid_points = len(pts)
         for maptype in cfg.maptypes:
             items = [(p["id"], p["lat"], p["lon"], out / tile_relpath(maptype, GRID_DIR, p["id"])) for p in pts]
-            missing, failures = _render_tiles(items, maptype, source, fetcher, cfg.size, progress, report)
+            missing, failures = _render_tiles(items, maptype, source, fetcher, cfg.size, tparams[maptype], progress,
+                                              report)
             report.missing += [(maptype, GRID_DIR, m) for m in sorted(missing)]
             failure_rows += [{"maptype": maptype, "request": f.label, "status": f.status or "", "error": f.error,
                               "attempts": f.attempts} for f in failures]
@@ -244,6 +344,8 @@ def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: Fetc
         cols = ("id", "row", "col", "lat", "lon", "utm_e", "utm_n", "utm_zone") + tuple(
             f"aerial_{m}" for m in cfg.maptypes)
         atomic_write_text(out / "aerial_grid.csv", _csv_text(cols, grid_rows))
+    else:
+        (out / "aerial_grid.csv").unlink(missing_ok=True)
 
     rows = []
     for f in frames:
@@ -287,6 +389,7 @@ def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: Fetc
         "created": _created(),
         "tool_version": __version__,
         "attribution": source.attribution,
+        "fingerprint": {"params": params, "tiles": {m: provenance.fingerprint(tparams[m]) for m in cfg.maptypes}},
     }
     atomic_write_text(out / "meta.json", json.dumps(meta, indent=2) + "\n")
     report.fetch_stats = dict(fetcher.stats)

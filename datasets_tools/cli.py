@@ -26,7 +26,8 @@ EPILOG_SOURCES = """tile sources:
   wms     --wms-url URL --layers L [--wms-styles S] [--wms-format image/png]
           OGC WMS 1.3.0 GetMap in EPSG:3857 (open orthophoto services); {maptype} allowed in --layers.
 
-exit status: 0 done; 1 tiles missing (see failures.csv; rerun to resume, or --allow-missing); 2 bad input.
+exit status: 0 done; 1 tiles missing (see failures.csv; rerun to resume, or --allow-missing); 2 bad input,
+an --out holding another build's dataset (see --force), or another build writing into --out.
 """
 
 
@@ -64,6 +65,10 @@ def _add_build(sub) -> None:
                    help="also a database of tiles on a regular metric grid over the drives (aerial_grid.csv)")
     p.add_argument("--grid-margin", type=float, default=50.0, help="metres around the drives for --grid")
     p.add_argument("--allow-missing", action="store_true", help="exit 0 even when some tiles could not be fetched")
+    p.add_argument("--force", action="store_true",
+                   help="rebuild an --out holding a dataset built with other parameters (source, tiles, map types, "
+                        "zoom, size, every, frames, split, grid): rewrite the tiles that differ, remove the ones "
+                        "not listed; without it such a rebuild is refused")
     p.add_argument("--reader-opt", type=_reader_option, action="append", default=[], metavar="KEY=VALUE",
                    help="option for the dataset reader (e.g. camera=CAM_FRONT, version=v1.0-mini, tolerance_s=0.05)")
     g = p.add_argument_group("fetching")
@@ -124,6 +129,7 @@ def _local_attribution(args) -> str:
 def _run_build(args) -> int:
     from .build import BuildConfig, BuildError, build
     from .fetch import FetchPolicy, SourceUnreachable
+    from .files import FolderLocked
     from .readers import read_frames
 
     progress = not args.quiet and sys.stderr.isatty()
@@ -132,12 +138,12 @@ def _run_build(args) -> int:
         maptypes = [m.strip() for m in args.maptypes.split(",") if m.strip()]
         cfg = BuildConfig(dataset=args.dataset, root=args.root, out=args.out, maptypes=maptypes, zoom=args.zoom,
                           size=args.size, train_ratio=args.train_ratio, every=args.every, grid_stride=args.grid,
-                          grid_margin=args.grid_margin, allow_missing=args.allow_missing)
+                          grid_margin=args.grid_margin, allow_missing=args.allow_missing, force=args.force)
         result = read_frames(args.dataset, args.root, args.sequences, **dict(args.reader_opt))
         print(f"{args.dataset} at {args.root}: {result.summary()}")
         policy = FetchPolicy(concurrency=args.concurrency, rate=args.rate, retries=args.retries, timeout=args.timeout)
         report = build(cfg, result, source, policy, args.cache or args.out / ".tile-cache", progress=progress)
-    except (BuildError, ValueError, FileNotFoundError) as e:
+    except (BuildError, ValueError, FileNotFoundError, FolderLocked) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except SourceUnreachable as e:
@@ -145,7 +151,9 @@ def _run_build(args) -> int:
         return 1
     st = report.fetch_stats
     print(f"{args.out}: {report.frames} frames ({report.train} train, {report.test} test) x {len(maptypes)} map types; "
-          f"tiles written {report.written}, kept {report.reused}; source requests fetched {st.get('fetched', 0)}, "
+          f"tiles written {report.written}, kept {report.reused}"
+          + (f", removed {report.removed}" if report.removed else "")
+          + f"; source requests fetched {st.get('fetched', 0)}, "
           f"cached {st.get('cached', 0)}, retried {st.get('retries', 0)}, failed {st.get('failed', 0)}"
           + (f"; grid {report.grid_points} points" if report.grid_points else ""))
     if report.missing:
@@ -210,6 +218,8 @@ def _run_verify(args) -> int:
             for s in al.flagged:
                 rep.add(f"{args.out}: sequence {s.seq}: median offset {s.median_m:.2f} m between the LiDAR and its "
                         f"own {al.maptype} tiles exceeds {args.max_offset:g} m (GNSS, heading or tiles off?)")
+    for msg in rep.warnings:
+        print(f"warning: {msg}")
     for msg in rep.problems[: args.max_problems]:
         print(msg)
     if len(rep.problems) > args.max_problems:

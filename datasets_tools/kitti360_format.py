@@ -11,12 +11,12 @@ Layout (ARCHITECTURE.md §4), relative to a dataset root::
 
 from __future__ import annotations
 
-import os
-import tempfile
 from datetime import datetime
 from pathlib import Path
 
 import numpy as np
+
+from .files import atomic_write_bytes, atomic_write_text  # noqa: F401 (their former home)
 
 OXTS_FIELDS = (
     "lat lon alt roll pitch yaw vn ve vf vl vu ax ay az af al au wx wy wz wf wl wu "
@@ -39,24 +39,6 @@ def oxts_path(seq: str, frame: int) -> str:
 
 def poses_path(seq: str) -> str:
     return f"data_poses/{seq}/poses.txt"
-
-
-def atomic_write_bytes(path: Path | str, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: Path | str, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def format_timestamp(t: datetime) -> str:

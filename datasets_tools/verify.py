@@ -1,7 +1,9 @@
 """``datasets_tools verify``: check an AG dataset against the contract of ARCHITECTURE.md §4.
 
 Every listed file present and decodable, the schema complete, coordinates plausible (finite, in range,
-UTM consistent with lat/lon, one UTM zone). Returns the problems found; the CLI exits non-zero on any.
+UTM consistent with lat/lon, one UTM zone), every tile made from what meta.json says (its recorded
+provenance, :mod:`datasets_tools.provenance`: source, map type, zoom, size, scale and the fingerprint of
+them, and the centre of its manifest row). Returns the problems found; the CLI exits non-zero on any.
 
 :func:`alignment` (``verify --alignment``) checks the geometry as well: it places each frame's LiDAR scan
 on its own tile with the shift search of ``agplace.baselines.geometric`` and reports, per drive, how far
@@ -21,6 +23,7 @@ from pathlib import Path
 import utm
 from tqdm import tqdm
 
+from . import provenance
 from .build import MANIFEST_BASE, SCHEMA_VERSION
 from .fetch import decode_image
 
@@ -33,21 +36,53 @@ class VerifyReport:
     rows: int = 0
     files_checked: int = 0
     problems: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
     def add(self, msg: str) -> None:
         self.problems.append(msg)
 
 
-def _check_image(path: Path, size: int | None, report: VerifyReport, what: str) -> None:
+def _check_image(path: Path, size: int | None, report: VerifyReport, what: str, expected: dict | None = None) -> None:
+    """A present, decodable image of ``size``; with ``expected`` (a :func:`provenance.record`), also a tile
+    whose recorded provenance is that one."""
     report.files_checked += 1
     if not path.is_file():
         report.add(f"{path}: {what} missing")
         return
-    img = decode_image(path.read_bytes())
+    data = path.read_bytes()
+    img = decode_image(data)
     if img is None:
         report.add(f"{path}: {what} not decodable (truncated or corrupt)")
     elif size is not None and img.shape[:2] != (size, size):
         report.add(f"{path}: {what} is {img.shape[1]}x{img.shape[0]}, meta.json says {size}x{size}")
+    elif expected is not None:
+        found = provenance.read_bytes(data)
+        if not provenance.matches(found, expected):
+            report.add(f"{path}: {what} is not what meta.json describes ({', '.join(provenance.differences(found, expected))})")
+
+
+def _tile_expectations(meta: dict, meta_path: Path, report: VerifyReport, require: bool) -> dict[str, dict] | None:
+    """Per map type, the tile parameters meta.json's fingerprint says its tiles were made from (None when
+    the dataset has no fingerprint: a problem, or with ``require=False`` a warning)."""
+    fp = meta.get("fingerprint")
+    if not isinstance(fp, dict) or not isinstance(fp.get("params"), dict):
+        msg = (f"{meta_path}: no build fingerprint (built before tiles recorded their provenance), so its tiles "
+               "cannot be checked against it; rebuild with `datasets_tools build ... --force` to record it")
+        (report.add if require else report.warnings.append)(msg)
+        return None
+    params = fp["params"]
+    for key in ("maptypes", "zoom", "size_px", "scale"):
+        if key in meta and meta[key] != params.get(key):
+            report.add(f"{meta_path}: {key} {json.dumps(meta[key])} but the build's fingerprint says "
+                       f"{json.dumps(params.get(key))} (meta.json edited?)")
+    out = {}
+    for m in meta.get("maptypes") or []:
+        tp = provenance.tile_params(params.get("tile_source", {}), m, params.get("zoom", -1), params.get("size_px", -1),
+                                    params.get("scale", 1))
+        if (fp.get("tiles") or {}).get(m) != provenance.fingerprint(tp):
+            report.add(f"{meta_path}: the {m} fingerprint does not match the build parameters it records (edited?)")
+        out[m] = tp
+    return out
 
 
 def _check_lidar(path: Path, report: VerifyReport) -> None:
@@ -61,7 +96,11 @@ def _check_lidar(path: Path, report: VerifyReport) -> None:
         report.add(f"{path}: {n} bytes is not a whole number of {per_point}-byte points")
 
 
-def verify(out: Path | str, check_raw: bool = True, progress: bool = True) -> VerifyReport:
+def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
+           require_provenance: bool = True) -> VerifyReport:
+    """Check the dataset in ``out`` (see the module docstring). ``check_raw``: open the camera and LiDAR
+    files too. ``require_provenance=False``: a dataset built before tiles recorded their provenance is a
+    warning (its tiles are checked for size only), not a problem."""
     out = Path(out)
     report = VerifyReport()
     meta_path = out / "meta.json"
@@ -82,6 +121,7 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True) -> Ve
         report.add(f"{meta_path}: contains what looks like an API key parameter")
     maptypes = list(meta.get("maptypes") or [])
     size = meta.get("size_px")
+    expect = _tile_expectations(meta, meta_path, report, require_provenance)
     root = Path(meta.get("source_root", "."))
 
     man_path = out / "manifest.csv"
@@ -126,7 +166,8 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True) -> Ve
         if r["split"] not in ("train", "test"):
             report.add(f"{where}: split {r['split']!r} is neither train nor test")
         for m in maptypes:
-            _check_image(out / r[f"aerial_{m}"], size, report, f"{m} tile")
+            _check_image(out / r[f"aerial_{m}"], size, report, f"{m} tile",
+                         provenance.record(expect[m], lat, lon) if expect else None)
         if check_raw:
             _check_image(root / r["image"], None, report, "camera image")
             if r["lidar"]:
@@ -140,10 +181,16 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True) -> Ve
             report.add(f"{gpath}: listed in meta.json but missing")
         else:
             with gpath.open(newline="") as f:
-                for r in csv.DictReader(f):
+                for i, r in enumerate(csv.DictReader(f), start=2):
+                    try:
+                        centre = float(r["lat"]), float(r["lon"])
+                    except (KeyError, TypeError, ValueError) as ex:
+                        report.add(f"{gpath}:{i}: bad lat/lon ({ex})")
+                        continue
                     for m in maptypes:
                         if r.get(f"aerial_{m}"):
-                            _check_image(out / r[f"aerial_{m}"], size, report, f"grid {m} tile")
+                            _check_image(out / r[f"aerial_{m}"], size, report, f"grid {m} tile",
+                                         provenance.record(expect[m], *centre) if expect else None)
     return report
 
 

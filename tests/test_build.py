@@ -20,6 +20,7 @@ import mercantile
 import numpy as np
 import pytest
 
+from datasets_tools import provenance
 from datasets_tools.build import BuildConfig, build, grid_points
 from datasets_tools.cli import main as cli_main
 from datasets_tools.fetch import FetchPolicy, Fetcher, RateLimiter, SourceUnreachable, decode_image
@@ -164,7 +165,16 @@ def test_local_and_xyz_builds_identical(synthtown_tiny, frames, server, tmp_path
     assert r1.frames == r2.frames == len(frames.frames) and not r1.missing and not r2.missing
     a, b = _digest(tmp_path / "local"), _digest(tmp_path / "xyz")
     a.pop("meta.json"), b.pop("meta.json")
-    assert a == b and len(a) > 400
+    assert a.keys() == b.keys() and len(a) > 400
+    # the tiles' pixels are identical; their bytes differ only in the provenance chunk, which names the source
+    for name in a:
+        if name.endswith(".png"):
+            pa, pb = (cv2.imread(str(tmp_path / d / name)) for d in ("local", "xyz"))
+            assert pa is not None and (pa == pb).all(), name
+            assert provenance.read(tmp_path / "local" / name)["source"] == "local"
+            assert provenance.read(tmp_path / "xyz" / name)["source"] == "xyz"
+        else:
+            assert a[name] == b[name], name
     # the manifest follows the contract and the split is per sequence, 85 % train first
     with (tmp_path / "xyz/manifest.csv").open() as f:
         rows = list(csv.DictReader(f))

@@ -10,6 +10,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
+from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
 import requests
@@ -69,6 +70,16 @@ class TileSource(ABC):
     def describe(self) -> dict:
         """Source name and parameters for meta.json (never a secret)."""
 
+    def identity(self) -> dict:
+        """What decides the imagery this source returns: :meth:`describe` without what does not (the
+        User-Agent, the API key's origin), and without the port of a server on this machine (``serve-tiles
+        --port 0`` picks a new one each time). Part of every tile's fingerprint (datasets_tools.provenance)."""
+        out = {k: v for k, v in self.describe().items() if k not in ("user_agent", "api_key")}
+        for k in ("url", "endpoint"):
+            if isinstance(out.get(k), str):
+                out[k] = _without_loopback_port(out[k])
+        return out
+
     @property
     def scale(self) -> int:
         return 1
@@ -99,6 +110,16 @@ def http_get(session: requests.Session, url: str, params, headers: dict, timeout
     if status == 429 or 500 <= status < 600:
         raise FetchError(f"{label}: HTTP {status}", retryable=True, status=status, retry_after=retry_after)
     raise FetchError(f"{label}: HTTP {status}", retryable=False, status=status)
+
+
+def _without_loopback_port(url: str) -> str:
+    """``url`` with the port removed when its host is this machine (127.x.x.x, ::1, localhost)."""
+    parts = urlsplit(url)
+    host = parts.hostname or ""
+    if parts.port is None or not (host == "localhost" or host == "::1" or host.startswith("127.")):
+        return url
+    netloc = parts.netloc.rsplit(":", 1)[0]
+    return urlunsplit(parts._replace(netloc=netloc))
 
 
 def _retry_after(value: str | None) -> float | None:

@@ -112,6 +112,9 @@ class LocalSource(_MosaicSource):
     def describe(self) -> dict:
         return {"name": self.name, "tiles": str(self.tiles), "zoom": self.zoom, "tile_size": TILE_SIZE}
 
+    def identity(self) -> dict:
+        return dict(super().identity(), tiles=str(self.tiles.resolve()))
+
     @property
     def attribution(self) -> str:
         return self._attribution

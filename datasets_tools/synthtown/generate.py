@@ -32,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import __version__
+from ..files import FolderLocked, OutputLock, clean_stale_temporaries
 from ..geodesy import KITTI360_FRAME, pose_to_oxts
 from ..kitti360_format import (
     atomic_write_bytes,
@@ -235,15 +236,29 @@ def generate(out: Path | str, cfg: SynthtownConfig, progress: bool = True, force
              workers: int = 1) -> dict:
     """Generate (or reuse) the town in ``out``; returns the contents of ``synthtown.json``.
 
-    ``workers`` > 1 renders frames and tiles in that many forked processes (same bytes as 1).
+    ``workers`` > 1 renders frames and tiles in that many forked processes (same bytes as 1). One run
+    writes into ``out`` at a time (another one raises :class:`SynthtownError` naming its PID); a run first
+    removes the temporary files an interrupted one left behind.
     """
     out = Path(out)
     if cfg.preset not in PRESETS:
         raise SynthtownError(f"unknown preset {cfg.preset!r}; choose one of {sorted(PRESETS)}")
     if not (-80.0 < cfg.lat < 80.0 and -180.0 <= cfg.lon <= 180.0):
         raise SynthtownError(f"anchor lat/lon {cfg.lat}, {cfg.lon} outside the Web Mercator range")
-    params = cfg.params()
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = OutputLock(out, "synthtown run").acquire()
+    except FolderLocked as e:
+        raise SynthtownError(str(e)) from None
+    try:
+        clean_stale_temporaries(out)
+        return _generate(out, cfg, progress, force, workers)
+    finally:
+        lock.release()
+
+
+def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, workers: int) -> dict:
+    params = cfg.params()
     if _check_out(out, params, force):
         summary = json.loads((out / _MARK).read_text())
         summary["reused"] = True
