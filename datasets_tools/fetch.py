@@ -1,7 +1,8 @@
 """The tile fetcher: disk cache, atomic writes, resumable, bounded concurrency, rate limit, retries.
 
-Retries (exponential backoff with jitter) on timeouts, connection errors, 429 (honouring Retry-After),
-5xx and undecodable bodies; no retry on other 4xx. A cached file is reused only if it decodes, so a rerun
+Retries (exponential backoff with jitter) on timeouts, connection errors, bodies cut off mid-transfer
+(shorter than their Content-Length, a chunked transfer broken off, a body that does not decompress),
+429 (honouring Retry-After), 5xx and undecodable bodies; no retry on other 4xx. A cached file is reused only if it decodes, so a rerun
 refetches truncated files and skips good ones.
 """
 

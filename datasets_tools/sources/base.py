@@ -7,6 +7,7 @@ crop needs (neighbouring frames share XYZ tiles, so the fetcher deduplicates the
 
 from __future__ import annotations
 
+import http.client
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -14,6 +15,7 @@ from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
 import requests
+import urllib3
 
 
 @dataclass(frozen=True)
@@ -28,8 +30,8 @@ class TileRequest:
 
 
 class FetchError(Exception):
-    """A failed request. ``retryable`` for timeouts, connection errors, 429 and 5xx; ``retry_after`` in
-    seconds when the server said so. The message never contains a secret."""
+    """A failed request. ``retryable`` for timeouts, connection errors, bodies cut short, 429 and 5xx;
+    ``retry_after`` in seconds when the server said so. The message never contains a secret."""
 
     def __init__(self, message: str, retryable: bool, status: int | None = None,
                  retry_after: float | None = None) -> None:
@@ -89,23 +91,46 @@ class TileSource(ABC):
         return ""
 
 
+#: a body that ended before its Content-Length, a chunked transfer cut off, a body that does not
+#: decompress: the connection dropped mid-transfer, as transient as a timeout
+BODY_ERRORS = (requests.exceptions.ChunkedEncodingError, requests.exceptions.ContentDecodingError,
+               urllib3.exceptions.ProtocolError, urllib3.exceptions.DecodeError, http.client.IncompleteRead)
+
+
+def check_http_url(url: str, what: str) -> None:
+    """Raise ValueError, in one line naming ``what`` (e.g. ``--url``), unless ``url`` is an absolute
+    http(s) URL with a host."""
+    try:
+        parts = urlsplit(url)
+        parts.port  # noqa: B018 - raises ValueError on a non-numeric port
+    except ValueError as e:
+        raise ValueError(f"{what} {url!r} is not a valid URL ({e})") from None
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise ValueError(f"{what} {url!r} is not an absolute http(s) URL with a host "
+                         "(e.g. https://tiles.example.org/...)")
+    try:
+        requests.Request("GET", url).prepare()
+    except requests.RequestException as e:
+        raise ValueError(f"{what} {url!r} is not a valid URL ({type(e).__name__})") from None
+
+
 def http_get(session: requests.Session, url: str, params, headers: dict, timeout: float, label: str) -> bytes:
     """GET with the retry classification of :class:`FetchError`. ``label`` (secret-free) names the request
     in every message: exceptions of ``requests`` quote the full URL, so they are never passed on."""
     try:
         resp = session.get(url, params=params, headers=headers, timeout=timeout)
+        status = resp.status_code
+        data = resp.content if status == 200 else b""
     except requests.Timeout:
         raise FetchError(f"{label}: timed out after {timeout:g} s", retryable=True) from None
     except requests.ConnectionError as e:
         raise FetchError(f"{label}: connection error ({type(e).__name__})", retryable=True) from None
+    except BODY_ERRORS as e:
+        raise FetchError(f"{label}: response body incomplete ({type(e).__name__})", retryable=True) from None
     except requests.RequestException as e:
         raise FetchError(f"{label}: request failed ({type(e).__name__})", retryable=False) from None
-    status = resp.status_code
     if status == 200:
-        try:
-            return resp.content
-        except requests.RequestException as e:  # body cut off mid-read
-            raise FetchError(f"{label}: response body incomplete ({type(e).__name__})", retryable=True) from None
+        return data
     retry_after = _retry_after(resp.headers.get("Retry-After"))
     if status == 429 or 500 <= status < 600:
         raise FetchError(f"{label}: HTTP {status}", retryable=True, status=status, retry_after=retry_after)

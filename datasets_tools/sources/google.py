@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import requests
 
-from .base import TileRequest, TileSource, http_get
+from .base import TileRequest, TileSource, check_http_url, http_get
 
 DEFAULT_ENDPOINT = "https://maps.googleapis.com/maps/api/staticmap"
 KEY_ENV = "GOOGLE_MAPS_API_KEY"
@@ -32,6 +32,7 @@ class GoogleStaticSource(TileSource):
             raise ValueError(f"Google Static scale must be 1 or 2, got {scale}")
         if size + 2 * margin > MAX_SIDE:
             raise ValueError(f"crop {size} px + 2 x {margin} px logo margin exceeds the API's {MAX_SIDE} px")
+        check_http_url(endpoint, "--google-endpoint")
         self.endpoint = endpoint
         self._scale = scale
         self.margin = margin

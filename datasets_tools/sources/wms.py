@@ -12,7 +12,7 @@ import numpy as np
 import requests
 
 from ..tiles import TILE_SIZE
-from .base import TileRequest, TileSource, http_get
+from .base import TileRequest, TileSource, check_http_url, http_get
 
 
 class WMSSource(TileSource):
@@ -23,6 +23,12 @@ class WMSSource(TileSource):
         super().__init__(zoom, size)
         if not layers:
             raise ValueError("the wms source needs --layers")
+        check_http_url(url, "--wms-url")
+        try:
+            layers.format(maptype="satellite")
+        except (ValueError, IndexError, KeyError) as e:
+            raise ValueError(f"--layers {layers!r}: not a valid template ({type(e).__name__}: {e}); the only "
+                             "placeholder is {maptype}") from None
         self.url = url
         self.layers = layers
         self.styles = styles

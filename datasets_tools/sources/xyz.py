@@ -6,6 +6,7 @@ A crop is mosaicked from the 256 px tiles around its centre (:func:`datasets_too
 from __future__ import annotations
 
 import math
+import string
 from abc import abstractmethod
 from collections.abc import Mapping
 from pathlib import Path
@@ -15,7 +16,7 @@ import numpy as np
 import requests
 
 from ..tiles import TILE_SIZE, crop_centered, global_pixel
-from .base import FetchError, TileRequest, TileSource, http_get
+from .base import FetchError, TileRequest, TileSource, check_http_url, http_get
 
 
 def _tiles_for_crop(lat: float, lon: float, zoom: int, size: int) -> list[mercantile.Tile]:
@@ -25,6 +26,32 @@ def _tiles_for_crop(lat: float, lon: float, zoom: int, size: int) -> list[mercan
     return [mercantile.Tile(tx, ty, zoom)
             for ty in range(math.floor(y0 / TILE_SIZE), math.floor((y0 + size - 1) / TILE_SIZE) + 1)
             for tx in range(math.floor(x0 / TILE_SIZE), math.floor((x0 + size - 1) / TILE_SIZE) + 1)]
+
+
+PLACEHOLDERS = ("z", "x", "y", "maptype")
+
+
+def check_template(url: str) -> None:
+    """Raise ValueError, in one line, unless ``url`` is an http(s) URL template with ``{z}``, ``{x}``,
+    ``{y}`` and no placeholder but those and ``{maptype}``: checked before the first request, so a typo does
+    not fail every tile."""
+    try:
+        fields = [f for _, f, _, _ in string.Formatter().parse(url) if f is not None]
+    except ValueError as e:
+        raise ValueError(f"--url {url!r}: not a valid template ({e}); placeholders are {{z}} {{x}} {{y}} "
+                         "{maptype}") from None
+    unknown = sorted({f for f in fields if f not in PLACEHOLDERS})
+    if unknown:
+        raise ValueError(f"--url {url!r}: unknown placeholder(s) {', '.join('{' + f + '}' for f in unknown)} "
+                         "(use {z} {x} {y} and optionally {maptype})")
+    absent = [f"{{{f}}}" for f in ("z", "x", "y") if f not in fields]
+    if absent:
+        raise ValueError(f"XYZ URL template {url!r} lacks {', '.join(absent)}")
+    try:
+        sample = url.format(z=20, x=1, y=2, maptype="satellite")
+    except (ValueError, IndexError, KeyError) as e:
+        raise ValueError(f"--url {url!r}: not a valid template ({e})") from None
+    check_http_url(sample, f"--url {url!r} gives")
 
 
 class _MosaicSource(TileSource):
@@ -48,9 +75,7 @@ class XYZSource(_MosaicSource):
     def __init__(self, zoom: int, size: int, url: str, user_agent: str, attribution: str = "",
                  maptype_names: Mapping[str, str] | None = None) -> None:
         super().__init__(zoom, size)
-        for field in ("{z}", "{x}", "{y}"):
-            if field not in url:
-                raise ValueError(f"XYZ URL template {url!r} lacks {field}")
+        check_template(url)
         if not user_agent or not user_agent.strip():
             raise ValueError("the xyz source needs an identifying --user-agent (e.g. 'myproject/1.0 you@lab.org')")
         self.url = url
