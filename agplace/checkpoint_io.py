@@ -47,6 +47,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         with torch.serialization.safe_globals(list(SAFE_GLOBALS)):
             return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
+        if not re.search(r"GLOBAL|[Uu]nsupported global|allowed global", str(e)):  # not even a pickle
+            why = re.search(r"WeightsUnpickler error:\s*(\S[^\n]*)", str(e))
+            raise UnsafeCheckpoint(f"{path}: not a readable PyTorch checkpoint "
+                                   f"({why[1].strip() if why else type(e).__name__})") from None
         named = re.search(r"GLOBAL (\S+)", str(e))
         what = f"'{named[1]}'" if named else "an object outside the allow-list"
         raise UnsafeCheckpoint(f"{path}: refused: the file asks to call {what} while loading, which a train.py "
