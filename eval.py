@@ -57,7 +57,7 @@ from agplace.baselines.geometric import (
     resolve_lidar_to_pose,
     shift_summary,
 )
-from agplace.data import GroundDataset, TileDataset, collate, load_grid
+from agplace.data import DatasetError, GroundDataset, SampleError, TileDataset, collate, error_line, load_grid
 from agplace.evaluation import average_recall_over_pairs, chance_recall, recall_table, recall_table_from_scores
 from agplace.evaluation.checkpoint import CheckpointMismatch, build_from_config, load_weights
 from agplace.evaluation.extract import DROPS, TTA_SYMMETRIES, aerial_descriptors, fuse_aerial, ground_descriptors
@@ -72,10 +72,26 @@ CURVE_K = 25  # recall_curve.png: K = 1..25
 OVERRIDE_PREFIXES = ("--data.", "--model.", "--seed_everything")
 
 
+def _number(text: str) -> bool:
+    """Whether a command-line word is a number (``--data.batch_size -4``: a value, not an option)."""
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """A mistake on the command line is one line (not the whole usage) and exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (`{self.prog} --help` lists the options)\n")
+
+
 def parse_args(argv=None) -> tuple[argparse.Namespace, list[str]]:
     """(options, config overrides): ``--data.*`` / ``--model.*`` arguments go to the config, as in train.py."""
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = _OneLineParser(prog="eval.py", description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2],
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", action="append", required=True,
                    help="the training config(s) (repeat for override files, as with train.py)")
     p.add_argument("--ckpt", type=Path, default=None,
@@ -128,7 +144,7 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, list[str]]:
     args, rest = p.parse_known_args(argv)
     if args.ckpt is None and args.baseline is None:
         p.error("--ckpt is required (or --baseline geometric to evaluate the non-learned baseline alone)")
-    bad = [a for a in rest if a.startswith("-") and not a.startswith(OVERRIDE_PREFIXES)]
+    bad = [a for a in rest if a.startswith("-") and not a.startswith(OVERRIDE_PREFIXES) and not _number(a)]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)} (config overrides must start with "
                 f"{', '.join(OVERRIDE_PREFIXES)})")
@@ -499,6 +515,14 @@ def _baseline_main(args, overrides: list[str]) -> dict:
 
 
 def main(argv=None) -> dict:
+    """Run the evaluation; a user mistake or a bad dataset file is SystemExit with one ``error:`` line."""
+    try:
+        return _main(argv)
+    except (DatasetError, SampleError) as e:  # also when raised in a DataLoader worker
+        raise SystemExit(f"error: {error_line(e)}") from None
+
+
+def _main(argv=None) -> dict:
     args, overrides = parse_args(argv)
     if args.ckpt is None:
         return _baseline_main(args, overrides)

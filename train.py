@@ -5,18 +5,25 @@ e.g. ``--trainer.max_epochs 5``, ``--trainer.strategy ddp --trainer.devices 2``,
 ``python train.py fit --help`` lists every option; ``--print_config`` shows the resolved config.
 Checkpoints are selected on the validation split (``val/R@1``), never on the test split.
 A checkpoint given with ``--ckpt_path`` is loaded weights-only (``agplace.checkpoint_io``): a crafted file
-cannot run code, it is refused in one line.
+cannot run code, it is refused in one line. Mistakes (an unknown option, a value of the wrong type, a
+negative batch size, a bad dataset file) are one ``error:`` line and exit status 2, not a usage dump or a
+traceback.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from pytorch_lightning.cli import LightningCLI
 
 from agplace.checkpoint_io import UnsafeCheckpoint, allow_checkpoint_classes, load_checkpoint
-from agplace.data import AGDataModule
+from agplace.data import AGDataModule, DatasetError, SampleError, error_line
 from agplace.module import AGPlaceModule
+
+
+class ConfigError(Exception):
+    """A config value that the model, data module or trainer refused when built from it."""
 
 
 class AGPlaceCLI(LightningCLI):
@@ -35,6 +42,12 @@ class AGPlaceCLI(LightningCLI):
                 load_checkpoint(ckpt)
             except (FileNotFoundError, UnsafeCheckpoint) as e:
                 sys.exit(f"error: --ckpt_path: {e}")
+
+    def instantiate_classes(self) -> None:
+        try:
+            super().instantiate_classes()
+        except (ValueError, TypeError) as e:
+            raise ConfigError(f"{type(e).__name__}: {' '.join(str(e).split())}") from None
 
     def _run(self, name: str, model, datamodule=None, **kwargs) -> None:
         kwargs["weights_only"] = True
@@ -69,9 +82,17 @@ def report(cli: LightningCLI) -> None:
 
 
 def main(args=None) -> LightningCLI:
+    """Run the CLI on ``args`` (default: sys.argv); a user mistake exits with status 2 and one line."""
     allow_checkpoint_classes()
-    cli = AGPlaceCLI(AGPlaceModule, AGDataModule, seed_everything_default=0, args=args,
-                     save_config_kwargs={"overwrite": True})
+    try:
+        cli = AGPlaceCLI(AGPlaceModule, AGDataModule, seed_everything_default=0, args=args,
+                         save_config_kwargs={"overwrite": True}, parser_kwargs={"exit_on_error": False})
+    except argparse.ArgumentError as e:
+        print(f"error: {' '.join(str(e).split())} (`train.py fit --help` lists the options)", file=sys.stderr)
+        sys.exit(2)
+    except (ConfigError, DatasetError, SampleError) as e:
+        print(f"error: {error_line(e)}", file=sys.stderr)
+        sys.exit(2)
     report(cli)
     return cli
 

@@ -147,7 +147,7 @@ def read_cam_to_velo(path: Path | str) -> np.ndarray:
 def read_velodyne(path: Path | str) -> np.ndarray:
     """A Velodyne ``.bin`` -> [N, 4] float32 (x, y, z, reflectance) in the sensor frame."""
     path = Path(path)
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % 4:
-        raise ValueError(f"{path}: {raw.size} float32 values is not a multiple of 4 (x, y, z, reflectance)")
-    return raw.reshape(-1, 4)
+    n_bytes = path.stat().st_size
+    if n_bytes % 16:  # on bytes: np.fromfile would drop a trailing partial value unseen
+        raise ValueError(f"{path}: {n_bytes} bytes is not a whole number of 16-byte points (x, y, z, reflectance)")
+    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)

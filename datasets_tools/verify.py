@@ -37,15 +37,20 @@ class VerifyReport:
     files_checked: int = 0
     problems: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    checked: list[Path] = field(default_factory=list)  # every file opened, in order
 
     def add(self, msg: str) -> None:
         self.problems.append(msg)
+
+    def saw(self, path: Path) -> None:
+        self.files_checked += 1
+        self.checked.append(path)
 
 
 def _check_image(path: Path, size: int | None, report: VerifyReport, what: str, expected: dict | None = None) -> None:
     """A present, decodable image of ``size``; with ``expected`` (a :func:`provenance.record`), also a tile
     whose recorded provenance is that one."""
-    report.files_checked += 1
+    report.saw(path)
     if not path.is_file():
         report.add(f"{path}: {what} missing")
         return
@@ -86,21 +91,22 @@ def _tile_expectations(meta: dict, meta_path: Path, report: VerifyReport, requir
 
 
 def _check_lidar(path: Path, report: VerifyReport) -> None:
-    report.files_checked += 1
-    if not path.is_file():
-        report.add(f"{path}: LiDAR file missing")
-        return
-    n = path.stat().st_size
-    per_point = 20 if path.name.endswith(".pcd.bin") else 16 if path.suffix == ".bin" else 4
-    if n == 0 or n % per_point:
-        report.add(f"{path}: {n} bytes is not a whole number of {per_point}-byte points")
+    """The scan loads as training loads it (agplace.data.io.load_points: whole points, at least one finite)."""
+    from agplace.data.io import SampleError, load_points
+
+    report.saw(path)
+    try:
+        load_points(path)
+    except SampleError as e:
+        report.add(str(e))
 
 
 def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
-           require_provenance: bool = True) -> VerifyReport:
+           require_provenance: bool = True, source_root: Path | str | None = None) -> VerifyReport:
     """Check the dataset in ``out`` (see the module docstring). ``check_raw``: open the camera and LiDAR
-    files too. ``require_provenance=False``: a dataset built before tiles recorded their provenance is a
-    warning (its tiles are checked for size only), not a problem."""
+    files too (under ``source_root`` when the raw data has moved from meta.json's). ``require_provenance=False``:
+    a dataset built before tiles recorded their provenance is a warning (its tiles are checked for size
+    only), not a problem."""
     out = Path(out)
     report = VerifyReport()
     meta_path = out / "meta.json"
@@ -122,7 +128,7 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
     maptypes = list(meta.get("maptypes") or [])
     size = meta.get("size_px")
     expect = _tile_expectations(meta, meta_path, report, require_provenance)
-    root = Path(meta.get("source_root", "."))
+    root = Path(source_root) if source_root else Path(meta.get("source_root", "."))
 
     man_path = out / "manifest.csv"
     if not man_path.is_file():

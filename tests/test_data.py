@@ -67,7 +67,7 @@ def test_bad_files_name_the_file(tmp_path):
         load_points(nan)
     odd = tmp_path / "odd.bin"
     np.zeros(7, np.float32).tofile(odd)
-    with pytest.raises(SampleError, match="not a multiple of 4"):
+    with pytest.raises(SampleError, match="28 bytes is not a whole number of 16-byte points"):
         load_points(odd)
     nus = tmp_path / "x.pcd.bin"
     np.arange(20, dtype=np.float32).tofile(nus)  # 4 points of 5 values

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytorch_lightning as pl
 from torch.utils.data import DataLoader
 
+from .check import check_dataset
 from .datasets import GroundDataset, TileDataset, TrainPairDataset, collate
 from .manifest import AGDataset, DatasetError, load_ag_dataset
 from .transforms import ImageTransform, PointTransform, TileTransform
@@ -39,6 +40,9 @@ class AGDataModule(pl.LightningDataModule):
             many times; about 2 x 3 x tile_resize^2 x 4 bytes per frame per process).
         batch_size: training queries per batch (AGPlace: 16); eval_batch_size for extraction.
         source_root: where the raw files are, when not at meta.json's source_root.
+        check_files: at setup, check every file of the dataset (``datasets_tools verify``'s checks, see
+            :mod:`agplace.data.check`; remembered by size and modification time), so a bad file stops the
+            run before its first step, in one line.
     """
 
     def __init__(self, root: str, maptypes: list[str] | None = None, val_ratio: float = 0.1,
@@ -47,10 +51,18 @@ class AGDataModule(pl.LightningDataModule):
                  crop_to_tile: bool = False, crop_margin: float = 0.0, grid_downsample: float | None = None,
                  cache_tiles: bool = False, augment_symmetry: bool = False,
                  batch_size: int = 16,
-                 eval_batch_size: int = 32, num_workers: int = 2, source_root: str | None = None) -> None:
+                 eval_batch_size: int = 32, num_workers: int = 2, source_root: str | None = None,
+                 check_files: bool = True) -> None:
         super().__init__()
         if augment_symmetry and not north_up:
             raise ValueError("augment_symmetry needs north_up: true (the cloud must share the tiles' frame)")
+        for name, value, least in (("batch_size", batch_size, 1), ("eval_batch_size", eval_batch_size, 1),
+                                   ("num_workers", num_workers, 0), ("image_short_side", image_short_side, 1),
+                                   ("tile_crop", tile_crop, 1)):
+            if value < least:
+                raise ValueError(f"data.{name} must be >= {least}, got {value}")
+        if tile_resize is not None and tile_resize < 1:
+            raise ValueError(f"data.tile_resize must be >= 1 (or null), got {tile_resize}")
         self.save_hyperparameters()
         self.root = Path(root)
         self.image_tf = ImageTransform(image_short_side)
@@ -64,6 +76,8 @@ class AGDataModule(pl.LightningDataModule):
             return
         hp = self.hparams
         self.dataset = load_ag_dataset(self.root, hp.maptypes, hp.val_ratio, hp.source_root)
+        if hp.check_files:
+            check_dataset(self.root, hp.source_root)
         self.maptypes = self.dataset.maptypes
         if hp.crop_to_tile:
             self.point_tf = dataclasses.replace(self.point_tf, square=self.footprint_half_width() + hp.crop_margin)

@@ -16,6 +16,23 @@ from .manifest import Frame, GridTile
 from .transforms import ImageTransform, PointTransform, TileTransform
 
 
+def where(item: Frame | GridTile) -> str:
+    """Which manifest row an item is, for error messages."""
+    if isinstance(item, GridTile):
+        return f"aerial_grid.csv line {item.line}, grid point {item.id}"
+    return f"manifest.csv line {item.line}, frame {item.seq}/{item.frame}"
+
+
+def _loading(item: Frame | GridTile, load):
+    """``load()``, with an unreadable file's error (SampleError, or an OSError) turned into one SampleError
+    line naming the file and the manifest row (see :func:`agplace.data.io.error_line` for the worker side)."""
+    try:
+        return load()
+    except (SampleError, OSError) as e:
+        msg = " ".join(str(e).split()) or type(e).__name__
+        raise SampleError(f"{msg} ({where(item)})") from None
+
+
 class GroundDataset(Dataset):
     """Ground queries: camera image + LiDAR cloud of each frame."""
 
@@ -29,6 +46,9 @@ class GroundDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict:
         f = self.frames[i]
+        return _loading(f, lambda: self._load(i, f))
+
+    def _load(self, i: int, f: Frame) -> dict:
         pts = load_points(f.lidar) if f.lidar is not None else torch.zeros(0, 4).numpy()
         if self.point_tf.north_up and not math.isfinite(f.yaw):
             raise SampleError(f"{f.lidar or f.image}: frame {f.seq}/{f.frame} has no yaw in the manifest, "
@@ -83,7 +103,8 @@ class TileDataset(Dataset):
         if self._cache is not None and i in self._cache:
             out = self._cache[i]
         else:
-            out = {m: self.tile_tf(load_rgb(self.frames[i].tiles[m])) for m in self.maptypes}
+            item = self.frames[i]
+            out = _loading(item, lambda: {m: self.tile_tf(load_rgb(item.tiles[m])) for m in self.maptypes})
             if self._cache is not None:
                 self._cache[i] = out
         if symmetry is None:

@@ -35,6 +35,7 @@ class Frame:
     lidar: Path | None  # absolute; None for a log without LiDAR
     tiles: dict[str, Path] = field(hash=False)  # maptype -> absolute tile path
     yaw: float = float("nan")  # heading in radians, ENU (0 = east, counter-clockwise); NaN when unknown
+    line: int = 0  # its line in manifest.csv (0: not from a manifest), for error messages
 
 
 @dataclass
@@ -118,7 +119,7 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
                 raise DatasetError(f"{man_path}:{line}: split {r['split']!r} is neither train nor test")
             frames.append(Frame(r["seq"], frame, r["split"], xy, src / r["image"],
                                 src / r["lidar"] if r["lidar"] else None,
-                                {m: root / r[f"aerial_{m}"] for m in maptypes}, yaw))
+                                {m: root / r[f"aerial_{m}"] for m in maptypes}, yaw, line))
     if not frames:
         raise DatasetError(f"{man_path}: no frames")
     if len(zones) > 1:
@@ -134,6 +135,7 @@ class GridTile:
     id: str
     xy: tuple[float, float]  # UTM easting, northing in metres
     tiles: dict[str, Path] = field(hash=False)  # maptype -> absolute tile path
+    line: int = 0  # its line in aerial_grid.csv, for error messages
 
 
 def load_grid(dataset: AGDataset) -> list[GridTile]:
@@ -161,7 +163,7 @@ def load_grid(dataset: AGDataset) -> list[GridTile]:
                 xy = (float(r["utm_e"]), float(r["utm_n"]))
             except ValueError as e:
                 raise DatasetError(f"{path}:{line}: bad number ({e})") from None
-            out.append(GridTile(r["id"], xy, {m: dataset.root / r[f"aerial_{m}"] for m in dataset.maptypes}))
+            out.append(GridTile(r["id"], xy, {m: dataset.root / r[f"aerial_{m}"] for m in dataset.maptypes}, line))
     if not out:
         raise DatasetError(f"{path}: no grid points")
     return out

@@ -8,6 +8,7 @@ silently half-loaded model.
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -30,8 +31,13 @@ def build_from_config(configs: Sequence[str | Path], overrides: Sequence[str] = 
             raise FileNotFoundError(f"{c}: config file not found")
     args = [a for c in configs for a in ("--config", str(c))]
     args += [*overrides, "--trainer.logger", "false", "--trainer.callbacks", "null"]
-    cli = LightningCLI(AGPlaceModule, AGDataModule, run=False, args=args, save_config_callback=None,
-                       seed_everything_default=0)
+    try:
+        cli = LightningCLI(AGPlaceModule, AGDataModule, run=False, args=args, save_config_callback=None,
+                           seed_everything_default=0, parser_kwargs={"exit_on_error": False})
+    except argparse.ArgumentError as e:  # an unknown key or a value of the wrong type: one line
+        raise ValueError(f"{', '.join(str(c) for c in configs)}: {' '.join(str(e).split())}") from None
+    except TypeError as e:  # a class refused its config values
+        raise ValueError(f"{', '.join(str(c) for c in configs)}: {' '.join(str(e).split())}") from None
     return cli.model, cli.datamodule
 
 

@@ -1,0 +1,90 @@
+"""The dataset's files checked before training starts, not when a bad frame is first drawn.
+
+:func:`check_dataset` runs ``datasets_tools verify``'s checks (every tile and raw file present and
+decodable, LiDAR scans whole and with finite points, manifest fields numeric and plausible, tiles made
+from what meta.json says) and raises one :class:`DatasetError` line on a problem. A dataset that passed is
+remembered by the size and modification time of every file the check opened (in
+``<root>/.agplace-verified.json``, or under ``~/.cache/agplace`` when the dataset folder is read-only), so
+the next start only stats them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from pathlib import Path
+
+from .manifest import DatasetError
+
+log = logging.getLogger(__name__)
+CACHE_NAME = ".agplace-verified.json"
+_ALWAYS = ("meta.json", "manifest.csv", "aerial_grid.csv")
+
+
+def _stamp(paths: list[Path]) -> str:
+    """SHA-256 over each path with its size and mtime (missing files count as such)."""
+    h = hashlib.sha256()
+    for p in paths:
+        try:
+            st = os.stat(p)
+            h.update(f"{p}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+        except OSError:
+            h.update(f"{p}\0missing\n".encode())
+    return h.hexdigest()
+
+
+def _cache_files(root: Path) -> list[Path]:
+    digest = hashlib.sha256(str(root.resolve()).encode()).hexdigest()[:16]
+    user = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "agplace" / "verified" / f"{digest}.json"
+    return [root / CACHE_NAME, user]
+
+
+def _cached_ok(root: Path, source_root: str | None) -> bool:
+    for f in _cache_files(root):
+        try:
+            rec = json.loads(f.read_text())
+            files = [Path(p) for p in rec["files"]]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if rec.get("source_root") == source_root and rec.get("stamp") == _stamp(files):
+            return True
+    return False
+
+
+def _remember(root: Path, source_root: str | None, files: list[Path]) -> None:
+    from datasets_tools.files import atomic_write_text
+
+    text = json.dumps({"source_root": source_root, "stamp": _stamp(files), "files": [str(p) for p in files]})
+    for f in _cache_files(root):
+        try:
+            atomic_write_text(f, text)
+            return
+        except OSError:
+            continue
+
+
+def check_dataset(root: Path | str, source_root: Path | str | None = None, progress: bool = False) -> bool:
+    """Check the AG dataset at ``root`` (see the module docstring); returns False when an earlier check of
+    the same files was reused, True when it ran.
+
+    Raises:
+        DatasetError: one line: how many problems, the first one (it names the file, and the manifest line
+            for a bad field), and the command that lists them all.
+    """
+    from datasets_tools.verify import verify
+
+    root = Path(root)
+    src = str(source_root) if source_root else None
+    if _cached_ok(root, src):
+        return False
+    rep = verify(root, check_raw=True, progress=progress, require_provenance=False, source_root=source_root)
+    for w in rep.warnings:
+        log.warning(w)
+    if rep.problems:
+        more = f" (and {len(rep.problems) - 1} more)" if len(rep.problems) > 1 else ""
+        raise DatasetError(f"{rep.problems[0]}{more}: found by the dataset check before training; "
+                           f"`python -m datasets_tools verify {root}` lists every problem")
+    _remember(root, src, [root / n for n in _ALWAYS] + rep.checked)
+    return True
