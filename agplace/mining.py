@@ -254,3 +254,23 @@ class HardNegativeMiner:
                 extra = torch.cat([fresh[torch.randperm(len(fresh), generator=self.generator)], reps])
             rows.append(torch.cat([keep, extra]))
         return torch.stack(rows).to(mined.device)
+
+    # ------------------------------------------------------------------ checkpointing
+    def state_dict(self) -> dict:
+        """What a resumed run needs to mine exactly what the uninterrupted run would: the generator, the
+        cache (indices and descriptors) and the query counter. Tensors and ints only (weights-only loadable)."""
+        return {"generator": self.generator.get_state(), "candidate_indices": self.candidate_indices,
+                "candidate_desc": self.candidate_desc, "queries_since_refresh": self.queries_since_refresh,
+                "n_refreshes": self.n_refreshes}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict`'s output (the database and embed function stay this miner's own)."""
+        idx = state["candidate_indices"]
+        if idx is not None and len(idx) and int(idx.max()) >= len(self.db_xy):
+            raise ValueError(f"the saved mining cache indexes {int(idx.max()) + 1} tiles but the database has "
+                             f"{len(self.db_xy)}: the checkpoint was trained on another dataset")
+        self.generator.set_state(state["generator"])
+        self.candidate_indices = idx
+        self.candidate_desc = state["candidate_desc"]
+        self.queries_since_refresh = int(state["queries_since_refresh"])
+        self.n_refreshes = int(state["n_refreshes"])

@@ -21,6 +21,8 @@ from .diagnostics import TrainingDiagnostics
 from .evaluation import recall_at_k
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
 from .mining import HardNegativeMiner
+from .resume import KEY as RESUME_KEY
+from .resume import apply_training_state, training_state
 from .sparse import voxelize
 from .sparse.voxelize import feature_width
 
@@ -112,6 +114,15 @@ class AGPlaceModule(pl.LightningModule):
                                        exclusion_radius=hp.exclusion_radius, seed=hp.mining_seed,
                                        n_near=hp.n_near_negatives, near_band=hp.near_band)
         self._sensor_gen = torch.Generator().manual_seed(hp.mining_seed + 1)
+        # resuming: the miner, generator and random states of the checkpoint (agplace.resume)
+        apply_training_state(self, getattr(self, "_resumed_state", None))
+        self._resumed_state = None
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint[RESUME_KEY] = training_state(self)
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self._resumed_state = checkpoint.get(RESUME_KEY)  # applied in on_fit_start, once the miner exists
 
     # ------------------------------------------------------------------------------------------ training
     def _drop_sensors(self, batch: dict) -> dict:

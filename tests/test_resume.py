@@ -1,0 +1,110 @@
+"""Training resumes exactly: a run resumed from an epoch-end checkpoint ends with the weights and losses of
+the uninterrupted run (CPU); what a mid-epoch resume does; the miner's state round trip."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import pytorch_lightning as pl
+import torch
+from pytorch_lightning.callbacks import ModelCheckpoint
+
+from agplace.checkpoint_io import load_checkpoint
+from agplace.data import AGDataModule
+from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss
+from agplace.mining import HardNegativeMiner
+from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, \
+    VoxelBackbone
+from agplace.module import AGPlaceModule
+from agplace.resume import KEY
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+BATCHES = 3  # training batches per epoch
+
+
+def _module() -> AGPlaceModule:
+    """The demo recipe (sensor dropout, mining with refreshes, InfoNCE), narrow."""
+    torch.manual_seed(0)
+    ground = GroundModel(ImageBackbone(), VoxelBackbone(4, planes=(16, 32, 64)),
+                         FusionManifold(channels_3d=(16, 32, 64), dim=64),
+                         Stage2(channels_3d=64, fusion_dim=64, out_dim=64), embedding_dim=64)
+    aerial = AerialModel({"satellite": AerialEncoder(out_dim=64), "roadmap": AerialEncoder(out_dim=64)})
+    loss = AGPlaceLoss(MVMMLoss(), TripletLoss(), contrastive=InfoNCELoss())
+    return AGPlaceModule(ground, aerial, loss, voxel_features=("ones", "position"), n_candidates=24,
+                         refresh_every=12, n_negatives=2, voxel_size=1.0, lr_image=3e-4, lr_aerial=3e-4,
+                         lr_voxel=1e-3, sensor_dropout=0.3, diagnostics=False)
+
+
+def _dm(ag_tiny: Path) -> AGDataModule:
+    return AGDataModule(str(ag_tiny), image_short_side=32, tile_crop=256, tile_resize=32, batch_size=6,
+                        num_workers=0, val_ratio=0.3, north_up=True, crop_to_tile=True, grid_downsample=1.0,
+                        augment_symmetry=True)
+
+
+class Losses(pl.Callback):
+    def __init__(self) -> None:
+        self.losses: list[float] = []
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        self.losses.append(float(outputs["loss"]))
+
+
+def _fit(ag_tiny: Path, ckpt_dir: Path, ckpt_path: str | None = None, callbacks_extra=(),
+         **kw) -> tuple[AGPlaceModule, list[float]]:
+    pl.seed_everything(0)
+    module, losses = _module(), Losses()
+    callbacks = [losses, ModelCheckpoint(dirpath=ckpt_dir, save_last=True, save_top_k=0), *callbacks_extra]
+    trainer = pl.Trainer(accelerator="cpu", logger=False, num_sanity_val_steps=0, enable_progress_bar=False,
+                         enable_model_summary=False, limit_val_batches=0, limit_train_batches=BATCHES,
+                         callbacks=callbacks, **kw)
+    trainer.fit(module, _dm(ag_tiny), ckpt_path=ckpt_path)
+    return module, losses.losses
+
+
+def _same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.allclose(sa[k].float(), sb[k].float(), atol=1e-6) for k in sa)
+
+
+def test_resume_at_an_epoch_boundary_equals_the_straight_run(ag_tiny, tmp_path):
+    straight, losses = _fit(ag_tiny, tmp_path / "a", max_epochs=2)
+    _, first = _fit(ag_tiny, tmp_path / "b", max_epochs=1)
+    saved = load_checkpoint(tmp_path / "b/last.ckpt")
+    assert saved["global_step"] == BATCHES and saved[KEY]["miner"]["n_refreshes"] >= 1
+    resumed, second = _fit(ag_tiny, tmp_path / "c", ckpt_path=str(tmp_path / "b/last.ckpt"), max_epochs=2)
+    assert len(losses) == 2 * BATCHES and first + second == pytest.approx(losses, abs=1e-6)
+    assert resumed.miner.n_refreshes == straight.miner.n_refreshes
+    assert resumed.miner.queries_since_refresh == straight.miner.queries_since_refresh
+    assert _same_weights(straight, resumed)
+
+
+def test_resume_mid_epoch_finishes_that_epoch_with_a_new_order(ag_tiny, tmp_path):
+    """Documented (agplace.resume): a checkpoint written in the middle of an epoch resumes that epoch's
+    remaining batches from a restarted loader, then the next epochs: the step count is the straight
+    run's, the trajectory is not."""
+    every_step = ModelCheckpoint(dirpath=tmp_path / "steps", every_n_train_steps=1, save_top_k=-1,
+                                 filename="{step}")
+    _, losses = _fit(ag_tiny, tmp_path / "a", max_epochs=2, callbacks_extra=[every_step])
+    mid = tmp_path / "steps/step=1.ckpt"
+    assert load_checkpoint(mid)["global_step"] == 1
+    _, second = _fit(ag_tiny, tmp_path / "c", ckpt_path=str(mid), max_epochs=2)
+    assert len(losses) == 2 * BATCHES and len(second) == 2 * BATCHES - 1  # the 2 left of epoch 0, then epoch 1
+    assert second != pytest.approx(losses[1:], abs=1e-6)  # another sample order: not the straight run
+    assert load_checkpoint(tmp_path / "c/last.ckpt")["global_step"] == 2 * BATCHES
+
+
+def test_miner_state_round_trip():
+    xy = torch.rand(50, 2, dtype=torch.float64) * 300
+    emb = lambda idx: torch.nn.functional.normalize(torch.sin(idx[:, None].float() * torch.arange(1, 9)), dim=1)  # noqa: E731
+    a = HardNegativeMiner(xy, emb, n_candidates=20, refresh_every=8, n_negatives=3, seed=1)
+    q = torch.nn.functional.normalize(torch.randn(4, 8), dim=1)
+    a.mine(q, xy[:4])
+    b = HardNegativeMiner(xy, emb, n_candidates=20, refresh_every=8, n_negatives=3, seed=99)
+    b.load_state_dict(a.state_dict())
+    for _ in range(5):
+        assert torch.equal(a.mine(q, xy[:4]), b.mine(q, xy[:4]))
+    assert a.n_refreshes == b.n_refreshes > 1
+    small = HardNegativeMiner(xy[:10], emb, n_candidates=5)
+    with pytest.raises(ValueError, match="another dataset"):
+        small.load_state_dict(a.state_dict())
