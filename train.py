@@ -13,7 +13,9 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
+from pathlib import Path
 
 from pytorch_lightning.cli import LightningCLI
 
@@ -34,6 +36,10 @@ class AGPlaceCLI(LightningCLI):
         super().parse_arguments(parser, args)
         sub = self.config.get("subcommand")
         ckpt = self.config[sub].get("ckpt_path") if sub else None
+        if ckpt == "last":  # Lightning would look in this run's new version_N/ only, find nothing, start over
+            ckpt = str(resolve_last(self.config[sub]["trainer"]))
+            self.config[sub]["ckpt_path"] = ckpt
+            print(f"resuming from {ckpt}", file=sys.stderr)
         if ckpt:
             if self.config[sub].get("weights_only") is False:
                 sys.exit(f"error: --weights_only false: {ckpt} is loaded weights-only (a checkpoint must not "
@@ -51,7 +57,11 @@ class AGPlaceCLI(LightningCLI):
 
     def _run(self, name: str, model, datamodule=None, **kwargs) -> None:
         kwargs["weights_only"] = True
-        getattr(self.trainer, name)(model, datamodule=datamodule, **kwargs)
+        try:
+            getattr(self.trainer, name)(model, datamodule=datamodule, **kwargs)
+        except BaseException:
+            drop_empty_log_dirs(self.trainer)
+            raise
 
     def fit(self, model, datamodule=None, **kwargs) -> None:
         self._run("fit", model, datamodule, **kwargs)
@@ -64,6 +74,54 @@ class AGPlaceCLI(LightningCLI):
 
     def predict(self, model, datamodule=None, **kwargs) -> None:
         self._run("predict", model, datamodule, **kwargs)
+
+
+def _checkpoint_roots(trainer_cfg) -> list[Path]:
+    """Where this config's runs keep checkpoints: each logger's ``save_dir/name``, each ModelCheckpoint's
+    ``dirpath``, and the trainer's ``default_root_dir`` (or ./lightning_logs)."""
+    roots = []
+    loggers = trainer_cfg.get("logger")
+    for lg in loggers if isinstance(loggers, list) else [loggers]:
+        init = getattr(lg, "init_args", None)
+        if init is not None and init.get("save_dir"):
+            roots.append(Path(init.get("save_dir")) / str(init.get("name") or "lightning_logs"))
+    for cb in trainer_cfg.get("callbacks") or []:
+        init = getattr(cb, "init_args", None)
+        if "ModelCheckpoint" in str(getattr(cb, "class_path", "")) and init is not None and init.get("dirpath"):
+            roots.append(Path(init.get("dirpath")))
+    root = trainer_cfg.get("default_root_dir")
+    roots.append(Path(root) if root else Path("lightning_logs"))
+    return roots
+
+
+def resolve_last(trainer_cfg) -> Path:
+    """``--ckpt_path last``: the newest ``last.ckpt`` of this config's runs (every run writes under a new
+    ``version_N/``, so Lightning's own lookup, in the new run's folder, never finds one). Exits with one
+    line when there is none: a resume that finds nothing must not quietly start over."""
+    roots = _checkpoint_roots(trainer_cfg)
+    found = [p for r in dict.fromkeys(roots) if r.is_dir() for p in r.rglob("last*.ckpt") if p.is_file()]
+    if not found:
+        print(f"error: --ckpt_path last: no last.ckpt under {', '.join(str(r) for r in dict.fromkeys(roots))}; "
+              "nothing to resume (leave out --ckpt_path to start a new run)", file=sys.stderr)
+        sys.exit(2)
+    return max(found, key=lambda p: p.stat().st_mtime_ns)
+
+
+def drop_empty_log_dirs(trainer) -> None:
+    """After a run that failed before its first step: remove the ``version_N/`` its loggers created when
+    it holds nothing but what the failed start wrote (no checkpoint)."""
+    if trainer is None or trainer.global_step > 0 or not trainer.is_global_zero:
+        return
+    for lg in trainer.loggers:
+        d = getattr(lg, "log_dir", None)
+        if not d or not Path(d).is_dir():
+            continue
+        files = [p for p in Path(d).rglob("*") if p.is_file()]
+        if all(p.name in ("config.yaml", "hparams.yaml", "metrics.csv") for p in files):
+            shutil.rmtree(d, ignore_errors=True)
+            parent = Path(d).parent  # logs/ itself, when this run created it
+            if parent.is_dir() and not any(parent.iterdir()):
+                parent.rmdir()
 
 
 def report(cli: LightningCLI) -> None:

@@ -108,3 +108,46 @@ def test_miner_state_round_trip():
     small = HardNegativeMiner(xy[:10], emb, n_candidates=5)
     with pytest.raises(ValueError, match="another dataset"):
         small.load_state_dict(a.state_dict())
+
+
+# ------------------------------------------------------------------ train.py --ckpt_path last, failed setups
+ROOT = Path(__file__).resolve().parents[1]
+CLI = ["--data.image_short_side", "32", "--data.tile_resize", "32", "--data.batch_size", "4", "--data.num_workers",
+       "0", "--model.n_candidates", "20", "--model.n_negatives", "2", "--trainer.accelerator", "cpu",
+       "--trainer.limit_val_batches", "0", "--trainer.enable_progress_bar", "false"]
+
+
+def _train(ag_root: Path, run: Path, *extra: str):
+    import train
+
+    return train.main(["fit", "--config", str(ROOT / "configs/synthtown.yaml"), "--data.root", str(ag_root), *CLI,
+                       "--trainer.default_root_dir", str(run), "--trainer.logger.init_args.save_dir", str(run),
+                       *extra])
+
+
+def test_ckpt_path_last_resumes_the_runs_last_checkpoint(ag_tiny, tmp_path):
+    run = tmp_path / "run"
+    _train(ag_tiny, run, "--trainer.max_steps", "2")
+    first = next(run.rglob("last.ckpt"))
+    cli = _train(ag_tiny, run, "--trainer.max_steps", "4", "--ckpt_path", "last")
+    assert Path(cli.trainer.ckpt_path) == first
+    assert cli.trainer.global_step == 4  # 2 restored + 2 more, not 4 from step 0
+    assert load_checkpoint(first)["global_step"] == 2
+
+
+def test_ckpt_path_last_without_a_checkpoint_fails_loudly(ag_tiny, tmp_path, capsys):
+    run = tmp_path / "run"
+    with pytest.raises(SystemExit) as e:
+        _train(ag_tiny, run, "--trainer.max_steps", "2", "--ckpt_path", "last")
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--ckpt_path last: no last.ckpt under" in err and "nothing to resume" in err
+    assert not list(run.rglob("*.ckpt"))
+
+
+def test_failed_setup_leaves_no_version_folder(tmp_path, capsys):
+    run = tmp_path / "run"
+    with pytest.raises(SystemExit) as e:
+        _train(tmp_path / "no-such-dataset", run, "--trainer.max_steps", "2")
+    assert e.value.code == 2 and "meta.json: missing" in capsys.readouterr().err
+    assert not list(run.rglob("version_*"))
