@@ -179,3 +179,18 @@ def test_eval_cli_mistakes_are_one_line(args, says, small, tmp_path, capsys):
     msg = str(e.value.code) if e.value.code not in (2, None) else capsys.readouterr().err
     lines = [ln for ln in msg.strip().splitlines() if ln]
     assert len(lines) == 1 and says in lines[0], msg
+
+
+def test_worker_error_stops_train_py_in_one_line(small, tmp_path, capsys):
+    """With the setup check off, a bad file is met in a loader worker: train.py still says one line, naming
+    the file and the manifest row."""
+    rows = _rows(small)
+    tile = small / rows[4]["aerial_satellite"]
+    tile.write_bytes(b"not a png")
+    with pytest.raises(SystemExit) as e:
+        train.main(["fit", "--config", CFG, "--data.root", str(small), *SMALL, "--data.check_files", "false",
+                    "--data.num_workers", "1", "--data.cache_tiles", "false", "--trainer.max_steps", "-1",
+                    "--trainer.max_epochs", "1", "--trainer.default_root_dir", str(tmp_path / "run")])
+    assert e.value.code == 2
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.strip()]
+    assert len(err) == 1 and str(tile) in err[0] and f"manifest.csv line 6, frame {rows[4]['seq']}/" in err[0], err

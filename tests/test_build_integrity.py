@@ -19,7 +19,8 @@ from datasets_tools.cli import main as cli_main
 from datasets_tools.fetch import FetchPolicy
 from datasets_tools.files import LOCK_NAME, FolderLocked, OutputLock
 from datasets_tools.readers import read_frames
-from datasets_tools.sources import LocalSource
+from datasets_tools.serve import serve_in_thread
+from datasets_tools.sources import LocalSource, XYZSource
 from datasets_tools.verify import verify
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,11 +34,11 @@ def frames(synthtown_tiny: Path):
 
 
 def _build(root: Path, out: Path, frames, zoom: int = 20, size: int = 320, maptypes=("satellite",), every: int = 1,
-           tiles: Path | None = None, force: bool = False, log=lambda *a: None):
+           tiles: Path | None = None, force: bool = False, log=lambda *a: None, url: str | None = None):
     cfg = BuildConfig(dataset="synthtown", root=root, out=out, maptypes=list(maptypes), zoom=zoom, size=size,
                       every=every, force=force)
-    return build(cfg, frames, LocalSource(zoom, size, tiles or root / "tiles"), FetchPolicy(), None, progress=False,
-                 log=log)
+    source = XYZSource(zoom, size, url, "agplace-tests/1.0") if url else LocalSource(zoom, size, tiles or root / "tiles")
+    return build(cfg, frames, source, FetchPolicy(rate=0), out / ".cache", progress=False, log=log)
 
 
 def _tiles(out: Path) -> list[Path]:
@@ -45,7 +46,7 @@ def _tiles(out: Path) -> list[Path]:
 
 
 CHANGES = {"zoom": {"zoom": 19}, "size": {"size": 256}, "maptypes": {"maptypes": ("roadmap",)},
-           "every": {"every": 2}, "tiles": {"tiles": "copy"}}
+           "every": {"every": 2}, "tiles": {"tiles": "copy"}, "source": {"url": "serve"}}
 
 
 @pytest.mark.parametrize("change", sorted(CHANGES))
@@ -57,6 +58,19 @@ def test_rebuild_with_other_parameters_is_refused_then_forced(change, synthtown_
     if kw.get("tiles") == "copy":  # the same pyramid in another folder: another --tiles
         kw["tiles"] = tmp_path / "tiles-copy"
         shutil.copytree(synthtown_tiny / "tiles", kw["tiles"])
+    server = None
+    if kw.get("url") == "serve":  # the same pyramid through the xyz source: another --source
+        server, _ = serve_in_thread(synthtown_tiny / "tiles")
+        kw["url"] = f"http://127.0.0.1:{server.server_address[1]}/{{maptype}}/{{z}}/{{x}}/{{y}}.png"
+    try:
+        _rebuild(synthtown_tiny, out, frames, before, kw, change)
+    finally:
+        if server is not None:
+            server.shutdown()
+            server.server_close()
+
+
+def _rebuild(synthtown_tiny, out, frames, before, kw, change):
     with pytest.raises(BuildError, match="other parameters.*--force"):
         _build(synthtown_tiny, out, frames, **kw)
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before  # nothing was touched
@@ -72,7 +86,7 @@ def test_rebuild_with_other_parameters_is_refused_then_forced(change, synthtown_
     for p in _tiles(out):
         rec = provenance.read(p)
         assert (rec["zoom"], rec["size"], rec["maptype"]) == (meta["zoom"], meta["size_px"], p.parts[-3])
-    if change in ("zoom", "size", "tiles"):
+    if change in ("zoom", "size", "tiles", "source"):
         assert rep.written == len(listed) and rep.reused == 0
     if change in ("maptypes", "every"):
         assert rep.removed > 0
