@@ -79,6 +79,7 @@ def check_dataset(root: Path | str, source_root: Path | str | None = None, progr
     src = str(source_root) if source_root else None
     if _cached_ok(root, src):
         return False
+    log.info("%s: checking every file of the dataset (once: a passing check is remembered)", root)
     rep = verify(root, check_raw=True, progress=progress, require_provenance=False, source_root=source_root)
     for w in rep.warnings:
         log.warning(w)

@@ -8,6 +8,7 @@ mined by the LightningModule from :attr:`train_tiles`.
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 
 import pytorch_lightning as pl
@@ -77,7 +78,7 @@ class AGDataModule(pl.LightningDataModule):
         hp = self.hparams
         self.dataset = load_ag_dataset(self.root, hp.maptypes, hp.val_ratio, hp.source_root)
         if hp.check_files:
-            check_dataset(self.root, hp.source_root)
+            check_dataset(self.root, hp.source_root, progress=sys.stderr.isatty())
         self.maptypes = self.dataset.maptypes
         if hp.crop_to_tile:
             self.point_tf = dataclasses.replace(self.point_tf, square=self.footprint_half_width() + hp.crop_margin)
