@@ -63,7 +63,7 @@ from agplace.evaluation.checkpoint import CheckpointMismatch, build_from_config,
 from agplace.evaluation.extract import DROPS, TTA_SYMMETRIES, aerial_descriptors, fuse_aerial, ground_descriptors
 from agplace.evaluation.plots import embed_2d, embedding_plot, recall_curve, retrieval_examples
 from agplace.evaluation.report import SENSORS, git_state, recall_table_text, write_json, write_per_query_csv
-from datasets_tools.kitti360_format import atomic_write_text
+from datasets_tools.files import atomic_write_text
 
 ROOT = Path(__file__).resolve().parent
 CURVE_K = 25  # recall_curve.png: K = 1..25

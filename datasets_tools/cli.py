@@ -240,7 +240,7 @@ def _add_serve(sub) -> None:
 
 
 def _run_serve(args) -> int:
-    from .kitti360_format import atomic_write_text
+    from .files import atomic_write_text
     from .serve import make_server
 
     try:

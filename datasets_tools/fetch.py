@@ -21,7 +21,7 @@ import numpy as np
 import requests
 from tqdm import tqdm
 
-from .kitti360_format import atomic_write_bytes
+from .files import atomic_write_bytes
 from .sources.base import FetchError, TileRequest, TileSource
 
 

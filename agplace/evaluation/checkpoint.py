@@ -34,9 +34,7 @@ def build_from_config(configs: Sequence[str | Path], overrides: Sequence[str] = 
     try:
         cli = LightningCLI(AGPlaceModule, AGDataModule, run=False, args=args, save_config_callback=None,
                            seed_everything_default=0, parser_kwargs={"exit_on_error": False})
-    except argparse.ArgumentError as e:  # an unknown key or a value of the wrong type: one line
-        raise ValueError(f"{', '.join(str(c) for c in configs)}: {' '.join(str(e).split())}") from None
-    except TypeError as e:  # a class refused its config values
+    except (argparse.ArgumentError, TypeError) as e:  # an unknown key, a wrong type, a class refusing its values
         raise ValueError(f"{', '.join(str(c) for c in configs)}: {' '.join(str(e).split())}") from None
     return cli.model, cli.datamodule
 

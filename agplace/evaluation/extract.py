@@ -85,8 +85,8 @@ def aerial_descriptors(module: AGPlaceModule, loader: DataLoader, maptypes: Sequ
     out: dict[str, np.ndarray] = {}
     for batch in tqdm(loader, desc=desc, disable=not progress, leave=False):
         tiles = {m: batch["tiles"][m].to(module.device) for m in maptypes}
-        turned = [module.aerial.descriptors({m: dihedral_tile(t, k) for m, t in tiles.items()}, maptypes)
-                  for k in symmetries]
+        turned = [module.aerial.descriptors({m: dihedral_tile(t, k) if k else t for m, t in tiles.items()},
+                                            maptypes) for k in symmetries]
         per_type = {m: _join([p[m] for p in turned]) for m in maptypes}
         idx = batch["index"].numpy()
         for m, d in per_type.items():

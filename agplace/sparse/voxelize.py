@@ -30,15 +30,20 @@ POSITION_SCALE = 10.0
 _MAX_ABS_COORD = 2**40
 
 
+def _width(feature: str) -> int:
+    """Feature columns of one feature name (3 for the vector features, else 1)."""
+    return 3 if feature in ("offset", "position") else 1
+
+
 def feature_width(features: Sequence[str]) -> int:
     """Number of feature columns ``voxelize`` produces for ``features`` (what the backbone's
     ``in_channels`` must be)."""
-    return sum(3 if f in ("offset", "position") else 1 for f in features)
+    return sum(_width(f) for f in features)
 
 
 def _column_feature(features: tuple[str, ...], column: int) -> int:
     """Index in ``features`` of the feature that produces feature column ``column``."""
-    widths = [3 if f in ("offset", "position") else 1 for f in features]
+    widths = [_width(f) for f in features]
     for i, w in enumerate(widths):
         if column < w:
             return i

@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..geodesy import MercatorFrame
-from ..kitti360_format import atomic_write_bytes
+from ..files import atomic_write_bytes
 from ..tiles import TILE_SIZE, local_tile_path, tiles_covering
 from .materials import (
     MATERIAL_ID,

@@ -32,11 +32,9 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import __version__
-from ..files import FolderLocked, OutputLock, clean_stale_temporaries
+from ..files import FolderLocked, OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
 from ..geodesy import KITTI360_FRAME, pose_to_oxts
 from ..kitti360_format import (
-    atomic_write_bytes,
-    atomic_write_text,
     format_matrix_line,
     format_oxts,
     format_poses,
