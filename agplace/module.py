@@ -49,6 +49,12 @@ class AGPlaceModule(pl.LightningModule):
         sensor_dropout: probability that a training query loses one sensor (the camera zeroed or the cloud
             emptied, each half of the time, as eval's ``--drop`` does), so that each branch must carry the
             place on its own and a failing sensor at test time is a condition seen in training (0: off).
+        camera_only_weight: weight of a second contrastive term on each training query's camera-only
+            descriptor (its LiDAR failed, :meth:`GroundModel.forward_with_camera_only`: the image maps are
+            shared, only stage 1 and stage 2 run twice) against the same positives and mined tiles; queries
+            whose camera sensor dropout removed are left out of it. Sensor dropout alone trains the camera's
+            own descriptor on a tenth of the queries; this trains it on all of them (0: off; needs the
+            loss's ``contrastive`` term and a ground model with that method).
         diagnostics: attach :class:`agplace.diagnostics.TrainingDiagnostics` (triplet activity, descriptor
             spread, distinct top-1 tiles, chance recall, a warning when the descriptors collapse); a
             ``TrainingDiagnostics`` in the trainer's callbacks takes its place with its own settings.
@@ -60,10 +66,19 @@ class AGPlaceModule(pl.LightningModule):
                  lr_image: float = 1e-5, lr_voxel: float = 1e-4, lr_aerial: float = 1e-5, weight_decay: float = 0.0,
                  eval_threshold: float = 25.0, ks: tuple[int, ...] = (1, 5, 10), mining_seed: int = 0,
                  warmup_steps: int = 0, cosine_schedule: bool = False, sensor_dropout: float = 0.0,
-                 n_near_negatives: int = 0, near_band: float = 15.0, diagnostics: bool = True) -> None:
+                 n_near_negatives: int = 0, near_band: float = 15.0, diagnostics: bool = True,
+                 camera_only_weight: float = 0.0) -> None:
         super().__init__()
         if not 0.0 <= sensor_dropout <= 1.0:
             raise ValueError(f"sensor_dropout must lie in [0, 1], got {sensor_dropout}")
+        if camera_only_weight < 0:
+            raise ValueError(f"camera_only_weight must be >= 0, got {camera_only_weight}")
+        if camera_only_weight and getattr(loss, "contrastive", None) is None:
+            raise ValueError("camera_only_weight needs a loss with a contrastive term "
+                             "(e.g. configs/model/loss_agplace_infonce.yaml)")
+        if camera_only_weight and not hasattr(ground, "forward_with_camera_only"):
+            raise ValueError(f"camera_only_weight needs a ground model with forward_with_camera_only; "
+                             f"{type(ground).__name__} has none")
         if warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps}")
         backbone = getattr(ground, "voxel_backbone", None)
@@ -125,24 +140,42 @@ class AGPlaceModule(pl.LightningModule):
         self._resumed_state = checkpoint.get(RESUME_KEY)  # applied in on_fit_start, once the miner exists
 
     # ------------------------------------------------------------------------------------------ training
-    def _drop_sensors(self, batch: dict) -> dict:
+    def _drop_sensors(self, batch: dict) -> tuple[dict, torch.Tensor]:
         """The batch with, per query and with probability ``sensor_dropout``, the camera zeroed or the cloud
-        emptied (half and half); draws from the module's own seeded generator."""
+        emptied (half and half), and which queries lost their camera [B] bool; draws from the module's own
+        seeded generator."""
         p = self.hparams.sensor_dropout
         b = len(batch["points"])
         drop = torch.rand(b, generator=self._sensor_gen) < p
         camera = torch.rand(b, generator=self._sensor_gen) < 0.5
         if not bool(drop.any()):
-            return batch
+            return batch, torch.zeros(b, dtype=torch.bool)
         images = batch["image"].clone()
         images[(drop & camera).to(images.device)] = 0.0
         points = [pts[:0] if bool(d and not c) else pts for pts, d, c in zip(batch["points"], drop, camera)]
-        return dict(batch, image=images, points=points)
+        return dict(batch, image=images, points=points), drop & camera
+
+    def _camera_only_term(self, camera: torch.Tensor, keep: torch.Tensor, xy: torch.Tensor, positive: torch.Tensor,
+                          pool: torch.Tensor, pool_xy: torch.Tensor) -> torch.Tensor | None:
+        """The contrastive term of the camera-only descriptors [B, C] of the queries ``keep`` [B] bool against
+        every positive [B, C] and the mined pool [U, C] (the kept queries' own positives first); None when no
+        query is kept."""
+        keep = keep.to(camera.device)
+        if not bool(keep.any()):
+            return None
+        cand = torch.cat([positive[keep], positive[~keep], pool])
+        cand_xy = torch.cat([xy[keep], xy[~keep], pool_xy.to(xy.device, xy.dtype)])
+        return self.loss.contrastive(camera[keep], xy[keep], cand, cand_xy)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        camera_dropped = torch.zeros(len(batch["points"]), dtype=torch.bool)
         if self.hparams.sensor_dropout > 0:
-            batch = self._drop_sensors(batch)
-        g = self.ground_descriptors(batch)
+            batch, camera_dropped = self._drop_sensors(batch)
+        camera_only = None
+        if self.hparams.camera_only_weight:
+            g, camera_only = self.ground.forward_with_camera_only(batch["image"], self.voxelize(batch["points"]))
+        else:
+            g = self.ground_descriptors(batch)
         xy = batch["xy"].to(torch.float64)
         neg_idx = self.miner.mine(g.descriptor.detach(), xy.cpu())  # [B, K] training-frame indices
         uniq, inverse = torch.unique(neg_idx, return_inverse=True)
@@ -153,8 +186,15 @@ class AGPlaceModule(pl.LightningModule):
         aerial = self.aerial({m: torch.cat([batch["tiles"][m], neg_tiles[m]]) for m in batch["tiles"]})
         positive, negatives = aerial[:b], aerial[b:][inverse.to(self.device)]  # [B, C], [B, K, C]
         neg_xy = self._train_xy[neg_idx.cpu()].to(xy.device)
+        pool_xy = self._train_xy[uniq.cpu()].to(xy.device)
         out = self.loss(g.descriptor, g.emb_2d, g.emb_3d, xy, positive, xy, negatives, neg_xy,
-                        pool=aerial[b:], pool_xy=self._train_xy[uniq.cpu()].to(xy.device))
+                        pool=aerial[b:], pool_xy=pool_xy)
+        if camera_only is not None:
+            term = self._camera_only_term(camera_only.descriptor, ~camera_dropped, xy, positive, aerial[b:], pool_xy)
+            if term is not None:
+                out["contrastive_camera"] = term
+                out["loss"] = out["loss"] + self.hparams.camera_only_weight * term
+                self.log("train/contrastive_camera", term, batch_size=b)
         self.log("train/loss", out["loss"], prog_bar=True, batch_size=b)
         self.log("train/mvmm", out["mvmm"], batch_size=b)
         self.log("train/triplet", out["triplet"], batch_size=b)

@@ -170,3 +170,57 @@ def test_square_symmetries_move_cloud_and_tile_together():
     assert len(seen) == N_DIHEDRAL  # eight distinct symmetries
     # a quarter turn counter-clockwise takes east to north
     assert dihedral_points(torch.tensor([[5.0, 0.0, 1.0]]), 1)[0, :2].tolist() == pytest.approx([0.0, 5.0])
+
+
+def test_camera_image_is_mirrored_with_the_mirrors_only():
+    """A quarter turn of the world about the vehicle changes only its heading (same image); a mirror in a
+    vertical plane mirrors the image left-right: checked on a pinhole camera, then on dihedral_image."""
+    from agplace.data.datasets import N_DIHEDRAL, dihedral_image, dihedral_points
+
+    f, cx = 100.0, 50.0
+
+    def column(points: torch.Tensor, yaw: float) -> torch.Tensor:
+        """Image column of north-up points [N, 2] seen by a camera at the origin facing ``yaw`` (CCW from
+        east): u = cx + f * right / forward."""
+        fwd = torch.tensor([np.cos(yaw), np.sin(yaw)], dtype=points.dtype)
+        right = torch.tensor([np.sin(yaw), -np.cos(yaw)], dtype=points.dtype)
+        return cx + f * (points @ right) / (points @ fwd)
+
+    pts = torch.tensor([[8.0, 3.0, 0.0], [6.0, -2.0, 1.0], [9.0, 1.0, 2.0]], dtype=torch.float64)
+    yaw = 0.3
+    u = column(pts[:, :2], yaw)
+    for k in range(N_DIHEDRAL):
+        turned_yaw = yaw + (k % 4) * np.pi / 2
+        if k >= 4:
+            turned_yaw = np.pi - turned_yaw  # x -> -x takes the heading vector (c, s) to (-c, s)
+        u_k = column(dihedral_points(pts, k)[:, :2], turned_yaw)
+        np.testing.assert_allclose(u_k.numpy(), (2 * cx - u).numpy() if k >= 4 else u.numpy(), atol=1e-9)
+    image = torch.arange(2 * 3 * 4, dtype=torch.float32).reshape(2, 3, 4)
+    for k in range(N_DIHEDRAL):
+        expected = image.flip(-1) if k >= 4 else image
+        assert torch.equal(dihedral_image(image, k), expected)
+        assert torch.equal(dihedral_image(image[None], k)[0], expected)
+
+
+def test_augmented_pairs_turn_cloud_tile_and_image_by_one_symmetry(ag_tiny):
+    from agplace.data.datasets import (N_DIHEDRAL, TileDataset, TrainPairDataset, dihedral_image, dihedral_points,
+                                       dihedral_tile)
+
+    dm = AGDataModule(str(ag_tiny), image_short_side=48, tile_crop=256, tile_resize=64, num_workers=0,
+                      north_up=True, augment_symmetry=True)
+    dm.setup()
+    tiles = dm.train_tiles
+    plain = TrainPairDataset(dm.ground("train"), TileDataset(tiles.frames, tiles.maptypes, tiles.tile_tf))[3]
+    augmented = TrainPairDataset(dm.ground("train"), dm.train_tiles, augment=True)
+    seen = set()
+    torch.manual_seed(0)
+    for _ in range(24):
+        item = augmented[3]
+        k = next(k for k in range(N_DIHEDRAL)
+                 if torch.equal(item["tiles"]["roadmap"], dihedral_tile(plain["tiles"]["roadmap"], k)))
+        seen.add(k)
+        for m in plain["tiles"]:
+            assert torch.equal(item["tiles"][m], dihedral_tile(plain["tiles"][m], k))
+        assert torch.equal(item["points"], dihedral_points(plain["points"], k))
+        assert torch.equal(item["image"], dihedral_image(plain["image"], k))
+    assert {k >= 4 for k in seen} == {False, True}

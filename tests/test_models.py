@@ -353,6 +353,28 @@ def test_ground_model_wiring_errors():
         model(images(3), voxelize([cloud(0), cloud(1)], 0.5))
 
 
+@pytest.mark.parametrize("fusion,stage2", [(True, True), (False, True), (True, False)])
+def test_camera_only_view_equals_a_forward_without_lidar(fusion, stage2):
+    """forward_with_camera_only (eval mode) gives forward(x) and forward(images, drop_lidar(voxels)); in
+    training mode the full view keeps forward's voxel batch statistics and both views carry gradients."""
+    torch.manual_seed(0)
+    model = small_ground(fusion=fusion, stage2=stage2).eval()
+    imgs, vox = images(3), voxelize([cloud(0), cloud(1), cloud(2)], 0.5)
+    with torch.no_grad():
+        full, camera = model.forward_with_camera_only(imgs, vox)
+        ref_full, ref_camera = model(imgs, vox), model(imgs, drop_lidar(vox))
+    for name in vars(full):
+        torch.testing.assert_close(getattr(full, name), getattr(ref_full, name), msg=name)
+        torch.testing.assert_close(getattr(camera, name), getattr(ref_camera, name), msg=name)
+    assert (camera.emb_3d - full.emb_3d).abs().max() > 1e-3  # the LiDAR mattered (seeded, untrained)
+    model.train()
+    full, camera = model.forward_with_camera_only(imgs, vox)
+    (full.descriptor.sum() + (camera.descriptor * torch.randn_like(camera.descriptor)).sum()).backward()
+    assert model.image_backbone.conv1.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="voxels.batch_size"):
+        model.forward_with_camera_only(images(2), vox)
+
+
 def test_ground_model_survives_sensor_failure():
     torch.manual_seed(0)
     model = small_ground().eval()

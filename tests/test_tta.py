@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 import eval as agp_eval
-from agplace.data.datasets import collate, dihedral_points, dihedral_tile
+from agplace.data.datasets import collate, dihedral_image, dihedral_points, dihedral_tile
 from agplace.evaluation.extract import TTA_SYMMETRIES, aerial_descriptors, fuse_aerial, ground_descriptors
 from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, VoxelBackbone
 from agplace.module import AGPlaceModule
@@ -44,7 +44,8 @@ def queries(n: int = 4, turn: int = 0) -> list[dict]:
                          - torch.tensor([12.0, 12.0, 0.0]), torch.rand(300, 1, generator=gen)], 1)
         # keep points off voxel boundaries so that turned clouds voxelise exactly alike
         pts[:, :2] = torch.floor(pts[:, :2]) + 0.25 + 0.5 * torch.rand(300, 2, generator=gen)
-        out.append({"image": torch.randn(3, 32, 64, generator=gen), "points": dihedral_points(pts, turn),
+        image = torch.randn(3, 32, 64, generator=gen)
+        out.append({"image": dihedral_image(image, turn), "points": dihedral_points(pts, turn),
                     "xy": torch.zeros(2, dtype=torch.float64), "index": i})
     return out
 
@@ -73,18 +74,22 @@ def test_identity_is_plain_extraction_and_blocks_are_unit(module):
 
 class LayoutModule:
     """A stand-in with the module's extraction interface whose descriptors are fixed random mixtures of the
-    layout (points per cell of a 4 x 4 grid; tile brightness per cell), one mixture per side, as a trained
-    model's are: not equivariant, so a turn of query and tile changes their score."""
+    layout (points per cell of a 4 x 4 grid and the image's brightness per quarter of its width; tile
+    brightness per cell), one mixture per side, as a trained model's are: not equivariant, so a turn of
+    query and tile changes their score."""
 
     device = torch.device("cpu")
 
     def __init__(self) -> None:
         gen = torch.Generator().manual_seed(3)
         w_ground, w_aerial = torch.randn(16, 16, generator=gen), torch.randn(16, 16, generator=gen)
+        w_image = torch.randn(4, 16, generator=gen)
 
         class Ground:
             def __call__(self, images, voxels):
-                return SimpleNamespace(descriptor=F.normalize(grid_avg_pool(voxels, 4, 12.0) @ w_ground, dim=1))
+                columns = F.adaptive_avg_pool2d(images.mean(1, keepdim=True), (1, 4)).flatten(1)  # [B, 4]
+                return SimpleNamespace(descriptor=F.normalize(
+                    grid_avg_pool(voxels, 4, 12.0) @ w_ground + columns @ w_image, dim=1))
 
         class Aerial:
             out_channels = 16
@@ -107,6 +112,8 @@ class LayoutModule:
 
 @pytest.mark.parametrize("turn", [1, 6])
 def test_turning_query_and_tile_together_keeps_the_score(turn):
+    """Turn 6 mirrors: the query's image is mirrored with its cloud, and the extraction must mirror it back
+    for the mirrored symmetries (dihedral_image) for the score to hold."""
     toy, types = LayoutModule(), ("satellite", "roadmap")
 
     def scores(turned: int, symmetries) -> np.ndarray:

@@ -72,6 +72,17 @@ def dihedral_points(points: torch.Tensor, k: int) -> torch.Tensor:
     return out
 
 
+def dihedral_image(image: torch.Tensor, k: int) -> torch.Tensor:
+    """The camera image [3, H, W] (or [B, 3, H, W]) of a world under symmetry ``k``: mirrored left-right for
+    the mirrors (``k >= 4``), as they are for the quarter turns.
+
+    A quarter turn of the whole world about the vehicle (sun, streets and vehicle alike) changes only the
+    heading, which the camera does not see, so its image stays the same; mirroring the world in a vertical
+    plane mirrors every camera's image left-right. Without the flip a mirrored cloud and tile would come
+    with the image of the unmirrored street."""
+    return torch.flip(image, dims=(-1,)) if k >= 4 else image
+
+
 def dihedral_tile(tile: torch.Tensor, k: int) -> torch.Tensor:
     """The same symmetry ``k`` applied to a north-up tile [C, H, W] or a batch of them [B, C, H, W]
     (rows run south, columns east)."""
@@ -121,7 +132,9 @@ class TrainPairDataset(Dataset):
     With ``augment`` (north-up clouds only), the cloud and its tiles are turned by one random symmetry of
     the square (a quarter turn and/or a mirror): the same street layout seen in another orientation is a
     new place with the same correspondence, so the model must learn to match geometry rather than to
-    remember the training streets. The camera image is left as it is (its heading is not in the tile)."""
+    remember the training streets. The camera image goes with them (:func:`dihedral_image`): mirrored for
+    the mirrors, as it is for the quarter turns, so that it is still the image of the world the cloud and
+    the tile show."""
 
     def __init__(self, ground: GroundDataset, tiles: TileDataset, augment: bool = False) -> None:
         if ground.frames is not tiles.frames and ground.frames != tiles.frames:
@@ -139,6 +152,7 @@ class TrainPairDataset(Dataset):
         item["tiles"] = self.tiles.tiles(i, symmetry=k)
         if k:
             item["points"] = dihedral_points(item["points"], k)
+            item["image"] = dihedral_image(item["image"], k)
         return item
 
 

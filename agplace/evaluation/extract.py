@@ -2,8 +2,9 @@
 (one descriptor set per map type, fused afterwards), in dataset order, with progress bars.
 
 Test-time symmetries (``symmetries``, e.g. :data:`TTA_SYMMETRIES` ``["dihedral"]``): each north-up cloud
-and each tile is described once per symmetry of the square (:func:`agplace.data.datasets.dihedral_points`
-and ``dihedral_tile``, the same transforms ``data.augment_symmetry`` trains with), and the unit
+and each tile is described once per symmetry of the square (:func:`agplace.data.datasets.dihedral_points`,
+``dihedral_tile`` and, for the query's image, ``dihedral_image``: the transforms ``data.augment_symmetry``
+trains with), and the unit
 descriptors are concatenated and divided by sqrt(n). The inner product of two such descriptors is the mean,
 over the symmetries, of the plain descriptors' inner products for the query and the tile turned alike;
 with the whole group, turning a query and its tile together leaves their score unchanged.
@@ -19,7 +20,7 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
-from agplace.data.datasets import N_DIHEDRAL, dihedral_points, dihedral_tile
+from agplace.data.datasets import N_DIHEDRAL, dihedral_image, dihedral_points, dihedral_tile
 from agplace.models import drop_image, drop_lidar
 
 if TYPE_CHECKING:  # agplace.module imports agplace.evaluation
@@ -49,7 +50,8 @@ def ground_descriptors(module: AGPlaceModule, loader: DataLoader, drop: str = "n
     index i).
 
     drop: ``"image"`` zeroes the camera, ``"lidar"`` empties the cloud (the paper's Table 2 sensor failure).
-    symmetries: the test-time symmetries of the (north-up) cloud, see the module docstring; (0,) = none.
+    symmetries: the test-time symmetries of the (north-up) cloud and its image, see the module docstring;
+        (0,) = none.
     """
     if drop not in DROPS:
         raise ValueError(f"unknown drop {drop!r}; choose one of {DROPS}")
@@ -65,7 +67,7 @@ def ground_descriptors(module: AGPlaceModule, loader: DataLoader, drop: str = "n
             voxels = module.voxelize([dihedral_points(p, k) for p in batch["points"]] if k else batch["points"])
             if drop == "lidar":
                 voxels = drop_lidar(voxels)
-            parts.append(module.ground(images, voxels).descriptor)
+            parts.append(module.ground(dihedral_image(images, k), voxels).descriptor)
         d = _join(parts).float().cpu().numpy()
         if out is None:
             out = np.zeros((len(loader.dataset), d.shape[1]), np.float32)

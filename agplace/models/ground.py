@@ -30,7 +30,7 @@ from agplace.models.fusion import FusionManifold, ODEUpdate, StateUpdate
 from agplace.models.image_backbone import ImageBackbone
 from agplace.models.pooling import GeM2d, projection
 from agplace.models.stage2 import Stage2
-from agplace.models.voxel_backbone import VoxelBackbone
+from agplace.models.voxel_backbone import VoxelBackbone, VoxelBackboneOutput
 from agplace.sparse import SparseTensor
 
 
@@ -171,19 +171,42 @@ class GroundModel(nn.Module):
     def _unit(self, x: Tensor) -> Tensor:
         return F.normalize(x, dim=-1) if self.normalize else x
 
+    def _check_batch(self, images: Tensor, voxels: SparseTensor) -> None:
+        if images.ndim != 4 or images.shape[0] != voxels.batch_size:
+            raise ValueError(
+                f"images must be [B, 3, H, W] with B = voxels.batch_size = {voxels.batch_size}, "
+                f"got shape {tuple(images.shape)}"
+            )
+
     def forward(self, images: Tensor, voxels: SparseTensor) -> GroundOutput:
         """images [B, 3, H, W] (ImageNet-normalised), voxels: SparseTensor with batch size B
         -> :class:`GroundOutput`, each field [B, embedding_dim].
 
         Items without voxels (a dropped LiDAR) and all-zero images (a dropped camera) are valid input.
         """
-        if images.ndim != 4 or images.shape[0] != voxels.batch_size:
-            raise ValueError(
-                f"images must be [B, 3, H, W] with B = voxels.batch_size = {voxels.batch_size}, "
-                f"got shape {tuple(images.shape)}"
-            )
+        self._check_batch(images, voxels)
+        return self._decode(self.image_backbone(images), self.voxel_backbone(voxels))
+
+    def forward_with_camera_only(self, images: Tensor, voxels: SparseTensor) -> tuple[GroundOutput, GroundOutput]:
+        """The batch as it is and the same batch with its LiDAR failed (:func:`drop_lidar`), from one pass of
+        each backbone -> (full, camera only), each a :class:`GroundOutput` of [B, embedding_dim] fields.
+
+        The image maps are shared by both views; the voxel backbone sees the clouds once, in a batch of 2B
+        whose second half has no voxels, so its batch statistics are those of :meth:`forward`. In eval mode
+        the two views equal ``forward(images, voxels)`` and ``forward(images, drop_lidar(voxels))``; only the
+        fusion manifold and stage 2 run twice. For a training term on the camera's own descriptor.
+        """
+        self._check_batch(images, voxels)
+        b = voxels.batch_size
         maps_2d = self.image_backbone(images)
-        vox = self.voxel_backbone(voxels)
+        doubled = SparseTensor(voxels.coords, voxels.feats, batch_size=2 * b, stride=voxels.stride)
+        both = self._decode([torch.cat([m, m]) for m in maps_2d], self.voxel_backbone(doubled))
+        fields = ("descriptor", "emb_2d", "emb_3d", "emb_fuse")
+        return (GroundOutput(**{f: getattr(both, f)[:b] for f in fields}),
+                GroundOutput(**{f: getattr(both, f)[b:] for f in fields}))
+
+    def _decode(self, maps_2d: list[Tensor], vox: VoxelBackboneOutput) -> GroundOutput:
+        """Stage 1, stage 2 and the descriptor from the image maps and the voxel backbone's output."""
         e_fuse = None
         if self.fusion is not None:
             e_fuse = self.fusion(maps_2d, vox.levels)
