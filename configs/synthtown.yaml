@@ -4,9 +4,9 @@
 #   - the cloud is rotated north-up with the frame's heading and cropped to the tile's footprint
 #     (data.north_up, data.crop_to_tile): the network is given the rotation between scan and tile
 #     instead of having to learn it, and sees the geometry the tile shows;
-#   - each training cloud and its tiles are turned by a random symmetry of the square
-#     (data.augment_symmetry): ~1,200 training frames are few places; the symmetries make new ones with
-#     the same correspondence;
+#   - each training cloud and its tiles are turned by a random symmetry of the square, the camera image
+#     mirrored left-right with the mirrors (data.augment_symmetry): ~1,200 training frames are few places;
+#     the symmetries make new ones with the same correspondence;
 #   - voxels carry their position relative to the sensor (model.voxel_features: position): sparse
 #     convolutions and global pooling cannot tell where around the vehicle a wall is otherwise;
 #   - a symmetric InfoNCE term over the batch and the mined negatives next to MVMM + triplet

@@ -35,8 +35,9 @@ class AGDataModule(pl.LightningDataModule):
             ``crop_margin`` metres on each side: the geometry the scan and the tile both see.
         grid_downsample: replace the points of each cell of this size (metres) by their mean in the loader
             workers; set it to the model's ``voxel_size`` (same voxels, far fewer points to voxelise).
-        augment_symmetry: turn each training cloud and its tiles by a random symmetry of the square, and
-            each mined negative tile by another (needs ``north_up``: the cloud must be in the tile's frame).
+        augment_symmetry: turn each training cloud and its tiles by a random symmetry of the square (the
+            camera image mirrored left-right with the mirrors), and each mined negative tile by another
+            (needs ``north_up``: the cloud must be in the tile's frame).
         cache_tiles: keep the transformed training tiles in memory (positives and mined negatives are read
             many times; about 2 x 3 x tile_resize^2 x 4 bytes per frame per process).
         batch_size: training queries per batch (AGPlace: 16); eval_batch_size for extraction.
