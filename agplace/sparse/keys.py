@@ -74,8 +74,13 @@ class KeyPacker:
     def pack(self, coords: Tensor) -> Tensor:
         """Keys of coordinates known to lie inside the packed boxes (e.g. the packer's own set). int64 [N]."""
         coords = coords.long()
-        local = coords[:, 1:] - self.mins[coords[:, 0]]
-        return coords[:, 0] * self.weights[0] + (local * self.weights[1:]).sum(dim=1)
+        return self.pack_split(coords[:, 0], coords[:, 1:])
+
+    def pack_split(self, batch: Tensor, xyz: Tensor) -> Tensor:
+        """:meth:`pack` of batch indices int64 [N] and spatial coordinates int64 [N, 3] held apart (a
+        caller with both saves building the [N, 4] tensor). int64 [N]."""
+        local = xyz - self.mins[batch]
+        return batch * self.weights[0] + (local * self.weights[1:]).sum(dim=1)
 
     def pack_checked(self, coords: Tensor) -> tuple[Tensor, Tensor]:
         """Keys of arbitrary query coordinates and a bool [N] mask of those inside the boxes.

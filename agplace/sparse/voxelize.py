@@ -4,6 +4,12 @@ Output rows are in ascending (batch, x, y, z) order and, within a voxel, points 
 order (sorted by their feature values), so the result is bitwise independent of the point order: a
 shuffled cloud gives the same tensor. Non-finite points are dropped; an empty (or all-NaN) cloud is a
 valid batch item with no voxels.
+
+The whole batch is merged at once, with no loop per cloud and no sort per feature column (issue 13;
+the same output bit for bit as the earlier per-cloud version, timed against it in
+benchmarks/sparse_conv.py): voxel keys pack the batch index, distinct keys come from an occupancy table
+over the key space (no sort), and the points are sorted once, by (voxel, first feature column), the
+rare rows tied there then by the remaining columns (:func:`agplace.sparse.lexsort.lexsort`).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import torch
 from torch import Tensor
 
 from agplace.sparse.keys import CoordIndex, KeyPacker
+from agplace.sparse.lexsort import lexsort
 from agplace.sparse.manager import CoordinateManager
 from agplace.sparse.tensor import SparseTensor
 
@@ -28,6 +35,8 @@ POSITION_SCALE = 10.0
 """Metres per unit of the ``position`` feature (a scan's extent is tens of metres)."""
 
 _MAX_ABS_COORD = 2**40
+_TABLE_LIMIT = 1 << 24  # largest key space merged through an occupancy table (1 byte per key)
+_EXACT_FLOAT = 2**53  # integers below this are exact in float64
 
 
 def _width(feature: str) -> int:
@@ -39,16 +48,6 @@ def feature_width(features: Sequence[str]) -> int:
     """Number of feature columns ``voxelize`` produces for ``features`` (what the backbone's
     ``in_channels`` must be)."""
     return sum(_width(f) for f in features)
-
-
-def _column_feature(features: tuple[str, ...], column: int) -> int:
-    """Index in ``features`` of the feature that produces feature column ``column``."""
-    widths = [_width(f) for f in features]
-    for i, w in enumerate(widths):
-        if column < w:
-            return i
-        column -= w
-    raise IndexError(column)
 
 
 def _as_clouds(points: Tensor | Sequence[Tensor]) -> list[Tensor]:
@@ -110,49 +109,153 @@ def voxelize(
     device = torch.device(device) if device is not None else clouds[0].device
     batch_size = len(clouds)
 
-    pts, batch = [], []
-    for i, cloud in enumerate(clouds):
-        cloud = cloud[:, :need_cols].to(device)
-        cloud = cloud[torch.isfinite(cloud).all(dim=1)].to(torch.float64)
-        pts.append(cloud)
-        batch.append(torch.full((cloud.shape[0],), i, dtype=torch.long, device=device))
-    p = torch.cat(pts, dim=0)
-    b = torch.cat(batch, dim=0)
-    scaled = p[:, :3] / voxel_size
-    vox = torch.floor(scaled)
-    if p.shape[0] and float(vox.abs().max()) > _MAX_ABS_COORD:
-        raise ValueError(
-            f"voxel coordinates exceed +-2^40 (max |xyz| / voxel_size = {float(vox.abs().max()):.3g})"
-        )
-    coords = torch.cat([b[:, None], vox.long()], dim=1)
-
-    cols = []
-    for name in features:
-        if name == "ones":
-            cols.append(torch.ones_like(p[:, :1]))
-        elif name == "reflectance":
-            cols.append(p[:, 3:4])
-        elif name == "offset":
-            cols.append(scaled - vox - 0.5)
-        else:  # "position"
-            cols.append(p[:, :3] / POSITION_SCALE)
-    per_point = torch.cat(cols, dim=1)  # float64 [P, F]
-
-    packer = KeyPacker(coords, batch_size, margin=2)
-    keys = packer.pack(coords)
-    # Lexicographic order (key, feature columns): the per-voxel sum order no longer depends on input order.
-    order = torch.arange(keys.numel(), device=device)
-    for c in range(per_point.shape[1] - 1, -1, -1):
-        if features[_column_feature(features, c)] != "ones":  # a constant column needs no ordering
-            order = order[torch.sort(per_point[order, c], stable=True).indices]
-    order = order[torch.sort(keys[order], stable=True).indices]
-    keys, per_point = keys[order], per_point[order]
-    unique_keys, counts = torch.unique_consecutive(keys, return_counts=True)
-    if unique_keys.numel():
-        feats = torch.segment_reduce(per_point, "mean", lengths=counts, axis=0)
-    else:
-        feats = per_point.new_zeros(0, per_point.shape[1])
+    p, counts = _stack_finite(clouds, need_cols, device)
+    packer, keys = _voxel_keys(p, counts, voxel_size, batch_size)
+    sources = _sources(features)
+    unique_keys, voxel = _unique(keys, packer.space, need_inverse=bool(sources))
+    del keys
+    feats = torch.ones(unique_keys.numel(), feature_width(features), dtype=torch.float32, device=device)
+    if sources and unique_keys.numel():  # "ones" columns average to exactly 1
+        means = _voxel_means(p, voxel, unique_keys.numel(), sources, voxel_size)
+        column = 0
+        for name in features:
+            if name != "ones":
+                for axis in range(_width(name)):
+                    feats[:, column + axis] = means[:, sources.index((name, axis))]
+            column += _width(name)
     voxel_coords = packer.unpack(unique_keys)
     manager = CoordinateManager(batch_size)
     key = manager.add(voxel_coords, 1, CoordIndex.from_sorted_keys(packer, unique_keys))
-    return SparseTensor(voxel_coords, feats.to(torch.float32), manager=manager, coord_key=key)
+    return SparseTensor(voxel_coords, feats, manager=manager, coord_key=key)
+
+
+def _stack_finite(clouds: list[Tensor], need_cols: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """All clouds' first ``need_cols`` columns in one tensor [P, need_cols] without non-finite rows, and
+    the rows kept per cloud, int64 [B]. float32 when every cloud is float32 (its order codes need only
+    32 bits), else float64 (exactly the values every dtype converts to)."""
+    parts = [cloud[:, :need_cols].to(device) for cloud in clouds]
+    dtype = torch.float32 if all(c.dtype == torch.float32 for c in parts) else torch.float64
+    p = torch.cat([c.to(dtype) for c in parts], dim=0)
+    counts = torch.tensor([c.shape[0] for c in parts], dtype=torch.long, device=device)
+    # One reduction settles the common all-finite case (no float64 sum of float32 values overflows;
+    # a float64 one that does merely takes the row-by-row test).
+    if bool(torch.isfinite(p.sum(dtype=torch.float64))):
+        return p, counts
+    finite = torch.isfinite(p[:, 0])
+    for col in range(1, need_cols):  # column by column: .all(dim=1) over 3 columns is far slower
+        finite &= torch.isfinite(p[:, col])
+    batch = torch.repeat_interleave(torch.arange(len(parts), device=device), counts)
+    return p[finite], torch.bincount(batch[finite], minlength=len(parts))
+
+
+def _voxel_keys(p: Tensor, counts: Tensor, voxel_size: float, batch_size: int) -> tuple[KeyPacker, Tensor]:
+    """Packed keys int64 [P] of the points' voxels ``floor(xyz / voxel_size)`` (computed in float64), and
+    their KeyPacker, the same as that of the voxel coordinates (per-item minimum, shared extent).
+
+    p: points [P, D] float32 or float64, clouds contiguous; counts: int64 [B] rows per cloud.
+    """
+    device = p.device
+    vox = p[:, :3].to(torch.float64, copy=True)
+    vox.div_(voxel_size).floor_()
+    present = torch.nonzero(counts).squeeze(1)
+    largest = 0
+    corners = torch.zeros(0, 4, dtype=torch.long, device=device)
+    if present.numel():
+        lo = torch.segment_reduce(vox, "min", lengths=counts, axis=0)[present]
+        hi = torch.segment_reduce(vox, "max", lengths=counts, axis=0)[present]
+        extreme = max(-float(lo.min()), float(hi.max()))
+        if extreme > _MAX_ABS_COORD:
+            raise ValueError(f"voxel coordinates exceed +-2^40 (max |xyz| / voxel_size = {extreme:.3g})")
+        largest = int(extreme)
+        corners = torch.cat([torch.cat([present, present])[:, None], torch.cat([lo, hi]).long()], dim=1)
+    packer = KeyPacker(corners, batch_size, margin=2)  # each item's two corners span its box
+    # key = vox . w + base[b] with base[b] = b * w0 - mins[b] . w: exact in float64 while every partial
+    # sum stays below 2^53, as it does for scans; city-wide extents take the int64 path.
+    w = packer.weights[1:]
+    base = torch.arange(batch_size, device=device) * packer.weights[0] - (packer.mins * w).sum(dim=1)
+    if largest * int(w.sum()) + int(base.abs().max()) < _EXACT_FLOAT:
+        keys = torch.mv(vox, w.to(torch.float64))
+        keys += torch.repeat_interleave(base.to(torch.float64), counts)
+        return packer, keys.long()
+    batch = torch.repeat_interleave(torch.arange(batch_size, device=device), counts)
+    return packer, packer.pack_split(batch, vox.long())
+
+
+def _unique(keys: Tensor, space: int, need_inverse: bool) -> tuple[Tensor, Tensor | None]:
+    """Sorted distinct keys int64 [M] and, if asked, each point's voxel (row among them), int64 [P].
+
+    A key space up to ``_TABLE_LIMIT`` goes through an occupancy table (O(space + P), no sort); a wider
+    one through ``torch.unique``.
+    """
+    if space > _TABLE_LIMIT:
+        if need_inverse:
+            return torch.unique(keys, sorted=True, return_inverse=True)
+        return torch.unique(keys, sorted=True), None
+    occupied = torch.zeros(space, dtype=torch.bool, device=keys.device)
+    occupied[keys] = True
+    unique_keys = occupied.nonzero().squeeze(1)
+    if not need_inverse:
+        return unique_keys, None
+    rank = torch.cumsum(occupied, dim=0, dtype=torch.int32)
+    return unique_keys, rank[keys].long() - 1
+
+
+def _sources(features: tuple[str, ...]) -> list[tuple[str, int]]:
+    """Distinct non-constant feature columns as (name, axis; 0 for reflectance), in output order (a
+    repeated one adds nothing to the order)."""
+    out: list[tuple[str, int]] = []
+    for name in features:
+        if name != "ones":
+            for axis in range(_width(name)):
+                if (name, axis) not in out:
+                    out.append((name, axis))
+    return out
+
+
+def _values(p64: Tensor, name: str, axes: slice, voxel_size: float) -> Tensor:
+    """Per-point values float64 [P, len(axes)] of one feature's columns ``axes`` (reflectance: its one
+    column, ``slice(0, 1)``), from points float64 [P, D]."""
+    if name == "reflectance":
+        return p64[:, 3:4]
+    if name == "position":
+        return p64[:, axes] / POSITION_SCALE
+    scaled = p64[:, axes] / voxel_size
+    return scaled - torch.floor(scaled) - 0.5  # "offset"
+
+
+def _blocks(sources: list[tuple[str, int]]) -> list[tuple[str, slice]]:
+    """``sources`` as runs of one feature's consecutive axes, each computed in one tensor op."""
+    out: list[tuple[str, slice]] = []
+    for name, axis in sources:
+        if out and out[-1][0] == name and out[-1][1].stop == axis:
+            out[-1] = (name, slice(out[-1][1].start, axis + 1))
+        else:
+            out.append((name, slice(axis, axis + 1)))
+    return out
+
+
+def _order_column(p: Tensor, source: tuple[str, int], voxel_size: float) -> Tensor:
+    """The column [P] whose order is that of one feature column's values. Reflectance and position are
+    the input value times a positive constant, which keeps distinct float32 inputs distinct and in order,
+    so float32 points are ordered by their own 32-bit values (a cheaper sort code); offsets, and every
+    column of float64 points, by the float64 values themselves."""
+    name, axis = source
+    if p.dtype == torch.float32 and name != "offset":
+        return p[:, 3 if name == "reflectance" else axis]
+    return _values(p.to(torch.float64), name, slice(axis, axis + 1), voxel_size)[:, 0]
+
+
+def _voxel_means(
+    p: Tensor, voxel: Tensor, n_voxels: int, sources: list[tuple[str, int]], voxel_size: float
+) -> Tensor:
+    """Per-voxel means float32 [M, S] of the feature columns ``sources``, each voxel's points summed in
+    ascending (feature column 0, 1, ...) order, in float64.
+
+    p: points [P, D]; voxel: int64 [P] each point's voxel in [0, M).
+    """
+    order = lexsort(voxel, n_voxels, [_order_column(p, source, voxel_size) for source in sources])
+    p_sorted = p[order].to(torch.float64)
+    values = [_values(p_sorted, name, axes, voxel_size) for name, axes in _blocks(sources)]
+    values = values[0] if len(values) == 1 else torch.cat(values, dim=1)  # [P, S]
+    lengths = torch.bincount(voxel, minlength=n_voxels)
+    return torch.segment_reduce(values, "mean", lengths=lengths, axis=0).to(torch.float32)
