@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import random
+import sys
 
 import pytest
 import torch
@@ -75,7 +76,7 @@ def awkward_batch(gen: torch.Generator, voxel_size: float) -> list[torch.Tensor]
     ties = torch.randn(200, 4, generator=gen)
     ties[:, 0] = torch.randint(-2, 2, (200,), generator=gen).float()  # same x, different y, z
     ties[100:150] = ties[50:100]  # exact duplicates
-    holes = torch.randn(100, 4, generator=gen) * 10
+    holes = torch.randn(100, 4, generator=gen) * 4
     holes[::9, 1] = float("nan")
     holes[::13, 0] = float("inf")
     # Reflectances that cancel (1e20 + -1e20 + 1 depends on the order): a wrong summation order shows.
@@ -87,9 +88,15 @@ def awkward_batch(gen: torch.Generator, voxel_size: float) -> list[torch.Tensor]
     return [smooth, torch.zeros(0, 4), grid, ties, holes, cancel]
 
 
+@pytest.mark.parametrize("merge", ["table", "sort"])
 @pytest.mark.parametrize("voxel_size", [0.5, 0.3])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_voxelize_matches_the_python_reference(voxel_size, dtype):
+def test_voxelize_matches_the_python_reference(voxel_size, dtype, merge, monkeypatch):
+    module = sys.modules["agplace.sparse.voxelize"]  # the package exports the function under its name
+    if merge == "table":  # distinct voxels through the occupancy table, however sparse the batch
+        monkeypatch.setattr(module, "_TABLE_PER_POINT", 10**9)
+    else:  # through torch.unique
+        monkeypatch.setattr(module, "_TABLE_LIMIT", 0)
     gen = torch.Generator().manual_seed(0)
     clouds = [c.to(dtype) for c in awkward_batch(gen, voxel_size)]
     for features in MODES:

@@ -35,7 +35,8 @@ POSITION_SCALE = 10.0
 """Metres per unit of the ``position`` feature (a scan's extent is tens of metres)."""
 
 _MAX_ABS_COORD = 2**40
-_TABLE_LIMIT = 1 << 24  # largest key space merged through an occupancy table (1 byte per key)
+_TABLE_LIMIT = 1 << 24  # largest key space merged through an occupancy table (1 byte per key) ...
+_TABLE_PER_POINT = 16  # ... and at most this many keys per point (a sparse batch sorts faster)
 _EXACT_FLOAT = 2**53  # integers below this are exact in float64
 
 
@@ -184,10 +185,10 @@ def _voxel_keys(p: Tensor, counts: Tensor, voxel_size: float, batch_size: int) -
 def _unique(keys: Tensor, space: int, need_inverse: bool) -> tuple[Tensor, Tensor | None]:
     """Sorted distinct keys int64 [M] and, if asked, each point's voxel (row among them), int64 [P].
 
-    A key space up to ``_TABLE_LIMIT`` goes through an occupancy table (O(space + P), no sort); a wider
-    one through ``torch.unique``.
+    A key space up to ``_TABLE_LIMIT`` and ``_TABLE_PER_POINT`` keys per point goes through an occupancy
+    table (O(space + P), no sort); a wider one through ``torch.unique`` (a sort).
     """
-    if space > _TABLE_LIMIT:
+    if space > min(_TABLE_LIMIT, _TABLE_PER_POINT * keys.numel()):
         if need_inverse:
             return torch.unique(keys, sorted=True, return_inverse=True)
         return torch.unique(keys, sorted=True), None
