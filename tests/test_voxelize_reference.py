@@ -105,7 +105,7 @@ def test_voxelize_matches_the_python_reference(voxel_size, dtype, merge, monkeyp
         assert x.batch_size == len(clouds)
         assert x.coords.dtype == torch.long and x.feats.dtype == torch.float32
         assert torch.equal(x.coords, coords), features
-        assert torch.equal(x.feats, feats), features
+        assert torch.equal(x.feats.view(torch.int32), feats.view(torch.int32)), features  # bit for bit
         found, ok = x.manager.index(x.coord_key).find(coords)
         assert bool(ok.all()) and torch.equal(found, torch.arange(len(coords)))
 
@@ -120,6 +120,25 @@ def test_voxelize_matches_the_reference_far_apart_and_fine():
         x = voxelize(clouds, 0.01, features)
         coords, feats = reference_voxelize(clouds, 0.01, features)
         assert torch.equal(x.coords, coords) and torch.equal(x.feats, feats), features
+
+
+def test_voxelize_one_point_per_voxel():
+    """Clouds already averaged on the voxel grid (what the synthtown loaders hand over) take the path
+    without sorting; a -0.0 feature still averages to +0.0, as (0 + v) / 1 does."""
+    gen = torch.Generator().manual_seed(2)
+    clouds = []
+    for _ in range(3):
+        cells = torch.unique(torch.randint(-20, 20, (1000, 3), generator=gen), dim=0)
+        xyz = cells + 0.01 + 0.98 * torch.rand(cells.shape, generator=gen)
+        pts = torch.cat([xyz, torch.rand(len(cells), 1, generator=gen)], 1)
+        pts[cells[:, 0] == 0, 0] = -0.0  # on the boundary of voxel x = 0
+        clouds.append(pts.float())
+    for features in [("ones", "position"), ("position", "offset", "reflectance")]:
+        x = voxelize(clouds, 1.0, features)
+        coords, feats = reference_voxelize(clouds, 1.0, features)
+        assert len(x) == sum(len(c) for c in clouds)
+        assert torch.equal(x.coords, coords)
+        assert torch.equal(x.feats.view(torch.int32), feats.view(torch.int32)), features
 
 
 def test_voxelize_all_empty_batch():

@@ -254,9 +254,17 @@ def _voxel_means(
 
     p: points [P, D]; voxel: int64 [P] each point's voxel in [0, M).
     """
+    if voxel.numel() == n_voxels:  # one point per voxel (e.g. clouds pre-averaged on this grid)
+        means = torch.empty(n_voxels, len(sources), dtype=torch.float64, device=p.device)
+        means[voxel] = _stacked_values(p.to(torch.float64), sources, voxel_size) + 0.0  # as (0 + v) / 1
+        return means.to(torch.float32)
     order = lexsort(voxel, n_voxels, [_order_column(p, source, voxel_size) for source in sources])
-    p_sorted = p[order].to(torch.float64)
-    values = [_values(p_sorted, name, axes, voxel_size) for name, axes in _blocks(sources)]
-    values = values[0] if len(values) == 1 else torch.cat(values, dim=1)  # [P, S]
+    values = _stacked_values(p[order].to(torch.float64), sources, voxel_size)
     lengths = torch.bincount(voxel, minlength=n_voxels)
     return torch.segment_reduce(values, "mean", lengths=lengths, axis=0).to(torch.float32)
+
+
+def _stacked_values(p64: Tensor, sources: list[tuple[str, int]], voxel_size: float) -> Tensor:
+    """Per-point values float64 [P, S] of the feature columns ``sources``, from points float64 [P, D]."""
+    values = [_values(p64, name, axes, voxel_size) for name, axes in _blocks(sources)]
+    return values[0] if len(values) == 1 else torch.cat(values, dim=1)
