@@ -7,6 +7,11 @@ baseline measured in the same run (speedup = t_baseline / t_ours, > 1: ours fast
 from minima, the latter being the least disturbed by other load on a shared machine).
 Outputs are checked against each other (max |diff|, rows differing by more than 1e-4).
 
+Voxelisation (issue 13): ``voxelize`` against its implementation before issue 13 (kept here as
+``voxelize_before_issue13``) on the same batches: raw KITTI-like scans (0.5 m voxels), synthtown-like
+scans (the demo preset's LiDAR cropped to a tile; 1 m voxels) raw and pre-averaged on the 1 m grid as
+the synthtown recipe feeds them, three feature sets each; the outputs must be identical bit for bit.
+
 Peak memory is the rise of the process's peak RSS (VmHWM, reset through /proc/self/clear_refs) during one
 call on CPU, after ``malloc_trim(0)`` has handed cached free memory back so earlier calls cannot hide it;
 ``torch.cuda.max_memory_allocated`` above the baseline on CUDA.
@@ -38,9 +43,11 @@ import torch.nn.functional as F
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from agplace.data.transforms import grid_mean
 from agplace.models import VoxelBackbone
-from agplace.sparse import SparseConv3d, SparseTensor, voxelize
+from agplace.sparse import CoordIndex, CoordinateManager, KeyPacker, SparseConv3d, SparseTensor, voxelize
 from agplace.sparse.conv_ops import TABLE_MAX_CHANNELS, offset_loop_conv, table_conv
+from agplace.sparse.voxelize import POSITION_SCALE
 
 try:
     import spconv.pytorch as spconv
@@ -118,6 +125,23 @@ def kitti_like_scan(
     ground = xyz[:, 2] < -1.7
     xyz[:, 2] += torch.where(ground, 0.25 * torch.sin(0.3 * xyz[:, 0]) * torch.cos(0.23 * xyz[:, 1]), 0.0)
     return torch.cat([xyz, torch.rand(xyz.shape[0], 1, generator=g)], 1)
+
+
+SYNTH_VOXEL = 1.0
+SYNTH_SQUARE = 35.0
+
+
+def synthtown_like_scan(seed: int) -> torch.Tensor:
+    """A synthtown-sized scan: 64 beams, 1440 azimuths, 100 m (the demo preset's LiDAR), cropped to a
+    tile's footprint (|x|, |y| <= 35 m) as configs/synthtown.yaml does. float32 [N, 4]."""
+    scan = kitti_like_scan(seed + 100, beams=64, azimuth_steps=1440, max_range=100.0)
+    return scan[(scan[:, 0].abs() <= SYNTH_SQUARE) & (scan[:, 1].abs() <= SYNTH_SQUARE)]
+
+
+def pre_averaged(scan: torch.Tensor) -> torch.Tensor:
+    """The scan as the synthtown recipe's loader workers hand it over: pre-averaged on the 1 m grid
+    (agplace.data.transforms.grid_mean), one point per occupied cell. float32 [M, 4]."""
+    return torch.from_numpy(grid_mean(scan.numpy(), SYNTH_VOXEL))
 
 
 # ----- measurement helpers ------------------------------------------------------------------------------
@@ -328,6 +352,124 @@ class SpconvMinkFPN(nn.Module):
 
 
 # ----- sections -------------------------------------------------------------------------------------------
+def voxelize_before_issue13(
+    clouds: list[torch.Tensor], voxel_size: float, features: tuple[str, ...]
+) -> SparseTensor:
+    """agplace.sparse.voxelize as it was before issue 13, kept verbatim (less its input checks) as the
+    reference the new one is timed and compared against: a loop over the clouds, then one stable sort
+    per non-constant feature column and one by the packed key, then a segment mean."""
+    device = clouds[0].device
+    batch_size = len(clouds)
+    need_cols = 4 if "reflectance" in features else 3
+    pts, batch = [], []
+    for i, cloud in enumerate(clouds):
+        cloud = cloud[:, :need_cols].to(device)
+        cloud = cloud[torch.isfinite(cloud).all(dim=1)].to(torch.float64)
+        pts.append(cloud)
+        batch.append(torch.full((cloud.shape[0],), i, dtype=torch.long, device=device))
+    p = torch.cat(pts, dim=0)
+    b = torch.cat(batch, dim=0)
+    scaled = p[:, :3] / voxel_size
+    vox = torch.floor(scaled)
+    coords = torch.cat([b[:, None], vox.long()], dim=1)
+    cols, constant = [], []
+    for name in features:
+        if name == "ones":
+            cols.append(torch.ones_like(p[:, :1]))
+        elif name == "reflectance":
+            cols.append(p[:, 3:4])
+        elif name == "offset":
+            cols.append(scaled - vox - 0.5)
+        else:  # "position"
+            cols.append(p[:, :3] / POSITION_SCALE)
+        constant += [name == "ones"] * cols[-1].shape[1]
+    per_point = torch.cat(cols, dim=1)  # float64 [P, F]
+    packer = KeyPacker(coords, batch_size, margin=2)
+    keys = packer.pack(coords)
+    order = torch.arange(keys.numel(), device=device)
+    for c in range(per_point.shape[1] - 1, -1, -1):
+        if not constant[c]:  # a constant column needs no ordering
+            order = order[torch.sort(per_point[order, c], stable=True).indices]
+    order = order[torch.sort(keys[order], stable=True).indices]
+    keys, per_point = keys[order], per_point[order]
+    unique_keys, counts = torch.unique_consecutive(keys, return_counts=True)
+    if unique_keys.numel():
+        feats = torch.segment_reduce(per_point, "mean", lengths=counts, axis=0)
+    else:
+        feats = per_point.new_zeros(0, per_point.shape[1])
+    voxel_coords = packer.unpack(unique_keys)
+    manager = CoordinateManager(batch_size)
+    key = manager.add(voxel_coords, 1, CoordIndex.from_sorted_keys(packer, unique_keys))
+    return SparseTensor(voxel_coords, feats.to(torch.float32), manager=manager, coord_key=key)
+
+
+def identical(a: SparseTensor, b: SparseTensor) -> dict[str, bool]:
+    """Whether two voxelisations agree: coordinates (and their order), features bit for bit (as int32
+    patterns), dtypes, batch size and the coordinate index's packing and sorted keys."""
+    ia, ib = a.manager.index(a.coord_key), b.manager.index(b.coord_key)
+    checks = {
+        "coords": a.coords.dtype == b.coords.dtype and torch.equal(a.coords, b.coords),
+        "feats_bitwise": a.feats.dtype == b.feats.dtype
+        and a.feats.shape == b.feats.shape
+        and torch.equal(a.feats.view(torch.int32), b.feats.view(torch.int32)),
+        "batch_size": a.batch_size == b.batch_size,
+        "index": ia.packer.space == ib.packer.space
+        and torch.equal(ia.packer.mins, ib.packer.mins)
+        and torch.equal(ia.sorted_keys, ib.sorted_keys),
+    }
+    checks["all"] = all(checks.values())
+    return checks
+
+
+VOXEL_FEATURE_SETS = (("ones",), ("ones", "position"), ("ones", "reflectance", "offset", "position"))
+
+
+def bench_voxelize(
+    batches: dict[str, tuple[list[torch.Tensor], float]], repeat: int, device: torch.device
+) -> list[dict]:
+    """voxelize now vs before issue 13 on the same batch, in this process: identical output, time ratio
+    (also with one thread, the figure least disturbed by other load on a shared machine)."""
+    out = []
+    for name, (clouds, voxel_size) in batches.items():
+        clouds = [c.to(device) for c in clouds]
+        for features in VOXEL_FEATURE_SETS:
+            new = voxelize(clouds, voxel_size, features)
+            before = voxelize_before_issue13(clouds, voxel_size, features)
+            fns = {
+                "before issue 13": lambda c=clouds, v=voxel_size, f=features: voxelize_before_issue13(
+                    c, v, f
+                ),
+                "now": lambda c=clouds, v=voxel_size, f=features: voxelize(c, v, f),
+            }
+            times = timed(fns, repeat, device)
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            one = timed(fns, repeat, device)
+            torch.set_num_threads(threads)
+            times.update({f"{k}, 1 thread": v for k, v in one.items()})
+            out.append(
+                {
+                    "batch": name,
+                    "scans": len(clouds),
+                    "points": int(sum(c.shape[0] for c in clouds)),
+                    "voxels": len(new),
+                    "voxel_size_m": voxel_size,
+                    "features": list(features),
+                    "device": device.type,
+                    "identical_to_before": identical(new, before),
+                    "times": times,
+                    "ratios": speedups(
+                        times,
+                        {
+                            "now vs before": ("before issue 13", "now"),
+                            "now vs before, 1 thread": ("before issue 13, 1 thread", "now, 1 thread"),
+                        },
+                    ),
+                }
+            )
+    return out
+
+
 def bench_scatter(n_rows: int, pairs: int, repeat: int, device: torch.device) -> list[dict]:
     """index_add_ vs scatter_add_ vs torch_scatter for the sum, native amax vs torch_scatter max."""
     out = []
@@ -719,14 +861,35 @@ def main() -> None:
         "generator": "64-beam ray cast (HDL-64E elevations -24.8..+2 deg, 2048 azimuths), 50 m range, "
         "seeded street scene",
     }
+    synth = [synthtown_like_scan(seed) for seed in range(args.scans)]
+    averaged = [pre_averaged(c) for c in synth]
+    report["data"]["synthtown_like_points_per_scan"] = [int(c.shape[0]) for c in synth]
+    report["data"]["synthtown_like_pre_averaged_points_per_scan"] = [int(c.shape[0]) for c in averaged]
     print(
         f"[data] {args.scans} scans, {report['data']['points_per_scan'][0]} points and "
         f"{report['data']['voxels_per_scan'][0]} voxels in scan 0, "
         f"{len(batches[args.scans])} voxels in the batch"
     )
+    voxel_batches = {
+        f"KITTI-like, {args.scans} raw scans": (clouds, VOXEL),
+        f"synthtown-like, {args.scans} raw scans cropped to the tile": (synth, SYNTH_VOXEL),
+        f"synthtown-like, {args.scans} scans cropped to the tile, pre-averaged on 1 m": (
+            averaged,
+            SYNTH_VOXEL,
+        ),
+    }
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
     for device in devices:
         sect: dict = {}
+        sect["voxelize"] = bench_voxelize(voxel_batches, args.repeat, device)
+        for r in sect["voxelize"]:
+            t = r["times"]
+            print(
+                f"[{device.type}] voxelize {r['batch']}, {'+'.join(r['features'])}: before "
+                f"{t['before issue 13']['median_ms']:.0f} ms, now {t['now']['median_ms']:.0f} ms "
+                f"(1 thread {t['before issue 13, 1 thread']['median_ms']:.0f} / "
+                f"{t['now, 1 thread']['median_ms']:.0f} ms), identical {r['identical_to_before']['all']}"
+            )
         big = batches[args.scans]
         pairs = big.manager.kernel_map(big.coord_key, big.coord_key, 3, 1, 1).in_rows[4].numel()
         sect["scatter_ops"] = bench_scatter(len(big), pairs, args.repeat, device)
