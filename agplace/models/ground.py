@@ -19,7 +19,7 @@ Sensor failure (the paper's Table 2): :func:`drop_image` and :func:`drop_lidar` 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import torch
@@ -201,9 +201,8 @@ class GroundModel(nn.Module):
         maps_2d = self.image_backbone(images)
         doubled = SparseTensor(voxels.coords, voxels.feats, batch_size=2 * b, stride=voxels.stride)
         both = self._decode([torch.cat([m, m]) for m in maps_2d], self.voxel_backbone(doubled))
-        fields = ("descriptor", "emb_2d", "emb_3d", "emb_fuse")
-        return (GroundOutput(**{f: getattr(both, f)[:b] for f in fields}),
-                GroundOutput(**{f: getattr(both, f)[b:] for f in fields}))
+        parts = {f.name: getattr(both, f.name) for f in fields(GroundOutput)}
+        return GroundOutput(**{k: v[:b] for k, v in parts.items()}), GroundOutput(**{k: v[b:] for k, v in parts.items()})
 
     def _decode(self, maps_2d: list[Tensor], vox: VoxelBackboneOutput) -> GroundOutput:
         """Stage 1, stage 2 and the descriptor from the image maps and the voxel backbone's output."""
