@@ -563,7 +563,7 @@ def _main(argv=None) -> dict:
                                 progress, desc=f"aerial ({args.database})", symmetries=symmetries)
     ground_ds = GroundDataset(queries, dm.image_tf, dm.point_tf)
     ground = {d: ground_descriptors(module, _loader(ground_ds, bs, workers), d, progress, desc=f"ground, drop {d}",
-                                    symmetries=symmetries)
+                                    symmetries=symmetries, bird_eye=dm.image_tf.bird_eye)
               for d in args.drop}
     rows, csv_rows, tables = _score(args, module, aerial, ground, sets, queries, q_xy, d_xy, q_seq, thresholds, ks,
                                     table_ks)

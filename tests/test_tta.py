@@ -36,7 +36,7 @@ def module() -> AGPlaceModule:
     return AGPlaceModule(ground, aerial, voxel_size=1.0, voxel_features=("ones", "position")).eval()
 
 
-def queries(n: int = 4, turn: int = 0) -> list[dict]:
+def queries(n: int = 4, turn: int = 0, bird_eye: bool = False) -> list[dict]:
     gen = torch.Generator().manual_seed(1)
     out = []
     for i in range(n):
@@ -44,8 +44,8 @@ def queries(n: int = 4, turn: int = 0) -> list[dict]:
                          - torch.tensor([12.0, 12.0, 0.0]), torch.rand(300, 1, generator=gen)], 1)
         # keep points off voxel boundaries so that turned clouds voxelise exactly alike
         pts[:, :2] = torch.floor(pts[:, :2]) + 0.25 + 0.5 * torch.rand(300, 2, generator=gen)
-        image = torch.randn(3, 32, 64, generator=gen)
-        out.append({"image": dihedral_image(image, turn), "points": dihedral_points(pts, turn),
+        image = torch.randn(3, 32, 32 if bird_eye else 64, generator=gen)
+        out.append({"image": dihedral_image(image, turn, bird_eye), "points": dihedral_points(pts, turn),
                     "xy": torch.zeros(2, dtype=torch.float64), "index": i})
     return out
 
@@ -74,7 +74,7 @@ def test_identity_is_plain_extraction_and_blocks_are_unit(module):
 
 class LayoutModule:
     """A stand-in with the module's extraction interface whose descriptors are fixed random mixtures of the
-    layout (points per cell of a 4 x 4 grid and the image's brightness per quarter of its width; tile
+    layout (points per cell of a 4 x 4 grid and the image's brightness per quarter (2 x 2); tile
     brightness per cell), one mixture per side, as a trained model's are: not equivariant, so a turn of
     query and tile changes their score."""
 
@@ -87,7 +87,7 @@ class LayoutModule:
 
         class Ground:
             def __call__(self, images, voxels):
-                columns = F.adaptive_avg_pool2d(images.mean(1, keepdim=True), (1, 4)).flatten(1)  # [B, 4]
+                columns = F.adaptive_avg_pool2d(images.mean(1, keepdim=True), (2, 2)).flatten(1)  # [B, 4]
                 return SimpleNamespace(descriptor=F.normalize(
                     grid_avg_pool(voxels, 4, 12.0) @ w_ground + columns @ w_image, dim=1))
 
@@ -110,14 +110,17 @@ class LayoutModule:
         return voxelize(points, 1.0, ("ones",))
 
 
+@pytest.mark.parametrize("bird_eye", [False, True])
 @pytest.mark.parametrize("turn", [1, 6])
-def test_turning_query_and_tile_together_keeps_the_score(turn):
+def test_turning_query_and_tile_together_keeps_the_score(turn, bird_eye):
     """Turn 6 mirrors: the query's image is mirrored with its cloud, and the extraction must mirror it back
-    for the mirrored symmetries (dihedral_image) for the score to hold."""
+    for the mirrored symmetries (dihedral_image) for the score to hold. A bird's-eye image (camera_view
+    bev) is turned as a tile, quarter turns included."""
     toy, types = LayoutModule(), ("satellite", "roadmap")
 
-    def scores(turned: int, symmetries) -> np.ndarray:
-        q = ground_descriptors(toy, loader(queries(turn=turned)), progress=False, symmetries=symmetries)
+    def scores(turned: int, symmetries, extract_bird_eye: bool = bird_eye) -> np.ndarray:
+        q = ground_descriptors(toy, loader(queries(turn=turned, bird_eye=bird_eye)), progress=False,
+                               symmetries=symmetries, bird_eye=extract_bird_eye)
         d = fuse_aerial(toy, aerial_descriptors(toy, loader(tiles(turn=turned)), types, progress=False,
                                                 symmetries=symmetries), types)
         return q @ d.T
@@ -127,6 +130,8 @@ def test_turning_query_and_tile_together_keeps_the_score(turn):
     assert np.abs(scores(turn, (0,)) - scores(0, (0,))).max() > 1e-2
     # and a set that is not a group does not give it
     assert np.abs(scores(turn, (0, 1)) - scores(0, (0, 1))).max() > 1e-3
+    if bird_eye:  # extraction that turns the raster as a camera image (mirrors only) loses the invariance
+        assert np.abs(scores(turn, DIHEDRAL, False) - scores(0, DIHEDRAL, False)).max() > 1e-3
 
 
 def test_map_types_fuse_per_symmetry(module):

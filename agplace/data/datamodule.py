@@ -17,7 +17,10 @@ from torch.utils.data import DataLoader
 from .check import check_dataset
 from .datasets import GroundDataset, TileDataset, TrainPairDataset, collate
 from .manifest import AGDataset, DatasetError, load_ag_dataset
+from .ground_plane import GroundPlaneTransform, kitti360_camera
 from .transforms import ImageTransform, PointTransform, TileTransform
+
+CAMERA_VIEWS = ("perspective", "bev")
 
 
 class AGDataModule(pl.LightningDataModule):
@@ -26,6 +29,14 @@ class AGDataModule(pl.LightningDataModule):
         maptypes: map types to load (default: all of the dataset's).
         val_ratio: last fraction of each sequence's training frames used for validation.
         image_short_side: query images are resized to this short side (AGPlace: 256).
+        camera_view: what the image backbone is given of the camera: ``perspective`` (the image itself, the
+            paper's) or ``bev``, the image projected onto the road plane into a raster with the tile's
+            footprint and size (``tile_resize`` or ``tile_crop`` pixels; :mod:`agplace.data.ground_plane`),
+            rotated north-up with the heading when ``north_up``: the camera, like the cloud, is then given
+            the rotation to the map. Needs the source root's KITTI-360 calibration and ``camera_height``.
+        camera_height: the camera's height above the road in metres, for ``camera_view: bev``.
+        camera_bev_range: half the side of the bird's-eye raster in metres (default: the tile's footprint,
+            as ``crop_to_tile`` uses).
         tile_crop: centre crop of each tile (AGPlace: 256 of 320); tile_resize optionally shrinks it.
         max_range / remove_ground: LiDAR filtering.
         north_up: rotate each cloud by its frame's heading (manifest ``yaw``) so that it is north-up like
@@ -48,7 +59,8 @@ class AGDataModule(pl.LightningDataModule):
     """
 
     def __init__(self, root: str, maptypes: list[str] | None = None, val_ratio: float = 0.1,
-                 image_short_side: int = 256, tile_crop: int = 256, tile_resize: int | None = None,
+                 image_short_side: int = 256, camera_view: str = "perspective", camera_height: float | None = None,
+                 camera_bev_range: float | None = None, tile_crop: int = 256, tile_resize: int | None = None,
                  max_range: float = 100.0, remove_ground: bool = False, north_up: bool = False,
                  crop_to_tile: bool = False, crop_margin: float = 0.0, grid_downsample: float | None = None,
                  cache_tiles: bool = False, augment_symmetry: bool = False,
@@ -63,11 +75,18 @@ class AGDataModule(pl.LightningDataModule):
                                    ("tile_crop", tile_crop, 1)):
             if value < least:
                 raise ValueError(f"data.{name} must be >= {least}, got {value}")
+        if camera_view not in CAMERA_VIEWS:
+            raise ValueError(f"data.camera_view must be one of {CAMERA_VIEWS}, got {camera_view!r}")
+        if camera_view == "bev" and not (camera_height is not None and camera_height > 0):
+            raise ValueError("data.camera_view bev needs data.camera_height: the camera's height above the road in "
+                             f"metres (synthtown: 1.65), got {camera_height}")
+        if camera_bev_range is not None and not camera_bev_range > 0:
+            raise ValueError(f"data.camera_bev_range must be positive (or null), got {camera_bev_range}")
         if tile_resize is not None and tile_resize < 1:
             raise ValueError(f"data.tile_resize must be >= 1 (or null), got {tile_resize}")
         self.save_hyperparameters()
         self.root = Path(root)
-        self.image_tf = ImageTransform(image_short_side)
+        self.image_tf: ImageTransform | GroundPlaneTransform = ImageTransform(image_short_side)
         self.tile_tf = TileTransform(tile_crop, tile_resize)
         self.point_tf = PointTransform(max_range=max_range, remove_ground=remove_ground, north_up=north_up,
                                        grid=grid_downsample)
@@ -83,6 +102,12 @@ class AGDataModule(pl.LightningDataModule):
         self.maptypes = self.dataset.maptypes
         if hp.crop_to_tile:
             self.point_tf = dataclasses.replace(self.point_tf, square=self.footprint_half_width() + hp.crop_margin)
+        if hp.camera_view == "bev":
+            source = Path(hp.source_root) if hp.source_root else Path(self.dataset.meta.get("source_root", self.root))
+            self.image_tf = GroundPlaneTransform(kitti360_camera(source, hp.camera_height),
+                                                 size=hp.tile_resize or hp.tile_crop,
+                                                 half_width=hp.camera_bev_range or self.footprint_half_width(),
+                                                 north_up=hp.north_up)
         self.frames = {s: self.dataset.split(s) for s in ("train", "val", "test")}
         self.train_tiles = TileDataset(self.frames["train"], self.maptypes, self.tile_tf, cache=hp.cache_tiles,
                                        augment=hp.augment_symmetry)
@@ -92,7 +117,8 @@ class AGDataModule(pl.LightningDataModule):
         """Half the side, in metres, of the ground area a (centre-cropped) tile covers."""
         mpp = self.dataset.meta.get("metres_per_pixel")
         if not mpp or not mpp > 0:
-            raise DatasetError(f"{self.root / 'meta.json'}: no positive metres_per_pixel, which crop_to_tile needs")
+            raise DatasetError(f"{self.root / 'meta.json'}: no positive metres_per_pixel, which crop_to_tile and "
+                               "camera_view bev need")
         return 0.5 * self.hparams.tile_crop * float(mpp)
 
     def ground(self, split: str) -> GroundDataset:

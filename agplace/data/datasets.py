@@ -11,6 +11,7 @@ import math
 import torch
 from torch.utils.data import Dataset
 
+from .ground_plane import GroundPlaneTransform
 from .io import SampleError, load_points, load_rgb
 from .manifest import Frame, GridTile
 from .transforms import ImageTransform, PointTransform, TileTransform
@@ -36,7 +37,8 @@ def _loading(item: Frame | GridTile, load):
 class GroundDataset(Dataset):
     """Ground queries: camera image + LiDAR cloud of each frame."""
 
-    def __init__(self, frames: list[Frame], image_tf: ImageTransform, point_tf: PointTransform) -> None:
+    def __init__(self, frames: list[Frame], image_tf: ImageTransform | GroundPlaneTransform,
+                 point_tf: PointTransform) -> None:
         self.frames = frames
         self.image_tf = image_tf
         self.point_tf = point_tf
@@ -53,7 +55,7 @@ class GroundDataset(Dataset):
         if self.point_tf.north_up and not math.isfinite(f.yaw):
             raise SampleError(f"{f.lidar or f.image}: frame {f.seq}/{f.frame} has no yaw in the manifest, "
                               "and north_up needs the heading (set data.north_up false)")
-        return {"image": self.image_tf(load_rgb(f.image)), "points": self.point_tf(pts, f.yaw),
+        return {"image": self.image_tf(load_rgb(f.image), f.yaw), "points": self.point_tf(pts, f.yaw),
                 "xy": torch.tensor(f.xy, dtype=torch.float64), "index": i}
 
 
@@ -72,14 +74,17 @@ def dihedral_points(points: torch.Tensor, k: int) -> torch.Tensor:
     return out
 
 
-def dihedral_image(image: torch.Tensor, k: int) -> torch.Tensor:
+def dihedral_image(image: torch.Tensor, k: int, bird_eye: bool = False) -> torch.Tensor:
     """The camera image [3, H, W] (or [B, 3, H, W]) of a world under symmetry ``k``: mirrored left-right for
-    the mirrors (``k >= 4``), as they are for the quarter turns.
+    the mirrors (``k >= 4``), as they are for the quarter turns. A bird's-eye view of the road plane in the
+    tile's frame (``bird_eye``, :mod:`agplace.data.ground_plane`) turns as a tile does (:func:`dihedral_tile`).
 
     A quarter turn of the whole world about the vehicle (sun, streets and vehicle alike) changes only the
     heading, which the camera does not see, so its image stays the same; mirroring the world in a vertical
     plane mirrors every camera's image left-right. Without the flip a mirrored cloud and tile would come
     with the image of the unmirrored street."""
+    if bird_eye:
+        return dihedral_tile(image, k)
     return torch.flip(image, dims=(-1,)) if k >= 4 else image
 
 
@@ -152,7 +157,7 @@ class TrainPairDataset(Dataset):
         item["tiles"] = self.tiles.tiles(i, symmetry=k)
         if k:
             item["points"] = dihedral_points(item["points"], k)
-            item["image"] = dihedral_image(item["image"], k)
+            item["image"] = dihedral_image(item["image"], k, self.ground.image_tf.bird_eye)
         return item
 
 

@@ -26,7 +26,11 @@ class ImageTransform:
 
     short_side: int = 256
 
-    def __call__(self, img: np.ndarray) -> torch.Tensor:
+    bird_eye = False
+    """The camera's own perspective view (see :class:`agplace.data.ground_plane.GroundPlaneTransform`)."""
+
+    def __call__(self, img: np.ndarray, yaw: float | None = None) -> torch.Tensor:
+        """img [H, W, 3] uint8 -> [3, h, w]; ``yaw`` (the frame's heading) is not needed for this view."""
         h, w = img.shape[:2]
         s = self.short_side / min(h, w)
         size = (max(1, int(round(w * s))), max(1, int(round(h * s))))

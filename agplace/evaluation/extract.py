@@ -45,13 +45,15 @@ def _join(parts: list[torch.Tensor]) -> torch.Tensor:
 
 @torch.no_grad()
 def ground_descriptors(module: AGPlaceModule, loader: DataLoader, drop: str = "none", progress: bool = True,
-                       desc: str = "ground", symmetries: Sequence[int] = (0,)) -> np.ndarray:
+                       desc: str = "ground", symmetries: Sequence[int] = (0,), bird_eye: bool = False) -> np.ndarray:
     """Ground descriptors [N, D x len(symmetries)] float32 of every query in ``loader`` (row i = dataset
     index i).
 
     drop: ``"image"`` zeroes the camera, ``"lidar"`` empties the cloud (the paper's Table 2 sensor failure).
     symmetries: the test-time symmetries of the (north-up) cloud and its image, see the module docstring;
         (0,) = none.
+    bird_eye: the images are bird's-eye rasters in the tile's frame (``data.camera_view: bev``), turned as
+        tiles are (:func:`agplace.data.datasets.dihedral_image`).
     """
     if drop not in DROPS:
         raise ValueError(f"unknown drop {drop!r}; choose one of {DROPS}")
@@ -67,7 +69,7 @@ def ground_descriptors(module: AGPlaceModule, loader: DataLoader, drop: str = "n
             voxels = module.voxelize([dihedral_points(p, k) for p in batch["points"]] if k else batch["points"])
             if drop == "lidar":
                 voxels = drop_lidar(voxels)
-            parts.append(module.ground(dihedral_image(images, k), voxels).descriptor)
+            parts.append(module.ground(dihedral_image(images, k, bird_eye), voxels).descriptor)
         d = _join(parts).float().cpu().numpy()
         if out is None:
             out = np.zeros((len(loader.dataset), d.shape[1]), np.float32)
