@@ -168,7 +168,7 @@ def test_faiss_and_torch_rank_alike_on_random_data():
         {k: v for k, v in b.to_dict().items() if k != "backend"}
 
 
-@pytest.mark.parametrize("index", ["hnsw", "ivfpq"])
+@pytest.mark.parametrize("index", ["hnsw", "ivf", "ivfpq"])
 def test_approximate_indices_find_the_exact_top1(index):
     pytest.importorskip("faiss")
     rng = np.random.default_rng(0)
@@ -192,8 +192,8 @@ def test_ivfpq_on_tiny_database_warns_and_is_exact():
 
 def test_bad_inputs_raise():
     q, db, q_xy, db_xy = _line_db()
-    with pytest.raises(ValueError, match="'flat', 'hnsw', 'ivfpq'"):
-        search(q, db, 1, index="ivf")
+    with pytest.raises(ValueError, match="'flat', 'hnsw', 'ivf', 'ivfpq'"):
+        search(q, db, 1, index="lsh")
     with pytest.raises(ValueError, match="exact only"):
         search(q, db, 1, backend="torch", index="hnsw")
     with pytest.raises(ValueError, match="unknown backend"):

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .retrieval import _as_float32, _as_numpy, as_xy, check_index, positives, search
+from .retrieval import DescriptorIndex, _as_float32, _as_numpy, as_xy, check_index, positives, search
 
 
 @dataclass
@@ -148,9 +148,29 @@ def recall_table(query_desc, db_desc, query_xy, db_xy, ks=(1, 5, 10), thresholds
     ks, thresholds = _check_ks(ks), _check_thresholds(thresholds)
     check_index(backend, index)
     _check_counts(query_desc, db_desc, query_xy, db_xy)
+    q, d = _as_float32(query_desc), _as_float32(db_desc)
+    if q.ndim != 2 or d.ndim != 2 or q.shape[1] != d.shape[1]:
+        raise ValueError(f"descriptors must be [Nq, C] and [Nd, C], got {q.shape} and {d.shape}")
+    if len(d) == 0:
+        q_xy, d_xy = as_xy(query_xy, "query_xy"), as_xy(db_xy, "db_xy")
+        return _table_from_ranking(np.zeros((len(q), 0), np.int64), q_xy, d_xy, ks, thresholds, backend, index)
+    return recall_table_from_index(q, DescriptorIndex(d, index, backend), query_xy, db_xy, ks, thresholds)
+
+
+def recall_table_from_index(query_desc, db_index: DescriptorIndex, query_xy, db_xy, ks=(1, 5, 10),
+                            thresholds=(25.0,)) -> RecallTable:
+    """:func:`recall_table` on a :class:`DescriptorIndex` already built over the database descriptors, so
+    one database is indexed once for several query sets (eval.py's sensor drops).
+
+    query_desc [Nq, C]; db_xy [Nd, 2] are the positions of the index's Nd entries. The table records the
+    index's backend (as requested) and requested kind. Missing results of an approximate index (-1) count as
+    misses, never as a database entry.
+    """
+    ks, thresholds = _check_ks(ks), _check_thresholds(thresholds)
+    _check_counts(query_desc, range(len(db_index)), query_xy, db_xy)
     q_xy, d_xy = as_xy(query_xy, "query_xy"), as_xy(db_xy, "db_xy")
-    idx = search(query_desc, db_desc, max(max(ks), _one_percent_k(len(d_xy))), backend=backend, index=index)
-    return _table_from_ranking(idx, q_xy, d_xy, ks, thresholds, backend, index)
+    _, idx = db_index.search(query_desc, max(max(ks), _one_percent_k(len(d_xy))))
+    return _table_from_ranking(idx, q_xy, d_xy, ks, thresholds, db_index.backend, db_index.requested)
 
 
 def recall_table_from_scores(scores, query_xy, db_xy, ks=(1, 5, 10), thresholds=(25.0,)) -> RecallTable:
