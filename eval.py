@@ -58,11 +58,18 @@ from agplace.baselines.geometric import (
     shift_summary,
 )
 from agplace.data import DatasetError, GroundDataset, SampleError, TileDataset, collate, error_line, load_grid
-from agplace.evaluation import average_recall_over_pairs, chance_recall, recall_table, recall_table_from_scores
+from agplace.evaluation import (
+    DescriptorIndex,
+    average_recall_over_pairs,
+    chance_recall,
+    recall_table_from_index,
+    recall_table_from_scores,
+)
 from agplace.evaluation.checkpoint import CheckpointMismatch, build_from_config, load_weights
 from agplace.evaluation.extract import DROPS, TTA_SYMMETRIES, aerial_descriptors, fuse_aerial, ground_descriptors
 from agplace.evaluation.plots import embed_2d, embedding_plot, recall_curve, retrieval_examples
 from agplace.evaluation.report import SENSORS, git_state, recall_table_text, write_json, write_per_query_csv
+from agplace.evaluation.retrieval import INDEXES, check_index
 from datasets_tools.files import atomic_write_text
 
 ROOT = Path(__file__).resolve().parent
@@ -119,8 +126,17 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--num-workers", type=int, default=None, help="loader workers (default: the config's)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
     p.add_argument("--backend", default="auto", choices=("auto", "faiss", "torch"), help="descriptor search")
-    p.add_argument("--index", default="flat", choices=("flat", "hnsw", "ivfpq"),
-                   help="faiss index: flat (exact, default) or an approximate one for large databases")
+    p.add_argument("--index", default="flat", choices=INDEXES,
+                   help="faiss index: flat (exact, default) or an approximate one for large databases: hnsw "
+                        "(graph), ivf (inverted lists of exact vectors, ~4 sqrt(N) lists, the nearest --nprobe "
+                        "visited), ivfpq (inverted lists of product-quantised codes); each database is indexed "
+                        "once and searched for every --drop")
+    p.add_argument("--nprobe", type=int, default=None,
+                   help="lists visited per query by --index ivf / ivfpq (default: ~sqrt(lists) for ivf, 16 for "
+                        "ivfpq; as many as there are lists is an exact search)")
+    p.add_argument("--nlist", type=int, default=None,
+                   help="lists of --index ivf (default: ~4 sqrt(database), at most database / 39; below 78 tiles "
+                        "the exact flat index is used instead, with a warning)")
     p.add_argument("--examples", type=int, default=6, help="queries shown in retrieval_examples.png")
     p.add_argument("--embedding", default="tsne", choices=("tsne", "pca"), help="method of embedding.png")
     p.add_argument("--embedding-seq", default=None, help="drive of embedding.png (default: the split's longest)")
@@ -142,6 +158,15 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, list[str]]:
                         "KITTI-360 calibration of the raw log, when it has one), none, or metres forward,left "
                         "(default: %(default)s)")
     args, rest = p.parse_known_args(argv)
+    try:
+        check_index(args.backend, args.index)
+    except ValueError as e:
+        p.error(f"--backend {args.backend} --index {args.index}: {e}")
+    for name in ("nprobe", "nlist"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.nlist is not None and args.index != "ivf":
+        p.error(f"--nlist is a parameter of --index ivf, not {args.index}")
     if args.ckpt is None and args.baseline is None:
         p.error("--ckpt is required (or --baseline geometric to evaluate the non-learned baseline alone)")
     bad = [a for a in rest if a.startswith("-") and not a.startswith(OVERRIDE_PREFIXES) and not _number(a)]
@@ -234,11 +259,15 @@ def _score(args, module, aerial: dict, ground: dict, sets: dict, queries, q_xy, 
     main_t = thresholds[-1]
     for label, types in sets.items():
         db_desc = fuse_aerial(module, aerial, types)
+        try:  # once per database, searched for every drop
+            db_index = DescriptorIndex(db_desc, args.index, args.backend, nprobe=args.nprobe, nlist=args.nlist)
+        except ValueError as e:  # an --nlist larger than the database
+            raise SystemExit(f"error: --index {args.index}: {e}") from None
         for drop in args.drop:
-            tab = recall_table(ground[drop], db_desc, q_xy, d_xy, ks=table_ks, thresholds=thresholds,
-                               backend=args.backend, index=args.index)
+            tab = recall_table_from_index(ground[drop], db_index, q_xy, d_xy, ks=table_ks, thresholds=thresholds)
             tables[(label, drop)] = tab
-            row = {"maptype": label, "maptypes": list(types), "drop": drop, "thresholds": {}}
+            row = {"maptype": label, "maptypes": list(types), "drop": drop, "search": db_index.params(),
+                   "thresholds": {}}
             for t, r in tab.results.items():
                 row["thresholds"][f"{t:g}"] = {"recall": {k: r.recall[k] for k in ks}, "R@1%": r.recall_at_1_percent,
                                                "queries": r.queries, "without_positive": r.without_positive}
@@ -617,7 +646,7 @@ def _main(argv=None) -> dict:
         "model_selection": _model_selection(ckpt_info, dm.hparams.val_ratio),
         "config": [str(Path(c).resolve()) for c in args.config], "git": git_state(ROOT),
         "thresholds_m": thresholds, "ks": ks, "device": str(module.device),
-        "search": {"backend": args.backend, "index": args.index},
+        "search": {"backend": args.backend, "index": args.index, "nprobe": args.nprobe, "nlist": args.nlist},
         "test_time_symmetries": {"name": args.tta, "symmetries": list(symmetries)},
         "counts": {"queries": len(queries), "database": len(db_items), "drives": len(seqs),
                    "queries_with_positive": {f"{t:g}": int(first.results[t].queries) for t in thresholds}},

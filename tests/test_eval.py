@@ -148,3 +148,40 @@ def test_clear_errors(tiny_checkpoint, ag_tiny, tmp_path, capsys):
     assert "no test queries in that drive" in _fails(capsys, [*base, "--ckpt", str(tiny_checkpoint),
                                                              "--embedding-seq", "nope"])
     assert "--bogus" in _fails(capsys, [*base, "--ckpt", str(tiny_checkpoint), "--bogus", "1"])
+
+
+
+def test_ivf_index_with_every_list_probed_matches_flat(full_report, tiny_checkpoint, ag_tiny, tmp_path):
+    """--index ivf with 2 lists, both probed, ranks as the exact index: the flat report's recall and top-1,
+    one index serving both drops. (With the default lists the test split's 31 tiles, fewer than two lists
+    of 39, would be the flat index: tests/test_descriptor_index.py checks that fallback.)"""
+    base = ["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data-root", str(ag_tiny), "--maptype", "satellite",
+            "--embedding", "pca", "--index", "ivf", *SMALL]
+    ivf = agp_eval.main([*base, "--drop", "none", "image", "--nlist", "2", "--nprobe", "2",
+                         "--out", str(tmp_path / "ivf")])
+    assert ivf["search"] == {"backend": "auto", "index": "ivf", "nprobe": 2, "nlist": 2}
+    flat = {r["drop"]: r for r in full_report[1]["results"] if r["maptype"] == "satellite"}
+    assert [r["drop"] for r in ivf["results"]] == ["none", "image"]
+    for r in ivf["results"]:
+        assert r["search"]["kind"] == "ivf" and r["search"]["nlist"] == 2 == r["search"]["nprobe"]
+        assert r["thresholds"]["25"] == flat[r["drop"]]["thresholds"]["25"]
+        assert flat[r["drop"]]["search"]["kind"] == "flat"
+    rows = [list(csv.DictReader(p.open())) for p in (tmp_path / "ivf" / "per_query.csv",
+                                                     full_report[0] / "per_query.csv")]
+    top1 = [[(r["drop"], r["top1_db_index"]) for r in x if r["maptype"] == "satellite" and r["drop"] != "lidar"]
+            for x in rows]
+    assert top1[0] == top1[1]
+
+
+def test_index_options_are_checked(tiny_checkpoint, ag_tiny, tmp_path, capsys):
+    base = ["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data-root", str(ag_tiny), "--out", str(tmp_path),
+            *SMALL]
+    msg = _fails(capsys, [*base, "--backend", "torch", "--index", "ivf"])
+    assert "--index ivf" in msg and "exact only" in msg
+    assert "--nprobe must be >= 1" in _fails(capsys, [*base, "--index", "ivf", "--nprobe", "0"])
+    assert "--nlist is a parameter of --index ivf" in _fails(capsys, [*base, "--nlist", "4"])
+    msg = _fails(capsys, [*base, "--index", "ivf", "--nlist", "1000"])
+    assert "nlist=1000 lists needs at least 1000 database vectors" in msg
+    with pytest.raises(SystemExit):
+        agp_eval.parse_args(["--help"])
+    assert "ivf (inverted lists of exact vectors" in " ".join(capsys.readouterr().out.split())
