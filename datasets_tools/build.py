@@ -114,23 +114,56 @@ def subsample(frames: list[FrameRecord], every: int) -> list[FrameRecord]:
     return out
 
 
-def grid_points(frames: list[FrameRecord], stride: float, margin: float) -> list[dict]:
-    """A regular UTM grid over the drives' bounding box plus ``margin``, row-major from the north-west."""
+@dataclass(frozen=True)
+class Grid:
+    """A regular UTM grid, row-major from the north-west: ``ns`` northings (rows, north to south) x ``es``
+    eastings (columns, west to east) in ``zone``; ``lat``, ``lon`` [rows * cols] the points' positions."""
+
+    es: np.ndarray
+    ns: np.ndarray
+    zone: str
+    lat: np.ndarray
+    lon: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.es) * len(self.ns)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return len(self.ns), len(self.es)
+
+    def ids(self) -> list[str]:
+        """Point ids, ``000000`` onwards in row-major order."""
+        return [f"{k:06d}" for k in range(len(self))]
+
+    def records(self) -> list[dict]:
+        """One dict per point (the rows of ``aerial_grid.csv``, before the tile columns)."""
+        cols = len(self.es)
+        es, ns, lat, lon = self.es.tolist(), self.ns.tolist(), self.lat.tolist(), self.lon.tolist()
+        return [{"id": f"{k:06d}", "row": k // cols, "col": k % cols, "lat": lat[k], "lon": lon[k],
+                 "utm_e": es[k % cols], "utm_n": ns[k // cols], "utm_zone": self.zone} for k in range(len(self))]
+
+
+def make_grid(frames: list[FrameRecord], stride: float, margin: float) -> Grid:
+    """A regular UTM grid over the drives' bounding box plus ``margin``, row-major from the north-west,
+    in the first frame's zone; positions by ``utm.to_latlon`` on arrays (the same values as point by point)."""
     if stride <= 0:
         raise BuildError(f"--grid must be a positive stride in metres, got {stride}")
     zone = frames[0].utm_zone
     num, letter = int(zone[:-1]), zone[-1]
-    e = np.array([f.utm_e for f in frames])
-    n = np.array([f.utm_n for f in frames])
+    e = np.fromiter((f.utm_e for f in frames), dtype=np.float64, count=len(frames))
+    n = np.fromiter((f.utm_n for f in frames), dtype=np.float64, count=len(frames))
     es = np.arange(e.min() - margin, e.max() + margin + 1e-6, stride)
     ns = np.arange(n.max() + margin, n.min() - margin - 1e-6, -stride)
-    pts = []
-    for r, nn in enumerate(ns):
-        for c, ee in enumerate(es):
-            lat, lon = utm.to_latlon(ee, nn, num, letter)
-            pts.append({"id": f"{len(pts):06d}", "row": r, "col": c, "lat": float(lat), "lon": float(lon),
-                        "utm_e": float(ee), "utm_n": float(nn), "utm_zone": zone})
-    return pts
+    ee, nn = np.meshgrid(es, ns)
+    lat, lon = utm.to_latlon(ee.ravel(), nn.ravel(), num, letter)
+    return Grid(es, ns, zone, np.asarray(lat, dtype=np.float64), np.asarray(lon, dtype=np.float64))
+
+
+def grid_points(frames: list[FrameRecord], stride: float, margin: float) -> list[dict]:
+    """A regular UTM grid over the drives' bounding box plus ``margin``, row-major from the north-west
+    (:func:`make_grid`, one dict per point)."""
+    return make_grid(frames, stride, margin).records()
 
 
 def _reusable(path: Path, size: int, expected: dict) -> bool:
@@ -184,12 +217,14 @@ def _render_tiles(items: list[tuple[str, float, float, Path]], maptype: str, sou
             todo.append((name, lat, lon, path))
     if not todo:
         return set(), []
-    reqs = {name: source.requests_for(lat, lon, maptype) for name, lat, lon, _ in todo}
-    files, failures = fetcher.fetch([r for rs in reqs.values() for r in rs], desc=f"fetch {maptype}")
+    plan = source.plan(np.array([t[1] for t in todo]), np.array([t[2] for t in todo]), maptype)
+    files, failures = fetcher.fetch(plan.requests(), desc=f"fetch {maptype}")
+    complete = plan.complete(files)
     cache = _TileCache(files)
     missing = set()
-    for name, lat, lon, path in tqdm(todo, desc=f"write {maptype}", disable=not progress, leave=False):
-        if any(r.key not in files for r in reqs[name]):
+    for k, (name, lat, lon, path) in enumerate(tqdm(todo, desc=f"write {maptype}", disable=not progress,
+                                                     leave=False)):
+        if not complete[k]:
             missing.add(name)
             continue
         crop = source.assemble(lat, lon, maptype, cache)
@@ -301,7 +336,7 @@ def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord
     out = Path(cfg.out)
     params = build_params(cfg, source)
     tparams = {m: provenance.tile_params(source.identity(), m, cfg.zoom, cfg.size, source.scale) for m in cfg.maptypes}
-    pts = grid_points(frames, cfg.grid_stride, cfg.grid_margin) if cfg.grid_stride else []
+    pts = make_grid(frames, cfg.grid_stride, cfg.grid_margin).records() if cfg.grid_stride else []
     planned = {out / tile_relpath(m, f.seq, f.frame): provenance.record(tparams[m], f.lat, f.lon)
                for m in cfg.maptypes for f in frames}
     planned.update({out / tile_relpath(m, GRID_DIR, p["id"]): provenance.record(tparams[m], p["lat"], p["lon"])

@@ -2,7 +2,9 @@
 
 A source is built for one zoom and crop size. ``requests_for(lat, lon, maptype)`` lists the requests one
 crop needs (neighbouring frames share XYZ tiles, so the fetcher deduplicates them by ``key``);
-``send`` performs one request; ``assemble`` turns the fetched images into the crop.
+``plan(lat, lon, maptype)`` does the same for arrays of crop centres at once, deduplicated
+(:mod:`datasets_tools.sources.crop_requests`); ``send`` performs one request; ``assemble`` turns the
+fetched images into the crop.
 """
 
 from __future__ import annotations
@@ -11,11 +13,15 @@ import http.client
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
 import requests
 import urllib3
+
+if TYPE_CHECKING:
+    from .crop_requests import CropRequests
 
 
 @dataclass(frozen=True)
@@ -59,6 +65,14 @@ class TileSource(ABC):
     @abstractmethod
     def requests_for(self, lat: float, lon: float, maptype: str) -> list[TileRequest]:
         """The requests one crop centred on (lat, lon) needs."""
+
+    def plan(self, lat, lon, maptype: str) -> CropRequests:
+        """The requests of the crops centred on ``(lat[i], lon[i])`` (arrays), deduplicated across crops:
+        the keys :meth:`requests_for` gives crop by crop. This default asks it crop by crop; a source
+        whose requests follow from array arithmetic overrides it."""
+        from .crop_requests import PerCropRequests
+
+        return PerCropRequests.ask(lambda a, b: self.requests_for(a, b, maptype), lat, lon)
 
     @abstractmethod
     def send(self, session: requests.Session, request: TileRequest, timeout: float) -> bytes:

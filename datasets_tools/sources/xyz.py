@@ -1,6 +1,7 @@
 """XYZ tile sources: a ``{z}/{x}/{y}`` URL template over HTTP, or a local ``{z}/{x}/{y}.png`` folder.
 
-A crop is mosaicked from the 256 px tiles around its centre (:func:`datasets_tools.tiles.crop_centered`).
+A crop is mosaicked from the 256 px tiles around its centre (:func:`datasets_tools.tiles.crop_centered`);
+:meth:`plan` finds the tiles of many crops with the same arithmetic on arrays.
 """
 
 from __future__ import annotations
@@ -15,8 +16,9 @@ import mercantile
 import numpy as np
 import requests
 
-from ..tiles import TILE_SIZE, crop_centered, global_pixel
+from ..tiles import TILE_SIZE, crop_centered, crop_origins, crop_tile_ranges, global_pixel
 from .base import FetchError, TileRequest, TileSource, check_http_url, http_get
+from .crop_requests import TileGridRequests
 
 
 def _tiles_for_crop(lat: float, lon: float, zoom: int, size: int) -> list[mercantile.Tile]:
@@ -59,6 +61,20 @@ class _MosaicSource(TileSource):
     def _key(self, maptype: str, t: mercantile.Tile) -> str:
         """Cache key of one tile of one map type."""
 
+    @abstractmethod
+    def _request(self, maptype: str, t: mercantile.Tile) -> TileRequest:
+        """The request of one tile of one map type."""
+
+    def requests_for(self, lat: float, lon: float, maptype: str) -> list[TileRequest]:
+        return [self._request(maptype, t) for t in _tiles_for_crop(lat, lon, self.zoom, self.size)]
+
+    def plan(self, lat, lon, maptype: str) -> TileGridRequests:
+        """The tiles of the crops centred on ``(lat[i], lon[i])``, on arrays (:func:`crop_origins`)."""
+        x0, y0 = crop_origins(np.ravel(lat), np.ravel(lon), self.zoom, self.size)
+        tx0, ty0, tx1, ty1 = crop_tile_ranges(x0, y0, self.size)
+        return TileGridRequests(self.zoom, tx0, ty0, tx1, ty1, lambda t: self._request(maptype, t),
+                                lambda t: self._key(maptype, t))
+
     def assemble(self, lat: float, lon: float, maptype: str, images: Mapping[str, np.ndarray]) -> np.ndarray:
         return crop_centered(lat, lon, self.zoom, self.size, lambda t: images[self._key(maptype, t)])
 
@@ -86,12 +102,9 @@ class XYZSource(_MosaicSource):
     def _key(self, maptype: str, t: mercantile.Tile) -> str:
         return f"xyz|{self.url}|{maptype}|{t.z}/{t.x}/{t.y}"
 
-    def requests_for(self, lat: float, lon: float, maptype: str) -> list[TileRequest]:
-        out = []
-        for t in _tiles_for_crop(lat, lon, self.zoom, self.size):
-            url = self.url.format(z=t.z, x=t.x, y=t.y, maptype=self.maptype_names.get(maptype, maptype))
-            out.append(TileRequest(self._key(maptype, t), f"xyz {maptype} {t.z}/{t.x}/{t.y}", url))
-        return out
+    def _request(self, maptype: str, t: mercantile.Tile) -> TileRequest:
+        url = self.url.format(z=t.z, x=t.x, y=t.y, maptype=self.maptype_names.get(maptype, maptype))
+        return TileRequest(self._key(maptype, t), f"xyz {maptype} {t.z}/{t.x}/{t.y}", url)
 
     def send(self, session: requests.Session, request: TileRequest, timeout: float) -> bytes:
         return http_get(session, request.url, None, {"User-Agent": self.user_agent}, timeout, request.label)
@@ -124,9 +137,8 @@ class LocalSource(_MosaicSource):
     def path(self, maptype: str, t: mercantile.Tile) -> Path:
         return self.tiles / maptype / str(t.z) / str(t.x) / f"{t.y}.png"
 
-    def requests_for(self, lat: float, lon: float, maptype: str) -> list[TileRequest]:
-        return [TileRequest(self._key(maptype, t), f"local {maptype} {t.z}/{t.x}/{t.y}", str(self.path(maptype, t)))
-                for t in _tiles_for_crop(lat, lon, self.zoom, self.size)]
+    def _request(self, maptype: str, t: mercantile.Tile) -> TileRequest:
+        return TileRequest(self._key(maptype, t), f"local {maptype} {t.z}/{t.x}/{t.y}", str(self.path(maptype, t)))
 
     def send(self, session: requests.Session, request: TileRequest, timeout: float) -> bytes:
         path = Path(request.url)
