@@ -65,6 +65,10 @@ def _add_build(sub) -> None:
                    help="also a database of tiles on a regular metric grid over the drives (aerial_grid.csv)")
     p.add_argument("--grid-margin", type=float, default=50.0, help="metres around the drives for --grid")
     p.add_argument("--allow-missing", action="store_true", help="exit 0 even when some tiles could not be fetched")
+    p.add_argument("--dry-run", action="store_true",
+                   help="only plan: read the frames, lay out the grid, list the crops and the distinct source "
+                        "requests (tiles) they need, count what --out and the cache already hold, and print "
+                        "the summary; fetches nothing, writes nothing")
     p.add_argument("--force", action="store_true",
                    help="rebuild an --out holding a dataset built with other parameters (source, tiles, map types, "
                         "zoom, size, every, frames, split, grid): rewrite the tiles that differ, remove the ones "
@@ -141,6 +145,11 @@ def _run_build(args) -> int:
                           grid_margin=args.grid_margin, allow_missing=args.allow_missing, force=args.force)
         result = read_frames(args.dataset, args.root, args.sequences, **dict(args.reader_opt))
         print(f"{args.dataset} at {args.root}: {result.summary()}")
+        if args.dry_run:
+            from .plan import plan_build
+
+            print(plan_build(cfg, result, source, args.cache or args.out / ".tile-cache").summary())
+            return 0
         policy = FetchPolicy(concurrency=args.concurrency, rate=args.rate, retries=args.retries, timeout=args.timeout)
         report = build(cfg, result, source, policy, args.cache or args.out / ".tile-cache", progress=progress)
     except (BuildError, ValueError, FileNotFoundError, FolderLocked) as e:

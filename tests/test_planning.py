@@ -1,17 +1,24 @@
 """Build planning on arrays: the tile math against mercantile (random points and edge cases), the plan
-against the per-crop planning it replaces (same tiles, same grid)."""
+against the per-crop planning it replaces (same tiles, same grid), and ``build --dry-run``: the counts it
+prints, no request sent, nothing written."""
 
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 
 import mercantile
 import numpy as np
 import pytest
+import requests
 import utm
 
-from datasets_tools.build import grid_points, make_grid
+from datasets_tools.build import BuildConfig, build, grid_points, make_grid
+from datasets_tools.cli import main as cli_main
+from datasets_tools.fetch import FetchPolicy
 from datasets_tools.frames import make_record
+from datasets_tools.plan import plan_build, split_counts
 from datasets_tools.readers import read_frames
 from datasets_tools.sources import GoogleStaticSource, LocalSource, WMSSource, XYZSource
 from datasets_tools.sources.crop_requests import PerCropRequests, TileGridRequests, pack_tiles, unpack_tiles
@@ -188,3 +195,99 @@ def test_per_crop_sources_plan_like_requests_for(monkeypatch):
         plan, _ = _check_same_plan(source, lat, lon, "roadmap", kind=PerCropRequests)
         assert plan.n_requests == len(frames)
         assert set(plan.subset(np.arange(len(lat)) < 10).keys()) == set(plan.keys()[:10])
+
+
+def test_split_counts_follow_the_split_rule():
+    from datasets_tools.build import split_frames
+
+    frames = _frames_near(1001, seed=2)
+    for ratio in (0.0, 0.85, 0.5, 1.0):
+        splits = split_frames(frames, ratio)
+        assert split_counts(frames, ratio) == (sum(v == "train" for v in splits.values()),
+                                                sum(v == "test" for v in splits.values()))
+
+
+# ------------------------------------------------------------------------------------------- dry run
+def _listing(root: Path) -> dict[str, tuple[int, int]]:
+    """Every path under root with its size and modification time (ns)."""
+    if not root.exists():
+        return {}
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(root.rglob("*"))}
+
+
+class NoNetwork(XYZSource):
+    """An XYZ source that fails on any request."""
+
+    def send(self, session, request, timeout):
+        raise AssertionError(f"a dry run sent {request.label}")
+
+
+@pytest.fixture()
+def no_requests(monkeypatch):
+    """Any HTTP request through requests fails the test."""
+    sent = []
+
+    def refuse(self, request, **kw):
+        sent.append(request.url)
+        raise AssertionError(f"request sent: {request.url}")
+
+    monkeypatch.setattr(requests.Session, "send", refuse)
+    return sent
+
+
+def _cfg(root: Path, out: Path, **kw) -> BuildConfig:
+    return BuildConfig(dataset="synthtown", root=root, out=out, maptypes=["satellite", "roadmap"], **kw)
+
+
+def test_dry_run_counts_and_touches_nothing(synthtown_tiny, tmp_path, no_requests):
+    res = read_frames("synthtown", synthtown_tiny)
+    out, cache = tmp_path / "ds", tmp_path / "cache"
+    src = NoNetwork(20, 320, DEAD_URL, "agplace-tests/1.0")
+    plan = plan_build(_cfg(synthtown_tiny, out, grid_stride=25.0), res, src, cache)
+    assert not out.exists() and not cache.exists() and no_requests == []
+    pts = grid_points(res.frames, 25.0, 50.0)
+    assert plan.frames == len(res.frames) and plan.grid_points == len(pts) and plan.unit == "tiles"
+    lat = np.array([f.lat for f in res.frames] + [p["lat"] for p in pts])
+    lon = np.array([f.lon for f in res.frames] + [p["lon"] for p in pts])
+    for m in plan.maptypes:
+        _, distinct = _reference_keys(src, lat, lon, m.maptype)
+        assert (m.crops, m.on_disk, m.requests, m.available, m.to_fetch) == (len(lat), 0, len(distinct), 0,
+                                                                               len(distinct))
+    assert plan.train + plan.test == plan.frames and "nothing written" in plan.summary()
+
+    # after a real build (from the local pyramid, into the same folder and cache): everything is on disk
+    local = LocalSource(20, 320, synthtown_tiny / "tiles")
+    build(_cfg(synthtown_tiny, out, grid_stride=25.0), res, local, FetchPolicy(), None, progress=False,
+          log=lambda *a: None)
+    for name in ("aerial/satellite/_grid/000003.png", f"aerial/roadmap/{res.frames[5].seq}/0000000005.png"):
+        (out / name).unlink()
+    before = _listing(tmp_path)
+    plan = plan_build(_cfg(synthtown_tiny, out, grid_stride=25.0), res, local, None)
+    assert _listing(tmp_path) == before and no_requests == []
+    sat, road = plan.maptypes
+    assert (sat.on_disk, road.on_disk) == (len(lat) - 1, len(lat) - 1)
+    assert sat.requests == len(_tiles_for_crop(pts[3]["lat"], pts[3]["lon"], 20, 320))
+    assert sat.available == sat.requests and sat.missing == 0 and plan.param_changes == []
+    # another zoom: the dry run says the build would be refused
+    plan = plan_build(_cfg(synthtown_tiny, out, grid_stride=25.0, zoom=19), res, local, None)
+    assert any("zoom" in c for c in plan.param_changes) and "--force" in plan.summary()
+    assert _listing(tmp_path) == before
+
+
+def test_cli_dry_run_sends_nothing_writes_nothing(synthtown_tiny, tmp_path, no_requests, capsys):
+    out = tmp_path / "ds"
+    args = ["build", "--dataset", "synthtown", "--root", str(synthtown_tiny), "--out", str(out), "--source", "xyz",
+            "--url", DEAD_URL, "--user-agent", "agplace-tests/1.0", "--grid", "25", "--dry-run", "--quiet"]
+    before = _listing(synthtown_tiny)
+    assert cli_main(args) == 0
+    assert not out.exists() and no_requests == [] and _listing(synthtown_tiny) == before
+    text = capsys.readouterr().out
+    assert "dry run: nothing fetched" in text and "satellite:" in text and "roadmap:" in text
+    assert "to fetch" in text and "grid:" in text
+    # into an existing folder with a cache: still nothing touched
+    out.mkdir()
+    (out / ".tile-cache" / "xyz").mkdir(parents=True)
+    (out / "keep.txt").write_text("x")
+    before = _listing(out)
+    assert cli_main(args) == 0
+    assert _listing(out) == before and no_requests == [] and sorted(os.listdir(out)) == [".tile-cache", "keep.txt"]
