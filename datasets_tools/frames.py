@@ -7,15 +7,17 @@ reports the frames it had to skip; the dataset builder turns the rows into ``man
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import asdict, dataclass, field, fields
 
+import numpy as np
 import utm
 
 FRAME_COLUMNS = ("seq", "frame", "timestamp", "lat", "lon", "alt", "yaw", "image", "lidar",
                  "utm_e", "utm_n", "utm_zone")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class FrameRecord:
     """One ground frame.
 
@@ -75,14 +77,28 @@ def gnss_problem(lat: float, lon: float) -> str | None:
 
 
 def make_record(seq: str, frame: int, timestamp: float, lat: float, lon: float, alt: float, yaw: float,
-                image: str, lidar: str, zone: tuple[int, str] | None = None) -> FrameRecord:
-    """A record with its UTM coordinates; ``zone`` (number, letter) forces one zone for a whole dataset."""
-    if zone is None:
+                image: str, lidar: str, zone: tuple[int, str] | None = None,
+                utm_en: tuple[float, float] | None = None) -> FrameRecord:
+    """A record with its UTM coordinates; ``zone`` (number, letter) forces one zone for a whole dataset.
+    ``utm_en``: the (easting, northing) in that zone when already known (:func:`utm_in_zone`)."""
+    if utm_en is not None and zone is not None:
+        (e, n), (num, letter) = utm_en, zone
+    elif zone is None:
         e, n, num, letter = utm.from_latlon(lat, lon)
     else:
         e, n, num, letter = utm.from_latlon(lat, lon, force_zone_number=zone[0], force_zone_letter=zone[1])
     return FrameRecord(seq, int(frame), float(timestamp), float(lat), float(lon), float(alt), float(yaw),
-                       image, lidar, float(e), float(n), f"{num}{letter}")
+                       image, lidar, float(e), float(n), sys.intern(f"{num}{letter}"))
+
+
+def utm_in_zone(lat: list[float], lon: list[float], zone: tuple[int, str]) -> tuple[list[float], list[float]]:
+    """(eastings, northings) of many positions in one forced zone: ``utm.from_latlon`` on arrays, the values
+    :func:`make_record` gets position by position."""
+    if not lat:
+        return [], []
+    e, n, _, _ = utm.from_latlon(np.asarray(lat, dtype=np.float64), np.asarray(lon, dtype=np.float64),
+                                 force_zone_number=zone[0], force_zone_letter=zone[1])
+    return np.asarray(e).tolist(), np.asarray(n).tolist()
 
 
 def utm_zone_of(lat: float, lon: float) -> tuple[int, str]:

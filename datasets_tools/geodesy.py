@@ -122,6 +122,15 @@ def oxts_to_pose(lat: float, lon: float, alt: float, roll: float, pitch: float, 
     return pose
 
 
+def poses_to_positions(poses: np.ndarray, frame: MercatorFrame = KITTI360_FRAME) -> tuple[list[float], ...]:
+    """[N, 4, 4] (or [N, 3, 4]) poses -> (lat, lon, alt, yaw) lists: :func:`pose_to_oxts`'s values for
+    each pose (lat/lon by the same numpy formulas on arrays, yaw by the same ``math.atan2``)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    lat, lon = frame.to_latlon(poses[:, 0, 3], poses[:, 1, 3])
+    yaw = [math.atan2(a, b) for a, b in zip(poses[:, 1, 0].tolist(), poses[:, 0, 0].tolist())]
+    return np.asarray(lat).tolist(), np.asarray(lon).tolist(), poses[:, 2, 3].tolist(), yaw
+
+
 def pose_to_oxts(pose: np.ndarray, frame: MercatorFrame = KITTI360_FRAME) -> tuple[float, ...]:
     """4x4 (or 3x4) IMU-to-world pose -> (lat, lon, alt, roll, pitch, yaw)."""
     lat, lon = frame.to_latlon(pose[0, 3], pose[1, 3])

@@ -11,7 +11,8 @@ Layout (ARCHITECTURE.md §4), relative to a dataset root::
 
 from __future__ import annotations
 
-from datetime import datetime
+import re
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +48,33 @@ def format_timestamp(t: datetime) -> str:
 def parse_timestamp(line: str) -> datetime:
     date, frac = line.strip().rsplit(".", 1)
     return datetime.strptime(f"{date}.{frac[:6]}", "%Y-%m-%d %H:%M:%S.%f")
+
+
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+_STAMP = re.compile(r"([0-9]{4}-[0-9]{2}-[0-9]{2} [0-9]{2}:[0-9]{2}:[0-9]{2})\.([0-9]+)")
+
+
+class TimestampSeconds:
+    """``parse_timestamp(line)`` read as UTC, in seconds since the epoch (``datetime.timestamp()``'s float),
+    with each distinct whole second parsed once: a 10 Hz log shares it between ten lines. Lines not in the
+    plain ``YYYY-MM-DD HH:MM:SS.fff...`` form go through :func:`parse_timestamp` itself (its errors too)."""
+
+    def __init__(self) -> None:
+        self._us: dict[str, int] = {}  # "YYYY-MM-DD HH:MM:SS" -> microseconds since the epoch
+
+    def __call__(self, line: str) -> float:
+        m = _STAMP.fullmatch(line.strip())
+        if m is None:
+            return parse_timestamp(line).replace(tzinfo=UTC).timestamp()
+        whole = self._us.get(m[1])
+        if whole is None:
+            try:
+                delta = datetime.strptime(m[1], "%Y-%m-%d %H:%M:%S").replace(tzinfo=UTC) - _EPOCH
+            except ValueError:
+                return parse_timestamp(line).replace(tzinfo=UTC).timestamp()  # raises its own error
+            whole = self._us[m[1]] = delta // timedelta(microseconds=1)
+        # timedelta.total_seconds(): the integer microseconds over 10**6, one correctly rounded division
+        return (whole + int(m[2][:6].ljust(6, "0"))) / 10**6
 
 
 def format_poses(frames: np.ndarray, poses: np.ndarray) -> str:

@@ -323,3 +323,79 @@ def test_robotcar_errors(robotcar_raw, tmp_path):
         read_frames("robotcar", tmp_path)
     with pytest.raises(ValueError, match="every"):
         read_frames("robotcar", root, every=0)
+
+
+def _timestamp_lines(rng, n: int) -> list[str]:
+    """KITTI timestamp lines at 10 Hz (nanosecond digits), and some in other forms: fewer digits, padded,
+    a leap second, garbage, a T separator, a non-ASCII digit."""
+    from datetime import datetime
+
+    from datasets_tools.kitti360_format import format_timestamp
+
+    t0 = datetime(2013, 5, 28, 23, 59, 58)
+    lines = [format_timestamp(t0 + timedelta(microseconds=int(k * 100_000 + rng.integers(0, 999)))) for k in range(n)]
+    odd = ["2013-05-28 08:46:02.99", "  2013-05-28 08:46:02.5  ", "2013-05-28 08:46:60.000000000", "garbage",
+           "2013-05-28T08:46:02.100000000", "2013-05-28 08:46:02.1\u00b2", "2013-02-30 08:46:02.0", "2013-5-28 8:46:2.25",
+           "2013-05-28 08:46:02.", "2013-05-28 08:46:02.1234567891234", "1969-12-31 23:59:59.999999"]
+    for k, line in zip(rng.choice(n, len(odd), replace=False), odd):
+        lines[k] = line
+    return lines
+
+
+def test_timestamp_seconds_equal_parse_timestamp():
+    from datasets_tools.kitti360_format import TimestampSeconds, parse_timestamp
+
+    seconds = TimestampSeconds()
+    for line in _timestamp_lines(np.random.default_rng(0), 3000):
+        try:
+            want = parse_timestamp(line).replace(tzinfo=UTC).timestamp()
+        except ValueError as e:
+            with pytest.raises(ValueError) as got:
+                seconds(line)
+            assert str(got.value) == str(e), line
+        else:
+            assert seconds(line) == want, line
+
+
+def test_kitti360_poses_route_equals_frame_by_frame(tmp_path):
+    """A mid-sized poses.txt (5000 frames, two sequences) without OXTS: the reader (positions on arrays,
+    memoised timestamps, UTM zone by zone on arrays) gives exactly what the frame-by-frame path gives."""
+    from datasets_tools.frames import make_record
+    from datasets_tools.geodesy import pose_to_oxts
+    from datasets_tools.kitti360_format import format_poses, image_path, parse_timestamp, poses_path, velodyne_path
+    from datasets_tools.readers._common import wrap_angle
+
+    rng = np.random.default_rng(7)
+    expected, skipped = [], {}
+    for s, n in enumerate((3000, 2000)):
+        seq = f"2013_05_28_drive_{s:04d}_sync"
+        yaw = rng.uniform(-4, 4, n)
+        poses = np.tile(np.eye(4), (n, 1, 1))
+        poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = (np.cos(yaw), -np.sin(yaw), np.sin(yaw),
+                                                                          np.cos(yaw))
+        poses[:, :3, 3] = np.stack([rng.uniform(-6000, 6000, n), rng.uniform(-6000, 6000, n),
+                                    rng.uniform(100, 130, n)], 1)
+        poses[rng.integers(n), 0, 3] = np.nan  # one position that is not finite
+        (tmp_path / poses_path(seq)).parent.mkdir(parents=True)
+        (tmp_path / poses_path(seq)).write_text(format_poses(np.arange(n), poses))
+        poses = np.loadtxt(tmp_path / poses_path(seq))[:, 1:].reshape(-1, 3, 4)  # as written, 9 decimals
+        lines = _timestamp_lines(rng, n - 5)  # the last five frames have no timestamp line
+        stamps = tmp_path / f"data_poses/{seq}/oxts/timestamps.txt"
+        stamps.parent.mkdir(parents=True)
+        stamps.write_text("\n".join(lines) + "\n")
+        for k in range(n):
+            try:
+                t = parse_timestamp(lines[k]).replace(tzinfo=UTC).timestamp() if k < len(lines) else None
+            except ValueError:
+                t = None
+            lat, lon, alt, _, _, yaw_k = pose_to_oxts(np.vstack([poses[k], [0, 0, 0, 1]]))
+            if t is None or not (math.isfinite(lat) and math.isfinite(lon)):
+                skipped[(seq, k)] = True
+                continue
+            expected.append((seq, k, t, lat, lon, alt, wrap_angle(yaw_k), image_path(seq, k), velodyne_path(seq, k)))
+    zone = utm.from_latlon(expected[0][3], expected[0][4])[2:]
+    expected = [make_record(*row, zone=zone) for row in expected]
+    res = read_frames("kitti360", tmp_path, check_files=False)
+    assert res.frames == expected  # every field exactly, UTM included
+    assert {(s.seq, s.frame) for s in res.skipped} == set(skipped)
+    assert len(res.frames) > 4900

@@ -11,7 +11,9 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..frames import ReadResult, SkippedFrame, gnss_problem, make_record, utm_zone_of
+import numpy as np
+
+from ..frames import ReadResult, SkippedFrame, gnss_problem, make_record, utm_in_zone, utm_zone_of
 
 # A frame may use a UTM zone other than its own if it is this close (degrees of longitude) to that zone's
 # central meridian (1.5 zone widths: the projection's scale error stays under ~1.2 %, and far less at
@@ -21,7 +23,7 @@ from ..frames import ReadResult, SkippedFrame, gnss_problem, make_record, utm_zo
 MAX_CENTRAL_MERIDIAN_OFFSET_DEG = 9.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class RawFrame:
     """A frame as read, before validation: seconds, degrees, metres, ENU radians, root-relative paths."""
 
@@ -86,7 +88,8 @@ def finish(raws: list[RawFrame], skipped: list[SkippedFrame]) -> ReadResult:
     opens a zone of its own region.
     """
     skipped = list(skipped)
-    frames = []
+    valid: list[RawFrame] = []
+    zone_of: list[int] = []  # index into zones, per valid frame
     zones: list[tuple[int, str]] = []
     for raw in sorted(raws, key=lambda r: (r.seq, r.frame)):
         problem = _problem(raw)
@@ -94,9 +97,19 @@ def finish(raws: list[RawFrame], skipped: list[SkippedFrame]) -> ReadResult:
             reason = f"{raw.source}: {problem}" if raw.source else problem
             skipped.append(SkippedFrame(raw.seq, raw.frame, reason))
             continue
-        zone = _zone_for(raw.lat, raw.lon, zones)
-        frames.append(make_record(raw.seq, raw.frame, raw.timestamp, raw.lat, raw.lon, raw.alt,
-                                  wrap_angle(raw.yaw), raw.image, raw.lidar, zone=zone))
+        valid.append(raw)
+        zone_of.append(zones.index(_zone_for(raw.lat, raw.lon, zones)))
+    # UTM coordinates zone by zone on arrays (the values utm.from_latlon gives frame by frame)
+    east, north = np.zeros(len(valid)), np.zeros(len(valid))
+    zone_arr = np.asarray(zone_of, dtype=np.int64)
+    for z, zone in enumerate(zones):
+        idx = np.flatnonzero(zone_arr == z)
+        e, n = utm_in_zone([valid[i].lat for i in idx.tolist()], [valid[i].lon for i in idx.tolist()], zone)
+        east[idx], north[idx] = e, n
+    east_l, north_l = east.tolist(), north.tolist()
+    frames = [make_record(raw.seq, raw.frame, raw.timestamp, raw.lat, raw.lon, raw.alt, wrap_angle(raw.yaw),
+                          raw.image, raw.lidar, zone=zones[z], utm_en=(e, n))
+              for raw, z, e, n in zip(valid, zone_of, east_l, north_l)]
     return ReadResult(frames=frames, skipped=sorted(skipped, key=_skip_key))
 
 

@@ -9,17 +9,14 @@ precision of the files. OXTS yaw is already ENU (0 = east, counter-clockwise).
 
 from __future__ import annotations
 
-from datetime import UTC
 from pathlib import Path
 
-import numpy as np
-
 from ..frames import ReadResult, SkippedFrame
-from ..geodesy import pose_to_oxts
+from ..geodesy import poses_to_positions
 from ..kitti360_format import (
+    TimestampSeconds,
     image_path,
     oxts_path,
-    parse_timestamp,
     poses_path,
     read_oxts,
     read_poses,
@@ -55,23 +52,21 @@ def unposed_frames(root: Path, seq: str, camera: str, posed: set[int]) -> list[i
     return sorted(found - posed)
 
 
-def _timestamp(lines: list[str], relpath: str | None, frame: int) -> tuple[float | None, str | None]:
+def _timestamp(lines: list[str], relpath: str | None, frame: int,
+               seconds: TimestampSeconds) -> tuple[float | None, str | None]:
     """Seconds since the epoch (the file's wall-clock read as UTC), or a skip reason."""
     if relpath is None:
         return None, "no timestamps file (oxts/timestamps.txt or the camera's timestamps.txt)"
     if frame >= len(lines) or not lines[frame].strip():
         return None, f"{relpath}: no timestamp line for frame {frame}"
     try:
-        return parse_timestamp(lines[frame]).replace(tzinfo=UTC).timestamp(), None
+        return seconds(lines[frame]), None
     except ValueError as e:
         return None, f"{relpath} line {frame + 1}: bad timestamp {lines[frame]!r} ({e})"
 
 
-def _position(root: Path, seq: str, frame: int, pose: np.ndarray, use_oxts: bool):
-    """(lat, lon, alt, yaw) in degrees, metres, radians, or a skip reason."""
-    if not use_oxts:
-        lat, lon, alt, _roll, _pitch, yaw = pose_to_oxts(pose)
-        return (lat, lon, alt, yaw), None
+def _oxts_position(root: Path, seq: str, frame: int):
+    """(lat, lon, alt, yaw) in degrees, metres, radians from the frame's OXTS packet, or a skip reason."""
     relpath = oxts_path(seq, frame)
     if not (root / relpath).is_file():
         return None, f"OXTS file missing: {relpath}"
@@ -100,6 +95,7 @@ def read(root: Path, sequences: list[str] | None = None, *, camera: str = "image
     seqs = pick_sequences(available_sequences(root), sequences, root, "KITTI-360 sequence")
     raws: list[RawFrame] = []
     skipped: list[SkippedFrame] = []
+    seconds = TimestampSeconds()
     for seq in seqs:
         if not (root / poses_path(seq)).is_file():
             raise FileNotFoundError(f"{root / poses_path(seq)}: missing "
@@ -109,11 +105,13 @@ def read(root: Path, sequences: list[str] | None = None, *, camera: str = "image
         ts_path, ts_lines = read_timestamps(root, seq, camera)
         skipped += [SkippedFrame(seq, f, f"no pose in {poses_path(seq)}")
                     for f in unposed_frames(root, seq, camera, set(frames.tolist()))]
-        for frame, pose in zip(frames.tolist(), poses):
+        # without OXTS, every position comes from poses.txt: converted for the whole sequence at once
+        from_poses = None if use_oxts else list(zip(*poses_to_positions(poses)))
+        for k, frame in enumerate(frames.tolist()):
             image, lidar = image_path(seq, frame, camera), velodyne_path(seq, frame)
-            t, reason = _timestamp(ts_lines, ts_path, frame)
+            t, reason = _timestamp(ts_lines, ts_path, frame, seconds)
             if reason is None:
-                pos, reason = _position(root, seq, frame, pose, use_oxts)
+                pos, reason = _oxts_position(root, seq, frame) if use_oxts else (from_poses[k], None)
             if reason is None and check_files:
                 reason = missing_file(root, image, "image") or missing_file(root, lidar, "Velodyne")
             if reason is not None:
