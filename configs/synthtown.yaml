@@ -4,9 +4,13 @@
 #   - the cloud is rotated north-up with the frame's heading and cropped to the tile's footprint
 #     (data.north_up, data.crop_to_tile): the network is given the rotation between scan and tile
 #     instead of having to learn it, and sees the geometry the tile shows;
-#   - each training cloud and its tiles are turned by a random symmetry of the square, the camera image
-#     mirrored left-right with the mirrors (data.augment_symmetry): ~1,200 training frames are few places;
-#     the symmetries make new ones with the same correspondence;
+#   - the camera image is projected onto the road plane into a 64 px raster with the tile's footprint,
+#     north-up with the heading (data.camera_view: bev, the camera 1.65 m above the road): like the cloud,
+#     the camera is given the rotation to the map instead of having to guess it (with the LiDAR failing,
+#     the perspective image left the model below chance at R@5 and R@10);
+#   - each training cloud, its camera raster and its tiles are turned by a random symmetry of the square
+#     (data.augment_symmetry): ~1,200 training frames are few places; the symmetries make new ones with
+#     the same correspondence;
 #   - voxels carry their position relative to the sensor (model.voxel_features: position): sparse
 #     convolutions and global pooling cannot tell where around the vehicle a wall is otherwise;
 #   - a symmetric InfoNCE term over the batch and the mined negatives next to MVMM + triplet
@@ -14,7 +18,7 @@
 #     step, where the triplet's few mined negatives leave most of the batch without gradient;
 #   - sensor dropout 0.2 (model.sensor_dropout): a fifth of the training queries lose the camera or the
 #     LiDAR, so each branch must carry the place on its own;
-#   - CPU sizes: 64 px query images (paper: 256 px), tiles centre-cropped 256 of 320 then resized to
+#   - CPU sizes: 64 px camera rasters (paper: 256 px images), tiles centre-cropped 256 of 320 then resized to
 #     64 px (paper: 256), batch 16, 2 hard negatives (paper: 10) mined from 200 candidates refreshed every
 #     160 queries (paper: 1000 / 4000), 1 m voxels (the clouds are pre-averaged on the same 1 m grid in
 #     the loader workers), learning rates 10x the paper's, 3 epochs.
@@ -40,6 +44,8 @@ data:
   maptypes: [satellite, roadmap]
   val_ratio: 0.1
   image_short_side: 64
+  camera_view: bev
+  camera_height: 1.65
   tile_crop: 256
   tile_resize: 64
   max_range: 60.0

@@ -46,7 +46,7 @@ def _small_module(seed: int = 0) -> AGPlaceModule:
 def _datamodule(ag_tiny: Path, val_ratio: float = 0.3) -> AGDataModule:
     return AGDataModule(str(ag_tiny), image_short_side=48, tile_crop=256, tile_resize=64, batch_size=8,
                         eval_batch_size=32, num_workers=0, val_ratio=val_ratio, north_up=True, crop_to_tile=True,
-                        grid_downsample=1.0, cache_tiles=True)
+                        grid_downsample=1.0, cache_tiles=True, camera_view="bev", camera_height=1.65)
 
 
 def _trainer(**kw) -> pl.Trainer:
