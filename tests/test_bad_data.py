@@ -41,6 +41,7 @@ def small(synthtown_tiny, tmp_path) -> Path:
     frames = [f for f in res.frames if f.seq == res.frames[0].seq][:12] + \
              [f for f in res.frames if f.seq == res.frames[-1].seq][:12]
     raw = tmp_path / "raw"
+    shutil.copytree(synthtown_tiny / "calibration", raw / "calibration")  # the camera's ground-plane view reads it
     for f in frames:
         for rel in (f.image, f.lidar):
             (raw / rel).parent.mkdir(parents=True, exist_ok=True)

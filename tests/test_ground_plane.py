@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from agplace.data import AGDataModule
+from agplace.data import AGDataModule, DatasetError
 from agplace.data.datasets import GroundDataset, TrainPairDataset, dihedral_image, dihedral_tile
 from agplace.data.ground_plane import CameraCalibration, GroundPlaneTransform, kitti360_camera
 from agplace.data.transforms import IMAGENET_MEAN
@@ -98,8 +98,22 @@ def test_kitti360_calibration_of_synthtown(synthtown_tiny):
     tiny_rig = Rig(image_size=cam.image_size)
     np.testing.assert_allclose(np.array(cam.K), tiny_rig.K, atol=1e-3)
     np.testing.assert_allclose(np.array(cam.cam_to_pose), tiny_rig.cam_to_pose, atol=1e-6)
-    with pytest.raises(FileNotFoundError, match="perspective.txt"):
+    with pytest.raises(DatasetError, match="perspective.txt"):
         kitti360_camera(synthtown_tiny / "nowhere", HEIGHT)
+
+
+def test_missing_calibration_is_a_dataset_error_at_setup(ag_tiny, tmp_path):
+    """A source root without its calibration stops setup with one DatasetError naming the file (train.py
+    prints it as one line)."""
+    dm = AGDataModule(str(ag_tiny), camera_view="bev", camera_height=HEIGHT, north_up=True, num_workers=0,
+                      check_files=False, source_root=str(tmp_path))
+    with pytest.raises(DatasetError, match=r"calibration/perspective\.txt: missing"):
+        dm.setup("fit")
+    (tmp_path / "calibration").mkdir()
+    (tmp_path / "calibration" / "perspective.txt").write_text("P_rect_00: 1 2 3\n")
+    (tmp_path / "calibration" / "calib_cam_to_pose.txt").write_text("image_00: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    with pytest.raises(DatasetError, match="perspective.txt"):
+        kitti360_camera(tmp_path, HEIGHT)
 
 
 def test_datamodule_bev_view(ag_tiny):

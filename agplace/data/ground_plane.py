@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 import torch
 
+from .manifest import DatasetError
 from .transforms import IMAGENET_MEAN, to_tensor
 
 MIN_DEPTH_M = 0.5
@@ -78,14 +79,16 @@ def kitti360_camera(source_root: Path | str, height: float, camera: str = "00") 
     persp, to_pose = cal / "perspective.txt", cal / "calib_cam_to_pose.txt"
     for p in (persp, to_pose):
         if not p.is_file():
-            raise FileNotFoundError(f"{p}: missing; the camera's ground-plane view (data.camera_view: bev) needs "
-                                    "the KITTI-360 calibration of the source root")
-    entries = read_calib_file(persp)
+            raise DatasetError(f"{p}: missing; the camera's ground-plane view (data.camera_view: bev) needs "
+                               "the KITTI-360 calibration of the source root")
     try:
+        entries = read_calib_file(persp)
         P = entries[f"P_rect_{camera}"].reshape(3, 4)
         size = entries[f"S_rect_{camera}"].reshape(2)
     except KeyError as e:
-        raise ValueError(f"{persp}: no {e.args[0]} entry") from None
+        raise DatasetError(f"{persp}: no {e.args[0]} entry") from None
+    except ValueError as e:  # no entries, or an entry of the wrong length
+        raise DatasetError(f"{persp}: {e}") from None
     r_rect = entries.get(f"R_rect_{camera}", np.eye(3).reshape(-1)).reshape(3, 3)
     rect_to_cam = np.eye(4)
     rect_to_cam[:3, :3] = r_rect.T  # R_rect turns the unrectified camera frame into the rectified one
