@@ -28,8 +28,6 @@ loads.
 from __future__ import annotations
 
 import argparse
-import ctypes
-import gc
 import json
 import math
 import os
@@ -46,33 +44,9 @@ import torch  # noqa: E402
 
 from agplace.evaluation import DescriptorIndex  # noqa: E402
 from agplace.evaluation.retrieval import HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH, HNSW_M, faiss  # noqa: E402
+from proc_memory import reset_high_water, status_kib  # noqa: E402  (benchmarks/, the script's folder)
 
 CHUNK = 100_000  # database rows generated at once
-
-
-def _status_kib(field: str) -> int | None:
-    """A /proc/self/status field in KiB (Linux); None elsewhere."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
-
-
-def _settle() -> bool:
-    """Free what Python and malloc hold, reset VmHWM to the current RSS; False where VmHWM cannot be reset."""
-    gc.collect()
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-    except OSError:
-        return False
-    return True
 
 
 def unit_rows(x: np.ndarray) -> np.ndarray:
@@ -94,12 +68,12 @@ def make_data(n: int, dim: int, nq: int, noise: float, seed: int) -> tuple[np.nd
 
 def build(make) -> tuple[object, dict]:
     """(index, {"build_s", "rss_added_mib", "peak_rise_mib"}) of one index built by make()."""
-    hwm_ok = _settle()
-    rss0 = _status_kib("VmRSS")
+    hwm_ok = reset_high_water()
+    rss0 = status_kib("VmRSS")
     t0 = time.perf_counter()
     ix = make()
     seconds = time.perf_counter() - t0
-    rss1, peak = _status_kib("VmRSS"), _status_kib("VmHWM")
+    rss1, peak = status_kib("VmRSS"), status_kib("VmHWM")
     out = {"build_s": round(seconds, 2)}
     if rss0 is not None and rss1 is not None:
         out["rss_added_mib"] = round((rss1 - rss0) / 1024, 1)

@@ -26,7 +26,6 @@ the JSON says why. CUDA figures are added when a GPU is present (spconv's CPU bu
 from __future__ import annotations
 
 import argparse
-import ctypes
 import gc
 import json
 import math
@@ -48,6 +47,7 @@ from agplace.models import VoxelBackbone
 from agplace.sparse import CoordIndex, CoordinateManager, KeyPacker, SparseConv3d, SparseTensor, voxelize
 from agplace.sparse.conv_ops import TABLE_MAX_CHANNELS, offset_loop_conv, table_conv
 from agplace.sparse.voxelize import POSITION_SCALE
+from proc_memory import reset_high_water, status_kib  # benchmarks/, the script's folder
 
 try:
     import spconv.pytorch as spconv
@@ -150,30 +150,6 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def _status_kib(field: str) -> int | None:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
-
-
-def reset_high_water() -> bool:
-    """Return freed heap to the OS and reset VmHWM to the current RSS (Linux); False where it cannot."""
-    gc.collect()
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-    except OSError:
-        return False
-    return True
-
-
 def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | None:
     """Peak memory rise during one call: RSS high-water mark on CPU, allocator peak on CUDA."""
     gc.collect()
@@ -186,9 +162,9 @@ def peak_memory_mib(fn: Callable[[], object], device: torch.device) -> float | N
         return (torch.cuda.max_memory_allocated() - base) / 2**20
     if not reset_high_water():
         return None
-    base = _status_kib("VmRSS")
+    base = status_kib("VmRSS")
     fn()
-    peak = _status_kib("VmHWM")
+    peak = status_kib("VmHWM")
     return None if base is None or peak is None else max(0, peak - base) / 1024
 
 

@@ -144,6 +144,18 @@ class Grid:
                  "utm_e": es[k % cols], "utm_n": ns[k // cols], "utm_zone": self.zone} for k in range(len(self))]
 
 
+def selected_frames(cfg: BuildConfig, result: ReadResult) -> list[FrameRecord]:
+    """The reader's frames in (seq, frame) order, every ``cfg.every``-th kept; raises :class:`BuildError`
+    when none is left or no map type is asked for (what ``build`` and its dry-run plan both refuse)."""
+    frames = subsample(sorted(result.frames, key=lambda f: (f.seq, f.frame)), cfg.every)
+    if not frames:
+        raise BuildError(f"{cfg.root}: the {cfg.dataset} reader found no usable frames "
+                         f"({len(result.skipped)} skipped)")
+    if not cfg.maptypes:
+        raise BuildError("no map types given (--maptypes)")
+    return frames
+
+
 def make_grid(frames: list[FrameRecord], stride: float, margin: float) -> Grid:
     """A regular UTM grid over the drives' bounding box plus ``margin``, row-major from the north-west,
     in the first frame's zone; positions by ``utm.to_latlon`` on arrays (the same values as point by point)."""
@@ -315,12 +327,7 @@ def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: Fetc
     Raises :class:`BuildError` for bad input or a folder holding another build's dataset (without
     ``cfg.force``), :class:`datasets_tools.files.FolderLocked` while another build writes into it."""
     out = Path(cfg.out)
-    frames = subsample(sorted(result.frames, key=lambda f: (f.seq, f.frame)), cfg.every)
-    if not frames:
-        raise BuildError(f"{cfg.root}: the {cfg.dataset} reader found no usable frames "
-                         f"({len(result.skipped)} skipped)")
-    if not cfg.maptypes:
-        raise BuildError("no map types given (--maptypes)")
+    frames = selected_frames(cfg, result)
     out.mkdir(parents=True, exist_ok=True)
     with OutputLock(out, "build") as lock:
         if lock.stale:

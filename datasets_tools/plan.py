@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .build import GRID_DIR, BuildConfig, BuildError, Grid, _param_changes, build_params, make_grid, subsample
+from .build import GRID_DIR, BuildConfig, BuildError, Grid, _param_changes, build_params, make_grid, selected_frames
 from .fetch import Fetcher
 from .frames import FrameRecord, ReadResult
 from .sources.base import TileSource
@@ -190,12 +190,7 @@ def plan_build(cfg: BuildConfig, result: ReadResult, source: TileSource, cache_d
     :class:`BuildError` for the input ``build`` would refuse."""
     t0 = time.perf_counter()
     out = Path(cfg.out)
-    frames = subsample(sorted(result.frames, key=lambda f: (f.seq, f.frame)), cfg.every)
-    if not frames:
-        raise BuildError(f"{cfg.root}: the {cfg.dataset} reader found no usable frames "
-                         f"({len(result.skipped)} skipped)")
-    if not cfg.maptypes:
-        raise BuildError("no map types given (--maptypes)")
+    frames = selected_frames(cfg, result)
     train, test = split_counts(frames, cfg.train_ratio)
     grid = make_grid(frames, cfg.grid_stride, cfg.grid_margin) if cfg.grid_stride else None
     lat = np.fromiter((f.lat for f in frames), dtype=np.float64, count=len(frames))
