@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 
 import cv2
@@ -14,6 +15,7 @@ from agplace.data import (
     DatasetError,
     ImageTransform,
     SampleError,
+    TileDataset,
     TileTransform,
     load_ag_dataset,
     load_points,
@@ -89,16 +91,14 @@ def test_datamodule_batches(ag_tiny, tmp_path):
     assert b["xy"].dtype == torch.float64
     ground, tiles = dm.val_dataloader()
     assert len(ground.dataset) == len(tiles.dataset) == len(dm.frames["val"]) > 0
-    # a corrupt tile fails loudly, naming the file
-    bad = dm.frames["train"][0].tiles["satellite"]
-    shutil.copy(bad, tmp_path / "keep.png")
-    try:
-        bad.write_bytes(bad.read_bytes()[:64])
-        with pytest.raises(SampleError, match=str(bad)):
-            dm.train_tiles[0]
-    finally:
-        shutil.copy(tmp_path / "keep.png", bad)
-    assert cv2.imread(str(bad)) is not None
+    # a corrupt tile fails loudly, naming the file (a damaged copy: ag_tiny is shared by the whole test run)
+    frame = dm.frames["train"][0]
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(frame.tiles["satellite"].read_bytes()[:64])
+    damaged = dataclasses.replace(frame, tiles={**frame.tiles, "satellite": bad})
+    with pytest.raises(SampleError, match=str(bad)):
+        TileDataset([damaged], dm.maptypes, dm.tile_tf)[0]
+    assert cv2.imread(str(frame.tiles["satellite"])) is not None
 
 
 def test_grid_database(ag_tiny, tmp_path):

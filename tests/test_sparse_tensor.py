@@ -128,3 +128,24 @@ def test_voxelize_position_feature_is_the_mean_point_in_tens_of_metres():
     row = {tuple(c[1:].tolist()): f for c, f in zip(st.coords, st.feats)}
     torch.testing.assert_close(row[(12, -4, 0)], torch.tensor([1.0, 12.5, -3.3, 0.4]) / torch.tensor(
         [1.0, POSITION_SCALE, POSITION_SCALE, POSITION_SCALE]))
+
+
+def test_coord_key_refuses_arguments_it_would_ignore():
+    """With coord_key, coords / stride / batch_size must agree with the registered set: a mismatch is an
+    error, not silently replaced by the manager's values."""
+    coords = torch.tensor([[0, 0, 0, 0], [0, 1, 0, 0], [1, 2, 3, 4]])
+    x = SparseTensor(coords, torch.ones(3, 2))
+    same = SparseTensor(x.coords, torch.zeros(3, 2), manager=x.manager, coord_key=x.coord_key)
+    assert same.coord_key == x.coord_key and same.stride == 1
+    # equal values in another tensor (or dtype) are the same set
+    assert SparseTensor(coords.int(), torch.zeros(3, 2), manager=x.manager, coord_key=x.coord_key).coords is x.coords
+    with pytest.raises(ValueError, match="not the coordinate set"):
+        SparseTensor(coords[:2], torch.zeros(2, 2), manager=x.manager, coord_key=x.coord_key)
+    with pytest.raises(ValueError, match="not the coordinate set"):
+        SparseTensor(coords + 1, torch.zeros(3, 2), manager=x.manager, coord_key=x.coord_key)
+    with pytest.raises(ValueError, match="stride 2 differs"):
+        SparseTensor(x.coords, torch.zeros(3, 2), stride=2, manager=x.manager, coord_key=x.coord_key)
+    with pytest.raises(ValueError, match="batch_size 5 differs"):
+        SparseTensor(x.coords, torch.zeros(3, 2), batch_size=5, manager=x.manager, coord_key=x.coord_key)
+    with pytest.raises(ValueError, match="needs the manager"):
+        SparseTensor(x.coords, torch.zeros(3, 2), coord_key=x.coord_key)

@@ -109,6 +109,14 @@ def test_ablation_configs_build(ablation, ag_tiny):
     assert (g.fusion is None) == (ablation == "no_stage1") and (g.stage2 is None) == (ablation == "no_stage2")
     if ablation == "no_mvmm":
         assert cli.model.loss.alpha == 0.0
+    if g.fusion is not None:  # the update and the direction the ablation names took effect (ODE, L -> 1 otherwise)
+        from agplace.models import AttentionUpdate, MLPUpdate, ODEUpdate
+
+        want = {"update_mlp": MLPUpdate, "update_attention": AttentionUpdate}.get(ablation, ODEUpdate)
+        assert all(type(u) is want for u in g.fusion.updates), [type(u).__name__ for u in g.fusion.updates]
+        assert g.fusion.direction == ("first_to_last" if ablation == "first_to_last" else "last_to_first")
+    if ablation == "update_attention":
+        assert all(u.attn.num_heads == 4 for u in g.fusion.updates)
 
 
 @torch.no_grad()

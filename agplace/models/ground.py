@@ -42,7 +42,8 @@ class GroundOutput:
         descriptor: the scene descriptor e_G used for retrieval.
         emb_2d: the image embedding e'_2D (MVMM term D_G2D).
         emb_3d: the point-cloud embedding e'_3D (MVMM term D_G3D).
-        emb_fuse: the fusion embedding e_fuse (or its substitute without stage 1).
+        emb_fuse: the fusion embedding e_fuse (or its substitute without stage 1); no loss reads it (the
+            MVMM and triplet terms take descriptor, emb_2d and emb_3d): it is returned for inspection.
     """
 
     descriptor: Tensor

@@ -16,8 +16,11 @@ class SparseTensor:
             coordinate ``x`` covers input voxels ``[s x, s x + s)``); unique rows; stored as int64.
         feats: float [N, C], row ``i`` belongs to ``coords[i]``.
         batch_size: number of items B; defaults to ``max(batch) + 1`` (give it when trailing items are empty).
-        stride: tensor stride relative to the input voxel grid.
+        stride: tensor stride relative to the input voxel grid (default 1).
         manager: coordinate manager to register with (a new one when None).
+        coord_key: a coordinate set already registered with ``manager`` (what layers pass): ``coords`` must
+            be that set (``manager.coords(coord_key)``) and ``stride`` / ``batch_size``, when given, the
+            manager's; anything else is an error rather than silently replaced.
 
     Tensors derived by layers share ``manager`` and, where the coordinates are the same, ``coord_key``;
     that is what lets kernel maps be built once and reused.
@@ -28,7 +31,7 @@ class SparseTensor:
         coords: Tensor,
         feats: Tensor,
         batch_size: int | None = None,
-        stride: int = 1,
+        stride: int | None = None,
         manager: CoordinateManager | None = None,
         *,
         coord_key: int | None = None,
@@ -36,9 +39,17 @@ class SparseTensor:
         if coord_key is not None:
             if manager is None:
                 raise ValueError("coord_key needs the manager it belongs to")
-            coords = manager.coords(coord_key)
-            stride = manager.stride(coord_key)
+            held, held_stride = manager.coords(coord_key), manager.stride(coord_key)
+            if coords is not held and (coords.shape != held.shape or not torch.equal(coords.to(held), held)):
+                raise ValueError(f"coords (shape {tuple(coords.shape)}) are not the coordinate set {coord_key} of the "
+                                 "manager: pass manager.coords(coord_key), or no coord_key to register new ones")
+            if stride is not None and stride != held_stride:
+                raise ValueError(f"stride {stride} differs from coordinate set {coord_key}'s stride {held_stride}")
+            if batch_size is not None and batch_size != manager.batch_size:
+                raise ValueError(f"batch_size {batch_size} differs from the manager's {manager.batch_size}")
+            coords, stride = held, held_stride
         else:
+            stride = 1 if stride is None else stride
             if coords.ndim != 2 or coords.shape[1] != 4:
                 raise ValueError(
                     f"coords must be int [N, 4] (batch, x, y, z), got shape {tuple(coords.shape)}"
