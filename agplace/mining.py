@@ -1,21 +1,21 @@
-"""Positives and hard negatives from metric coordinates (CosPlace-style: thresholds are parameters).
+"""Hard negatives from metric coordinates (CosPlace-style: thresholds are parameters).
 
-Nothing here is stored with a dataset: positives are radius queries on the positions (a ``cKDTree``), and
-hard negatives come from a cache of descriptors of random aerial tiles, refreshed as training moves on, the
+Nothing here is stored with a dataset (positives for evaluation are radius queries on the positions,
+:func:`agplace.evaluation.retrieval.positives`; a training query's positive is its own tile), and hard
+negatives come from a cache of descriptors of random aerial tiles, refreshed as training moves on, the
 way the official AGPlace code mines them (1000 random tiles, refreshed every 4000 queries, the 10 nearest in
 descriptor space among those farther than 25 m from the query).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from torch import Tensor
 
-__all__ = ["HardNegativeMiner", "nearest_positive", "positives_within"]
+__all__ = ["HardNegativeMiner"]
 
 
 def _as_xy(name: str, xy: Tensor | np.ndarray) -> np.ndarray:
@@ -26,66 +26,6 @@ def _as_xy(name: str, xy: Tensor | np.ndarray) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise ValueError(f"{name} contains NaN or infinite positions")
     return arr
-
-
-def positives_within(
-    query_xy: Tensor | np.ndarray, db_xy: Tensor | np.ndarray, radius: float
-) -> list[np.ndarray]:
-    """Database indices within ``radius`` metres (inclusive) of each query, nearest first.
-
-    Args:
-        query_xy: [Nq, 2] metric query positions.
-        db_xy: [Nd, 2] metric database positions.
-        radius: metres (training positives: 10; evaluation: 25).
-
-    Returns:
-        Nq int64 arrays; entry 0 of a non-empty array is the metrically nearest tile (ties by index).
-    """
-    q = _as_xy("query_xy", query_xy)
-    d = _as_xy("db_xy", db_xy)
-    if radius < 0:
-        raise ValueError(f"radius must be >= 0, got {radius}")
-    if len(q) == 0:
-        return []
-    if len(d) == 0:
-        return [np.empty(0, dtype=np.int64) for _ in range(len(q))]
-    hits = cKDTree(d).query_ball_point(q, r=radius)
-    out = []
-    for i, idx in enumerate(hits):
-        idx = np.asarray(idx, dtype=np.int64)
-        dist = np.linalg.norm(d[idx] - q[i], axis=1)
-        out.append(idx[np.lexsort((idx, dist))])
-    return out
-
-
-def nearest_positive(query_desc: Tensor, db_desc: Tensor, positives: Sequence[np.ndarray]) -> Tensor:
-    """The official "best positive": among each query's metric positives, the nearest in descriptor space.
-
-    Args:
-        query_desc: [B, C] query descriptors.
-        db_desc: [Nd, C] database descriptors (indexed by the entries of ``positives``).
-        positives: B index arrays, e.g. from :func:`positives_within` with the training radius.
-
-    Returns:
-        LongTensor [B] of database indices, on ``query_desc``'s device.
-    """
-    if query_desc.dim() != 2:
-        raise ValueError(f"query_desc must have shape [B, C], got {list(query_desc.shape)}")
-    if db_desc.dim() != 2 or db_desc.shape[1] != query_desc.shape[1]:
-        raise ValueError(f"db_desc must have shape [Nd, {query_desc.shape[1]}], got {list(db_desc.shape)}")
-    if len(positives) != query_desc.shape[0]:
-        raise ValueError(f"positives has {len(positives)} entries for {query_desc.shape[0]} queries")
-    best = torch.empty(len(positives), dtype=torch.long)
-    for i, pos in enumerate(positives):
-        pos = np.asarray(pos, dtype=np.int64)
-        if pos.size == 0:
-            raise ValueError(f"query {i} has no positive: no database tile within the positive radius")
-        if pos.min() < 0 or pos.max() >= db_desc.shape[0]:
-            raise IndexError(f"positives[{i}] holds an index outside the database of {db_desc.shape[0]}")
-        cand = db_desc[torch.from_numpy(pos).to(db_desc.device)].to(query_desc.device)
-        dist = torch.cdist(query_desc[i : i + 1].to(cand.dtype), cand)[0]
-        best[i] = int(pos[int(torch.argmin(dist))])
-    return best.to(query_desc.device)
 
 
 class HardNegativeMiner:

@@ -1,4 +1,4 @@
-"""Positives by radius and hard-negative mining from a refreshed cache."""
+"""Hard-negative mining from a refreshed cache."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from agplace.mining import HardNegativeMiner, nearest_positive, positives_within
+from agplace.mining import HardNegativeMiner
 
 
 def _random_walk(n: int, seed: int, step: float = 4.0) -> np.ndarray:
@@ -26,31 +26,6 @@ class _Embed:
     def __call__(self, idx: torch.Tensor) -> torch.Tensor:
         self.calls += 1
         return self.table[idx]
-
-
-def test_positives_within_matches_brute_force_nearest_first():
-    db = _random_walk(300, seed=1)
-    q = db[::7] + np.random.default_rng(2).normal(0, 3, (len(db[::7]), 2))
-    pos = positives_within(torch.from_numpy(q), db, radius=10.0)
-    for i, idx in enumerate(pos):
-        d = np.linalg.norm(db - q[i], axis=1)
-        assert set(idx.tolist()) == set(np.nonzero(d <= 10.0)[0].tolist())
-        assert np.all(np.diff(d[idx]) >= 0)
-    with pytest.raises(ValueError, match="query_xy"):
-        positives_within(np.zeros((3, 3)), db, 10.0)
-
-
-def test_nearest_positive_is_descriptor_nearest_among_positives():
-    db = _random_walk(100, seed=3)
-    desc = torch.randn(100, 6, generator=torch.Generator().manual_seed(3))
-    qdesc = torch.randn(5, 6, generator=torch.Generator().manual_seed(4))
-    pos = positives_within(db[:50:10], db, 10.0)
-    best = nearest_positive(qdesc, desc, pos)
-    for i, idx in enumerate(pos):
-        d = torch.linalg.vector_norm(desc[idx] - qdesc[i], dim=1)
-        assert best[i].item() == idx[int(torch.argmin(d))]
-    with pytest.raises(ValueError, match="no positive"):
-        nearest_positive(qdesc[:1], desc, [np.empty(0, dtype=np.int64)])
 
 
 def test_mined_negatives_never_within_radius_and_are_the_hardest():
