@@ -433,11 +433,6 @@ def _geometric(args, labels, available, queries, db_items, q_xy, d_xy, threshold
     return rows, csv_rows, tables, info
 
 
-def _source_root(dm):
-    """Where the raw log is (its calibration places the LiDAR): the config's data.source_root or meta.json's."""
-    return dm.hparams.get("source_root") or dm.dataset.meta.get("source_root")
-
-
 def _table_rows(rows: list[dict]) -> list[dict]:
     """Rows as the text table shows them: the baseline's sensors column reads 'geometric'."""
     return [dict(r, drop=GEO_SENSORS) if r.get("method") == "geometric" else r for r in rows]
@@ -498,7 +493,7 @@ def _baseline_main(args, overrides: list[str]) -> dict:
     print(f"{args.split} split of {ds.root}: {len(queries)} queries in {len(seqs)} drives; database "
           f"{args.database}: {len(db_items)} tiles; geometric baseline (no model)", flush=True)
     rows, csv_rows, tables, info = _geometric(args, labels, available, queries, db_items, q_xy, d_xy, thresholds,
-                                              ks, table_ks, crop, ds.meta, _source_root(dm), progress)
+                                              ks, table_ks, crop, ds.meta, dm.dataset.source_root, progress)
     first = tables[labels[0]]
     k1 = first.k_one_percent
     chance, chance_row = _chance(q_xy, d_xy, thresholds, ks, table_ks, k1,
@@ -606,7 +601,7 @@ def _main(argv=None) -> dict:
     if args.baseline == "geometric":  # the non-learned floor on the same queries and database
         geo_rows, geo_csv, geo_tables, geo_info = _geometric(args, list(sets), list(dm.maptypes), queries, db_items,
                                                              q_xy, d_xy, thresholds, ks, table_ks,
-                                                             int(dm.hparams.tile_crop), ds.meta, _source_root(dm),
+                                                             int(dm.hparams.tile_crop), ds.meta, dm.dataset.source_root,
                                                              progress)
 
     out = args.out or _default_out(args.ckpt, args.split, args.database)

@@ -103,8 +103,7 @@ class AGDataModule(pl.LightningDataModule):
         if hp.crop_to_tile:
             self.point_tf = dataclasses.replace(self.point_tf, square=self.footprint_half_width() + hp.crop_margin)
         if hp.camera_view == "bev":
-            source = Path(hp.source_root) if hp.source_root else Path(self.dataset.meta.get("source_root", self.root))
-            self.image_tf = GroundPlaneTransform(kitti360_camera(source, hp.camera_height),
+            self.image_tf = GroundPlaneTransform(kitti360_camera(self.dataset.source_root, hp.camera_height),
                                                  size=hp.tile_resize or hp.tile_crop,
                                                  half_width=hp.camera_bev_range or self.footprint_half_width(),
                                                  north_up=hp.north_up)

@@ -27,6 +27,8 @@ from .transforms import IMAGENET_MEAN, to_tensor
 
 MIN_DEPTH_M = 0.5
 """Raster pixels whose ground point is nearer than this in front of the camera are left unseen."""
+UNSEEN_RGB = np.round(IMAGENET_MEAN * 255).astype(np.uint8)
+"""The colour of unseen raster pixels: the ImageNet mean, zero once normalised."""
 
 
 @dataclass(frozen=True)
@@ -140,28 +142,29 @@ class GroundPlaneTransform:
         z = np.array(self.camera.cam_to_pose)[2, 3] - self.camera.height
         return np.vstack([rot @ to_en, [0.0, 0.0, z], [0.0, 0.0, 1.0]])
 
+    def _pixels(self) -> np.ndarray:
+        """[size * size, 3] raster pixels (col, row, 1), row-major."""
+        r, c = np.meshgrid(np.arange(self.size, dtype=float), np.arange(self.size, dtype=float), indexing="ij")
+        return np.stack([c.ravel(), r.ravel(), np.ones(c.size)], 1)
+
     def ground_points(self, yaw: float | None) -> np.ndarray:
         """[size * size, 3] pose-frame points on the road under each raster pixel's centre (row-major)."""
-        r, c = np.meshgrid(np.arange(self.size, dtype=float), np.arange(self.size, dtype=float), indexing="ij")
-        pix = np.stack([c.ravel(), r.ravel(), np.ones(c.size)], 1)
-        return (pix @ self.raster_to_pose(yaw).T)[:, :3]
+        return (self._pixels() @ self.raster_to_pose(yaw).T)[:, :3]
 
     def homography(self, width: int, height: int, yaw: float | None) -> tuple[np.ndarray, np.ndarray]:
         """(H [3, 3]: raster pixel (col, row, 1) -> homogeneous image pixel, seen [size, size] bool: the
         ground point lies at least MIN_DEPTH_M in front of the camera) for an image of ``width`` x ``height``."""
         pose_to_cam = np.linalg.inv(np.array(self.camera.cam_to_pose))
         to_cam = pose_to_cam[:3] @ self.raster_to_pose(yaw)  # [3, 3]: (col, row, 1) -> camera point
-        r, c = np.meshgrid(np.arange(self.size, dtype=float), np.arange(self.size, dtype=float), indexing="ij")
-        depth = to_cam[2, 0] * c + to_cam[2, 1] * r + to_cam[2, 2]
+        depth = (self._pixels() @ to_cam[2]).reshape(self.size, self.size)
         return self.camera.intrinsics(width, height) @ to_cam, depth > MIN_DEPTH_M
 
     def raster(self, img: np.ndarray, yaw: float | None) -> np.ndarray:
         """[H, W, 3] uint8 image -> [size, size, 3] uint8 raster (unseen pixels: the ImageNet mean)."""
         h, seen = self.homography(img.shape[1], img.shape[0], yaw)
-        fill = tuple(float(v) for v in np.round(IMAGENET_MEAN * 255))
         out = cv2.warpPerspective(img, h, (self.size, self.size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=fill)
-        out[~seen] = np.round(IMAGENET_MEAN * 255).astype(np.uint8)
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(map(float, UNSEEN_RGB)))
+        out[~seen] = UNSEEN_RGB
         return out
 
     def __call__(self, img: np.ndarray, yaw: float | None = None) -> torch.Tensor:

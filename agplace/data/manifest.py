@@ -40,11 +40,13 @@ class Frame:
 
 @dataclass
 class AGDataset:
-    """An AG dataset on disk: its meta.json, and its frames with absolute paths."""
+    """An AG dataset on disk: its meta.json, its frames with absolute paths, and where its raw log is
+    (``source_root``: the load's argument, else meta.json's, else the dataset folder; calibration lives there)."""
 
     root: Path
     meta: dict
     frames: list[Frame]
+    source_root: Path
 
     @property
     def maptypes(self) -> list[str]:
@@ -125,7 +127,7 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
     if len(zones) > 1:
         raise DatasetError(f"{man_path}: frames in several UTM zones {sorted(zones)}; metric positives need one")
     meta = dict(meta, maptypes=maptypes)
-    return AGDataset(root, meta, carve_validation(frames, val_ratio))
+    return AGDataset(root, meta, carve_validation(frames, val_ratio), src)
 
 
 @dataclass(frozen=True)
