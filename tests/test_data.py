@@ -21,7 +21,8 @@ from agplace.data import (
     load_points,
     load_rgb,
 )
-from agplace.data.transforms import IMAGENET_MEAN, IMAGENET_STD, PointTransform
+from agplace.data import transforms
+from agplace.data.transforms import IMAGENET_MEAN, IMAGENET_STD, PointTransform, grid_mean
 
 
 def test_splits_and_validation_carving(ag_tiny):
@@ -140,6 +141,26 @@ def test_point_transform_north_up_and_square_crop():
     np.testing.assert_allclose(kept, pts[:2], atol=1e-6)
     with pytest.raises(ValueError, match="heading"):
         PointTransform(north_up=True)(pts, yaw=float("nan"))
+
+
+def test_grid_mean_is_the_mean_per_cell_on_both_paths(monkeypatch):
+    """One row per occupied cell, ascending in x-major cell order, each column the mean of the cell's
+    points; the dense-count path (a bounded grid) and the sorted path (a large one) agree bit for bit."""
+    hand = np.array([[0.2, 0.1, 0.3, 1.0], [0.6, 0.9, 0.1, 3.0], [-0.5, 0.5, 0.5, 2.0]], np.float32)
+    # cells (-1, 0, 0) and (0, 0, 0): the negative x cell first; the two points of cell 0 averaged
+    np.testing.assert_allclose(grid_mean(hand, 1.0), [[-0.5, 0.5, 0.5, 2.0], [0.4, 0.5, 0.2, 2.0]], atol=1e-6)
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.uniform(-12.5, 12.5, (5000, 2)), rng.uniform(-2.0, 6.0, (5000, 1)),
+                          rng.random((5000, 1))], 1).astype(np.float32)
+    dense = grid_mean(pts, 1.0)
+    cells = np.floor(pts[:, :3] / 1.0).astype(np.int64)
+    ref_keys = sorted({tuple(c) for c in cells})
+    assert len(dense) == len(ref_keys)
+    for row, key in zip(dense[::97], ref_keys[::97]):
+        members = pts[(cells == key).all(1)]
+        np.testing.assert_allclose(row, members.astype(np.float64).mean(0), rtol=1e-6, atol=1e-6)
+    monkeypatch.setattr(transforms, "_DENSE_CELLS", 0)  # every grid is "large": the sorted path
+    assert grid_mean(pts, 1.0).tobytes() == dense.tobytes()
 
 
 def test_datamodule_crops_to_the_tile_footprint(ag_tiny):

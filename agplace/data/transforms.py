@@ -57,6 +57,11 @@ class TileTransform:
         return to_tensor(img)
 
 
+_DENSE_CELLS = 1 << 21
+"""grid_mean counts into a dense array over the cloud's bounding grid up to this many cells (16 MiB of
+float64 sums); a larger grid has its keys sorted instead."""
+
+
 def grid_mean(pts: np.ndarray, cell: float) -> np.ndarray:
     """[N, D] points -> [M, D] float32, one row per occupied ``cell``-metre grid cell (x, y, z): the mean of
     its points, every column averaged; rows in ascending cell order."""
@@ -66,10 +71,25 @@ def grid_mean(pts: np.ndarray, cell: float) -> np.ndarray:
     q -= q.min(axis=0)
     span = q.max(axis=0) + 1
     keys = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]  # x-major, like the voxel keys
-    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    cells = int(np.prod(span))
+    if cells <= _DENSE_CELLS:
+        # a bounded grid (e.g. a cloud cropped to a tile): count into every cell and keep the occupied ones,
+        # ascending, instead of sorting the keys; the sums still run in point order, so the means are bit
+        # for bit those of the sorted path
+        full = np.bincount(keys, minlength=cells)
+        occupied = np.flatnonzero(full)
+        counts = full[occupied]
+
+        def column_sums(w: np.ndarray) -> np.ndarray:
+            return np.bincount(keys, weights=w, minlength=cells)[occupied]
+    else:
+        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+
+        def column_sums(w: np.ndarray) -> np.ndarray:
+            return np.bincount(inverse, weights=w, minlength=len(counts))
     out = np.empty((len(counts), pts.shape[1]), np.float32)
     for c in range(pts.shape[1]):
-        out[:, c] = np.bincount(inverse, weights=pts[:, c].astype(np.float64), minlength=len(counts)) / counts
+        out[:, c] = column_sums(pts[:, c].astype(np.float64)) / counts
     return out
 
 

@@ -186,6 +186,12 @@ def _lot(origin, t, nrm, u0, u1, v0, v1) -> Polygon:
     return Polygon(corners)
 
 
+def _near_any(fp: Polygon, taken: list[Polygon]) -> bool:
+    """Whether a footprint comes within 0.5 m of any placed one (its 0.5 m buffer, built once, meets it)."""
+    grown = shapely.prepared.prep(fp.buffer(0.5))
+    return any(grown.intersects(o) for o in taken)
+
+
 def _place_buildings(block: Polygon, rng: np.random.Generator, taken: list[Polygon]) -> list[Building]:
     """Perimeter-block placement: lots along each side of the block, facing the street."""
     out: list[Building] = []
@@ -221,8 +227,7 @@ def _place_buildings(block: Polygon, rng: np.random.Generator, taken: list[Polyg
                         fp = _lot(p0, t, nrm, u, u + w, 0.0, max(d, 14.0)).difference(
                             _lot(p0, t, nrm, u + 5.0, u + w - 5.0, 5.0, max(d, 14.0) - 5.0))
                     fp = shapely.set_precision(fp, 0.001)
-                    if isinstance(fp, Polygon) and prepared.contains(fp) and \
-                            not any(fp.buffer(0.5).intersects(o) for o in taken):
+                    if isinstance(fp, Polygon) and prepared.contains(fp) and not _near_any(fp, taken):
                         placed = (fp, kind)
                         break
                 if placed is None:
@@ -243,6 +248,14 @@ def _tree(rng: np.random.Generator, x: float, y: float) -> Tree:
     return Tree(float(x), float(y), float(rng.uniform(2.2, 3.4)), float(rng.uniform(1.8, 3.0)), green)
 
 
+def _distances(p: np.ndarray, points: list[np.ndarray]) -> np.ndarray:
+    """Distances [K] from a point [2] to each of ``points`` (K of them, [2] each; K may be 0)."""
+    if not points:
+        return np.zeros(0)
+    d = p - np.asarray(points)
+    return np.hypot(d[:, 0], d[:, 1])
+
+
 def _poisson_points(area: Polygon, rng: np.random.Generator, density: float, min_dist: float,
                     avoid: list[np.ndarray]) -> list[np.ndarray]:
     """Random points in ``area`` (``density`` per m^2), at least ``min_dist`` from each other and ``avoid``."""
@@ -256,7 +269,7 @@ def _poisson_points(area: Polygon, rng: np.random.Generator, density: float, min
         p = rng.uniform([minx, miny], [maxx, maxy])
         if not prepared.contains(Point(p)):
             continue
-        if any(np.hypot(*(p - q)) < min_dist for q in pts + avoid):
+        if (_distances(p, pts + avoid) < min_dist).any():
             continue
         pts.append(p)
     return pts
@@ -320,7 +333,7 @@ def generate_world(preset: Preset, seed: int) -> World:
                 p = xy[k] + side * np.array([-tan[k, 1], tan[k, 0]]) * (ROAD_WIDTH / 2 + 0.55 * SIDEWALK_WIDTH)
                 near_node = np.min(np.hypot(*(nodes - p).T)) < ROAD_WIDTH / 2 + SIDEWALK_WIDTH + 5.0
                 if not near_node and sidewalk_prep.contains(Point(p)) and \
-                        all(np.hypot(*(p - q)) > 6.0 for q in tree_xy):
+                        (_distances(p, tree_xy) > 6.0).all():
                     trees.append(_tree(rng, *p))
                     tree_xy.append(p)
                 s += rng.uniform(9.0, 15.0)
