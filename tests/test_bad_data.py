@@ -176,7 +176,7 @@ def test_eval_cli_mistakes_are_one_line(args, says, small, tmp_path, capsys):
     ckpt = tmp_path / "x.ckpt"
     ckpt.write_bytes(b"")
     with pytest.raises(SystemExit) as e:
-        agp_eval.main(["--config", CFG, "--ckpt", str(ckpt), "--data-root", str(small), *args])
+        agp_eval.main(["--config", CFG, "--ckpt", str(ckpt), "--data.root", str(small), *args])
     msg = str(e.value.code) if e.value.code not in (2, None) else capsys.readouterr().err
     lines = [ln for ln in msg.strip().splitlines() if ln]
     assert len(lines) == 1 and says in lines[0], msg

@@ -1,5 +1,6 @@
-"""eval.py end to end on a checkpoint trained a few steps on synthtown tiny: every artifact, the sensor
-drops and map types, the grid database, and clear errors for bad input."""
+"""Evaluation end to end on a checkpoint trained a few steps on synthtown tiny: every artifact, the sensor
+drops and map types, the grid database, clear errors for bad input; the library call
+(agplace.evaluation.evaluate) and the command over it (eval.py) give the same report."""
 
 from __future__ import annotations
 
@@ -17,13 +18,13 @@ from agplace.evaluation import chance_recall, recall_result
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = str(ROOT / "configs/synthtown.yaml")
-SMALL = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--num-workers", "0", "--quiet"]
+SMALL = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--data.num_workers", "0", "--quiet"]
 
 
 @pytest.fixture(scope="module")
 def full_report(tiny_checkpoint, ag_tiny, tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
-    metrics = agp_eval.main(["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data-root", str(ag_tiny),
+    metrics = agp_eval.main(["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data.root", str(ag_tiny),
                              "--maptype", "satellite", "roadmap", "both", "--drop", "none", "image", "lidar",
                              "--thresholds", "10", "25", "--embedding", "pca", "--out", str(out), *SMALL])
     return out, metrics
@@ -89,7 +90,7 @@ def test_sensor_drops_change_the_descriptor(full_report):
 
 
 def test_grid_database_and_single_maptype(tiny_checkpoint, ag_tiny, tmp_path):
-    metrics = agp_eval.main(["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data-root", str(ag_tiny),
+    metrics = agp_eval.main(["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data.root", str(ag_tiny),
                              "--database", "grid", "--maptype", "roadmap", "--embedding", "pca",
                              "--out", str(tmp_path), *SMALL])
     n_grid = json.loads((ag_tiny / "meta.json").read_text())["counts"]["grid_points"]
@@ -131,7 +132,7 @@ def _fails(capsys, argv) -> str:
 
 
 def test_clear_errors(tiny_checkpoint, ag_tiny, tmp_path, capsys):
-    base = ["--config", CFG, "--data-root", str(ag_tiny), "--out", str(tmp_path), *SMALL]
+    base = ["--config", CFG, "--data.root", str(ag_tiny), "--out", str(tmp_path), *SMALL]
     # a checkpoint of the full model does not fit the "w/o stage 1" ablation's model
     msg = _fails(capsys, [*base, "--config", str(ROOT / "configs/ablations/no_stage1.yaml"),
                           "--ckpt", str(tiny_checkpoint)])
@@ -155,7 +156,7 @@ def test_ivf_index_with_every_list_probed_matches_flat(full_report, tiny_checkpo
     """--index ivf with 2 lists, both probed, ranks as the exact index: the flat report's recall and top-1,
     one index serving both drops. (With the default lists the test split's 31 tiles, fewer than two lists
     of 39, would be the flat index: tests/test_descriptor_index.py checks that fallback.)"""
-    base = ["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data-root", str(ag_tiny), "--maptype", "satellite",
+    base = ["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data.root", str(ag_tiny), "--maptype", "satellite",
             "--embedding", "pca", "--index", "ivf", *SMALL]
     ivf = agp_eval.main([*base, "--drop", "none", "image", "--nlist", "2", "--nprobe", "2",
                          "--out", str(tmp_path / "ivf")])
@@ -173,8 +174,48 @@ def test_ivf_index_with_every_list_probed_matches_flat(full_report, tiny_checkpo
     assert top1[0] == top1[1]
 
 
+def test_library_call_is_the_command(full_report, tiny_checkpoint, ag_tiny, tmp_path):
+    """evaluate(EvalRequest) writes the report eval.py writes and returns its table; progress notes go to
+    the caller's log, and nothing is printed."""
+    from agplace.evaluation import EvalRequest, evaluate
+
+    lines: list[str] = []
+    overrides = ["--data.root", str(ag_tiny), *SMALL[:-1]]
+    res = evaluate(EvalRequest(config=[CFG], ckpt=tiny_checkpoint, overrides=overrides, maptype=["both"],
+                               drop=["none", "lidar"], thresholds=[10, 25], embedding="pca", out=tmp_path,
+                               progress=False), log=lines.append)
+    assert res.out == tmp_path and (tmp_path / "table.txt").read_text() == res.table + "\n"
+    assert any(line.startswith("test split of") for line in lines)
+    ref = {(r["maptype"], r["drop"]): r["thresholds"] for r in full_report[1]["results"]}
+    assert [(r["maptype"], r["drop"]) for r in res.metrics["results"]] == [("both", "none"), ("both", "lidar")]
+    for r in res.metrics["results"]:
+        assert r["thresholds"] == ref[(r["maptype"], r["drop"])]
+    assert res.metrics["chance"] == full_report[1]["chance"]
+
+
+def test_requests_are_checked_when_made(capsys, ag_tiny, tmp_path):
+    """A bad request fails before anything is loaded, with the option named, from a script (EvalError) and
+    from the command line (exit 2); the dataset options have the training config's spelling only."""
+    from agplace.evaluation import EvalError, EvalRequest
+
+    with pytest.raises(EvalError, match="--ckpt is required"):
+        EvalRequest(config=[CFG])
+    with pytest.raises(EvalError, match="--drop 'camera'"):
+        EvalRequest(config=[CFG], ckpt="x.ckpt", drop=["camera"])
+    with pytest.raises(EvalError, match="--nlist is a parameter of --index ivf"):
+        EvalRequest(config=[CFG], ckpt="x.ckpt", nlist=4)
+    with pytest.raises(EvalError, match="unrecognized arguments: --trainer.max_epochs"):
+        EvalRequest(config=[CFG], ckpt="x.ckpt", overrides=["--trainer.max_epochs", "1"])
+    base = ["--config", CFG, "--ckpt", str(tmp_path / "x.ckpt")]
+    for old, new in (("--data-root", "--data.root"), ("--batch-size", "--data.eval_batch_size"),
+                     ("--num-workers", "--data.num_workers")):
+        with pytest.raises(SystemExit) as e:
+            agp_eval.parse_args([*base, old, "1"])
+        assert e.value.code == 2 and f"{old} is spelled {new}" in capsys.readouterr().err
+
+
 def test_index_options_are_checked(tiny_checkpoint, ag_tiny, tmp_path, capsys):
-    base = ["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data-root", str(ag_tiny), "--out", str(tmp_path),
+    base = ["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data.root", str(ag_tiny), "--out", str(tmp_path),
             *SMALL]
     msg = _fails(capsys, [*base, "--backend", "torch", "--index", "ivf"])
     assert "--index ivf" in msg and "exact only" in msg

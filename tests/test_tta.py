@@ -147,8 +147,8 @@ def test_map_types_fuse_per_symmetry(module):
 
 
 def test_eval_tta_on_a_checkpoint(tiny_checkpoint, ag_tiny, tmp_path, capsys):
-    base = ["--config", str(ROOT / "configs/synthtown.yaml"), "--ckpt", str(tiny_checkpoint), "--data-root",
-            str(ag_tiny), "--data.image_short_side", "48", "--num-workers", "0", "--quiet", "--maptype", "both"]
+    base = ["--config", str(ROOT / "configs/synthtown.yaml"), "--ckpt", str(tiny_checkpoint), "--data.root",
+            str(ag_tiny), "--data.image_short_side", "48", "--data.num_workers", "0", "--quiet", "--maptype", "both"]
     metrics = agp_eval.main([*base, "--tta", "dihedral", "--out", str(tmp_path / "tta")])
     assert metrics["test_time_symmetries"] == {"name": "dihedral", "symmetries": list(range(8))}
     saved = json.loads((tmp_path / "tta" / "metrics.json").read_text())

@@ -1,0 +1,145 @@
+"""What an evaluation is asked to do (:class:`EvalRequest`, the library form of ``eval.py``'s options) and
+the error a request that cannot be carried out raises (:class:`EvalError`, one line for the user).
+
+The request is checked when it is made, so a command line and a script fail alike, before anything is
+loaded. Dataset settings have one spelling, the training config's: ``--data.root``, ``--data.eval_batch_size``,
+``--data.num_workers`` and every other ``--data.*`` / ``--model.*`` override go in ``overrides`` as
+``train.py`` takes them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from agplace.baselines.geometric import GeometricParams
+
+from .extract import DROPS, TTA_SYMMETRIES
+from .retrieval import INDEXES, check_index
+
+SPLITS = ("test", "val", "train")
+DATABASES = ("frames", "grid")
+BASELINES = ("geometric",)
+EMBEDDINGS = ("tsne", "pca")
+BACKENDS = ("auto", "faiss", "torch")
+OVERRIDE_PREFIXES = ("--data.", "--model.", "--seed_everything")
+"""Config overrides an evaluation passes on to the training config (as train.py takes them)."""
+
+
+class EvalError(ValueError):
+    """A request that cannot be carried out (a bad option, a missing file, a model that lacks what is
+    asked); the message is one line that names the option or file."""
+
+
+def _choice(name: str, value, choices) -> None:
+    if value not in choices:
+        raise EvalError(f"{name} {value!r}: choose one of {', '.join(map(str, choices))}")
+
+
+@dataclass
+class EvalRequest:
+    """One evaluation: a checkpoint (and/or the geometric baseline) on one split against one database.
+
+    Args:
+        config: the training config file(s), applied in order (as ``train.py --config``).
+        ckpt: checkpoint written by train.py; None evaluates ``baseline`` alone (no model is built).
+        baseline: ``"geometric"`` adds the non-learned baseline's rows (or, without ``ckpt``, only them).
+        overrides: ``--data.*`` / ``--model.*`` / ``--seed_everything`` config overrides, e.g.
+            ``["--data.root", "data/ag", "--data.eval_batch_size", "64"]``; they must leave the model the
+            checkpoint was trained as.
+        split: query split (test, val, train).
+        maptype: database descriptor labels: a map type, or ``"both"`` for the fused one (None: both when
+            the model has several map types, else its only one).
+        drop: sensor failures to evaluate: none, image (camera zeroed), lidar (empty cloud).
+        tta: test-time symmetries, ``"none"`` or ``"dihedral"`` (:data:`agplace.evaluation.extract.TTA_SYMMETRIES`).
+        thresholds: positive distances in metres; tables and plots use the largest.
+        ks: the K of recall@K.
+        database: ``frames`` (the split's own tiles, the paper's protocol) or ``grid`` (the dataset's grid).
+        out: report folder (None: ``reports_root / <run>-<checkpoint>/<split>-<database>``, or
+            ``reports_root / geometric-<dataset>/...`` for the baseline alone).
+        reports_root: where default report folders go.
+        device: auto (CUDA when present), cpu, cuda, cuda:1 ...
+        backend / index / nprobe / nlist: the descriptor search (:class:`agplace.evaluation.DescriptorIndex`).
+        examples: queries shown in retrieval_examples.png.
+        embedding / embedding_seq: method and drive of embedding.png (default drive: the split's longest).
+        progress: progress bars.
+        geometric: the baseline's parameters.
+        geo_lidar_offset: where the LiDAR sits relative to the GNSS position: ``"auto"`` (the raw log's
+            KITTI-360 calibration), ``"none"``, or (forward, left) metres.
+    """
+
+    config: list[str]
+    ckpt: Path | None = None
+    baseline: str | None = None
+    overrides: list[str] = field(default_factory=list)
+    split: str = "test"
+    maptype: list[str] | None = None
+    drop: list[str] = field(default_factory=lambda: ["none"])
+    tta: str = "none"
+    thresholds: list[float] = field(default_factory=lambda: [25.0])
+    ks: list[int] = field(default_factory=lambda: [1, 5, 10])
+    database: str = "frames"
+    out: Path | None = None
+    reports_root: Path = Path("reports")
+    device: str = "auto"
+    backend: str = "auto"
+    index: str = "flat"
+    nprobe: int | None = None
+    nlist: int | None = None
+    examples: int = 6
+    embedding: str = "tsne"
+    embedding_seq: str | None = None
+    progress: bool = True
+    geometric: GeometricParams = field(default_factory=GeometricParams)
+    geo_lidar_offset: str | tuple[float, float] = "auto"
+
+    def __post_init__(self) -> None:
+        self.config = [str(c) for c in ([self.config] if isinstance(self.config, (str, Path)) else self.config)]
+        if not self.config:
+            raise EvalError("no training config given (--config)")
+        self.ckpt = None if self.ckpt is None else Path(self.ckpt)
+        self.out = None if self.out is None else Path(self.out)
+        self.overrides = list(self.overrides)
+        if self.ckpt is None and self.baseline is None:
+            raise EvalError("--ckpt is required (or --baseline geometric to evaluate the non-learned baseline alone)")
+        if self.baseline is not None:
+            _choice("--baseline", self.baseline, BASELINES)
+        _choice("--split", self.split, SPLITS)
+        _choice("--database", self.database, DATABASES)
+        _choice("--tta", self.tta, tuple(TTA_SYMMETRIES))
+        _choice("--embedding", self.embedding, EMBEDDINGS)
+        _choice("--backend", self.backend, BACKENDS)
+        _choice("--index", self.index, INDEXES)
+        self.drop = list(self.drop)
+        for d in self.drop:
+            _choice("--drop", d, DROPS)
+        if not self.drop or not self.thresholds or not self.ks:
+            raise EvalError("--drop, --thresholds and --ks each need at least one value")
+        try:
+            check_index(self.backend, self.index)
+        except ValueError as e:
+            raise EvalError(f"--backend {self.backend} --index {self.index}: {e}") from None
+        for name in ("nprobe", "nlist"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise EvalError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if self.nlist is not None and self.index != "ivf":
+            raise EvalError(f"--nlist is a parameter of --index ivf, not {self.index}")
+        bad = [a for a in self.overrides if a.startswith("-") and not a.startswith(OVERRIDE_PREFIXES)
+               and not _number(a)]
+        if bad:
+            raise EvalError(f"unrecognized arguments: {' '.join(bad)} (config overrides must start with "
+                            f"{', '.join(OVERRIDE_PREFIXES)})")
+
+    @property
+    def symmetries(self) -> tuple[int, ...]:
+        """The test-time symmetries ``tta`` names."""
+        return TTA_SYMMETRIES[self.tta]
+
+
+def _number(text: str) -> bool:
+    """Whether a command-line word is a number (``--data.batch_size -4``: a value, not an option)."""
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

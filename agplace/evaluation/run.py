@@ -1,0 +1,242 @@
+"""Evaluation as a library: :func:`evaluate` carries out an :class:`~agplace.evaluation.request.EvalRequest`
+(a checkpoint, the geometric baseline, or both, on one split and database) and writes its report.
+
+The report folder holds metrics.json, per_query.csv, recall_curve.png, retrieval_examples.png,
+embedding.png (model only: t-SNE or PCA of one drive's ground descriptors, the paper's Figure 6) and
+table.txt; with the baseline next to a model, also per_query_geometric.csv and the baseline's rows in the
+table, the curves and metrics.json (``baseline``, ``baseline_results``). Every file is written atomically.
+``eval.py`` is the command over this module.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from torch.utils.data import DataLoader
+
+from agplace.baselines.geometric import maptype_sets
+from agplace.data import GroundDataset, TileDataset, collate
+from datasets_tools.files import atomic_write_text
+
+from .baseline import check_baseline_drops, geometric_rows, table_rows
+from .extract import aerial_descriptors, fuse_aerial, ground_descriptors
+from .loading import database_items, load_data, load_model, model_maptype_sets, split_queries
+from .metrics import average_recall_over_pairs, recall_table_from_index
+from .plots import embed_2d, embedding_plot, recall_curve, retrieval_examples
+from .report import SENSORS, git_state, recall_table_text, write_json, write_per_query_csv
+from .request import EvalError, EvalRequest
+from .retrieval import DescriptorIndex
+from .rows import Protocol
+
+CODE_ROOT = Path(__file__).resolve().parents[2]
+"""The checkout holding this code (its git state goes into metrics.json)."""
+
+
+@dataclass
+class EvalResult:
+    """metrics: what metrics.json holds; table: the text of table.txt; out: the report folder."""
+
+    metrics: dict
+    table: str
+    out: Path
+
+
+def evaluate(req: EvalRequest, log: Callable[[str], None] = print) -> EvalResult:
+    """Carry out ``req`` and write its report; ``log`` receives one-line progress notes.
+
+    Raises :class:`EvalError` for a request that cannot be carried out (the message names the option or
+    file), :class:`agplace.data.DatasetError` / ``SampleError`` for a bad dataset file."""
+    if req.ckpt is None:
+        return _evaluate_baseline(req, log)
+    return _evaluate_model(req, log)
+
+
+def _loader(ds, batch_size: int, workers: int) -> DataLoader:
+    return DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=workers)
+
+
+def default_out(req: EvalRequest, dataset_root: Path) -> Path:
+    """``reports_root/<run>-<checkpoint stem>/<split>-<database>`` for a checkpoint
+    (runs/<run>/logs/version_0/checkpoints/best.ckpt), ``reports_root/geometric-<dataset>/...`` for the
+    baseline alone."""
+    leaf = f"{req.split}-{req.database}"
+    if req.ckpt is None:
+        return req.reports_root / f"geometric-{dataset_root.name}" / leaf
+    parts = req.ckpt.resolve().parts
+    run = parts[parts.index("runs") + 1] if "runs" in parts[:-1] else req.ckpt.resolve().parent.name
+    return req.reports_root / f"{run}-{req.ckpt.stem}" / leaf
+
+
+def _model_selection(ckpt_info: dict, val_ratio: float) -> dict:
+    """How the checkpoint was chosen (ModelCheckpoint's monitor and best score): agplace selects on a
+    validation split carved from the training frames, never on the test split."""
+    out = {"val_ratio": val_ratio, "split_used": "val (last fraction of each drive's training frames)"}
+    for state in (ckpt_info.get("callbacks") or {}).values():
+        if isinstance(state, dict) and state.get("monitor"):
+            score = state.get("best_model_score")
+            out.update(monitor=state["monitor"], best_score=None if score is None else float(score))
+            break
+    return out
+
+
+def _score(req: EvalRequest, module, proto: Protocol, aerial: dict, ground: dict, sets: dict):
+    """Recall of every (map type, drop): (metrics rows, per-query CSV rows, {(label, drop): RecallTable})."""
+    rows, csv_rows, tables = [], [], {}
+    for label, types in sets.items():
+        db_desc = fuse_aerial(module, aerial, types)
+        try:  # once per database, searched for every drop
+            db_index = DescriptorIndex(db_desc, req.index, req.backend, nprobe=req.nprobe, nlist=req.nlist)
+        except ValueError as e:  # an --nlist larger than the database
+            raise EvalError(f"--index {req.index}: {e}") from None
+        for drop in req.drop:
+            tab = recall_table_from_index(ground[drop], db_index, proto.q_xy, proto.d_xy, ks=proto.table_ks,
+                                          thresholds=proto.thresholds)
+            tables[(label, drop)] = tab
+            row = {"maptype": label, "maptypes": list(types), "drop": drop, "search": db_index.params(),
+                   "thresholds": proto.recall_fields(tab)}
+            if proto.own_tiles and len(set(proto.q_seq)) > 1:
+                row["cross_drive"] = average_recall_over_pairs(ground[drop], db_desc, proto.q_xy, proto.d_xy,
+                                                               proto.q_seq, proto.q_seq,
+                                                               threshold=proto.main_threshold, backend=req.backend)
+            rows.append(row)
+            csv_rows += proto.csv_rows(tab, label, drop)
+    return rows, csv_rows, tables
+
+
+def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
+    t0 = time.time()
+    module, dm, ckpt_info = load_model(req)
+    ds = dm.dataset
+    queries = split_queries(req, dm)
+    sets = model_maptype_sets(req.maptype, tuple(module.aerial.maptypes), dm.maptypes, ds.root / "meta.json")
+    needed = sorted({m for s in sets.values() for m in s}, key=list(module.aerial.maptypes).index)
+    proto = Protocol(queries, database_items(req, dm, queries), req.thresholds, req.ks, req.database)
+    seqs, counts = np.unique(proto.q_seq, return_counts=True)
+    emb_seq = req.embedding_seq or str(seqs[np.argmax(counts)])
+    if emb_seq not in seqs:
+        raise EvalError(f"--embedding-seq {emb_seq}: no {req.split} queries in that drive (drives: "
+                        f"{', '.join(map(str, seqs))})")
+    symmetries = req.symmetries
+    if len(symmetries) > 1 and not dm.point_tf.north_up:
+        raise EvalError(f"--tta {req.tta} needs north-up clouds (data.north_up: true): turning a cloud in "
+                        "the vehicle frame and a north-up tile alike changes how they correspond")
+    bs, workers = dm.hparams.eval_batch_size, dm.hparams.num_workers
+    main_t = proto.main_threshold
+
+    log(f"{req.split} split of {ds.root}: {len(queries)} queries in {len(seqs)} drives; database "
+        f"{req.database}: {len(proto.db_items)} tiles; device {module.device}")
+    aerial = aerial_descriptors(module, _loader(TileDataset(proto.db_items, needed, dm.tile_tf), bs, workers), needed,
+                                req.progress, desc=f"aerial ({req.database})", symmetries=symmetries)
+    ground_ds = GroundDataset(queries, dm.image_tf, dm.point_tf)
+    ground = {d: ground_descriptors(module, _loader(ground_ds, bs, workers), d, req.progress, desc=f"ground, drop {d}",
+                                    symmetries=symmetries, bird_eye=dm.image_tf.bird_eye)
+              for d in req.drop}
+    rows, csv_rows, tables = _score(req, module, proto, aerial, ground, sets)
+    first_label, first_drop = next(iter(sets)), req.drop[0]  # the figures show the first asked for
+    first = tables[(first_label, first_drop)]
+    chance, chance_row = proto.chance(first)
+    geo = None
+    if req.baseline == "geometric":  # the non-learned floor on the same queries and database
+        geo = geometric_rows(req, proto, list(sets), list(dm.maptypes), int(dm.hparams.tile_crop), ds.meta,
+                             ds.source_root, log)
+
+    out = req.out or default_out(req, ds.root)
+    out.mkdir(parents=True, exist_ok=True)
+    title = f"{ds.meta.get('dataset', ds.root.name)} {req.split}, database {req.database} ({len(proto.db_items)} tiles)"
+    if len(symmetries) > 1:
+        title += f", test-time symmetries: {req.tta} ({len(symmetries)})"
+    text = "\n\n".join(recall_table_text([*rows, *table_rows(geo.rows if geo else []), chance_row], proto.ks, t, title)
+                       for t in proto.thresholds)
+    write_per_query_csv(out / "per_query.csv", proto.csv_columns(), csv_rows)
+    if geo:
+        write_per_query_csv(out / "per_query_geometric.csv", proto.csv_columns(), geo.csv_rows)
+    curves = {f"{label}, {SENSORS[drop]}": proto.curve(tab) for (label, drop), tab in tables.items()}
+    curves.update({f"geometric, {label}": proto.curve(tab) for label, tab in (geo.tables if geo else {}).items()})
+    recall_curve(out / "recall_curve.png", curves, main_t, title, chance=proto.chance_curve(chance))
+    shown_type = sets[first_label][0]
+    retrieval_examples(out / "retrieval_examples.png", proto.examples(first, shown_type, req.examples),
+                       dm.tile_tf.crop, main_t,
+                       f"top-5 {shown_type} tiles, {first_label} descriptor, {SENSORS[first_drop]}; "
+                       f"green within {main_t:g} m")
+    sel = np.flatnonzero(proto.q_seq == emb_seq)
+    embedding_plot(out / "embedding.png", embed_2d(ground[first_drop][sel], req.embedding),
+                   np.array([queries[i].frame for i in sel]),
+                   f"{req.embedding.upper()} of ground descriptors, {emb_seq} ({len(sel)} frames)", req.embedding)
+
+    metrics = {
+        "dataset": ds.meta.get("dataset"), "dataset_root": str(ds.root), "split": req.split,
+        "database": req.database, "checkpoint": str(req.ckpt.resolve()),
+        "checkpoint_epoch": ckpt_info.get("epoch"), "checkpoint_step": ckpt_info.get("global_step"),
+        "model_selection": _model_selection(ckpt_info, dm.hparams.val_ratio),
+        "config": [str(Path(c).resolve()) for c in req.config], "git": git_state(CODE_ROOT),
+        "thresholds_m": proto.thresholds, "ks": proto.ks, "device": str(module.device),
+        "search": {"backend": req.backend, "index": req.index, "nprobe": req.nprobe, "nlist": req.nlist},
+        "test_time_symmetries": {"name": req.tta, "symmetries": list(symmetries)},
+        "counts": proto.counts(first),
+        "results": rows, "chance": proto.chance_metrics(chance, first),
+        "seconds": round(time.time() - t0, 1),
+        "files": ["metrics.json", "per_query.csv", "recall_curve.png", "retrieval_examples.png", "embedding.png",
+                  "table.txt"],
+    }
+    if geo:
+        metrics.update(baseline=geo.info, baseline_results=geo.rows)
+        metrics["files"].append("per_query_geometric.csv")
+    write_json(out / "metrics.json", metrics)
+    atomic_write_text(out / "table.txt", text + "\n")
+    return EvalResult(metrics, text, out)
+
+
+def _evaluate_baseline(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
+    """The geometric baseline alone, from the config's data section (no model is built)."""
+    t0 = time.time()
+    ignored = [a for a in req.overrides if a.startswith(("--model.", "--seed_everything"))]
+    if ignored:
+        log(f"note: the geometric baseline builds no model; ignoring {' '.join(ignored)}")
+    check_baseline_drops(req.drop, log)
+    dm = load_data(req)
+    ds = dm.dataset
+    queries = split_queries(req, dm)
+    available = list(dm.maptypes)
+    labels = req.maptype or (["both"] if len(available) > 1 else [available[0]])
+    try:
+        maptype_sets(labels, available)
+    except ValueError as e:
+        raise EvalError(f"--maptype: {ds.root / 'meta.json'}: {e}") from None
+    proto = Protocol(queries, database_items(req, dm, queries), req.thresholds, req.ks, req.database)
+    main_t = proto.main_threshold
+    crop = int(dm.hparams.tile_crop)
+    log(f"{req.split} split of {ds.root}: {len(queries)} queries in {len(np.unique(proto.q_seq))} drives; database "
+        f"{req.database}: {len(proto.db_items)} tiles; geometric baseline (no model)")
+    geo = geometric_rows(req, proto, labels, available, crop, ds.meta, ds.source_root, log)
+    first = geo.tables[labels[0]]
+    chance, chance_row = proto.chance(first)
+    out = req.out or default_out(req, ds.root)
+    out.mkdir(parents=True, exist_ok=True)
+    title = (f"{ds.meta.get('dataset', ds.root.name)} {req.split}, database {req.database} ({len(proto.db_items)} "
+             f"tiles), geometric baseline (search +-{geo.info['grid']['search_m_used']:.1f} m)")
+    text = "\n\n".join(recall_table_text([*table_rows(geo.rows), chance_row], proto.ks, t, title)
+                       for t in proto.thresholds)
+    write_per_query_csv(out / "per_query.csv", proto.csv_columns(), geo.csv_rows)
+    recall_curve(out / "recall_curve.png", {f"geometric, {label}": proto.curve(tab) for label, tab in geo.tables.items()},
+                 main_t, title, chance=proto.chance_curve(chance))
+    shown_type = maptype_sets([labels[0]], available)[labels[0]][0]
+    retrieval_examples(out / "retrieval_examples.png", proto.examples(first, shown_type, req.examples), crop, main_t,
+                       f"top-5 {shown_type} tiles, geometric baseline ({labels[0]}); green within {main_t:g} m")
+    metrics = {
+        "dataset": ds.meta.get("dataset"), "dataset_root": str(ds.root), "split": req.split,
+        "database": req.database, "checkpoint": None, "baseline": geo.info,
+        "config": [str(Path(c).resolve()) for c in req.config], "git": git_state(CODE_ROOT),
+        "thresholds_m": proto.thresholds, "ks": proto.ks, "device": "cpu",
+        "search": {"backend": "scores", "index": "precomputed"},
+        "counts": proto.counts(first),
+        "results": geo.rows, "chance": proto.chance_metrics(chance, first),
+        "seconds": round(time.time() - t0, 1),
+        "files": ["metrics.json", "per_query.csv", "recall_curve.png", "retrieval_examples.png", "table.txt"],
+    }
+    write_json(out / "metrics.json", metrics)
+    atomic_write_text(out / "table.txt", text + "\n")
+    return EvalResult(metrics, text, out)
