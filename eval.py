@@ -70,7 +70,7 @@ from agplace.evaluation.extract import DROPS, TTA_SYMMETRIES, aerial_descriptors
 from agplace.evaluation.plots import embed_2d, embedding_plot, recall_curve, retrieval_examples
 from agplace.evaluation.report import SENSORS, git_state, recall_table_text, write_json, write_per_query_csv
 from agplace.evaluation.retrieval import INDEXES, check_index
-from datasets_tools.files import atomic_write_text
+from agplace.common.files import atomic_write_text
 
 ROOT = Path(__file__).resolve().parent
 CURVE_K = 25  # recall_curve.png: K = 1..25

@@ -9,7 +9,7 @@ Every tile records what it was made from (:mod:`datasets_tools.provenance`) and 
 parameters and fingerprints. A rebuild into a folder that holds another build's dataset (other source,
 map types, zoom, size, scale, ``every``, frames, split or grid) is refused, unless ``force``, which rewrites
 the tiles that differ and removes the ones the new build does not list. One build writes into a folder at
-a time (:class:`datasets_tools.files.OutputLock`); a rerun first removes the temporary files a killed run
+a time (:class:`agplace.common.files.OutputLock`); a rerun first removes the temporary files a killed run
 left behind.
 """
 
@@ -30,10 +30,11 @@ import numpy as np
 import utm
 from tqdm import tqdm
 
+from agplace.common.files import OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
+
 from . import __version__
 from . import provenance
 from .fetch import Failure, Fetcher, FetchPolicy, decode_image
-from .files import OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
 from .frames import FrameRecord, ReadResult
 from .sources.base import TileSource
 from .tiles import metres_per_pixel
@@ -325,7 +326,7 @@ def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: Fetc
     """Build the dataset in ``cfg.out`` from the reader's ``result``; see the module docstring.
 
     Raises :class:`BuildError` for bad input or a folder holding another build's dataset (without
-    ``cfg.force``), :class:`datasets_tools.files.FolderLocked` while another build writes into it."""
+    ``cfg.force``), :class:`agplace.common.files.FolderLocked` while another build writes into it."""
     out = Path(cfg.out)
     frames = selected_frames(cfg, result)
     out.mkdir(parents=True, exist_ok=True)

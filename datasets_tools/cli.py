@@ -133,7 +133,7 @@ def _local_attribution(args) -> str:
 def _run_build(args) -> int:
     from .build import BuildConfig, BuildError, build
     from .fetch import FetchPolicy, SourceUnreachable
-    from .files import FolderLocked
+    from agplace.common.files import FolderLocked
     from .readers import read_frames
 
     progress = not args.quiet and sys.stderr.isatty()
@@ -249,7 +249,7 @@ def _add_serve(sub) -> None:
 
 
 def _run_serve(args) -> int:
-    from .files import atomic_write_text
+    from agplace.common.files import atomic_write_text
     from .serve import make_server
 
     try:

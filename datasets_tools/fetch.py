@@ -21,7 +21,8 @@ import numpy as np
 import requests
 from tqdm import tqdm
 
-from .files import atomic_write_bytes
+from agplace.common.files import atomic_write_bytes
+
 from .sources.base import FetchError, TileRequest, TileSource
 
 

@@ -17,7 +17,7 @@ from datasets_tools import provenance
 from datasets_tools.build import BuildConfig, BuildError, build
 from datasets_tools.cli import main as cli_main
 from datasets_tools.fetch import FetchPolicy
-from datasets_tools.files import LOCK_NAME, FolderLocked, OutputLock
+from agplace.common.files import LOCK_NAME, FolderLocked, OutputLock
 from datasets_tools.readers import read_frames
 from datasets_tools.serve import serve_in_thread
 from datasets_tools.sources import LocalSource, XYZSource
@@ -128,7 +128,7 @@ def test_verify_checks_each_tiles_provenance(synthtown_tiny, frames, tmp_path):
 
 _HOLD = """
 import sys, time
-from datasets_tools.files import OutputLock
+from agplace.common.files import OutputLock
 with OutputLock(sys.argv[1], "build"):
     print("held", flush=True)
     time.sleep(60)

@@ -16,6 +16,8 @@ import logging
 import os
 from pathlib import Path
 
+from agplace.common.files import atomic_write_text
+
 from .manifest import DatasetError
 
 log = logging.getLogger(__name__)
@@ -54,8 +56,6 @@ def _cached_ok(root: Path, source_root: str | None) -> bool:
 
 
 def _remember(root: Path, source_root: str | None, files: list[Path]) -> None:
-    from datasets_tools.files import atomic_write_text
-
     text = json.dumps({"source_root": source_root, "stamp": _stamp(files), "files": [str(p) for p in files]})
     for f in _cache_files(root):
         try:

@@ -17,7 +17,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from agplace.data.io import load_points, load_rgb
-from datasets_tools.files import atomic_write_bytes
+from agplace.common.files import atomic_write_bytes
 
 GREEN, RED = "#1a9850", "#d73027"
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets_tools.files import atomic_write_text
+from agplace.common.files import atomic_write_text
 
 SENSORS = {"none": "camera+LiDAR", "image": "camera failing", "lidar": "LiDAR failing"}  # --drop -> label
 
