@@ -49,7 +49,8 @@ BENCH = Path(__file__).resolve().parent
 ROOT = BENCH.parent
 sys.path[:0] = [str(ROOT), str(BENCH)]
 
-from sparse_conv import _status_kib, environment, reset_high_water, sync
+from proc_memory import reset_high_water, status_kib
+from sparse_conv import environment, sync
 from train_speed import rss_mib
 
 from agplace.data.io import load_points, load_rgb
@@ -132,12 +133,12 @@ def load_inputs(town: Path, n: int, image_hw: tuple[int, int], tile: int) -> dic
 
 # ----- measurement (runs in the worker subprocess) --------------------------------------------------------
 def rss_now_mib() -> float:
-    kib = _status_kib("VmRSS")
+    kib = status_kib("VmRSS")
     return kib / 1024 if kib is not None else rss_mib()
 
 
 def rss_high_water_mib() -> float:
-    kib = _status_kib("VmHWM")
+    kib = status_kib("VmHWM")
     return kib / 1024 if kib is not None else rss_mib()
 
 

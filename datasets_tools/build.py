@@ -271,7 +271,7 @@ def build_params(cfg: BuildConfig, source: TileSource) -> dict:
             "grid": {"stride_m": cfg.grid_stride, "margin_m": cfg.grid_margin} if cfg.grid_stride else None}
 
 
-def _param_changes(meta_path: Path, params: dict) -> list[str]:
+def param_changes(meta_path: Path, params: dict) -> list[str]:
     """How ``params`` differ from those of the dataset already in the folder (meta.json), in words; empty
     when there is no meta.json or it predates fingerprints (its tiles, having no provenance, are rewritten)."""
     try:
@@ -288,7 +288,7 @@ def _check_folder(out: Path, params: dict, planned: dict[Path, dict], force: boo
     """Refuse (unless ``force``) a folder holding another build's dataset: other parameters in meta.json,
     tiles recorded as made from other parameters or centres, tiles this build does not list. With
     ``force`` the tiles not listed are removed (the differing ones are rewritten as the build goes)."""
-    changes = _param_changes(out / "meta.json", params)
+    changes = param_changes(out / "meta.json", params)
     conflicts = []
     for path, expected in planned.items():
         if path.is_file():

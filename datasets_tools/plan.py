@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .build import GRID_DIR, BuildConfig, BuildError, Grid, _param_changes, build_params, make_grid, selected_frames
+from .build import GRID_DIR, BuildConfig, BuildError, Grid, build_params, make_grid, param_changes, selected_frames
 from .fetch import Fetcher
 from .frames import FrameRecord, ReadResult
 from .sources.base import TileSource
@@ -200,7 +200,7 @@ def plan_build(cfg: BuildConfig, result: ReadResult, source: TileSource, cache_d
     plan = BuildPlan(out=out, frames=len(frames), sequences=len({f.seq for f in frames}), train=train, test=test,
                      skipped=len(result.skipped), grid_shape=grid.shape if grid is not None else None,
                      zoom=cfg.zoom, source=source.name, cacheable=source.cacheable,
-                     param_changes=_param_changes(out / "meta.json", build_params(cfg, source)))
+                     param_changes=param_changes(out / "meta.json", build_params(cfg, source)))
     for maptype in cfg.maptypes:
         done = _on_disk(out, maptype, frames, grid)
         todo = source.plan(lat[~done], lon[~done], maptype)

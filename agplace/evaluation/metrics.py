@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .retrieval import DescriptorIndex, _as_float32, _as_numpy, as_xy, check_index, positives, search
+from .retrieval import DescriptorIndex, as_float32, as_numpy, as_xy, check_index, positives, search
 
 
 @dataclass
@@ -148,7 +148,7 @@ def recall_table(query_desc, db_desc, query_xy, db_xy, ks=(1, 5, 10), thresholds
     ks, thresholds = _check_ks(ks), _check_thresholds(thresholds)
     check_index(backend, index)
     _check_counts(query_desc, db_desc, query_xy, db_xy)
-    q, d = _as_float32(query_desc), _as_float32(db_desc)
+    q, d = as_float32(query_desc), as_float32(db_desc)
     if q.ndim != 2 or d.ndim != 2 or q.shape[1] != d.shape[1]:
         raise ValueError(f"descriptors must be [Nq, C] and [Nd, C], got {q.shape} and {d.shape}")
     if len(d) == 0:
@@ -183,7 +183,7 @@ def recall_table_from_scores(scores, query_xy, db_xy, ks=(1, 5, 10), thresholds=
     """
     ks, thresholds = _check_ks(ks), _check_thresholds(thresholds)
     q_xy, d_xy = as_xy(query_xy, "query_xy"), as_xy(db_xy, "db_xy")
-    s = np.asarray(_as_numpy(scores), dtype=np.float64)
+    s = np.asarray(as_numpy(scores), dtype=np.float64)
     if s.ndim != 2 or s.shape != (len(q_xy), len(d_xy)):
         raise ValueError(f"scores must be [Nq, Nd] = [{len(q_xy)}, {len(d_xy)}], got shape {s.shape}")
     depth = min(max(max(ks), _one_percent_k(len(d_xy))), len(d_xy))
@@ -221,7 +221,7 @@ def _table_from_ranking(idx: np.ndarray, q_xy: np.ndarray, d_xy: np.ndarray, ks:
 
 
 def _as_labels(seq, n: int, name: str) -> np.ndarray:
-    a = _as_numpy(seq)
+    a = as_numpy(seq)
     if a.dtype == object:
         a = a.astype(str) if all(isinstance(v, str) for v in a.ravel()) else a
     if a.ndim != 1 or len(a) != n:
@@ -244,7 +244,7 @@ def average_recall_over_pairs(query_desc, db_desc, query_xy, db_xy, query_seq, d
     "pairs": [{"query_seq", "db_seq", "queries", "R@1", "R@1%"}, ...]}.
     """
     _check_counts(query_desc, db_desc, query_xy, db_xy)
-    q, d = _as_float32(query_desc), _as_float32(db_desc)
+    q, d = as_float32(query_desc), as_float32(db_desc)
     q_xy, d_xy = as_xy(query_xy, "query_xy"), as_xy(db_xy, "db_xy")
     qs, ds = _as_labels(query_seq, len(q_xy), "query_seq"), _as_labels(db_seq, len(d_xy), "db_seq")
     if len(qs) and len(ds) and (qs.dtype.kind in "US") != (ds.dtype.kind in "US"):

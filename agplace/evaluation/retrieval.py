@@ -38,19 +38,21 @@ MISSING = -1  # the index of a missing result (approximate indices); its distanc
 _TORCH_CHUNK = 1 << 24  # torch backend: query rows per chunk x database rows held at once
 
 
-def _as_numpy(x) -> np.ndarray:
+def as_numpy(x) -> np.ndarray:
+    """``x`` as a numpy array (a torch tensor detached and moved to the CPU)."""
     if isinstance(x, torch.Tensor):
         return x.detach().cpu().numpy()
     return np.asarray(x)
 
 
-def _as_float32(x) -> np.ndarray:
-    return np.ascontiguousarray(_as_numpy(x), dtype=np.float32)
+def as_float32(x) -> np.ndarray:
+    """``x`` (numpy or torch) as a C-contiguous float32 array."""
+    return np.ascontiguousarray(as_numpy(x), dtype=np.float32)
 
 
 def as_xy(xy, name: str = "xy") -> np.ndarray:
     """Metric coordinates as float64 [N, 2]; a flat sequence is read as (x, y) pairs."""
-    a = np.asarray(_as_numpy(xy), dtype=np.float64)
+    a = np.asarray(as_numpy(xy), dtype=np.float64)
     if a.ndim == 1 and a.size % 2 == 0:
         a = a.reshape(-1, 2)
     if a.ndim != 2 or a.shape[1] != 2:
@@ -124,7 +126,7 @@ class DescriptorIndex:
                         ("ef_search", ef_search)):
             if v < 1:
                 raise ValueError(f"{name} must be >= 1, got {v}")
-        d = _as_float32(database)
+        d = as_float32(database)
         if d.ndim != 2:
             raise ValueError(f"database descriptors must be [Nd, C], got shape {d.shape}")
         self.requested, self.kind, self.backend = kind, kind, backend
@@ -222,7 +224,7 @@ class DescriptorIndex:
         hold fewer vectors); the missing entries are index -1 (:data:`MISSING`) with distance +inf, at the end
         of the row. Callers must not use -1 as a database index (numpy would read the last entry).
         """
-        q = _as_float32(queries)
+        q = as_float32(queries)
         if q.ndim != 2 or q.shape[1] != self.dim:
             raise ValueError(f"descriptors must be [Nq, C] and [Nd, C], got {q.shape} and ({self.ntotal}, {self.dim})")
         if int(k) < 0:
@@ -270,7 +272,7 @@ def search(query_desc, db_desc, k: int, backend: str = "auto", index: str = "fla
     check_index(backend, index)
     if nprobe is not None and nprobe < 1:
         raise ValueError(f"nprobe must be >= 1, got {nprobe}")
-    q, d = _as_float32(query_desc), _as_float32(db_desc)
+    q, d = as_float32(query_desc), as_float32(db_desc)
     if q.ndim != 2 or d.ndim != 2 or q.shape[1] != d.shape[1]:
         raise ValueError(f"descriptors must be [Nq, C] and [Nd, C], got {q.shape} and {d.shape}")
     if int(k) < 0:
