@@ -31,6 +31,7 @@ import utm
 from tqdm import tqdm
 
 from agplace.common.files import OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
+from agplace.common.schema import MANIFEST_COLUMNS, SCHEMA_VERSION, aerial_column
 
 from . import __version__
 from . import provenance
@@ -39,9 +40,6 @@ from .frames import FrameRecord, ReadResult
 from .sources.base import TileSource
 from .tiles import metres_per_pixel
 
-SCHEMA_VERSION = 1
-MANIFEST_BASE = ("seq", "frame", "split", "timestamp", "lat", "lon", "alt", "yaw", "utm_e", "utm_n", "utm_zone",
-                 "image", "lidar")
 GRID_DIR = "_grid"
 
 
@@ -382,10 +380,11 @@ def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord
             failure_rows += [{"maptype": maptype, "request": f.label, "status": f.status or "", "error": f.error,
                               "attempts": f.attempts} for f in failures]
             for p in pts:
-                p[f"aerial_{maptype}"] = "" if p["id"] in missing else tile_relpath(maptype, GRID_DIR, p["id"])
+                p[aerial_column(maptype)] = ("" if p["id"] in missing
+                                             else tile_relpath(maptype, GRID_DIR, p["id"]))
         grid_rows = pts
         cols = ("id", "row", "col", "lat", "lon", "utm_e", "utm_n", "utm_zone") + tuple(
-            f"aerial_{m}" for m in cfg.maptypes)
+            aerial_column(m) for m in cfg.maptypes)
         atomic_write_text(out / "aerial_grid.csv", _csv_text(cols, grid_rows))
     else:
         (out / "aerial_grid.csv").unlink(missing_ok=True)
@@ -394,16 +393,16 @@ def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord
     for f in frames:
         if (f.seq, f.frame) in missing_frames:
             continue
-        row = {k: getattr(f, k) for k in MANIFEST_BASE if k != "split"}
+        row = {k: getattr(f, k) for k in MANIFEST_COLUMNS if k != "split"}
         row["split"] = splits[(f.seq, f.frame)]
         for m in cfg.maptypes:
-            row[f"aerial_{m}"] = tile_relpath(m, f.seq, f.frame)
+            row[aerial_column(m)] = tile_relpath(m, f.seq, f.frame)
         rows.append(row)
     report.frames = len(rows)
     report.train = sum(r["split"] == "train" for r in rows)
     report.test = report.frames - report.train
-    atomic_write_text(out / "manifest.csv", _csv_text(MANIFEST_BASE + tuple(f"aerial_{m}" for m in cfg.maptypes),
-                                                      rows))
+    atomic_write_text(out / "manifest.csv",
+                      _csv_text(MANIFEST_COLUMNS + tuple(aerial_column(m) for m in cfg.maptypes), rows))
     if failure_rows:
         atomic_write_text(out / "failures.csv", _csv_text(("maptype", "request", "status", "error", "attempts"),
                                                           failure_rows))

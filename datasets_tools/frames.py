@@ -1,7 +1,9 @@
 """The frames table: one row per ground frame, the same for every driving log.
 
 Every GNSS reader (KITTI-360 / synthtown, nuScenes, Oxford RobotCar) yields :class:`FrameRecord` rows and
-reports the frames it had to skip; the dataset builder turns the rows into ``manifest.csv``.
+reports the frames it had to skip; the dataset builder turns the rows into ``manifest.csv``. Its columns
+(:data:`FRAME_COLUMNS`, the fields of :class:`FrameRecord`) are the manifest's of :mod:`agplace.common.schema`
+without ``split``.
 """
 
 from __future__ import annotations
@@ -13,8 +15,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 import utm
 
-FRAME_COLUMNS = ("seq", "frame", "timestamp", "lat", "lon", "alt", "yaw", "image", "lidar",
-                 "utm_e", "utm_n", "utm_zone")
+from agplace.common.schema import MANIFEST_COLUMNS
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,6 +43,10 @@ class FrameRecord:
 
     def as_row(self) -> dict:
         return asdict(self)
+
+
+FRAME_COLUMNS = tuple(f.name for f in fields(FrameRecord))
+assert set(FRAME_COLUMNS) == set(MANIFEST_COLUMNS) - {"split"}, "the frames table: the manifest without split"
 
 
 @dataclass(frozen=True)
@@ -106,6 +111,3 @@ def utm_zone_of(lat: float, lon: float) -> tuple[int, str]:
     that every metric coordinate of a dataset lives in one frame."""
     _, _, num, letter = utm.from_latlon(lat, lon)
     return int(num), str(letter)
-
-
-assert tuple(f.name for f in fields(FrameRecord)) == FRAME_COLUMNS

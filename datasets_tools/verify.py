@@ -1,9 +1,10 @@
 """``datasets_tools verify``: check an AG dataset against the contract of ARCHITECTURE.md §4.
 
-Every listed file present and decodable, the schema complete, coordinates plausible (finite, in range,
-UTM consistent with lat/lon, one UTM zone), every tile made from what meta.json says (its recorded
-provenance, :mod:`datasets_tools.provenance`: source, map type, zoom, size, scale and the fingerprint of
-them, and the centre of its manifest row). Returns the problems found; the CLI exits non-zero on any.
+Every listed file present and decodable, the schema (:mod:`agplace.common.schema`) complete, coordinates
+plausible (finite, in range, UTM consistent with lat/lon, one UTM zone), every tile made from what
+meta.json says (its recorded provenance, :mod:`datasets_tools.provenance`: source, map type, zoom, size,
+scale and the fingerprint of them, and the centre of its manifest row). Returns the problems found; the
+CLI exits non-zero on any.
 
 :func:`alignment` (``verify --alignment``) checks the geometry as well: it places each frame's LiDAR scan
 on its own tile with the shift search of ``agplace.baselines.geometric`` and reports, per drive, how far
@@ -23,12 +24,10 @@ from pathlib import Path
 import utm
 from tqdm import tqdm
 
-from . import provenance
-from .build import MANIFEST_BASE, SCHEMA_VERSION
-from .fetch import decode_image
+from agplace.common.schema import MANIFEST_COLUMNS, META_KEYS, SCHEMA_VERSION, aerial_column
 
-META_KEYS = ("schema_version", "dataset", "source_root", "tile_source", "maptypes", "zoom", "size_px",
-             "metres_per_pixel", "split", "created", "tool_version", "attribution")
+from . import provenance
+from .fetch import decode_image
 
 
 @dataclass
@@ -138,7 +137,7 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
         reader = csv.DictReader(f)
         cols = reader.fieldnames or []
         rows = list(reader)
-    need = list(MANIFEST_BASE) + [f"aerial_{m}" for m in maptypes]
+    need = list(MANIFEST_COLUMNS) + [aerial_column(m) for m in maptypes]
     absent = [c for c in need if c not in cols]
     if absent:
         report.add(f"{man_path}: columns missing: {', '.join(absent)}")
@@ -172,7 +171,7 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
         if r["split"] not in ("train", "test"):
             report.add(f"{where}: split {r['split']!r} is neither train nor test")
         for m in maptypes:
-            _check_image(out / r[f"aerial_{m}"], size, report, f"{m} tile",
+            _check_image(out / r[aerial_column(m)], size, report, f"{m} tile",
                          provenance.record(expect[m], lat, lon) if expect else None)
         if check_raw:
             _check_image(root / r["image"], None, report, "camera image")
@@ -194,8 +193,8 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
                         report.add(f"{gpath}:{i}: bad lat/lon ({ex})")
                         continue
                     for m in maptypes:
-                        if r.get(f"aerial_{m}"):
-                            _check_image(out / r[f"aerial_{m}"], size, report, f"grid {m} tile",
+                        if r.get(aerial_column(m)):
+                            _check_image(out / r[aerial_column(m)], size, report, f"grid {m} tile",
                                          provenance.record(expect[m], *centre) if expect else None)
     return report
 

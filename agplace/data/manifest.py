@@ -1,8 +1,10 @@
 """Reading an aerial-ground (AG) dataset: ``meta.json`` + ``manifest.csv`` (ARCHITECTURE.md §4).
 
-Metric positions are the manifest's UTM coordinates; positives are computed from them when a dataset is
-loaded (thresholds are parameters), never read from files. A validation split is carved from the
-training frames so that model selection never looks at the test split.
+The columns are those of :mod:`agplace.common.schema`, the one definition that datasets_tools writes and
+verifies against; a manifest without ``alt`` or ``yaw`` still loads. Metric positions are the manifest's UTM
+coordinates; positives are computed from them when a dataset is loaded (thresholds are parameters), never
+read from files. A validation split is carved from the training frames so that model selection never
+looks at the test split.
 """
 
 from __future__ import annotations
@@ -16,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-REQUIRED_COLUMNS = ("seq", "frame", "split", "timestamp", "lat", "lon", "utm_e", "utm_n", "utm_zone", "image",
-                    "lidar")
+from agplace.common.schema import MANIFEST_COLUMNS, OPTIONAL_ON_LOAD, aerial_column
+
+REQUIRED_COLUMNS = tuple(c for c in MANIFEST_COLUMNS if c not in OPTIONAL_ON_LOAD)
 SPLITS = ("train", "val", "test")
 
 
@@ -102,7 +105,7 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
     with man_path.open(newline="") as f:
         reader = csv.DictReader(f)
         cols = reader.fieldnames or []
-        missing = [c for c in (*REQUIRED_COLUMNS, *(f"aerial_{m}" for m in maptypes)) if c not in cols]
+        missing = [c for c in (*REQUIRED_COLUMNS, *(aerial_column(m) for m in maptypes)) if c not in cols]
         if missing:
             raise DatasetError(f"{man_path}: columns missing: {', '.join(missing)}")
         frames = []
@@ -121,7 +124,7 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
                 raise DatasetError(f"{man_path}:{line}: split {r['split']!r} is neither train nor test")
             frames.append(Frame(r["seq"], frame, r["split"], xy, src / r["image"],
                                 src / r["lidar"] if r["lidar"] else None,
-                                {m: root / r[f"aerial_{m}"] for m in maptypes}, yaw, line))
+                                {m: root / r[aerial_column(m)] for m in maptypes}, yaw, line))
     if not frames:
         raise DatasetError(f"{man_path}: no frames")
     if len(zones) > 1:
@@ -156,7 +159,8 @@ def load_grid(dataset: AGDataset) -> list[GridTile]:
     with path.open(newline="") as f:
         reader = csv.DictReader(f)
         cols = reader.fieldnames or []
-        missing = [c for c in ("id", "utm_e", "utm_n", *(f"aerial_{m}" for m in dataset.maptypes)) if c not in cols]
+        need = ("id", "utm_e", "utm_n", *(aerial_column(m) for m in dataset.maptypes))
+        missing = [c for c in need if c not in cols]
         if missing:
             raise DatasetError(f"{path}: columns missing: {', '.join(missing)}")
         out = []
@@ -165,7 +169,8 @@ def load_grid(dataset: AGDataset) -> list[GridTile]:
                 xy = (float(r["utm_e"]), float(r["utm_n"]))
             except ValueError as e:
                 raise DatasetError(f"{path}:{line}: bad number ({e})") from None
-            out.append(GridTile(r["id"], xy, {m: dataset.root / r[f"aerial_{m}"] for m in dataset.maptypes}, line))
+            tiles = {m: dataset.root / r[aerial_column(m)] for m in dataset.maptypes}
+            out.append(GridTile(r["id"], xy, tiles, line))
     if not out:
         raise DatasetError(f"{path}: no grid points")
     return out

@@ -1,0 +1,23 @@
+"""The AG dataset's schema: what ``datasets_tools build`` writes, ``datasets_tools verify`` checks and
+:mod:`agplace.data.manifest` reads (``meta.json`` + ``manifest.csv``).
+
+One row of ``manifest.csv`` per ground frame: :data:`MANIFEST_COLUMNS`, in this order, then one
+:func:`aerial_column` per map type. Paths are relative (raw files to the source root, tiles to the dataset
+root). The frames table of the GNSS readers (:class:`datasets_tools.frames.FrameRecord`) is the manifest
+without ``split``.
+"""
+
+from __future__ import annotations
+
+SCHEMA_VERSION = 1  # meta.json "schema_version"
+META_KEYS = ("schema_version", "dataset", "source_root", "tile_source", "maptypes", "zoom", "size_px",
+             "metres_per_pixel", "split", "created", "tool_version", "attribution")  # what meta.json must hold
+MANIFEST_COLUMNS = ("seq", "frame", "split", "timestamp", "lat", "lon", "alt", "yaw", "utm_e", "utm_n", "utm_zone",
+                    "image", "lidar")
+# what agplace.data loads without: yaw is read when present (NaN otherwise), alt is not read
+OPTIONAL_ON_LOAD = ("alt", "yaw")
+
+
+def aerial_column(maptype: str) -> str:
+    """The column holding a map type's tile paths (in ``manifest.csv`` and in the grid database)."""
+    return f"aerial_{maptype}"
