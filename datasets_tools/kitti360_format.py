@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agplace.common.lidar import KITTI_BIN_VALUES
+
 OXTS_FIELDS = (
     "lat lon alt roll pitch yaw vn ve vf vl vu ax ay az af al au wx wy wz wf wl wu "
     "pos_accuracy vel_accuracy navstat numsats posmode velmode orimode"
@@ -171,9 +173,11 @@ def read_cam_to_velo(path: Path | str) -> np.ndarray:
 
 
 def read_velodyne(path: Path | str) -> np.ndarray:
-    """A Velodyne ``.bin`` -> [N, 4] float32 (x, y, z, reflectance) in the sensor frame."""
+    """A Velodyne ``.bin`` -> [N, 4] float32 (x, y, z, reflectance) in the sensor frame (the layout of
+    :mod:`agplace.common.lidar`)."""
     path = Path(path)
     n_bytes = path.stat().st_size
-    if n_bytes % 16:  # on bytes: np.fromfile would drop a trailing partial value unseen
-        raise ValueError(f"{path}: {n_bytes} bytes is not a whole number of 16-byte points (x, y, z, reflectance)")
-    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    if n_bytes % (4 * KITTI_BIN_VALUES):  # on bytes: np.fromfile would drop a trailing partial value unseen
+        raise ValueError(f"{path}: {n_bytes} bytes is not a whole number of {4 * KITTI_BIN_VALUES}-byte points "
+                         "(x, y, z, reflectance)")
+    return np.fromfile(path, dtype=np.float32).reshape(-1, KITTI_BIN_VALUES)

@@ -90,7 +90,8 @@ def _tile_expectations(meta: dict, meta_path: Path, report: VerifyReport, requir
 
 
 def _check_lidar(path: Path, report: VerifyReport) -> None:
-    """The scan loads as training loads it (agplace.data.io.load_points: whole points, at least one finite)."""
+    """The scan loads as training loads it (agplace.data.io.load_points: whole points in the layout that
+    agplace.common.lidar gives its name, at least one finite)."""
     from agplace.data.io import SampleError, load_points
 
     report.saw(path)

@@ -11,6 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from agplace.common.lidar import values_per_point
+
 
 class SampleError(ValueError):
     """A raw file that cannot be used; the message names the file."""
@@ -41,13 +43,14 @@ def load_rgb(path: Path) -> np.ndarray:
 def load_points(path: Path) -> np.ndarray:
     """A LiDAR scan -> [N, 4] float32 (x, y, z, intensity) in the sensor frame.
 
-    KITTI-360 / synthtown ``.bin``: float32 x 4; nuScenes ``.pcd.bin``: float32 x 5 (the ring index is
-    dropped). A file that is not a whole number of points is an error (a truncated scan), so is one with
-    no finite point; other non-finite points are dropped.
+    The layout comes from the file's name (:mod:`agplace.common.lidar`): KITTI-360 / synthtown ``.bin``
+    float32 x 4; nuScenes ``.pcd.bin`` float32 x 5 (the ring index is dropped). A file that is not a whole
+    number of points is an error (a truncated scan), so is one with no finite point; other non-finite
+    points are dropped.
     """
     if not path.is_file():
         raise SampleError(f"{path}: LiDAR file missing")
-    width = 5 if path.name.endswith(".pcd.bin") else 4
+    width = values_per_point(path)
     n_bytes = path.stat().st_size
     if n_bytes == 0:
         raise SampleError(f"{path}: empty point cloud")
