@@ -9,7 +9,7 @@ Every tile records what it was made from (:mod:`datasets_tools.provenance`) and 
 parameters and fingerprints. A rebuild into a folder that holds another build's dataset (other source,
 map types, zoom, size, scale, ``every``, frames, split or grid) is refused, unless ``force``, which rewrites
 the tiles that differ and removes the ones the new build does not list. One build writes into a folder at
-a time (:class:`datasets_tools.files.OutputLock`); a rerun first removes the temporary files a killed run
+a time (:class:`agplace.common.files.OutputLock`); a rerun first removes the temporary files a killed run
 left behind.
 """
 
@@ -30,17 +30,16 @@ import numpy as np
 import utm
 from tqdm import tqdm
 
+from agplace.common.files import OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
+from agplace.common.schema import MANIFEST_COLUMNS, SCHEMA_VERSION, aerial_column
+
 from . import __version__
 from . import provenance
 from .fetch import Failure, Fetcher, FetchPolicy, decode_image
-from .files import OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
 from .frames import FrameRecord, ReadResult
 from .sources.base import TileSource
 from .tiles import metres_per_pixel
 
-SCHEMA_VERSION = 1
-MANIFEST_BASE = ("seq", "frame", "split", "timestamp", "lat", "lon", "alt", "yaw", "utm_e", "utm_n", "utm_zone",
-                 "image", "lidar")
 GRID_DIR = "_grid"
 
 
@@ -270,7 +269,7 @@ def build_params(cfg: BuildConfig, source: TileSource) -> dict:
             "grid": {"stride_m": cfg.grid_stride, "margin_m": cfg.grid_margin} if cfg.grid_stride else None}
 
 
-def _param_changes(meta_path: Path, params: dict) -> list[str]:
+def param_changes(meta_path: Path, params: dict) -> list[str]:
     """How ``params`` differ from those of the dataset already in the folder (meta.json), in words; empty
     when there is no meta.json or it predates fingerprints (its tiles, having no provenance, are rewritten)."""
     try:
@@ -287,7 +286,7 @@ def _check_folder(out: Path, params: dict, planned: dict[Path, dict], force: boo
     """Refuse (unless ``force``) a folder holding another build's dataset: other parameters in meta.json,
     tiles recorded as made from other parameters or centres, tiles this build does not list. With
     ``force`` the tiles not listed are removed (the differing ones are rewritten as the build goes)."""
-    changes = _param_changes(out / "meta.json", params)
+    changes = param_changes(out / "meta.json", params)
     conflicts = []
     for path, expected in planned.items():
         if path.is_file():
@@ -325,7 +324,7 @@ def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: Fetc
     """Build the dataset in ``cfg.out`` from the reader's ``result``; see the module docstring.
 
     Raises :class:`BuildError` for bad input or a folder holding another build's dataset (without
-    ``cfg.force``), :class:`datasets_tools.files.FolderLocked` while another build writes into it."""
+    ``cfg.force``), :class:`agplace.common.files.FolderLocked` while another build writes into it."""
     out = Path(cfg.out)
     frames = selected_frames(cfg, result)
     out.mkdir(parents=True, exist_ok=True)
@@ -381,10 +380,11 @@ def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord
             failure_rows += [{"maptype": maptype, "request": f.label, "status": f.status or "", "error": f.error,
                               "attempts": f.attempts} for f in failures]
             for p in pts:
-                p[f"aerial_{maptype}"] = "" if p["id"] in missing else tile_relpath(maptype, GRID_DIR, p["id"])
+                p[aerial_column(maptype)] = ("" if p["id"] in missing
+                                             else tile_relpath(maptype, GRID_DIR, p["id"]))
         grid_rows = pts
         cols = ("id", "row", "col", "lat", "lon", "utm_e", "utm_n", "utm_zone") + tuple(
-            f"aerial_{m}" for m in cfg.maptypes)
+            aerial_column(m) for m in cfg.maptypes)
         atomic_write_text(out / "aerial_grid.csv", _csv_text(cols, grid_rows))
     else:
         (out / "aerial_grid.csv").unlink(missing_ok=True)
@@ -393,16 +393,16 @@ def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord
     for f in frames:
         if (f.seq, f.frame) in missing_frames:
             continue
-        row = {k: getattr(f, k) for k in MANIFEST_BASE if k != "split"}
+        row = {k: getattr(f, k) for k in MANIFEST_COLUMNS if k != "split"}
         row["split"] = splits[(f.seq, f.frame)]
         for m in cfg.maptypes:
-            row[f"aerial_{m}"] = tile_relpath(m, f.seq, f.frame)
+            row[aerial_column(m)] = tile_relpath(m, f.seq, f.frame)
         rows.append(row)
     report.frames = len(rows)
     report.train = sum(r["split"] == "train" for r in rows)
     report.test = report.frames - report.train
-    atomic_write_text(out / "manifest.csv", _csv_text(MANIFEST_BASE + tuple(f"aerial_{m}" for m in cfg.maptypes),
-                                                      rows))
+    atomic_write_text(out / "manifest.csv",
+                      _csv_text(MANIFEST_COLUMNS + tuple(aerial_column(m) for m in cfg.maptypes), rows))
     if failure_rows:
         atomic_write_text(out / "failures.csv", _csv_text(("maptype", "request", "status", "error", "attempts"),
                                                           failure_rows))

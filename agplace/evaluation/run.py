@@ -20,7 +20,7 @@ from torch.utils.data import DataLoader
 
 from agplace.baselines.geometric import maptype_sets
 from agplace.data import GroundDataset, TileDataset, collate
-from datasets_tools.files import atomic_write_text
+from agplace.common.files import atomic_write_text
 
 from .baseline import check_baseline_drops, geometric_rows, table_rows
 from .extract import aerial_descriptors, fuse_aerial, ground_descriptors
