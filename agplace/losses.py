@@ -1,4 +1,6 @@
-"""AGPlace losses: the multi-view multi-modal (MVMM) loss, the triplet loss and their sum.
+"""Training losses: AGPlace's multi-view multi-modal (MVMM) loss plus triplet (:class:`AGPlaceLoss`), a plain
+triplet loss (:class:`PlainTripletLoss`, MinkLoc++) and a symmetric InfoNCE (:class:`Sample4GeoLoss`). Each
+takes one :class:`agplace.contract.LossBatch` and returns {"loss": total, <term>: value, ...}.
 
 Paper (``papers/001``) section 3.5: eq. 13 is a binary cross-entropy over descriptor pairs whose logit is the
 Euclidean descriptor distance (label 0 for a pair of places closer than 10 m, 1 for one farther than 25 m),
@@ -16,7 +18,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["AGPlaceLoss", "InfoNCELoss", "MVMMLoss", "TripletLoss", "pairwise_distances", "row_distances"]
+from .contract import LossBatch
+
+__all__ = ["AGPlaceLoss", "InfoNCELoss", "MVMMLoss", "PlainTripletLoss", "Sample4GeoLoss", "TripletLoss",
+           "pairwise_distances", "row_distances"]
 
 _DEFAULT_EPS = 1e-12
 
@@ -135,8 +140,8 @@ class MVMMLoss(nn.Module):
         self,
         aerial: Tensor,
         ground: Tensor,
-        ground_2d: Tensor,
-        ground_3d: Tensor,
+        ground_2d: Tensor | None,
+        ground_3d: Tensor | None,
         aerial_xy: Tensor,
         ground_xy: Tensor,
     ) -> dict[str, Tensor]:
@@ -145,8 +150,8 @@ class MVMMLoss(nn.Module):
         Args:
             aerial: [Na, C] aerial descriptors of the batch (positives and mined negatives).
             ground: [Ng, C] final ground descriptors e_G.
-            ground_2d: [Ng, C] ground image-branch vectors.
-            ground_3d: [Ng, C] ground voxel-branch vectors.
+            ground_2d: [Ng, C] ground image-branch vectors, or None for a model without them (no "g2d").
+            ground_3d: [Ng, C] ground voxel-branch vectors, or None (no "g3d").
             aerial_xy: [Na, 2] metric positions of the aerial tiles (tile centres).
             ground_xy: [Ng, 2] metric positions of the ground queries.
         """
@@ -155,6 +160,8 @@ class MVMMLoss(nn.Module):
         _check_matrix("ground", ground, c)
         n_g = ground.shape[0]
         for name, t in (("ground_2d", ground_2d), ("ground_3d", ground_3d)):
+            if t is None:
+                continue
             _check_matrix(name, t, c)
             if t.shape[0] != n_g:
                 raise ValueError(f"{name} must have shape [{n_g}, {c}] like ground, got {list(t.shape)}")
@@ -170,6 +177,8 @@ class MVMMLoss(nn.Module):
         union_xy = torch.cat([aerial_xy.to(torch.float64), ground_xy.to(torch.float64)], 0)
         out = {"aa": self.domain_loss(aerial, aerial_xy, aerial, aerial_xy, self_offset=0)}
         for key, g in (("g", ground), ("g2d", ground_2d), ("g3d", ground_3d)):
+            if g is None:
+                continue
             union = torch.cat([aerial, g], 0)
             out[key] = self.domain_loss(g, ground_xy, union, union_xy, self_offset=n_a)
         return {k: v * self.weight for k, v in out.items()}
@@ -178,8 +187,8 @@ class MVMMLoss(nn.Module):
         self,
         aerial: Tensor,
         ground: Tensor,
-        ground_2d: Tensor,
-        ground_3d: Tensor,
+        ground_2d: Tensor | None,
+        ground_3d: Tensor | None,
         aerial_xy: Tensor,
         ground_xy: Tensor,
     ) -> Tensor:
@@ -326,34 +335,25 @@ class AGPlaceLoss(nn.Module):
     def extra_repr(self) -> str:
         return f"alpha={self.alpha}, beta={self.beta}, modal_beta={self.modal_beta}"
 
-    def forward(
-        self,
-        ground: Tensor,
-        ground_2d: Tensor,
-        ground_3d: Tensor,
-        ground_xy: Tensor,
-        positive: Tensor,
-        positive_xy: Tensor,
-        negatives: Tensor,
-        negatives_xy: Tensor,
-        pool: Tensor | None = None,
-        pool_xy: Tensor | None = None,
-    ) -> dict[str, Tensor]:
-        """Total loss and its parts.
+    def forward(self, batch: LossBatch) -> dict[str, Tensor]:
+        """Total loss and its parts for one :class:`~agplace.contract.LossBatch`.
 
-        Args:
-            ground, ground_2d, ground_3d: [B, C] query descriptors (final, image branch, voxel branch).
-            ground_xy: [B, 2] query positions (metres).
-            positive: [B, C] descriptor of each query's positive aerial tile; ``positive_xy`` [B, 2].
-            negatives: [B, K, C] mined negative aerial descriptors; ``negatives_xy`` [B, K, 2].
-            pool, pool_xy: the distinct negative tiles [U, C], [U, 2] (negatives may repeat a tile) for the
-                contrastive term; default: the negatives, flattened.
+        The ground model's ``emb_2d`` / ``emb_3d`` feed the MVMM's D_G2D / D_G3D terms (and, with
+        ``modal_beta``, the modal contrastive terms); a model without them simply has no such terms. The
+        contrastive term's candidates are the positives and ``batch.pool`` (default: the negatives,
+        flattened).
 
         Returns:
             {"loss", "mvmm", "triplet", "mvmm_aa", "mvmm_g", "mvmm_g2d", "mvmm_g3d"} (+ "contrastive" when
-            configured, and "contrastive_2d", "contrastive_3d" with ``modal_beta``): 0-d tensors, the MVMM terms already weighted (they sum to "mvmm"; "loss" =
-            alpha * "mvmm" + "triplet" + beta * "contrastive").
+            configured, and "contrastive_2d", "contrastive_3d" with ``modal_beta``): 0-d tensors, the MVMM
+            terms already weighted (they sum to "mvmm"; "loss" = alpha * "mvmm" + "triplet" + beta *
+            "contrastive").
         """
+        g = batch.ground
+        ground, ground_2d, ground_3d, ground_xy = g.descriptor, g.emb_2d, g.emb_3d, batch.ground_xy
+        positive, positive_xy, negatives, negatives_xy = batch.positive, batch.positive_xy, batch.negatives, \
+            batch.negatives_xy
+        pool, pool_xy = batch.pool, batch.pool_xy
         _check_matrix("positive", positive)
         b, c = positive.shape
         if negatives.dim() != 3 or negatives.shape[0] != b or negatives.shape[2] != c:
@@ -384,6 +384,58 @@ class AGPlaceLoss(nn.Module):
             out["loss"] = out["loss"] + self.beta * nce
             if self.modal_beta:
                 for key, emb in (("contrastive_2d", ground_2d), ("contrastive_3d", ground_3d)):
+                    if emb is None:
+                        continue
                     out[key] = self.contrastive(emb, ground_xy, cand, cand_xy)
                     out["loss"] = out["loss"] + self.modal_beta * out[key]
         return out
+
+
+def _check_negatives(batch: LossBatch) -> tuple[int, int, int]:
+    """(B, K, C) of a batch whose positives are [B, C] and negatives [B, K, C] with [B, K, 2] positions."""
+    _check_matrix("positive", batch.positive)
+    b, c = batch.positive.shape
+    if batch.negatives.dim() != 3 or batch.negatives.shape[0] != b or batch.negatives.shape[2] != c:
+        raise ValueError(f"negatives must have shape [{b}, K, {c}], got {list(batch.negatives.shape)}")
+    k = batch.negatives.shape[1]
+    if batch.negatives_xy.shape != (b, k, 2):
+        raise ValueError(f"negatives_xy must have shape [{b}, {k}, 2], got {list(batch.negatives_xy.shape)}")
+    return b, k, c
+
+
+class PlainTripletLoss(nn.Module):
+    """MinkLoc++-style training: the triplet loss on the descriptor alone, {"loss", "triplet"}.
+
+    Reads only ``descriptor``, so it trains any ground model (late fusion, a single modality)."""
+
+    def __init__(self, triplet: TripletLoss | None = None) -> None:
+        super().__init__()
+        self.triplet = triplet if triplet is not None else TripletLoss()
+
+    def forward(self, batch: LossBatch) -> dict[str, Tensor]:
+        _check_negatives(batch)
+        triplet = self.triplet(batch.ground.descriptor, batch.positive, batch.negatives)
+        return {"loss": triplet, "triplet": triplet}
+
+
+class Sample4GeoLoss(nn.Module):
+    """Sample4Geo-style training: the symmetric InfoNCE with label smoothing of :class:`InfoNCELoss` over the
+    batch's positives and its mined negatives (``batch.pool``; default: the negatives, flattened),
+    {"loss", "contrastive"}. Reads only ``descriptor``."""
+
+    def __init__(self, contrastive: InfoNCELoss | None = None) -> None:
+        super().__init__()
+        self.contrastive = contrastive if contrastive is not None else InfoNCELoss()
+
+    def forward(self, batch: LossBatch) -> dict[str, Tensor]:
+        b, k, c = _check_negatives(batch)
+        pool, pool_xy = batch.pool, batch.pool_xy
+        if pool is None:
+            pool, pool_xy = batch.negatives.reshape(b * k, c), batch.negatives_xy.reshape(b * k, 2)
+        elif pool_xy is None or pool_xy.shape != (pool.shape[0], 2):
+            raise ValueError("pool_xy must give the [U, 2] positions of pool's U descriptors")
+        xy = batch.ground_xy.to(torch.float64)
+        cand = torch.cat([batch.positive, pool])
+        cand_xy = torch.cat([xy, pool_xy.to(xy.device, torch.float64)])
+        nce = self.contrastive(batch.ground.descriptor, batch.ground_xy, cand, cand_xy)
+        return {"loss": nce, "contrastive": nce}

@@ -17,10 +17,12 @@ import pytorch_lightning as pl
 import torch
 from torch import nn
 
+from .contract import GroundOutput, LossBatch, ground_inputs
 from .diagnostics import TrainingDiagnostics
 from .evaluation import recall_at_k
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
 from .mining import HardNegativeMiner
+from .models.ground import drop_image, drop_lidar
 from .resume import KEY as RESUME_KEY
 from .resume import apply_training_state, training_state
 from .sparse import voxelize
@@ -29,10 +31,14 @@ from .sparse.voxelize import feature_width
 
 class AGPlaceModule(pl.LightningModule):
     """Args:
-        ground: the ground model, ``forward(images [B,3,H,W], voxels) -> GroundOutput`` (descriptor,
-            emb_2d, emb_3d, emb_fuse; each [B, C]).
+        ground: the ground model (:mod:`agplace.contract`): ``forward`` takes some of ``images`` [B,3,H,W] and
+            ``voxels`` by name and returns a :class:`~agplace.contract.GroundOutput` (descriptor [B, C], and
+            emb_2d, emb_3d, emb_fuse where it has them); it is fed only what it reads (an image-only model's
+            clouds are never voxelised).
         aerial: the aerial model, ``forward({maptype: [B,3,h,w]}) -> [B, C]`` (L2-normalised).
-        loss: :class:`AGPlaceLoss` (default MVMM(10 m, 25 m, 0.01) + triplet(0.1), alpha 1).
+        loss: any loss of the contract, ``loss(LossBatch) -> {"loss": total, <term>: ...}``; every term is
+            logged as ``train/<term>`` (default :class:`AGPlaceLoss`: MVMM(10 m, 25 m, 0.01) + triplet(0.1),
+            alpha 1).
         voxel_size / voxel_features: voxelisation of the clouds (on the model's device).
         n_candidates / refresh_every / n_negatives / exclusion_radius: hard-negative mining
             (official: 1000, 4000, 10, 25 m).
@@ -60,7 +66,7 @@ class AGPlaceModule(pl.LightningModule):
             ``TrainingDiagnostics`` in the trainer's callbacks takes its place with its own settings.
     """
 
-    def __init__(self, ground: nn.Module, aerial: nn.Module, loss: AGPlaceLoss | None = None,
+    def __init__(self, ground: nn.Module, aerial: nn.Module, loss: nn.Module | None = None,
                  voxel_size: float = 0.5, voxel_features: tuple[str, ...] = ("ones",), n_candidates: int = 1000,
                  refresh_every: int = 4000, n_negatives: int = 10, exclusion_radius: float = 25.0,
                  lr_image: float = 1e-5, lr_voxel: float = 1e-4, lr_aerial: float = 1e-5, weight_decay: float = 0.0,
@@ -79,6 +85,7 @@ class AGPlaceModule(pl.LightningModule):
         if camera_only_weight and not hasattr(ground, "forward_with_camera_only"):
             raise ValueError(f"camera_only_weight needs a ground model with forward_with_camera_only; "
                              f"{type(ground).__name__} has none")
+        self._ground_inputs = ground_inputs(ground)
         if warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps}")
         backbone = getattr(ground, "voxel_backbone", None)
@@ -102,8 +109,26 @@ class AGPlaceModule(pl.LightningModule):
     def voxelize(self, points: list[torch.Tensor]):
         return voxelize(points, self.hparams.voxel_size, tuple(self.hparams.voxel_features), device=self.device)
 
-    def ground_descriptors(self, batch: dict):
-        return self.ground(batch["image"], self.voxelize(batch["points"]))
+    def describe_ground(self, images: torch.Tensor, points: list[torch.Tensor], drop: str = "none") -> GroundOutput:
+        """The ground model on a batch's images [B, 3, H, W] and clouds (B tensors [N_i, >=3]), fed only the
+        inputs it reads; ``drop``: ``"image"`` zeroes the camera, ``"lidar"`` empties the cloud (a failed
+        sensor, the paper's Table 2), ``"none"``."""
+        if drop not in ("none", "image", "lidar"):
+            raise ValueError(f"unknown drop {drop!r}; choose none, image or lidar")
+        inputs = {}
+        if "images" in self._ground_inputs:
+            inputs["images"] = drop_image(images) if drop == "image" else images
+        if "voxels" in self._ground_inputs:
+            voxels = self.voxelize(points)
+            inputs["voxels"] = drop_lidar(voxels) if drop == "lidar" else voxels
+        out = self.ground(**inputs)
+        if not isinstance(out, GroundOutput):
+            raise TypeError(f"ground model {type(self.ground).__name__} returned {type(out).__name__}, not a "
+                            "GroundOutput (agplace.contract)")
+        return out
+
+    def ground_descriptors(self, batch: dict) -> GroundOutput:
+        return self.describe_ground(batch["image"], batch["points"])
 
     def _train_tiles(self, indices: torch.Tensor) -> dict[str, torch.Tensor]:
         """Tiles of training frames ``indices`` [N] as {maptype: [N, 3, h, w]} on the model's device."""
@@ -187,19 +212,17 @@ class AGPlaceModule(pl.LightningModule):
         positive, negatives = aerial[:b], aerial[b:][inverse.to(self.device)]  # [B, C], [B, K, C]
         neg_xy = self._train_xy[neg_idx.cpu()].to(xy.device)
         pool_xy = self._train_xy[uniq.cpu()].to(xy.device)
-        out = self.loss(g.descriptor, g.emb_2d, g.emb_3d, xy, positive, xy, negatives, neg_xy,
-                        pool=aerial[b:], pool_xy=pool_xy)
+        out = self.loss(LossBatch(g, xy, positive, negatives, neg_xy, pool=aerial[b:], pool_xy=pool_xy))
+        if not isinstance(out, dict) or "loss" not in out:
+            raise TypeError(f"loss {type(self.loss).__name__} returned {type(out).__name__}; a loss returns "
+                            "{'loss': total, <term>: value, ...} (agplace.contract)")
         if camera_only is not None:
             term = self._camera_only_term(camera_only.descriptor, ~camera_dropped, xy, positive, aerial[b:], pool_xy)
             if term is not None:
                 out["contrastive_camera"] = term
                 out["loss"] = out["loss"] + self.hparams.camera_only_weight * term
-                self.log("train/contrastive_camera", term, batch_size=b)
-        self.log("train/loss", out["loss"], prog_bar=True, batch_size=b)
-        self.log("train/mvmm", out["mvmm"], batch_size=b)
-        self.log("train/triplet", out["triplet"], batch_size=b)
-        if "contrastive" in out:
-            self.log("train/contrastive", out["contrastive"], batch_size=b)
+        for name, value in out.items():  # the total and whatever terms the loss returned
+            self.log(f"train/{name}", value, prog_bar=name == "loss", batch_size=b)
         # what the diagnostics callback reads (agplace.diagnostics): the terms and the batch's descriptors
         return {"loss": out["loss"], "terms": {k: v.detach() for k, v in out.items() if k != "loss"},
                 "ground": g.descriptor.detach(), "positive": positive.detach(), "negatives": negatives.detach()}

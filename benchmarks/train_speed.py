@@ -31,6 +31,7 @@ import torch  # noqa: E402
 
 from agplace.data import AGDataModule  # noqa: E402
 from agplace.data.datasets import TrainPairDataset, collate  # noqa: E402
+from agplace.contract import LossBatch  # noqa: E402
 from agplace.losses import AGPlaceLoss, MVMMLoss, TripletLoss  # noqa: E402
 from agplace.models import AerialEncoder, AerialModel, build_ground_model  # noqa: E402
 from agplace.sparse import voxelize  # noqa: E402
@@ -94,7 +95,7 @@ def measure(ag: Path, name: str, cfg: dict, steps: int, device: torch.device) ->
         # one aerial forward for positives and negatives, as AGPlaceModule.training_step does
         both = aerial({m: torch.cat([tiles[m], neg_tiles[m]]) for m in tiles})
         pos, neg = both[:b], both[b:].reshape(b, k, -1)
-        out = loss_fn(g.descriptor, g.emb_2d, g.emb_3d, xy, pos, xy, neg, neg_xy)
+        out = loss_fn(LossBatch(g, xy, pos, neg, neg_xy))
         opt.zero_grad()
         out["loss"].backward()
         opt.step()

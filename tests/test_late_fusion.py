@@ -37,16 +37,18 @@ def test_descriptor_shape_and_unit_norm():
     model = small_model()
     assert model.out_channels == 256
     out = model(images(3), voxelize([cloud(i) for i in range(3)], 0.5))
+    assert out.emb_2d is None and out.emb_3d is None and out.emb_fuse is None  # the descriptor only
+    out = out.descriptor
     assert out.shape == (3, 256)
     torch.testing.assert_close(out.norm(dim=1), torch.ones(3))
     assert small_model(image_dim=64, cloud_dim=32, normalize=False)(
         images(2), voxelize([cloud(0), cloud(1)], 0.5)
-    ).shape == (2, 96)
+    ).descriptor.shape == (2, 96)
 
 
 def test_every_parameter_gets_a_gradient():
     model = small_model()
-    out = model(images(2), voxelize([cloud(0), cloud(1)], 0.5))
+    out = model(images(2), voxelize([cloud(0), cloud(1)], 0.5)).descriptor
     target = torch.randn(2, 256, generator=torch.Generator().manual_seed(1))
     (out * target).sum().backward()
     names = [n for n, _ in model.named_parameters()]
@@ -62,7 +64,7 @@ def test_descriptor_is_the_normalised_concatenation():
     imgs, vox = images(2), voxelize([cloud(0), cloud(1)], 0.5)
     with torch.no_grad():
         e_img, e_cloud = model.embeddings(imgs, vox)
-        out = model(imgs, vox)
+        out = model(imgs, vox).descriptor
     assert e_img.shape == (2, 128) and e_cloud.shape == (2, 128)
     torch.testing.assert_close(out, torch.nn.functional.normalize(torch.cat([e_img, e_cloud], 1), dim=1))
 
@@ -72,15 +74,15 @@ def test_dropped_camera_and_empty_clouds_are_accepted():
     imgs, vox = images(3), voxelize([cloud(0), torch.zeros(0, 4), cloud(2)], 0.5)
     with torch.no_grad():
         for out in (
-            model(drop_image(imgs), vox),
-            model(imgs, drop_lidar(vox)),
-            model(imgs, SparseTensor(torch.zeros(0, 4, dtype=torch.long), torch.zeros(0, 1), batch_size=3)),
+            model(drop_image(imgs), vox).descriptor,
+            model(imgs, drop_lidar(vox)).descriptor,
+            model(imgs, SparseTensor(torch.zeros(0, 4, dtype=torch.long), torch.zeros(0, 1), batch_size=3)).descriptor,
         ):
             assert out.shape == (3, 256) and torch.isfinite(out).all()
             torch.testing.assert_close(out.norm(dim=1), torch.ones(3))
         # an item without voxels does not disturb its neighbours
-        alone = model(imgs[[0, 2]], voxelize([cloud(0), cloud(2)], 0.5))
-        torch.testing.assert_close(model(imgs, vox)[[0, 2]], alone, atol=1e-5, rtol=1e-5)
+        alone = model(imgs[[0, 2]], voxelize([cloud(0), cloud(2)], 0.5)).descriptor
+        torch.testing.assert_close(model(imgs, vox).descriptor[[0, 2]], alone, atol=1e-5, rtol=1e-5)
 
 
 def test_wrong_batch_size_is_a_clear_error():

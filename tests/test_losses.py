@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from agplace.contract import GroundOutput, LossBatch
 from agplace.losses import AGPlaceLoss, MVMMLoss, TripletLoss, pairwise_distances
 
 
@@ -201,7 +202,8 @@ def test_agplace_loss_combines_injected_components():
     pos_xy = gxy + 2.0
     negs_xy = torch.stack([gxy + 60.0, gxy - 60.0], 1)
     mvmm, triplet = MVMMLoss(), TripletLoss()
-    out = AGPlaceLoss(mvmm, triplet, alpha=2.0)(g, g2, g3, gxy, pos, pos_xy, negs, negs_xy)
+    out = AGPlaceLoss(mvmm, triplet, alpha=2.0)(
+        LossBatch(GroundOutput(g, g2, g3), gxy, pos, negs, negs_xy, positive_xy=pos_xy))
     aerial = torch.cat([pos.unsqueeze(1), negs], 1).reshape(-1, c)
     exp_mvmm = mvmm(aerial, g, g2, g3, torch.cat([pos_xy.unsqueeze(1), negs_xy], 1).reshape(-1, 2), gxy)
     exp_trip = triplet(g, pos, negs)
@@ -211,7 +213,7 @@ def test_agplace_loss_combines_injected_components():
     parts = sum(out[f"mvmm_{t}"].item() for t in MVMMLoss.TERMS)
     assert parts == pytest.approx(out["mvmm"].item(), abs=1e-7)
     with pytest.raises(ValueError, match="negatives_xy"):
-        AGPlaceLoss(mvmm, triplet)(g, g2, g3, gxy, pos, pos_xy, negs, negs_xy[:, :1])
+        AGPlaceLoss(mvmm, triplet)(LossBatch(GroundOutput(g, g2, g3), gxy, pos, negs, negs_xy[:, :1]))
 
 
 def test_official_formulation_parity_at_batch_size():
@@ -291,9 +293,9 @@ def test_agplace_loss_adds_contrastive_term_with_its_weight():
     xy = torch.tensor([[0.0, 0.0], [50.0, 0.0], [100.0, 0.0]], dtype=torch.float64)
     neg_xy = xy[:, None, :] + torch.tensor([300.0, 300.0], dtype=torch.float64)
     neg_xy = neg_xy.expand(b, k, 2).clone()
-    plain = AGPlaceLoss(MVMMLoss(), TripletLoss())(g, g2, g3, xy, pos, xy, neg, neg_xy)
-    full = AGPlaceLoss(MVMMLoss(), TripletLoss(), contrastive=InfoNCELoss(), beta=0.5)(
-        g, g2, g3, xy, pos, xy, neg, neg_xy)
+    batch = LossBatch(GroundOutput(g, g2, g3), xy, pos, neg, neg_xy)
+    plain = AGPlaceLoss(MVMMLoss(), TripletLoss())(batch)
+    full = AGPlaceLoss(MVMMLoss(), TripletLoss(), contrastive=InfoNCELoss(), beta=0.5)(batch)
     assert "contrastive" not in plain and full["contrastive"] > 0
     expected = InfoNCELoss()(g, xy, torch.cat([pos, neg.reshape(-1, c)]), torch.cat([xy, neg_xy.reshape(-1, 2)]))
     assert full["contrastive"].item() == pytest.approx(expected.item(), rel=1e-6)

@@ -19,6 +19,7 @@ from agplace.callbacks import state_digest
 from agplace.data import AGDataModule
 from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, \
     VoxelBackbone
+from agplace.contract import LossBatch
 from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss
 from agplace.module import AGPlaceModule
 
@@ -143,8 +144,7 @@ def _probe_loss(module: AGPlaceModule, dm: AGDataModule, n_queries: int = 24, n_
         tiles = module._train_tiles(uniq)
         b = len(chunk)
         aerial = module.aerial({m: torch.cat([batch["tiles"][m], tiles[m]]) for m in tiles})
-        out = module.loss(g.descriptor, g.emb_2d, g.emb_3d, batch["xy"], aerial[:b], batch["xy"],
-                          aerial[b:][inv], xy_all[neg])
+        out = module.loss(LossBatch(g, batch["xy"], aerial[:b], aerial[b:][inv], xy_all[neg]))
         losses.append(float(out["loss"]))
     module.train()
     return float(np.mean(losses))

@@ -109,6 +109,10 @@ class LayoutModule:
     def voxelize(self, points):
         return voxelize(points, 1.0, ("ones",))
 
+    def describe_ground(self, images, points, drop="none"):  # AGPlaceModule's, without the sensor drops
+        assert drop == "none"
+        return self.ground(images, self.voxelize(points))
+
 
 @pytest.mark.parametrize("bird_eye", [False, True])
 @pytest.mark.parametrize("turn", [1, 6])

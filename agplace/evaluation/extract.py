@@ -21,7 +21,6 @@ from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
 from agplace.data.datasets import N_DIHEDRAL, dihedral_image, dihedral_points, dihedral_tile
-from agplace.models import drop_image, drop_lidar
 
 if TYPE_CHECKING:  # agplace.module imports agplace.evaluation
     from agplace.module import AGPlaceModule
@@ -62,14 +61,10 @@ def ground_descriptors(module: AGPlaceModule, loader: DataLoader, drop: str = "n
     out: np.ndarray | None = None
     for batch in tqdm(loader, desc=desc, disable=not progress, leave=False):
         images = batch["image"].to(module.device)
-        if drop == "image":
-            images = drop_image(images)
         parts = []
         for k in symmetries:
-            voxels = module.voxelize([dihedral_points(p, k) for p in batch["points"]] if k else batch["points"])
-            if drop == "lidar":
-                voxels = drop_lidar(voxels)
-            parts.append(module.ground(dihedral_image(images, k, bird_eye), voxels).descriptor)
+            points = [dihedral_points(p, k) for p in batch["points"]] if k else batch["points"]
+            parts.append(module.describe_ground(dihedral_image(images, k, bird_eye), points, drop).descriptor)
         d = _join(parts).float().cpu().numpy()
         if out is None:
             out = np.zeros((len(loader.dataset), d.shape[1]), np.float32)

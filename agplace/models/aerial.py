@@ -16,7 +16,14 @@ from torch import Tensor, nn
 from agplace.models.image_backbone import ImageBackbone
 from agplace.models.pooling import GeM2d, grid_gem2d
 
-FUSE_MODES = ("mean",)
+def _mean_fusion(per_type: list[Tensor]) -> Tensor:
+    """The L2-normalised mean of per-map-type unit descriptors, each [B, D] -> [B, D]."""
+    return F.normalize(torch.stack(per_type).mean(dim=0), dim=-1)
+
+
+FUSIONS = {"mean": _mean_fusion}
+"""How several map types' descriptors combine, by ``AerialModel(fuse=...)`` name (add a rule here)."""
+FUSE_MODES = tuple(FUSIONS)
 
 
 class AerialEncoder(nn.Module):
@@ -85,8 +92,8 @@ class AerialModel(nn.Module):
         super().__init__()
         if not encoders:
             raise ValueError("AerialModel needs at least one map type encoder")
-        if fuse not in FUSE_MODES:
-            raise ValueError(f"unknown aerial fuse mode {fuse!r}; choose from {FUSE_MODES}")
+        if fuse not in FUSIONS:
+            raise ValueError(f"unknown aerial fuse mode {fuse!r}; choose from {tuple(FUSIONS)}")
         bad = [name for name in encoders if not name or "." in name]
         if bad:
             raise ValueError(f"map type names must be non-empty and without dots, got {bad}")
@@ -124,8 +131,9 @@ class AerialModel(nn.Module):
         return self.combine(self.descriptors(tiles, maptypes))
 
     def combine(self, per_type: Mapping[str, Tensor]) -> Tensor:
-        """Fuse per-map-type unit descriptors {maptype: [B, D]} -> [B, D] (the ``fuse`` rule: the
-        L2-normalised mean), so descriptors computed once per map type can be combined afterwards."""
+        """Fuse per-map-type unit descriptors {maptype: [B, D]} -> [B, D] by the ``fuse`` rule
+        (:data:`FUSIONS`; ``mean``: the L2-normalised mean): the one place map types are fused, for training,
+        validation and evaluation alike (descriptors computed once per map type are combined afterwards)."""
         if not per_type:
             raise ValueError("combine needs at least one map type's descriptors")
-        return F.normalize(torch.stack(list(per_type.values())).mean(dim=0), dim=-1)
+        return FUSIONS[self.fuse](list(per_type.values()))

@@ -19,37 +19,20 @@ Sensor failure (the paper's Table 2): :func:`drop_image` and :func:`drop_lidar` 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from agplace.contract import GroundOutput
 from agplace.models.fusion import FusionManifold, ODEUpdate, StateUpdate
 from agplace.models.image_backbone import ImageBackbone
 from agplace.models.pooling import GeM2d, projection
 from agplace.models.stage2 import Stage2
 from agplace.models.voxel_backbone import VoxelBackbone, VoxelBackboneOutput
 from agplace.sparse import SparseTensor
-
-
-@dataclass
-class GroundOutput:
-    """What :class:`GroundModel` returns; every field is [B, D] (D = 256 for AGPlace).
-
-    Attributes:
-        descriptor: the scene descriptor e_G used for retrieval.
-        emb_2d: the image embedding e'_2D (MVMM term D_G2D).
-        emb_3d: the point-cloud embedding e'_3D (MVMM term D_G3D).
-        emb_fuse: the fusion embedding e_fuse (or its substitute without stage 1); no loss reads it (the
-            MVMM and triplet terms take descriptor, emb_2d and emb_3d): it is returned for inspection.
-    """
-
-    descriptor: Tensor
-    emb_2d: Tensor
-    emb_3d: Tensor
-    emb_fuse: Tensor
 
 
 def drop_image(images: Tensor) -> Tensor:
@@ -103,6 +86,8 @@ class GroundModel(nn.Module):
     When stage 2 is used, the voxel backbone's own GeM (``voxel_backbone.pool``) is not part of the
     descriptor; its exponent is frozen so that no parameter is left without a gradient (DDP needs that).
     """
+
+    inputs = ("images", "voxels")  # agplace.contract: what the module feeds it
 
     def __init__(
         self,

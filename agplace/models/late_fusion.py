@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from agplace.contract import GroundOutput
 from agplace.models.image_backbone import ImageBackbone
 from agplace.models.pooling import GeM2d, projection
 from agplace.models.voxel_backbone import VoxelBackbone
@@ -39,7 +40,13 @@ class LateFusionModel(nn.Module):
 
     Attributes:
         out_channels: descriptor width, ``image_dim + cloud_dim``.
+
+    Its :class:`~agplace.contract.GroundOutput` has the descriptor only: the two parts are narrower than the
+    aerial descriptor, so the MVMM's modal terms have nothing to compare (train it with a loss that reads
+    the descriptor, e.g. configs/model/loss_triplet.yaml).
     """
+
+    inputs = ("images", "voxels")  # agplace.contract: what the module feeds it
 
     def __init__(
         self,
@@ -73,14 +80,14 @@ class LateFusionModel(nn.Module):
         e_cloud = self.cloud_proj(self.voxel_backbone(voxels).global_desc)
         return e_img, e_cloud
 
-    def forward(self, images: Tensor, voxels: SparseTensor) -> Tensor:
+    def forward(self, images: Tensor, voxels: SparseTensor) -> GroundOutput:
         """images [B, 3, H, W] (ImageNet-normalised), voxels: SparseTensor with batch size B
-        -> descriptor [B, image_dim + cloud_dim] (unit norm with ``normalize``).
+        -> GroundOutput with descriptor [B, image_dim + cloud_dim] (unit norm with ``normalize``).
 
         All-zero images (a dropped camera) and items without voxels (a dropped LiDAR) are valid input.
         """
         descriptor = torch.cat(self.embeddings(images, voxels), dim=-1)
-        return F.normalize(descriptor, dim=-1) if self.normalize else descriptor
+        return GroundOutput(F.normalize(descriptor, dim=-1) if self.normalize else descriptor)
 
 
 def build_late_fusion_model(

@@ -1,0 +1,207 @@
+"""The model and loss contract (agplace.contract): a user's own ground model and loss, defined only in this
+file, train through `train.py fit`; a model is fed only the inputs it reads; every loss returns named terms
+the module logs; late fusion trains and evaluates; the aerial model fuses map types in one place."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+import yaml
+from torch import nn
+
+import agplace.module
+from agplace.contract import GroundOutput, LossBatch, ground_inputs
+from agplace.losses import InfoNCELoss, MVMMLoss, PlainTripletLoss, Sample4GeoLoss, TripletLoss
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = str(ROOT / "configs/synthtown.yaml")
+
+
+class ToyImageGround(nn.Module):
+    """An image-only ground model: two convolutions, global average pooling, a linear layer; it declares
+    nothing, so its forward's parameter (images) says what it reads."""
+
+    def __init__(self, dim: int = 256) -> None:
+        super().__init__()
+        self.conv = nn.Sequential(nn.Conv2d(3, 16, 3, 2, 1), nn.ReLU(), nn.Conv2d(16, 32, 3, 2, 1), nn.ReLU())
+        self.head = nn.Linear(32, dim)
+
+    def forward(self, images: torch.Tensor) -> GroundOutput:
+        return GroundOutput(F.normalize(self.head(self.conv(images).mean((2, 3))), dim=-1))
+
+
+class ToyLoss(nn.Module):
+    """A user's loss: the triplet loss plus a named term the module must log (the descriptors' mean norm)."""
+
+    def __init__(self, margin: float = 0.2) -> None:
+        super().__init__()
+        self.triplet = TripletLoss(margin)
+
+    def forward(self, batch: LossBatch) -> dict[str, torch.Tensor]:
+        trip = self.triplet(batch.ground.descriptor, batch.positive, batch.negatives)
+        return {"loss": trip, "toy_triplet": trip, "toy_norm": batch.ground.descriptor.norm(dim=1).mean().detach()}
+
+
+def _fit(tmp_path: Path, model: dict, steps: int = 2, extra: tuple = ()) -> Path:
+    import train
+    from conftest import TINY_TRAIN_CLI
+
+    override = tmp_path / "override.yaml"
+    # another class than the base config's: its init_args are not carried over (jsonargparse)
+    model = {k: dict(v if isinstance(v, dict) else yaml.safe_load(Path(v).read_text()), prior_init_args="discard")
+             for k, v in model.items()}
+    override.write_text(yaml.safe_dump({"model": model}))
+    train.main(["fit", "--config", CFG, "--config", str(override), "--data.root", str(tmp_path.parent / "ag"),
+                *TINY_TRAIN_CLI, *extra, "--trainer.accelerator", "cpu", "--trainer.max_steps", str(steps),
+                "--trainer.limit_val_batches", "0", "--trainer.enable_progress_bar", "false",
+                "--trainer.log_every_n_steps", "1", "--trainer.default_root_dir", str(tmp_path),
+                "--trainer.logger.init_args.save_dir", str(tmp_path)])
+    return tmp_path
+
+
+@pytest.fixture
+def run_dir(ag_tiny, tmp_path):
+    (tmp_path / "ag").symlink_to(ag_tiny)
+    out = tmp_path / "run"
+    out.mkdir()
+    return out
+
+
+def test_a_toy_image_model_and_loss_from_this_file_train_through_train_py(run_dir, monkeypatch):
+    """class_path to classes defined here; the clouds are never voxelised for a model that reads images
+    only; every term the loss returns is logged as train/<term>."""
+
+    def no_voxels(*args, **kwargs):
+        raise AssertionError("an image-only ground model's batch was voxelised")
+
+    monkeypatch.setattr(agplace.module, "voxelize", no_voxels)
+    out = _fit(run_dir, {"ground": {"class_path": "test_contract.ToyImageGround", "init_args": {"dim": 256}},
+                         "loss": {"class_path": "test_contract.ToyLoss", "init_args": {"margin": 0.2}}}, steps=3)
+    rows = list(csv.DictReader(next(out.rglob("metrics.csv")).open()))
+    logged = [r for r in rows if r.get("train/toy_norm")]
+    assert len(logged) == 3 and {"train/loss", "train/toy_triplet"} <= set(rows[0])
+    for r in logged:
+        assert float(r["train/toy_norm"]) == pytest.approx(1.0, abs=1e-4)  # unit descriptors
+        assert float(r["train/loss"]) == pytest.approx(float(r["train/toy_triplet"]), rel=1e-6)
+    assert next(out.rglob("last.ckpt")).is_file()
+
+
+def test_late_fusion_trains_and_evaluates(run_dir, tmp_path):
+    """The MinkLoc++ late-fusion config with the plain triplet loss trains through train.py fit and its
+    checkpoint is scored by the evaluation library like AGPlace's."""
+    from agplace.evaluation import EvalRequest, evaluate
+
+    model = {"ground": str(ROOT / "configs/model/ground_late_fusion.yaml"),
+             "loss": str(ROOT / "configs/model/loss_triplet.yaml")}
+    out = _fit(run_dir, model, extra=("--model.voxel_features", "[ones]", "--model.sensor_dropout", "0"))
+    rows = list(csv.DictReader(next(out.rglob("metrics.csv")).open()))
+    assert any(r.get("train/triplet") for r in rows) and "train/mvmm" not in rows[0]
+    override = out / "override.yaml"
+    res = evaluate(EvalRequest(config=[CFG, str(override)], ckpt=next(out.rglob("last.ckpt")),
+                               overrides=["--data.root", str(tmp_path / "ag"), "--model.voxel_features", "[ones]",
+                                          "--data.image_short_side", "48", "--data.tile_resize", "64",
+                                          "--data.num_workers", "0"],
+                               drop=["none", "lidar"], embedding="pca", out=tmp_path / "report", progress=False),
+                   log=lambda line: None)
+    assert [r["drop"] for r in res.metrics["results"]] == ["none", "lidar"]
+    for r in res.metrics["results"]:
+        rec = r["thresholds"]["25"]["recall"]
+        assert 0 <= rec[1] <= rec[5] <= rec[10] <= 100
+
+
+def test_inputs_are_declared_or_read_from_forward():
+    from agplace.models import build_ground_model
+    from agplace.models.late_fusion import build_late_fusion_model
+
+    assert ground_inputs(ToyImageGround()) == ("images",)
+    assert ground_inputs(build_ground_model()) == ("images", "voxels")
+    assert ground_inputs(build_late_fusion_model()) == ("images", "voxels")
+
+    class Lidar(nn.Module):
+        inputs = ("voxels",)
+
+        def forward(self, *args):
+            raise NotImplementedError
+
+    assert ground_inputs(Lidar()) == ("voxels",)
+
+    class Neither(nn.Module):
+        def forward(self, x):
+            return x
+
+    with pytest.raises(TypeError, match="Neither must read some of"):
+        ground_inputs(Neither())
+
+
+def test_a_ground_model_must_return_a_ground_output(ag_tiny):
+    from agplace.models import AerialEncoder, AerialModel
+
+    class Bare(ToyImageGround):
+        def forward(self, images):
+            return super().forward(images).descriptor
+
+    aerial = AerialModel({"satellite": AerialEncoder(layers=3, out_dim=256)})
+    module = agplace.module.AGPlaceModule(Bare(), aerial, PlainTripletLoss())
+    with pytest.raises(TypeError, match="Bare returned Tensor, not a GroundOutput"):
+        module.describe_ground(torch.zeros(2, 3, 32, 32), [torch.zeros(0, 4)] * 2)
+    with pytest.raises(ValueError, match="unknown drop"):
+        module.describe_ground(torch.zeros(2, 3, 32, 32), [torch.zeros(0, 4)] * 2, drop="camera")
+
+
+def _batch(gen, b=4, k=3, c=8, modal=True) -> LossBatch:
+    g = [F.normalize(torch.randn(b, c, generator=gen), dim=1) for _ in range(3)]
+    xy = torch.arange(b, dtype=torch.float64)[:, None] * torch.tensor([100.0, 0.0], dtype=torch.float64)
+    neg_xy = (xy[:, None, :] + torch.tensor([0.0, 300.0], dtype=torch.float64)).expand(b, k, 2).clone()
+    ground = GroundOutput(g[0], g[1], g[2]) if modal else GroundOutput(g[0])
+    return LossBatch(ground, xy, F.normalize(torch.randn(b, c, generator=gen), dim=1),
+                     F.normalize(torch.randn(b, k, c, generator=gen), dim=2), neg_xy)
+
+
+def test_plain_triplet_and_sample4geo_losses_by_hand():
+    gen = torch.Generator().manual_seed(5)
+    batch = _batch(gen, modal=False)
+    out = PlainTripletLoss(TripletLoss(0.3))(batch)
+    assert set(out) == {"loss", "triplet"}
+    assert out["loss"].item() == pytest.approx(
+        TripletLoss(0.3)(batch.ground.descriptor, batch.positive, batch.negatives).item(), rel=1e-9)
+    nce = Sample4GeoLoss(InfoNCELoss(0.1, 0.1))(batch)
+    b, k, c = batch.negatives.shape
+    cand = torch.cat([batch.positive, batch.negatives.reshape(b * k, c)])
+    cand_xy = torch.cat([batch.ground_xy, batch.negatives_xy.reshape(b * k, 2)])
+    expected = InfoNCELoss(0.1, 0.1)(batch.ground.descriptor, batch.ground_xy, cand, cand_xy)
+    assert set(nce) == {"loss", "contrastive"} and nce["loss"].item() == pytest.approx(expected.item(), rel=1e-9)
+
+
+def test_mvmm_leaves_out_the_modal_terms_a_model_does_not_have():
+    gen = torch.Generator().manual_seed(6)
+    batch = _batch(gen)
+    b, k, c = batch.negatives.shape
+    aerial = torch.cat([batch.positive.unsqueeze(1), batch.negatives], 1).reshape(-1, c)
+    a_xy = torch.cat([batch.ground_xy.unsqueeze(1), batch.negatives_xy], 1).reshape(-1, 2)
+    full = MVMMLoss().terms(aerial, batch.ground.descriptor, batch.ground.emb_2d, batch.ground.emb_3d, a_xy,
+                            batch.ground_xy)
+    bare = MVMMLoss().terms(aerial, batch.ground.descriptor, None, None, a_xy, batch.ground_xy)
+    assert set(bare) == {"aa", "g"} and set(full) == {"aa", "g", "g2d", "g3d"}
+    for key in bare:
+        assert bare[key].item() == pytest.approx(full[key].item(), rel=1e-12)
+
+
+def test_the_aerial_model_fuses_by_its_rule(monkeypatch):
+    from agplace.models import AerialEncoder, AerialModel
+    from agplace.models import aerial as aerial_module
+
+    monkeypatch.setitem(aerial_module.FUSIONS, "first", lambda parts: parts[0])
+    encoders = {m: AerialEncoder(layers=3, out_dim=16) for m in ("satellite", "roadmap")}
+    tiles = {m: torch.randn(2, 3, 32, 32, generator=torch.Generator().manual_seed(i)) for i, m in enumerate(encoders)}
+    with torch.no_grad():
+        mean = AerialModel(encoders).eval()
+        first = AerialModel(encoders, fuse="first").eval()
+        per = mean.descriptors(tiles)
+        torch.testing.assert_close(first(tiles), per["satellite"])
+        torch.testing.assert_close(mean(tiles), F.normalize((per["satellite"] + per["roadmap"]) / 2, dim=1))
+    with pytest.raises(ValueError, match="unknown aerial fuse mode"):
+        AerialModel(encoders, fuse="max")
