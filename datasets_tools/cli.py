@@ -15,17 +15,7 @@ from pathlib import Path
 
 from .synthtown import cli as synthtown_cli
 
-EPILOG_SOURCES = """tile sources:
-  local   --tiles DIR            a <maptype>/{z}/{x}/{y}.png pyramid per map type (synthtown's tiles/)
-  xyz     --url TEMPLATE --user-agent UA [--attribution TEXT]
-          TEMPLATE holds {z} {x} {y} and may hold {maptype}. The provider's terms of use must allow
-          this use: many public tile servers forbid bulk downloads. Identify yourself in --user-agent.
-  google  [--google-endpoint URL] [--google-scale 1|2] [--google-margin PX] [--google-style STYLE]
-          Google Maps Static API; the key is read from $GOOGLE_MAPS_API_KEY and never written anywhere.
-          The logo band is removed by requesting PX extra rows above and below and cropping them.
-  wms     --wms-url URL --layers L [--wms-styles S] [--wms-format image/png]
-          OGC WMS 1.3.0 GetMap in EPSG:3857 (open orthophoto services); {maptype} allowed in --layers.
-
+EPILOG_BUILD = """\
 exit status: 0 done; 1 tiles missing (see failures.csv; rerun to resume, or --allow-missing); 2 bad input,
 an --out holding another build's dataset (see --force), or another build writing into --out.
 """
@@ -41,19 +31,63 @@ def _reader_option(text: str) -> tuple[str, object]:
         return key, value
 
 
+class _SourceGroup:
+    """The argument group of one tile source, as its :meth:`TileSource.add_arguments` sees it.
+
+    A flag an earlier source already added (``--user-agent``, ``--attribution``) is not added again
+    (argparse would refuse it): it must have the same flags, default and type here, its help gains this
+    source's, and this group's description says where it is listed. ``shared`` maps each flag added so
+    far to (its action, the keywords it was declared with, {help text: the sources giving it})."""
+
+    _SAME = ("default", "type", "action", "nargs", "choices", "dest", "required")
+
+    def __init__(self, group, source: str, shared: dict[str, tuple]) -> None:
+        self.group = group
+        self.source = source
+        self.shared = shared
+
+    def add_argument(self, *flags: str, **kwargs) -> argparse.Action:
+        known = next((self.shared[f] for f in flags if f in self.shared), None)
+        if known is None:
+            action = self.group.add_argument(*flags, **kwargs)
+            entry = (action, kwargs, {kwargs.get("help", ""): [self.source]})
+            self.shared.update(dict.fromkeys(flags, entry))
+            return action
+        action, declared, helps = known
+        if set(flags) != set(action.option_strings) or any(kwargs.get(k) != declared.get(k) for k in self._SAME):
+            raise ValueError(f"tile source {self.source!r} declares {'/'.join(flags)} {kwargs} unlike the source "
+                             f"that declared it first ({'/'.join(action.option_strings)} {declared})")
+        helps.setdefault(kwargs.get("help", ""), []).append(self.source)
+        action.help = "; ".join(f"{'/'.join(names)}: {text}" for text, names in helps.items())
+        note = f"also {action.option_strings[0]} (listed under source {next(iter(helps.values()))[0]})"
+        self.group.description = f"{self.group.description}\n{note}" if self.group.description else note
+        return action
+
+
+def _add_source_options(p: argparse.ArgumentParser) -> None:
+    """One argument group per registered tile source, titled with its name, holding its options."""
+    from .sources import SOURCES
+
+    shared: dict = {}
+    for name, cls in SOURCES.items():
+        group = p.add_argument_group(f"source {name}", cls.cli_help or None)
+        cls.add_arguments(_SourceGroup(group, name, shared))
+
+
 def _add_build(sub) -> None:
     from .readers import READERS
+    from .sources import SOURCES
 
     p = sub.add_parser(
         "build", help="raw driving log + tile source -> aerial-ground dataset",
         description="Pair every ground frame of a raw driving log with north-up aerial tiles centred on its GNSS "
                     "position. Writes manifest.csv, meta.json and aerial/<maptype>/<seq>/<frame>.png into --out; "
                     "resumable (tiles already written are kept, source tiles are cached).",
-        epilog=EPILOG_SOURCES, formatter_class=argparse.RawDescriptionHelpFormatter)
+        epilog=EPILOG_BUILD, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", required=True, choices=sorted(READERS), help="raw log format")
     p.add_argument("--root", type=Path, required=True, help="raw dataset root")
     p.add_argument("--out", type=Path, required=True, help="output dataset folder")
-    p.add_argument("--source", required=True, choices=["google", "xyz", "wms", "local"], help="tile source")
+    p.add_argument("--source", required=True, choices=sorted(SOURCES), help="tile source (options: below)")
     p.add_argument("--maptypes", default="satellite,roadmap", help="comma-separated map types (default: %(default)s)")
     p.add_argument("--zoom", type=int, default=20, help="web-map zoom level (default: %(default)s)")
     p.add_argument("--size", type=int, default=320, help="tile side in pixels (default: %(default)s)")
@@ -81,53 +115,16 @@ def _add_build(sub) -> None:
     g.add_argument("--rate", type=float, default=10.0, help="requests per second, 0 = unlimited (default: %(default)s)")
     g.add_argument("--retries", type=int, default=5, help="retries per request (default: %(default)s)")
     g.add_argument("--timeout", type=float, default=20.0, help="seconds per request (default: %(default)s)")
-    s = p.add_argument_group("source options (see below)")
-    s.add_argument("--tiles", type=Path, help="local: the pyramid folder")
-    s.add_argument("--url", help="xyz: URL template")
-    s.add_argument("--user-agent", help="xyz/wms: identifying User-Agent")
-    s.add_argument("--attribution", default="", help="xyz/wms/local: attribution recorded in meta.json")
-    s.add_argument("--google-endpoint", help="google: Static API endpoint (default: the official one)")
-    s.add_argument("--google-scale", type=int, default=1)
-    s.add_argument("--google-margin", type=int, default=30)
-    s.add_argument("--google-style", default="")
-    s.add_argument("--wms-url")
-    s.add_argument("--layers")
-    s.add_argument("--wms-styles", default="")
-    s.add_argument("--wms-format", default="image/png")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_source_options(p)
     p.set_defaults(func=_run_build)
 
 
 def _make_source(args):
-    from .sources import GoogleStaticSource, LocalSource, WMSSource, XYZSource
-    from .sources.google import DEFAULT_ENDPOINT
+    """The ``--source`` chosen, from its own options, for ``--zoom`` and ``--size``."""
+    from .sources import SOURCES
 
-    if args.source == "local":
-        if not args.tiles:
-            raise ValueError("--source local needs --tiles DIR")
-        return LocalSource(args.zoom, args.size, args.tiles, attribution=args.attribution or _local_attribution(args))
-    if args.source == "xyz":
-        if not args.url:
-            raise ValueError("--source xyz needs --url TEMPLATE")
-        return XYZSource(args.zoom, args.size, args.url, args.user_agent or "", attribution=args.attribution)
-    if args.source == "google":
-        return GoogleStaticSource(args.zoom, args.size, endpoint=args.google_endpoint or DEFAULT_ENDPOINT,
-                                  scale=args.google_scale, margin=args.google_margin, style=args.google_style)
-    if not args.wms_url:
-        raise ValueError("--source wms needs --wms-url URL and --layers L")
-    return WMSSource(args.zoom, args.size, args.wms_url, args.layers or "", styles=args.wms_styles,
-                     fmt=args.wms_format, user_agent=args.user_agent or "agplace", attribution=args.attribution)
-
-
-def _local_attribution(args) -> str:
-    """synthtown's attribution when the local pyramid is a synthtown's."""
-    import json
-
-    mark = Path(args.tiles).parent / "synthtown.json"
-    try:
-        return json.loads(mark.read_text()).get("attribution", "")
-    except (OSError, ValueError):
-        return ""
+    return SOURCES.lookup(args.source).from_args(args, args.zoom, args.size)
 
 
 def _run_build(args) -> int:

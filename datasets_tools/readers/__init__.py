@@ -3,6 +3,11 @@
 Every reader is ``read(root, sequences=None, **options) -> ReadResult``: records sorted by (seq, frame),
 paths relative to ``root``, yaw in ENU radians, one UTM zone per dataset, and every frame it could not use
 listed in ``ReadResult.skipped`` with the reason (missing or invalid GNSS is never turned into zeros).
+
+Readers are found by name in :data:`READERS` (a :class:`~datasets_tools.registry.Registry`), which is
+also where ``build --dataset`` takes its choices from. Adding a format is one new module with its
+``read`` plus one :func:`register_reader` line below (or, for a reader of your own, that call in a script
+that then runs ``datasets_tools.cli.main``).
 """
 
 from __future__ import annotations
@@ -12,24 +17,30 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..frames import ReadResult
+from ..registry import Registry
 from . import kitti360, nuscenes, robotcar
 
 Reader = Callable[..., ReadResult]
 
-READERS: dict[str, Reader] = {
-    "kitti360": kitti360.read,
-    "synthtown": kitti360.read,  # synthtown writes the KITTI-360 raw layout
-    "nuscenes": nuscenes.read,
-    "robotcar": robotcar.read,
-}
+READERS: Registry[Reader] = Registry("dataset")
+
+
+def register_reader(name: str, reader: Reader) -> Reader:
+    """Make ``reader`` (``read(root, sequences=None, **options) -> ReadResult``) the reader of ``name``:
+    :func:`read_frames` and ``build --dataset name`` find it; returns it."""
+    return READERS.register(name, reader)
+
+
+register_reader("kitti360", kitti360.read)
+register_reader("synthtown", kitti360.read)  # synthtown writes the KITTI-360 raw layout
+register_reader("nuscenes", nuscenes.read)
+register_reader("robotcar", robotcar.read)
 
 
 def read_frames(dataset: str, root: Path | str, sequences: list[str] | None = None, **options) -> ReadResult:
     """Read ``root`` with the reader registered for ``dataset``; ``options`` go to that reader (an option it
     does not take is a ``ValueError`` listing the ones it does)."""
-    if dataset not in READERS:
-        raise ValueError(f"unknown dataset {dataset!r}; known datasets: {', '.join(sorted(READERS))}")
-    reader = READERS[dataset]
+    reader = READERS.lookup(dataset)
     accepted = reader_options(reader)
     unknown = sorted(set(options) - set(accepted))
     if unknown:
@@ -44,4 +55,5 @@ def reader_options(reader: Reader) -> dict[str, object]:
             if p.kind is inspect.Parameter.KEYWORD_ONLY}
 
 
-__all__ = ["READERS", "Reader", "kitti360", "nuscenes", "read_frames", "reader_options", "robotcar"]
+__all__ = ["READERS", "Reader", "kitti360", "nuscenes", "read_frames", "reader_options", "register_reader",
+           "robotcar"]

@@ -5,10 +5,18 @@ crop needs (neighbouring frames share XYZ tiles, so the fetcher deduplicates the
 ``plan(lat, lon, maptype)`` does the same for arrays of crop centres at once, deduplicated
 (:mod:`datasets_tools.sources.crop_requests`); ``send`` performs one request; ``assemble`` turns the
 fetched images into the crop.
+
+A source also says how ``build`` makes it from the command line: :meth:`TileSource.add_arguments` adds its
+options to an argument group of its own (``build --help`` lists it under the source's name) and
+:meth:`TileSource.from_args` builds it from the parsed options. Sources are found by name in
+:data:`datasets_tools.sources.SOURCES`; adding one is one module with its class plus one
+``register_source`` line in ``datasets_tools/sources/__init__.py`` (or, for a source of your own, that call
+in a script that then runs ``datasets_tools.cli.main``).
 """
 
 from __future__ import annotations
 
+import argparse
 import http.client
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
@@ -53,6 +61,8 @@ class TileSource(ABC):
     name: str = ""
     #: whether fetched bytes go to the disk cache (a local pyramid is read in place)
     cacheable: bool = True
+    #: what ``build --help`` says about this source above its options (kept as written: wrap it yourself)
+    cli_help: str = ""
 
     def __init__(self, zoom: int, size: int) -> None:
         if not 0 <= zoom <= 23:
@@ -61,6 +71,20 @@ class TileSource(ABC):
             raise ValueError(f"crop size must be positive, got {size}")
         self.zoom = zoom
         self.size = size
+
+    @classmethod
+    def add_arguments(cls, group) -> None:
+        """Add this source's ``build`` options to ``group`` (argparse's ``add_argument``; the group is titled
+        with the source's name). A flag that another source declares too (``--user-agent``,
+        ``--attribution``) must mean the same and have the same default there: it is parsed once and
+        listed once, with each source's help. This default adds none."""
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, zoom: int, size: int) -> TileSource:
+        """The source for ``build``'s parsed ``args`` (they hold the options :meth:`add_arguments` added),
+        made for ``zoom`` and crop ``size`` (``--zoom``, ``--size``); a missing or bad option is a one-line
+        ``ValueError``. This default is ``cls(zoom, size)``."""
+        return cls(zoom, size)
 
     @abstractmethod
     def requests_for(self, lat: float, lon: float, maptype: str) -> list[TileRequest]:
@@ -103,6 +127,17 @@ class TileSource(ABC):
     @property
     def attribution(self) -> str:
         return ""
+
+
+def add_user_agent(group, help: str) -> None:  # noqa: A002 - argparse's name
+    """``--user-agent UA``, the option the HTTP sources share (each with its own ``help``)."""
+    group.add_argument("--user-agent", metavar="UA", help=help)
+
+
+def add_attribution(group, help: str = "attribution text recorded in meta.json") -> None:  # noqa: A002
+    """``--attribution TEXT`` (default empty), the option the sources without an attribution of their own
+    share."""
+    group.add_argument("--attribution", default="", metavar="TEXT", help=help)
 
 
 #: a body that ended before its Content-Length, a chunked transfer cut off, a body that does not

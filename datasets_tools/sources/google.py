@@ -24,6 +24,23 @@ MAX_SIDE = 640  # the Static API's largest size at scale 1 or 2
 
 class GoogleStaticSource(TileSource):
     name = "google"
+    cli_help = f"""Google Maps Static API; the key is read from ${KEY_ENV} and never written anywhere.
+The logo band is removed by requesting PX extra rows above and below and cropping them."""
+
+    @classmethod
+    def add_arguments(cls, group) -> None:
+        group.add_argument("--google-endpoint", metavar="URL", help="Static API endpoint (default: the official one)")
+        group.add_argument("--google-scale", type=int, default=1, metavar="1|2",
+                           help="image scale, 2 = twice the pixels (default: %(default)s)")
+        group.add_argument("--google-margin", type=int, default=30, metavar="PX",
+                           help="rows requested above and below and cut off, for the logo (default: %(default)s)")
+        group.add_argument("--google-style", default="", metavar="STYLE",
+                           help="map style, several joined by '|style=' (default: none)")
+
+    @classmethod
+    def from_args(cls, args, zoom: int, size: int) -> GoogleStaticSource:
+        return cls(zoom, size, endpoint=args.google_endpoint or DEFAULT_ENDPOINT, scale=args.google_scale,
+                   margin=args.google_margin, style=args.google_style)
 
     def __init__(self, zoom: int, size: int, endpoint: str = DEFAULT_ENDPOINT, scale: int = 1, margin: int = 30,
                  style: str = "", key_env: str = KEY_ENV) -> None:

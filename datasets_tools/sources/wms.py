@@ -12,11 +12,28 @@ import numpy as np
 import requests
 
 from ..tiles import TILE_SIZE
-from .base import TileRequest, TileSource, check_http_url, http_get
+from .base import TileRequest, TileSource, add_attribution, add_user_agent, check_http_url, http_get
 
 
 class WMSSource(TileSource):
     name = "wms"
+    cli_help = """OGC WMS 1.3.0 GetMap in EPSG:3857 (open orthophoto services); {maptype} allowed in --layers."""
+
+    @classmethod
+    def add_arguments(cls, group) -> None:
+        group.add_argument("--wms-url", metavar="URL", help="the service's GetMap URL")
+        group.add_argument("--layers", metavar="L", help="LAYERS, may hold {maptype}")
+        group.add_argument("--wms-styles", default="", metavar="S", help="STYLES (default: the layers' own)")
+        group.add_argument("--wms-format", default="image/png", metavar="FMT", help="FORMAT (default: %(default)s)")
+        add_user_agent(group, "identifying User-Agent (default: agplace)")
+        add_attribution(group)
+
+    @classmethod
+    def from_args(cls, args, zoom: int, size: int) -> WMSSource:
+        if not args.wms_url:
+            raise ValueError("--source wms needs --wms-url URL and --layers L")
+        return cls(zoom, size, args.wms_url, args.layers or "", styles=args.wms_styles, fmt=args.wms_format,
+                   user_agent=args.user_agent or "agplace", attribution=args.attribution)
 
     def __init__(self, zoom: int, size: int, url: str, layers: str, styles: str = "", fmt: str = "image/png",
                  user_agent: str = "agplace", attribution: str = "") -> None:

@@ -6,6 +6,7 @@ A crop is mosaicked from the 256 px tiles around its centre (:func:`datasets_too
 
 from __future__ import annotations
 
+import json
 import math
 import string
 from abc import abstractmethod
@@ -17,7 +18,8 @@ import numpy as np
 import requests
 
 from ..tiles import TILE_SIZE, crop_centered, crop_origins, crop_tile_ranges, global_pixel
-from .base import FetchError, TileRequest, TileSource, check_http_url, http_get
+from .base import (FetchError, TileRequest, TileSource, add_attribution, add_user_agent, check_http_url,
+                   http_get)
 from .crop_requests import TileGridRequests
 
 
@@ -87,6 +89,20 @@ class XYZSource(_MosaicSource):
     """
 
     name = "xyz"
+    cli_help = """TEMPLATE holds {z} {x} {y} and may hold {maptype}. The provider's terms of use must allow
+this use: many public tile servers forbid bulk downloads. Identify yourself in --user-agent."""
+
+    @classmethod
+    def add_arguments(cls, group) -> None:
+        group.add_argument("--url", metavar="TEMPLATE", help="URL template")
+        add_user_agent(group, "identifying User-Agent (required)")
+        add_attribution(group)
+
+    @classmethod
+    def from_args(cls, args, zoom: int, size: int) -> XYZSource:
+        if not args.url:
+            raise ValueError("--source xyz needs --url TEMPLATE")
+        return cls(zoom, size, args.url, args.user_agent or "", attribution=args.attribution)
 
     def __init__(self, zoom: int, size: int, url: str, user_agent: str, attribution: str = "",
                  maptype_names: Mapping[str, str] | None = None) -> None:
@@ -118,11 +134,31 @@ class XYZSource(_MosaicSource):
         return self._attribution
 
 
+def _synthtown_attribution(tiles: Path) -> str:
+    """A synthtown's attribution when the pyramid ``tiles`` is a synthtown's, else empty."""
+    try:
+        return json.loads((Path(tiles).parent / "synthtown.json").read_text()).get("attribution", "")
+    except (OSError, ValueError):
+        return ""
+
+
 class LocalSource(_MosaicSource):
     """A local pyramid ``<tiles>/<maptype>/{z}/{x}/{y}.png`` (synthtown's, or your own), read in place."""
 
     name = "local"
     cacheable = False
+    cli_help = """DIR holds a <maptype>/{z}/{x}/{y}.png pyramid per map type (synthtown's tiles/), read in place."""
+
+    @classmethod
+    def add_arguments(cls, group) -> None:
+        group.add_argument("--tiles", type=Path, metavar="DIR", help="the pyramid folder")
+        add_attribution(group, "attribution text recorded in meta.json (default: a synthtown's own)")
+
+    @classmethod
+    def from_args(cls, args, zoom: int, size: int) -> LocalSource:
+        if not args.tiles:
+            raise ValueError("--source local needs --tiles DIR")
+        return cls(zoom, size, args.tiles, attribution=args.attribution or _synthtown_attribution(args.tiles))
 
     def __init__(self, zoom: int, size: int, tiles: Path | str, attribution: str = "") -> None:
         super().__init__(zoom, size)
