@@ -156,6 +156,19 @@ def selected_frames(cfg: BuildConfig, result: ReadResult) -> list[FrameRecord]:
     return frames
 
 
+def check_source(cfg: BuildConfig, source: TileSource) -> None:
+    """Raise :class:`BuildError` unless ``source`` was made for ``cfg``'s zoom and crop size: the source
+    fetches and crops at its own, while meta.json, the tiles' provenance and the check of tiles already
+    written take ``cfg``'s (what ``build`` and its dry-run plan both refuse, before anything is fetched)."""
+    name = source.name or type(source).__name__
+    differ = [f"{what} {mine} in the build config, {theirs} in the {name} source"
+              for what, mine, theirs in (("zoom", cfg.zoom, source.zoom), ("size", cfg.size, source.size))
+              if int(mine) != int(theirs)]
+    if differ:
+        raise BuildError(f"tile source and build disagree: {'; '.join(differ)} (make both with the same zoom "
+                         "and size)")
+
+
 def make_grid(frames: list[FrameRecord], stride: float, margin: float) -> Grid:
     """A regular UTM grid over the drives' bounding box plus ``margin``, row-major from the north-west,
     in the first frame's zone; positions by ``utm.to_latlon`` on arrays (the same values as point by point)."""
@@ -327,6 +340,7 @@ def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: Fetc
     Raises :class:`BuildError` for bad input or a folder holding another build's dataset (without
     ``cfg.force``), :class:`datasets_tools.files.FolderLocked` while another build writes into it."""
     out = Path(cfg.out)
+    check_source(cfg, source)
     frames = selected_frames(cfg, result)
     out.mkdir(parents=True, exist_ok=True)
     with OutputLock(out, "build") as lock:

@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .build import GRID_DIR, BuildConfig, BuildError, Grid, _param_changes, build_params, make_grid, selected_frames
+from .build import (GRID_DIR, BuildConfig, BuildError, Grid, _param_changes, build_params, check_source, make_grid,
+                    selected_frames)
 from .fetch import Fetcher
 from .frames import FrameRecord, ReadResult
 from .sources.base import TileSource
@@ -190,6 +191,7 @@ def plan_build(cfg: BuildConfig, result: ReadResult, source: TileSource, cache_d
     :class:`BuildError` for the input ``build`` would refuse."""
     t0 = time.perf_counter()
     out = Path(cfg.out)
+    check_source(cfg, source)
     frames = selected_frames(cfg, result)
     train, test = split_counts(frames, cfg.train_ratio)
     grid = make_grid(frames, cfg.grid_stride, cfg.grid_margin) if cfg.grid_stride else None

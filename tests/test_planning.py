@@ -268,8 +268,10 @@ def test_dry_run_counts_and_touches_nothing(synthtown_tiny, tmp_path, no_request
     assert (sat.on_disk, road.on_disk) == (len(lat) - 1, len(lat) - 1)
     assert sat.requests == len(_tiles_for_crop(pts[3]["lat"], pts[3]["lon"], 20, 320))
     assert sat.available == sat.requests and sat.missing == 0 and plan.param_changes == []
-    # another zoom: the dry run says the build would be refused
-    plan = plan_build(_cfg(synthtown_tiny, out, grid_stride=25.0, zoom=19), res, local, None)
+    # another zoom (config and source both at 19, as `--zoom 19` makes them): the dry run says the build
+    # would be refused
+    plan = plan_build(_cfg(synthtown_tiny, out, grid_stride=25.0, zoom=19), res,
+                      LocalSource(19, 320, synthtown_tiny / "tiles"), None)
     assert any("zoom" in c for c in plan.param_changes) and "--force" in plan.summary()
     assert _listing(tmp_path) == before
 

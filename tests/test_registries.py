@@ -1,6 +1,6 @@
 """Tile sources and dataset readers found by name: a source and a reader defined only here (one class or
 function plus its registration) build a dataset through the CLI; the built-in sources' options parse as
-before."""
+before; a source and a build config that disagree on zoom or size are refused before anything is fetched."""
 
 from __future__ import annotations
 
@@ -13,10 +13,12 @@ import cv2
 import numpy as np
 import pytest
 
+from datasets_tools.build import BuildConfig, BuildError, build
 from datasets_tools.cli import _make_source, build_parser
 from datasets_tools.cli import main as cli_main
-from datasets_tools.fetch import decode_image
+from datasets_tools.fetch import FetchPolicy, decode_image
 from datasets_tools.frames import SkippedFrame
+from datasets_tools.plan import plan_build
 from datasets_tools.readers import READERS, read_frames, reader_options, register_reader
 from datasets_tools.readers._common import RawFrame, finish
 from datasets_tools.sources import (SOURCES, GoogleStaticSource, LocalSource, TileRequest, TileSource, WMSSource,
@@ -75,9 +77,23 @@ class SolidSource(TileSource):
         return {"name": self.name, "rgb": list(self.rgb), "zoom": self.zoom}
 
 
+class FixedZoomSolid(SolidSource):
+    """A source that serves one zoom only, whatever ``--zoom`` says."""
+
+    name = "solid-z18"
+
+    @classmethod
+    def add_arguments(cls, group) -> None:
+        pass
+
+    @classmethod
+    def from_args(cls, args, zoom: int, size: int) -> FixedZoomSolid:
+        return cls(18, size)
+
+
 @pytest.fixture
 def toys(tmp_path):
-    """The toy reader and source registered (and removed again), and a raw log for the reader."""
+    """The toy reader and sources registered (and removed again), and a raw log for the reader."""
     rows = [("a", k, 49.0 + 1e-5 * k, 8.43) for k in range(6)] + [("b", 0, 49.001, 8.431), ("b", 1, "", "")]
     root = tmp_path / "raw"
     root.mkdir()
@@ -85,9 +101,11 @@ def toys(tmp_path):
         csv.writer(fh).writerows([("seq", "frame", "lat", "lon"), *rows])
     register_reader("toy", read_toy)
     register_source(SolidSource)
+    register_source(FixedZoomSolid)
     yield root
     READERS.unregister("toy")
     SOURCES.unregister("solid")
+    SOURCES.unregister("solid-z18")
 
 
 def test_a_reader_registered_here_is_found_by_name(toys):
@@ -155,6 +173,33 @@ def test_a_source_registered_here_builds_a_dataset_through_the_cli(toys, tmp_pat
     assert text.count("--attribution TEXT  ") == 1 and "also --attribution (listed under source local)" in text
     for name in ("local", "xyz", "google", "wms"):
         assert f"\nsource {name}:\n" in text
+
+
+def test_zoom_or_size_disagreeing_with_the_source_is_refused_before_fetching(toys, tmp_path, capsys):
+    res = read_toy(toys)
+    out, cache = tmp_path / "ag", tmp_path / "cache"
+    cfg = BuildConfig(dataset="toy", root=toys, out=out, maptypes=["satellite"], zoom=20, size=64)
+    for source, says in ((SolidSource(19, 64), "zoom 20 in the build config, 19 in the solid source"),
+                         (SolidSource(20, 32), "size 64 in the build config, 32 in the solid source")):
+        with pytest.raises(BuildError, match=says):
+            build(cfg, res, source, FetchPolicy(), cache, progress=False, log=lambda *a: None)
+        with pytest.raises(BuildError, match=says):
+            plan_build(cfg, res, source, cache)
+    with pytest.raises(BuildError, match=r"zoom 20 in the build config, 18 in the solid source; size 64 in the build "
+                                         r"config, 256 in the solid source"):
+        build(cfg, res, SolidSource(18, 256), FetchPolicy(), cache, progress=False, log=lambda *a: None)
+    assert not out.exists() and not cache.exists()
+    # through the CLI: a source that ignores --zoom is one line, exit 2, nothing written
+    args = ["build", "--dataset", "toy", "--root", str(toys), "--out", str(out), "--source", "solid-z18",
+            "--zoom", "20", "--size", "64", "--quiet"]
+    for extra in ([], ["--dry-run"]):
+        assert cli_main(args + extra) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and "zoom 20 in the build config, 18 in the solid-z18 source" in err
+    assert not out.exists()
+    # agreeing, it builds
+    assert cli_main(args[:-5] + ["--zoom", "18", "--size", "64", "--quiet"]) == 0
+    assert json.loads((out / "meta.json").read_text())["zoom"] == 18
 
 
 def test_built_in_sources_from_their_options(tmp_path, monkeypatch):
