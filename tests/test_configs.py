@@ -1,0 +1,127 @@
+"""The shipped configs: every combination train.py accepts resolves (as ``train.py fit --config ...
+--print_config`` prints it) and builds a model whose widths agree, the two paper datasets share all but
+their own facts, eval.py's YAML reader of the data section sees what the CLI resolves, and each file that
+is applied over another states only what it changes."""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import inspect
+import io
+import sys
+from pathlib import Path
+from unittest import mock
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
+DATASETS = ("synthtown.yaml", "kitti360_ag.yaml", "nuscenes_ag.yaml")
+"""The top-level configs train.py takes alone."""
+OVERRIDES = {"synthtown_long.yaml": "synthtown.yaml"}
+"""The top-level configs passed after another one: file -> the config it goes after."""
+ABLATIONS = tuple(sorted(f"ablations/{p.name}" for p in (CONFIGS / "ablations").glob("*.yaml")))
+PAPER = ("kitti360_ag.yaml", "nuscenes_ag.yaml")
+PAPER_OWN = {"data.root", "model.voxel_size", "trainer.default_root_dir", "trainer.logger.init_args.save_dir"}
+"""What one paper dataset config states for itself; everything else comes from their common base."""
+
+
+def combinations() -> list[tuple[str, ...]]:
+    """Every config combination that train.py accepts: each dataset config alone and with each ablation,
+    and each override after its config."""
+    out = [(d,) for d in DATASETS] + [(d, a) for d in DATASETS for a in ABLATIONS]
+    return out + [(base, o) for o, base in OVERRIDES.items()]
+
+
+@functools.cache
+def resolve(*configs: str) -> dict:
+    """The config that ``train.py fit --config A --config B ... --print_config`` prints, as a dict."""
+    import train
+
+    args = ["fit", *[a for c in configs for a in ("--config", str(CONFIGS / c))], "--print_config"]
+    out = io.StringIO()
+    with mock.patch.object(sys, "argv", ["train.py"]), contextlib.redirect_stdout(out):
+        with pytest.raises(SystemExit) as e:
+            train.main(args)
+    assert e.value.code in (0, None), f"{configs}: exit status {e.value.code}"
+    return yaml.safe_load(out.getvalue())
+
+
+def flatten(d, prefix: str = "") -> dict:
+    """{"a.b.c": leaf} of a nested mapping (lists and None are leaves; a dotted key is split like nesting)."""
+    if not isinstance(d, dict):
+        return {prefix: d}
+    if not d and prefix:
+        return {prefix: d}
+    out = {}
+    for k, v in d.items():
+        out.update(flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def raw(name: str) -> dict:
+    return yaml.safe_load((CONFIGS / name).read_text()) or {}
+
+
+def test_every_top_level_config_is_a_dataset_config_or_an_override():
+    assert {p.name for p in CONFIGS.glob("*.yaml")} == set(DATASETS) | set(OVERRIDES)
+
+
+@pytest.mark.parametrize("configs", combinations(), ids="+".join)
+def test_every_combination_resolves(configs):
+    cfg = resolve(*configs)
+    assert cfg["model"]["ground"]["class_path"] and cfg["data"]["root"] and cfg["trainer"]["max_epochs"]
+
+
+def test_paper_datasets_differ_only_in_their_own_facts():
+    for ablation in ((), *((a,) for a in ABLATIONS)):
+        kitti, nuscenes = (flatten(resolve(d, *ablation)) for d in PAPER)
+        assert set(kitti) == set(nuscenes)
+        assert {k for k in kitti if kitti[k] != nuscenes[k]} == PAPER_OWN, ablation
+    assert resolve("kitti360_ag.yaml")["model"]["voxel_size"] == 0.5  # the official KITTI-360 downsampling
+    assert resolve("nuscenes_ag.yaml")["model"]["voxel_size"] == 2.0  # the official nuScenes quantisation
+
+
+def _build_model(model_section: dict):
+    """The AGPlaceModule of a resolved config's model section (built as LightningCLI builds it)."""
+    from jsonargparse import ArgumentParser
+
+    from agplace.module import AGPlaceModule
+
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_class_arguments(AGPlaceModule, "model", fail_untyped=False, sub_configs=True)
+    return parser.instantiate(parser.parse_object({"model": model_section})).model
+
+
+@pytest.mark.parametrize("configs", [c for c in combinations() if c[-1] not in OVERRIDES], ids="+".join)
+def test_every_combination_builds_its_model_and_its_widths_agree(configs):
+    from agplace.sparse.voxelize import feature_width
+
+    module = _build_model(resolve(*configs)["model"])
+    g = module.ground
+    img, vox = g.image_backbone, g.voxel_backbone
+    assert vox.in_channels == feature_width(module.hparams.voxel_features)
+    if g.fusion is not None:
+        assert g.fusion.channels_2d == tuple(img.level_channels)
+        assert g.fusion.channels_3d == tuple(vox.level_channels)
+        assert g.fusion.dim == g.embedding_dim
+    if g.stage2 is not None:
+        assert (g.stage2.channels_2d, g.stage2.channels_3d) == (img.out_channels, vox.out_channels)
+        assert g.stage2.out_dim == g.embedding_dim
+        assert g.stage2.fusion_dim == (g.fusion.dim if g.fusion is not None else None)
+    assert module.aerial.out_channels == g.embedding_dim
+
+
+@pytest.mark.parametrize("name", DATASETS)
+def test_eval_reads_the_data_section_the_cli_resolves(name):
+    """eval.py's baseline without a checkpoint reads the `data` entry of the YAML itself, without jsonargparse
+    (agplace.evaluation.loading.data_config): each dataset config must state its data section where that
+    reader finds it."""
+    from agplace.data import AGDataModule
+    from agplace.evaluation.loading import data_config
+
+    defaults = {k: p.default for k, p in inspect.signature(AGDataModule).parameters.items()
+                if p.default is not inspect.Parameter.empty}
+    assert {**defaults, **data_config([str(CONFIGS / name)], [])} == resolve(name)["data"]
