@@ -21,10 +21,34 @@ from .diagnostics import TrainingDiagnostics
 from .evaluation import recall_at_k
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
 from .mining import HardNegativeMiner
+from .models.ground import CONFIG_KEY as GROUND_KEY
 from .resume import KEY as RESUME_KEY
 from .resume import apply_training_state, training_state
 from .sparse import voxelize
 from .sparse.voxelize import feature_width
+
+
+def check_wiring(ground: nn.Module, aerial: nn.Module, voxel_size: float, voxel_features) -> None:
+    """What the module's own arguments and its two models must agree on, refused at construction with the
+    values and the config key to change (the ground model checks its own parts: ``GroundModel``)."""
+    backbone = getattr(ground, "voxel_backbone", None)
+    width = feature_width(voxel_features)
+    if backbone is not None and getattr(backbone, "in_channels", width) != width:
+        raise ValueError(f"model.voxel_features {list(voxel_features)} give {width} channels but the voxel "
+                         f"backbone's in_channels is {backbone.in_channels}: set "
+                         f"{GROUND_KEY}.voxel_backbone.init_args.in_channels to {width} (or change "
+                         "model.voxel_features)")
+    fusion = getattr(ground, "fusion", None)
+    if getattr(fusion, "grid", 1) > 1 and abs(fusion.voxel_size - voxel_size) > 1e-9:
+        raise ValueError(f"the fusion manifold's grid is placed with voxel_size {fusion.voxel_size} but the "
+                         f"module voxelises at {voxel_size} (model.voxel_size): set "
+                         f"{GROUND_KEY}.fusion.init_args.voxel_size to {voxel_size}")
+    ours = getattr(ground, "embedding_dim", getattr(ground, "out_channels", None))
+    theirs = getattr(aerial, "out_channels", None)
+    if ours is not None and theirs is not None and ours != theirs:
+        raise ValueError(f"the ground descriptors are {ours} wide but the aerial descriptors {theirs}: set "
+                         f"each aerial encoder's out_dim (model.aerial.init_args.encoders.<maptype>.init_args."
+                         f"out_dim) to {ours} (or the ground model's width, {GROUND_KEY}.embedding_dim)")
 
 
 class AGPlaceModule(pl.LightningModule):
@@ -81,15 +105,7 @@ class AGPlaceModule(pl.LightningModule):
                              f"{type(ground).__name__} has none")
         if warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps}")
-        backbone = getattr(ground, "voxel_backbone", None)
-        width = feature_width(voxel_features)
-        if backbone is not None and getattr(backbone, "in_channels", width) != width:
-            raise ValueError(f"voxel_features {list(voxel_features)} give {width} channels but the voxel backbone's "
-                             f"in_channels is {backbone.in_channels}: make them agree (e.g. in_channels: {width})")
-        fusion = getattr(ground, "fusion", None)
-        if getattr(fusion, "grid", 1) > 1 and abs(fusion.voxel_size - voxel_size) > 1e-9:
-            raise ValueError(f"the fusion manifold's grid is placed with voxel_size {fusion.voxel_size} but the "
-                             f"module voxelises at {voxel_size}: make them agree")
+        check_wiring(ground, aerial, voxel_size, voxel_features)
         self.save_hyperparameters(ignore=["ground", "aerial", "loss"])
         self.ground = ground
         self.aerial = aerial

@@ -125,3 +125,47 @@ def test_eval_reads_the_data_section_the_cli_resolves(name):
     defaults = {k: p.default for k, p in inspect.signature(AGDataModule).parameters.items()
                 if p.default is not inspect.Parameter.empty}
     assert {**defaults, **data_config([str(CONFIGS / name)], [])} == resolve(name)["data"]
+
+
+# ----- what must agree across the module's arguments and its models is refused at construction --------------
+def _small_models(in_channels: int = 1, aerial_width: int = 256):
+    from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2
+    from agplace.models import VoxelBackbone
+
+    img, vox = ImageBackbone(), VoxelBackbone(in_channels=in_channels, planes=(8, 16, 24))
+    ground = GroundModel(img, vox, FusionManifold(img.level_channels, vox.level_channels),
+                         Stage2(img.out_channels, vox.out_channels))
+    return ground, AerialModel({"roadmap": AerialEncoder(out_dim=aerial_width)})
+
+
+def test_module_refuses_voxel_features_the_backbone_does_not_take():
+    from agplace.module import AGPlaceModule
+
+    with pytest.raises(ValueError, match=r"model.voxel_features \['ones', 'position'\] give 4 channels but the voxel "
+                                         r"backbone's in_channels is 1: set model.ground.init_args.voxel_backbone."
+                                         r"init_args.in_channels to 4"):
+        AGPlaceModule(*_small_models(in_channels=1), voxel_features=("ones", "position"))
+    assert AGPlaceModule(*_small_models(in_channels=4), voxel_features=("ones", "position"))
+
+
+def test_module_refuses_aerial_descriptors_of_another_width():
+    from agplace.module import AGPlaceModule
+
+    with pytest.raises(ValueError, match="ground descriptors are 256 wide but the aerial descriptors 128: set each "
+                                         r"aerial encoder's out_dim \(model.aerial.init_args.encoders.<maptype>."
+                                         r"init_args.out_dim\) to 256"):
+        AGPlaceModule(*_small_models(aerial_width=128))
+
+
+def test_a_mismatch_in_a_config_is_one_error_line(tmp_path, capsys):
+    """train.py with the demo config and the paper's one voxel feature: one line, exit status 2, naming the key."""
+    import train
+
+    with mock.patch.object(sys, "argv", ["train.py"]), pytest.raises(SystemExit) as e:
+        train.main(["fit", "--config", str(CONFIGS / "synthtown.yaml"), "--model.voxel_features", "[ones]",
+                    "--data.root", str(tmp_path / "absent"), "--trainer.default_root_dir", str(tmp_path),
+                    "--trainer.logger", "false"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("error: ") and "in_channels is 4" in err
+    assert "set model.ground.init_args.voxel_backbone.init_args.in_channels to 1" in err

@@ -340,14 +340,30 @@ def test_ablations_give_256_d_descriptors(fusion, stage2):
 
 
 def test_ground_model_wiring_errors():
+    """Each width that must match another is refused at construction, naming both values and the key."""
     img, vox = ImageBackbone(), VoxelBackbone(planes=PLANES)
     fm = FusionManifold(img.level_channels, vox.level_channels)
-    with pytest.raises(ValueError, match="fusion_dim=None"):
-        GroundModel(img, vox, None, Stage2(256, 64))
-    with pytest.raises(ValueError, match="channels_3d"):
-        GroundModel(img, vox, FusionManifold(img.level_channels, (64, 128, 256)), None)
-    with pytest.raises(ValueError, match="stage2 widths"):
-        GroundModel(img, vox, fm, Stage2(256, 256))
+    key = "model.ground.init_args."
+    cases = [
+        ((FusionManifold((64, 128), PLANES[:2]), None), r"channels_2d \[64, 128\] .* \[64, 128, 256\]: set "
+         + key + r"fusion.init_args.channels_2d to \[64, 128, 256\]"),
+        ((FusionManifold(img.level_channels, (64, 128, 256)), None), r"channels_3d \[64, 128, 256\] .* "
+         r"\[16, 32, 64\]: set " + key + r"fusion.init_args.channels_3d to \[16, 32, 64\]"),
+        ((FusionManifold(img.level_channels, PLANES, dim=128), None), "dim 128 .* embedding_dim 256: set "
+         + key + "fusion.init_args.dim to 256"),
+        ((fm, Stage2(128, 64)), "channels_2d 128 .* out_channels 256 .*: set " + key
+         + "stage2.init_args.channels_2d to 256"),
+        ((fm, Stage2(256, 256)), "channels_3d 256 .* out_channels 64 .*: set " + key
+         + "stage2.init_args.channels_3d to 64"),
+        ((fm, Stage2(256, 64, out_dim=128)), "out_dim 128 .* embedding_dim 256: set " + key
+         + "stage2.init_args.out_dim to 256"),
+        ((None, Stage2(256, 64)), "fusion_dim is 256: set " + key + "stage2.init_args.fusion_dim to null"),
+        ((fm, Stage2(256, 64, fusion_dim=None)), "fusion_dim None .* dim 256 .*: set " + key
+         + "stage2.init_args.fusion_dim to 256"),
+    ]
+    for (fusion, stage2), message in cases:
+        with pytest.raises(ValueError, match=message):
+            GroundModel(img, vox, fusion, stage2)
     model = GroundModel(img, vox, fm, None)
     with pytest.raises(ValueError, match="voxels.batch_size"):
         model(images(3), voxelize([cloud(0), cloud(1)], 0.5))

@@ -33,6 +33,9 @@ from agplace.models.stage2 import Stage2
 from agplace.models.voxel_backbone import VoxelBackbone, VoxelBackboneOutput
 from agplace.sparse import SparseTensor
 
+CONFIG_KEY = "model.ground.init_args"
+"""Where a :class:`GroundModel`'s arguments sit in a train.py config; its wiring errors name keys under it."""
+
 
 @dataclass
 class GroundOutput:
@@ -134,39 +137,58 @@ class GroundModel(nn.Module):
             voxel_backbone.pool.p.requires_grad_(False)
 
     def _check_wiring(self) -> None:
+        """Widths that one part states and another must match, refused at construction: each error names
+        both values and the config key to change (under :data:`CONFIG_KEY`)."""
         img, vox, fusion, stage2 = self.image_backbone, self.voxel_backbone, self.fusion, self.stage2
+        key = CONFIG_KEY
         if fusion is not None:
             if fusion.channels_2d != tuple(img.level_channels):
                 raise ValueError(
-                    f"fusion.channels_2d {fusion.channels_2d} differs from the image backbone's "
-                    f"level_channels {tuple(img.level_channels)}"
+                    f"the fusion manifold's channels_2d {list(fusion.channels_2d)} differ from the image "
+                    f"backbone's level widths {list(img.level_channels)}: set "
+                    f"{key}.fusion.init_args.channels_2d to {list(img.level_channels)}"
                 )
             if fusion.channels_3d != tuple(vox.level_channels):
                 raise ValueError(
-                    f"fusion.channels_3d {fusion.channels_3d} differs from the voxel backbone's "
-                    f"level_channels {tuple(vox.level_channels)}"
+                    f"the fusion manifold's channels_3d {list(fusion.channels_3d)} differ from the voxel "
+                    f"backbone's level widths (its planes) {list(vox.level_channels)}: set "
+                    f"{key}.fusion.init_args.channels_3d to {list(vox.level_channels)}"
                 )
             if fusion.dim != self.embedding_dim:
-                raise ValueError(f"fusion.dim {fusion.dim} differs from embedding_dim {self.embedding_dim}")
+                raise ValueError(
+                    f"the fusion manifold's dim {fusion.dim} differs from the ground model's embedding_dim "
+                    f"{self.embedding_dim}: set {key}.fusion.init_args.dim to {self.embedding_dim} "
+                    f"(or {key}.embedding_dim to {fusion.dim})"
+                )
         if stage2 is None:
             return
-        if stage2.channels_2d != img.out_channels or stage2.channels_3d != vox.out_channels:
+        if stage2.channels_2d != img.out_channels:
             raise ValueError(
-                f"stage2 widths ({stage2.channels_2d}, {stage2.channels_3d}) differ from the backbones' "
-                f"out_channels ({img.out_channels}, {vox.out_channels})"
+                f"stage 2's channels_2d {stage2.channels_2d} differs from the image backbone's out_channels "
+                f"{img.out_channels} (its last level): set {key}.stage2.init_args.channels_2d to "
+                f"{img.out_channels}"
+            )
+        if stage2.channels_3d != vox.out_channels:
+            raise ValueError(
+                f"stage 2's channels_3d {stage2.channels_3d} differs from the voxel backbone's out_channels "
+                f"{vox.out_channels} (its last plane, or lateral_dim with top_down): set "
+                f"{key}.stage2.init_args.channels_3d to {vox.out_channels}"
             )
         if stage2.out_dim != self.embedding_dim:
             raise ValueError(
-                f"stage2.out_dim {stage2.out_dim} differs from embedding_dim {self.embedding_dim}"
+                f"stage 2's out_dim {stage2.out_dim} differs from the ground model's embedding_dim "
+                f"{self.embedding_dim}: set {key}.stage2.init_args.out_dim to {self.embedding_dim}"
             )
         if fusion is None and stage2.injects:
             raise ValueError(
-                "without stage 1 there is no e_fuse to inject: build stage2 with fusion_dim=None"
+                f"without stage 1 (fusion: null) there is no e_fuse to inject, but stage 2's fusion_dim is "
+                f"{stage2.fusion_dim}: set {key}.stage2.init_args.fusion_dim to null"
             )
         if fusion is not None and stage2.fusion_dim != fusion.dim:
             raise ValueError(
-                f"stage2.fusion_dim {stage2.fusion_dim} differs from fusion.dim {fusion.dim} "
-                "(stage 2 must inject e_fuse when stage 1 is on)"
+                f"stage 2's fusion_dim {stage2.fusion_dim} differs from the fusion manifold's dim "
+                f"{fusion.dim} (stage 2 injects e_fuse when stage 1 is on): set "
+                f"{key}.stage2.init_args.fusion_dim to {fusion.dim}"
             )
 
     def _unit(self, x: Tensor) -> Tensor:
