@@ -69,6 +69,4 @@ trainer:
   logger:
     class_path: pytorch_lightning.loggers.CSVLogger
     init_args: {save_dir: runs/synthtown, name: logs}
-  callbacks:
-    - class_path: pytorch_lightning.callbacks.ModelCheckpoint
-      init_args: {monitor: val/R@1, mode: max, save_top_k: 1, save_last: true, filename: "best-{epoch}-{step}"}
+  callbacks: trainer/checkpoint.yaml

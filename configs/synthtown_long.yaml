@@ -8,5 +8,4 @@ trainer:
   max_time: "00:01:00:00"
   default_root_dir: runs/synthtown-long
   logger:
-    class_path: pytorch_lightning.loggers.CSVLogger
-    init_args: {save_dir: runs/synthtown-long, name: logs}
+    init_args: {save_dir: runs/synthtown-long}

@@ -1,7 +1,8 @@
 """The shipped configs: every combination train.py accepts resolves (as ``train.py fit --config ...
 --print_config`` prints it) and builds a model whose widths agree, the two paper datasets share all but
 their own facts, eval.py's YAML reader of the data section sees what the CLI resolves, and each file that
-is applied over another states only what it changes."""
+is applied over another states only what it changes. Widths that disagree are refused when the model is
+built, naming the key to set."""
 
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ OVERRIDES = {"synthtown_long.yaml": "synthtown.yaml"}
 ABLATIONS = tuple(sorted(f"ablations/{p.name}" for p in (CONFIGS / "ablations").glob("*.yaml")))
 PAPER = ("kitti360_ag.yaml", "nuscenes_ag.yaml")
 PAPER_OWN = {"data.root", "model.voxel_size", "trainer.default_root_dir", "trainer.logger.init_args.save_dir"}
-"""What one paper dataset config states for itself; everything else comes from their common base."""
+"""Where the two paper dataset configs differ; all else is the same (model and trainer: one base)."""
 
 
 def combinations() -> list[tuple[str, ...]]:
@@ -127,7 +128,76 @@ def test_eval_reads_the_data_section_the_cli_resolves(name):
     assert {**defaults, **data_config([str(CONFIGS / name)], [])} == resolve(name)["data"]
 
 
-# ----- what must agree across the module's arguments and its models is refused at construction --------------
+# ----- each file applied over another states only what it changes ---------------------------------------
+_ABSENT = object()
+
+
+def _at(cfg: dict, dotted: str):
+    for part in dotted.split("."):
+        if not isinstance(cfg, dict) or part not in cfg:
+            return _ABSENT
+        cfg = cfg[part]
+    return cfg
+
+
+@pytest.mark.parametrize("configs", [c for c in combinations() if len(c) == 2], ids="+".join)
+def test_an_override_file_states_only_what_differs(configs):
+    """An ablation or override restates nothing its config already resolves to (no_stage1.yaml once
+    restated all of stage 2's arguments to change one)."""
+    base, override = configs
+    resolved = resolve(base)
+    same = [k for k, v in flatten(raw(override)).items() if _at(resolved, k) == v]
+    assert not same, f"{override} restates what {base} already resolves to: {same}"
+
+
+def _bases() -> list[str]:
+    return [n for n in DATASETS + tuple(OVERRIDES) if "config" in raw(n)]
+
+
+def test_the_paper_configs_name_the_paper_base():
+    assert set(_bases()) == set(PAPER) and all(raw(n)["config"] == "base/paper.yaml" for n in PAPER)
+
+
+@pytest.mark.parametrize("name", _bases())
+def test_a_config_on_a_base_states_only_its_own_facts(name):
+    """A config that names a base (`config: <file>`) applies it first, then its own keys: a key before
+    `config:` would be overwritten by the base, a section of the base written out as a mapping would
+    replace that whole section, and a key both files state would be stated twice."""
+    own = raw(name)
+    assert next(iter(own)) == "config", f"{name}: `config:` must come first"
+    base = yaml.safe_load(((CONFIGS / name).parent / own.pop("config")).read_text())
+    replaced = [k for k in own if "." not in k and isinstance(own[k], dict) and k in base]
+    assert not replaced, f"{name}: the base's sections {replaced} written out as mappings (use dotted keys)"
+    mine, theirs = flatten(own), flatten(base)
+    twice = [k for k in mine for t in theirs if k == t or t.startswith(k + ".") or k.startswith(t + ".")]
+    assert not twice, f"{name}: states again what its base states: {twice}"
+
+
+VARIANTS = {  # a model file -> (the file it varies, the keys in which they differ)
+    "model/ground_agplace_position.yaml": ("model/ground_agplace.yaml", {
+        "init_args.voxel_backbone.init_args.in_channels"}),
+    "model/ground_agplace_grid.yaml": ("model/ground_agplace.yaml", {
+        "init_args.voxel_backbone.init_args.in_channels", "init_args.fusion.init_args.grid",
+        "init_args.fusion.init_args.grid_half_width", "init_args.fusion.init_args.voxel_size"}),
+    "model/aerial_sat_road_grid.yaml": ("model/aerial_sat_road.yaml", {
+        "init_args.encoders.satellite.init_args.grid", "init_args.encoders.roadmap.init_args.grid"}),
+    "model/loss_agplace_infonce.yaml": ("model/loss_agplace.yaml", {
+        "init_args.contrastive.class_path", "init_args.contrastive.init_args.temperature",
+        "init_args.contrastive.init_args.label_smoothing", "init_args.contrastive.init_args.exclusion_radius",
+        "init_args.beta"}),
+}
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_a_model_variant_differs_from_its_original_only_where_it_says(variant):
+    """A section file cannot be written as another one plus changes (jsonargparse loads it whole), so the
+    variants restate their original: they must keep its widths and everything else they do not change."""
+    original, keys = VARIANTS[variant]
+    a, b = flatten(raw(variant)), flatten(raw(original))
+    assert {k for k in set(a) | set(b) if a.get(k, _ABSENT) != b.get(k, _ABSENT)} == keys
+
+
+# ----- what the module's arguments and its models must agree on is refused at construction --------------
 def _small_models(in_channels: int = 1, aerial_width: int = 256):
     from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2
     from agplace.models import VoxelBackbone
@@ -141,9 +211,9 @@ def _small_models(in_channels: int = 1, aerial_width: int = 256):
 def test_module_refuses_voxel_features_the_backbone_does_not_take():
     from agplace.module import AGPlaceModule
 
-    with pytest.raises(ValueError, match=r"model.voxel_features \['ones', 'position'\] give 4 channels but the voxel "
-                                         r"backbone's in_channels is 1: set model.ground.init_args.voxel_backbone."
-                                         r"init_args.in_channels to 4"):
+    message = (r"model.voxel_features \['ones', 'position'\] give 4 channels but the voxel backbone's "
+               r"in_channels is 1: set model.ground.init_args.voxel_backbone.init_args.in_channels to 4")
+    with pytest.raises(ValueError, match=message):
         AGPlaceModule(*_small_models(in_channels=1), voxel_features=("ones", "position"))
     assert AGPlaceModule(*_small_models(in_channels=4), voxel_features=("ones", "position"))
 
@@ -151,14 +221,14 @@ def test_module_refuses_voxel_features_the_backbone_does_not_take():
 def test_module_refuses_aerial_descriptors_of_another_width():
     from agplace.module import AGPlaceModule
 
-    with pytest.raises(ValueError, match="ground descriptors are 256 wide but the aerial descriptors 128: set each "
-                                         r"aerial encoder's out_dim \(model.aerial.init_args.encoders.<maptype>."
-                                         r"init_args.out_dim\) to 256"):
+    message = (r"ground descriptors are 256 wide but the aerial descriptors 128: set each aerial encoder's "
+               r"out_dim \(model.aerial.init_args.encoders.<maptype>.init_args.out_dim\) to 256")
+    with pytest.raises(ValueError, match=message):
         AGPlaceModule(*_small_models(aerial_width=128))
 
 
 def test_a_mismatch_in_a_config_is_one_error_line(tmp_path, capsys):
-    """train.py with the demo config and the paper's one voxel feature: one line, exit status 2, naming the key."""
+    """train.py with the demo config and the paper's one voxel feature: one line, status 2, naming the key."""
     import train
 
     with mock.patch.object(sys, "argv", ["train.py"]), pytest.raises(SystemExit) as e:

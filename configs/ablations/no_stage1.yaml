@@ -3,5 +3,4 @@ model:
     init_args:
       fusion: null
       stage2:
-        class_path: agplace.models.Stage2
-        init_args: {channels_2d: 256, channels_3d: 256, fusion_dim: null, out_dim: 256}
+        init_args: {fusion_dim: null}   # the dataset config's stage 2, without the charts that inject e_fuse

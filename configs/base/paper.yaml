@@ -1,0 +1,32 @@
+# The paper's recipe (its official settings; README, "Training"), shared by the configs of the real
+# datasets (kitti360_ag.yaml, nuscenes_ag.yaml). Each of them names this file with `config: base/paper.yaml`
+# and states only its own facts: its data section, voxel size and run folder. Not a config to train with
+# alone (it has no data section).
+# Mining: 10 hard negatives from 1000 candidates refreshed every 4000 queries, none within 25 m; Adam 1e-5
+# (image + fusion, aerial) / 1e-4 (voxel); validation recall within 25 m. For ImageNet initialisation put
+# torchvision's resnet18 weights file in the torch hub cache (or pass a path) and set
+# model.ground.init_args.image_backbone.init_args.weights / the aerial encoders' weights.
+seed_everything: 0
+model:
+  ground: ../model/ground_agplace.yaml
+  aerial: ../model/aerial_sat_road.yaml
+  loss: ../model/loss_agplace.yaml
+  n_candidates: 1000
+  refresh_every: 4000
+  n_negatives: 10
+  exclusion_radius: 25.0
+  lr_image: 1.0e-5
+  lr_voxel: 1.0e-4
+  lr_aerial: 1.0e-5
+  eval_threshold: 25.0
+trainer:
+  accelerator: auto
+  devices: auto
+  max_epochs: 40
+  precision: 32-true          # "16-mixed" on GPU halves memory for the 2D branches
+  gradient_clip_val: 1.0
+  log_every_n_steps: 50
+  logger:
+    class_path: pytorch_lightning.loggers.CSVLogger
+    init_args: {name: logs}   # save_dir: the dataset config's run folder
+  callbacks: ../trainer/checkpoint.yaml
