@@ -5,7 +5,7 @@ takes one :class:`agplace.contract.LossBatch` and returns {"loss": total, <term>
 Paper (``papers/001``) section 3.5: eq. 13 is a binary cross-entropy over descriptor pairs whose logit is the
 Euclidean descriptor distance (label 0 for a pair of places closer than 10 m, 1 for one farther than 25 m),
 eq. 14 sums it over four domain pairings, eq. 15 is a hard-negative triplet loss, eq. 16 combines them as
-``alpha * L_MVMM + L_triplet``. Numbers follow the official implementation (ARCHITECTURE.md section 5): pairs
+``alpha * L_MVMM + L_triplet``. Numbers follow the official implementation (docs/architecture.md section 3): pairs
 between 10 m and 25 m are left out, each MVMM term is weighted 0.01, the triplet margin is 0.1.
 
 Positions are metric (UTM easting/northing or any local metric frame). Pass them as float64 or as local

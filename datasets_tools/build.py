@@ -1,6 +1,6 @@
 """``datasets_tools build``: a raw driving log + a tile source -> an aerial-ground (AG) dataset.
 
-Writes (ARCHITECTURE.md §4) ``manifest.csv``, ``meta.json`` and ``aerial/<maptype>/<seq>/<frame>.png``;
+Writes (docs/architecture.md section 2) ``manifest.csv``, ``meta.json`` and ``aerial/<maptype>/<seq>/<frame>.png``;
 with ``grid`` also ``aerial_grid.csv`` and ``aerial/<maptype>/_grid/<id>.png``; ``failures.csv`` when
 something could not be fetched and ``skipped_frames.csv`` for frames the reader rejected. Tiles already
 written are kept (a rerun resumes); fetched source tiles live in a cache keyed by the request.

@@ -1,6 +1,6 @@
 """Readers and writers for the KITTI-360 raw file formats (poses, OXTS, timestamps, calibration).
 
-Layout (ARCHITECTURE.md §4), relative to a dataset root::
+Layout (docs/architecture.md section 2), relative to a dataset root::
 
     data_2d_raw/<seq>/image_00/data_rect/<frame:010>.png     + image_00/timestamps.txt
     data_3d_raw/<seq>/velodyne_points/data/<frame:010>.bin   + velodyne_points/timestamps.txt

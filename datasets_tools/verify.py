@@ -1,4 +1,4 @@
-"""``datasets_tools verify``: check an AG dataset against the contract of ARCHITECTURE.md §4.
+"""``datasets_tools verify``: check an AG dataset against the contract of docs/architecture.md section 2.
 
 Every listed file present and decodable, the schema (:mod:`agplace.common.schema`) complete, coordinates
 plausible (finite, in range, UTM consistent with lat/lon, one UTM zone), every tile made from what

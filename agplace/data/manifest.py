@@ -1,4 +1,4 @@
-"""Reading an aerial-ground (AG) dataset: ``meta.json`` + ``manifest.csv`` (ARCHITECTURE.md §4).
+"""Reading an aerial-ground (AG) dataset: ``meta.json`` + ``manifest.csv`` (docs/architecture.md section 2).
 
 The columns are those of :mod:`agplace.common.schema`, the one definition that datasets_tools writes and
 verifies against; a manifest without ``alt`` or ``yaw`` still loads. Metric positions are the manifest's UTM

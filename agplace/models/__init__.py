@@ -1,4 +1,4 @@
-"""Model components: backbones, fusion, aggregators (see ARCHITECTURE.md section 5)."""
+"""Model components: backbones, fusion, aggregators (see docs/architecture.md section 3)."""
 
 from agplace.models.aerial import AerialEncoder, AerialModel
 from agplace.models.fusion import (

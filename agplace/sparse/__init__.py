@@ -2,7 +2,7 @@
 
 Coordinates are int64 [N, 4] (batch, x, y, z), features float [N, C]; kernel maps come from sorted
 collision-checked 64-bit keys and ``torch.searchsorted`` and are cached on a coordinate manager shared
-by every tensor derived from one input. See ARCHITECTURE.md section 6.
+by every tensor derived from one input. See docs/architecture.md section 4.
 """
 
 from agplace.sparse.blocks import BasicBlock, ECABasicBlock, ECALayer, eca_kernel_size

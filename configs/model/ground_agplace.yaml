@@ -1,4 +1,4 @@
-# AGPlace's ground model (ARCHITECTURE.md section 5): ResNet-18 image branch, MinkFPN-style voxel
+# AGPlace's ground model (docs/architecture.md section 3): ResNet-18 image branch, MinkFPN-style voxel
 # branch, ODE fusion manifold (stage 1), modal-wise fusion (stage 2); e_G = 1.0 e_fuse + 0.1 (e'_2D + e'_3D).
 class_path: agplace.models.GroundModel
 init_args:
