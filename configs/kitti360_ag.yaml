@@ -6,18 +6,9 @@
 # The model, mining, learning rates and trainer are the paper's recipe, configs/base/paper.yaml; this file
 # states what is KITTI360-AG's. After `config:` a section of the base is changed by dotted keys
 # (`trainer.max_epochs: 20`): written out as a mapping (`trainer:` ...) it would replace the base's whole
-# section. The data section is whole here because eval.py reads it from this file.
+# section.
 config: base/paper.yaml
 model.voxel_size: 0.5
 trainer.default_root_dir: runs/kitti360_ag
 trainer.logger.init_args.save_dir: runs/kitti360_ag
-data:
-  root: data/kitti360-ag
-  maptypes: [satellite, roadmap]
-  val_ratio: 0.1
-  image_short_side: 256
-  tile_crop: 256
-  max_range: 100.0
-  batch_size: 16
-  eval_batch_size: 64
-  num_workers: 8
+data.root: data/kitti360-ag

@@ -9,13 +9,4 @@ config: base/paper.yaml
 model.voxel_size: 2.0
 trainer.default_root_dir: runs/nuscenes_ag
 trainer.logger.init_args.save_dir: runs/nuscenes_ag
-data:
-  root: data/nuscenes-ag
-  maptypes: [satellite, roadmap]
-  val_ratio: 0.1
-  image_short_side: 256
-  tile_crop: 256
-  max_range: 100.0
-  batch_size: 16
-  eval_batch_size: 64
-  num_workers: 8
+data.root: data/nuscenes-ag

@@ -31,7 +31,7 @@ import utm
 from tqdm import tqdm
 
 from agplace.common.files import OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
-from agplace.common.schema import MANIFEST_COLUMNS, SCHEMA_VERSION, aerial_column
+from agplace.common.schema import GRID_COLUMNS, GRID_DIR, GRID_FILE, MANIFEST_COLUMNS, SCHEMA_VERSION, aerial_column
 
 from . import __version__
 from . import provenance
@@ -40,7 +40,6 @@ from .frames import FrameRecord, ReadResult
 from .sources.base import TileSource
 from .tiles import metres_per_pixel
 
-GRID_DIR = "_grid"
 
 
 class BuildError(RuntimeError):
@@ -397,11 +396,11 @@ def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord
                 p[aerial_column(maptype)] = ("" if p["id"] in missing
                                              else tile_relpath(maptype, GRID_DIR, p["id"]))
         grid_rows = pts
-        cols = ("id", "row", "col", "lat", "lon", "utm_e", "utm_n", "utm_zone") + tuple(
+        cols = GRID_COLUMNS + tuple(
             aerial_column(m) for m in cfg.maptypes)
-        atomic_write_text(out / "aerial_grid.csv", _csv_text(cols, grid_rows))
+        atomic_write_text(out / GRID_FILE, _csv_text(cols, grid_rows))
     else:
-        (out / "aerial_grid.csv").unlink(missing_ok=True)
+        (out / GRID_FILE).unlink(missing_ok=True)
 
     rows = []
     for f in frames:
@@ -440,7 +439,7 @@ def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord
         "counts": {"frames": report.frames, "train": report.train, "test": report.test,
                    "frames_missing_tiles": len(missing_frames), "skipped_by_reader": len(result.skipped),
                    "grid_points": report.grid_points},
-        "grid": {"stride_m": cfg.grid_stride, "margin_m": cfg.grid_margin, "file": "aerial_grid.csv"}
+        "grid": {"stride_m": cfg.grid_stride, "margin_m": cfg.grid_margin, "file": GRID_FILE}
         if cfg.grid_stride else None,
         "created": _created(),
         "tool_version": __version__,

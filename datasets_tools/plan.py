@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .build import (GRID_DIR, BuildConfig, BuildError, Grid, build_params, check_source, make_grid, param_changes,
-                    selected_frames)
+from agplace.common.schema import GRID_DIR
+
+from .build import BuildConfig, BuildError, Grid, build_params, check_source, make_grid, param_changes, selected_frames
 from .fetch import Fetcher
 from .frames import FrameRecord, ReadResult
 from .sources.base import TileSource

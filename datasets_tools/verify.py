@@ -24,7 +24,7 @@ from pathlib import Path
 import utm
 from tqdm import tqdm
 
-from agplace.common.schema import MANIFEST_COLUMNS, META_KEYS, SCHEMA_VERSION, aerial_column
+from agplace.common.schema import GRID_FILE, MANIFEST_COLUMNS, META_KEYS, SCHEMA_VERSION, aerial_column
 
 from . import provenance
 from .fetch import decode_image
@@ -182,7 +182,7 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
         report.add(f"{man_path}: several UTM zones {sorted(zones)}: metric positives need one")
     grid = meta.get("grid")
     if grid:
-        gpath = out / grid.get("file", "aerial_grid.csv")
+        gpath = out / grid.get("file", GRID_FILE)
         if not gpath.is_file():
             report.add(f"{gpath}: listed in meta.json but missing")
         else:

@@ -17,6 +17,12 @@ MANIFEST_COLUMNS = ("seq", "frame", "split", "timestamp", "lat", "lon", "alt", "
 # what agplace.data loads without: yaw is read when present (NaN otherwise), alt is not read
 OPTIONAL_ON_LOAD = ("alt", "yaw")
 
+# the grid database (build --grid): one row per lattice point, GRID_COLUMNS then one aerial_column per map
+# type; its tiles are aerial/<maptype>/GRID_DIR/<id>.png; meta.json "grid" names the file
+GRID_FILE = "aerial_grid.csv"
+GRID_DIR = "_grid"
+GRID_COLUMNS = ("id", "row", "col", "lat", "lon", "utm_e", "utm_n", "utm_zone")
+
 
 def aerial_column(maptype: str) -> str:
     """The column holding a map type's tile paths (in ``manifest.csv`` and in the grid database)."""

@@ -17,12 +17,13 @@ import os
 from pathlib import Path
 
 from agplace.common.files import atomic_write_text
+from agplace.common.schema import GRID_FILE
 
 from .manifest import DatasetError
 
 log = logging.getLogger(__name__)
 CACHE_NAME = ".agplace-verified.json"
-_ALWAYS = ("meta.json", "manifest.csv", "aerial_grid.csv")
+_ALWAYS = ("meta.json", "manifest.csv", GRID_FILE)
 
 
 def _stamp(paths: list[Path]) -> str:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agplace.common.schema import MANIFEST_COLUMNS, OPTIONAL_ON_LOAD, aerial_column
+from agplace.common.schema import GRID_FILE, MANIFEST_COLUMNS, OPTIONAL_ON_LOAD, aerial_column
 
 REQUIRED_COLUMNS = tuple(c for c in MANIFEST_COLUMNS if c not in OPTIONAL_ON_LOAD)
 SPLITS = ("train", "val", "test")
@@ -153,7 +153,7 @@ def load_grid(dataset: AGDataset) -> list[GridTile]:
     if not grid:
         raise DatasetError(f"{meta_path}: this dataset has no grid database (rebuild it with "
                            "`datasets_tools build ... --grid STRIDE_M`)")
-    path = dataset.root / grid.get("file", "aerial_grid.csv")
+    path = dataset.root / grid.get("file", GRID_FILE)
     if not path.is_file():
         raise DatasetError(f"{path}: grid file missing (named by {meta_path})")
     with path.open(newline="") as f:

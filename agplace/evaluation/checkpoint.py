@@ -32,11 +32,22 @@ def build_from_config(configs: Sequence[str | Path], overrides: Sequence[str] = 
     args = [a for c in configs for a in ("--config", str(c))]
     args += [*overrides, "--trainer.logger", "false", "--trainer.callbacks", "null"]
     try:
-        cli = LightningCLI(AGPlaceModule, AGDataModule, run=False, args=args, save_config_callback=None,
-                           seed_everything_default=0, parser_kwargs={"exit_on_error": False})
+        cli = parse_cli(LightningCLI, args)
     except (argparse.ArgumentError, TypeError) as e:  # an unknown key, a wrong type, a class refusing its values
         raise ValueError(f"{', '.join(str(c) for c in configs)}: {' '.join(str(e).split())}") from None
     return cli.model, cli.datamodule
+
+
+def parse_cli(cli_class, args: Sequence[str]):
+    """``cli_class`` (LightningCLI or a subclass) run on ``args`` alone, without a trainer run. LightningCLI
+    warns when it is given ``args`` while ``sys.argv`` holds other words; here they are eval.py's own
+    options, so that warning is wrong and is silenced."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
+        return cli_class(AGPlaceModule, AGDataModule, run=False, args=list(args), save_config_callback=None,
+                         seed_everything_default=0, parser_kwargs={"exit_on_error": False})
 
 
 def load_weights(module: AGPlaceModule, ckpt: str | Path, configs: Sequence[str | Path] = ()) -> dict:

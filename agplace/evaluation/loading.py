@@ -5,13 +5,14 @@ option or file."""
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import torch
 
 from agplace.data import AGDataModule, load_grid
 
-from .checkpoint import CheckpointMismatch, build_from_config, load_weights
+from .checkpoint import CheckpointMismatch, build_from_config, load_weights, parse_cli
 from .request import EvalError, EvalRequest
 
 
@@ -40,47 +41,34 @@ def load_model(req: EvalRequest):
     return module, dm, ckpt_info
 
 
-def _yaml_section(value, base: Path, what: str) -> dict:
-    """A config's ``data`` entry: a mapping, a class_path/init_args mapping, or a path to a YAML file."""
-    import yaml
-
-    if isinstance(value, str):
-        path = next((q for q in (base / value, Path(value)) if q.is_file()), None)
-        if path is None:
-            raise EvalError(f"{what}: {value} not found")
-        value = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(value, dict):
-        raise EvalError(f"{what}: expected a mapping, got {type(value).__name__}")
-    return dict(value.get("init_args", {})) if "class_path" in value else dict(value)
-
-
 def data_config(configs: list[str], overrides: list[str]) -> dict:
-    """The merged ``data`` section of the training config(s) with ``--data.*`` overrides applied (the
-    baseline needs no model, so ``--model.*`` overrides are ignored)."""
-    import yaml
+    """The ``data`` section the training CLI resolves from the config(s) (base configs, section files and
+    dotted keys included) with the ``--data.*`` overrides applied, without building the model or anything
+    else (the baseline needs no model, so ``--model.*`` overrides are left out)."""
+    from pytorch_lightning.cli import LightningCLI
 
-    data: dict = {}
+    class _ParseOnly(LightningCLI):
+        def instantiate_classes(self) -> None:  # the resolved config is all that is wanted
+            pass
+
     for c in configs:
-        path = Path(c)
-        if not path.is_file():
+        if not Path(c).is_file():
             raise EvalError(f"{c}: config file not found")
-        cfg = yaml.safe_load(path.read_text()) or {}
-        if "data" in cfg:
-            data.update(_yaml_section(cfg["data"], path.parent, f"{c}: data"))
-    i = 0
+    data_args, i = [], 0
     while i < len(overrides):
         arg = overrides[i]
-        if "=" in arg:
-            key, value = arg.split("=", 1)
-            i += 1
-        else:
-            key, value = arg, overrides[i + 1] if i + 1 < len(overrides) else None
-            i += 2
-        if key.startswith("--data."):
-            if value is None:
-                raise EvalError(f"{key} needs a value")
-            data[key[len("--data."):]] = yaml.safe_load(value)
-    return data
+        step = 1 if "=" in arg else 2
+        if arg.startswith("--data."):
+            if step == 2 and i + 1 >= len(overrides):
+                raise EvalError(f"{arg} needs a value")
+            data_args += overrides[i:i + step]
+        i += step
+    args = [a for c in configs for a in ("--config", str(c))] + data_args
+    try:
+        cli = parse_cli(_ParseOnly, args)
+    except (argparse.ArgumentError, TypeError, ValueError) as e:
+        raise EvalError(f"{', '.join(map(str, configs))}: {' '.join(str(e).split())}") from None
+    return cli.config["data"].as_dict()
 
 
 def load_data(req: EvalRequest) -> AGDataModule:
