@@ -143,6 +143,25 @@ class AGPlaceModule(pl.LightningModule):
                             "GroundOutput (agplace.contract)")
         return out
 
+    def describe_ground_drops(self, images: torch.Tensor, points: list[torch.Tensor],
+                              drops: tuple[str, ...] = ("none",)) -> dict[str, GroundOutput]:
+        """{drop: :meth:`describe_ground` ``(images, points, drop)``} for every drop in ``drops``. The clouds
+        are voxelised once, and a ground model with ``forward_drops`` (AGPlace's) runs each backbone once
+        per batch (eval mode: the outputs equal one :meth:`describe_ground` per drop)."""
+        bad = [d for d in drops if d not in ("none", "image", "lidar")]
+        if bad:
+            raise ValueError(f"unknown drop {bad[0]!r}; choose none, image or lidar")
+        if not (hasattr(self.ground, "forward_drops") and set(self._ground_inputs) == {"images", "voxels"}):
+            return {d: self.describe_ground(images, points, d) for d in drops}
+        if self.ground.training:
+            raise RuntimeError("describe_ground_drops shares the backbones' passes: call it in eval mode")
+        outs = self.ground.forward_drops(images, self.voxelize(points), tuple(drops))
+        for o in outs.values():
+            if not isinstance(o, GroundOutput):
+                raise TypeError(f"ground model {type(self.ground).__name__}.forward_drops returned "
+                                f"{type(o).__name__}, not a GroundOutput (agplace.contract)")
+        return outs
+
     def ground_descriptors(self, batch: dict) -> GroundOutput:
         return self.describe_ground(batch["image"], batch["points"])
 

@@ -124,6 +124,39 @@ def test_recall_matches_metrics_function(full_report, tiny_checkpoint, ag_tiny):
     assert both["thresholds"]["25"]["recall"] == pytest.approx(rec)
 
 
+def test_drops_in_one_pass_equal_one_pass_per_drop(tiny_checkpoint, ag_tiny):
+    """Evaluation describes every sensor failure from one pass of each backbone per batch (Table 2's rows);
+    each drop's descriptors are exactly those of a pass of its own, under the test-time symmetries too."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from agplace.data import collate
+    from agplace.evaluation.checkpoint import build_from_config, load_weights
+    from agplace.evaluation.extract import ground_descriptors, ground_descriptors_by_drop
+
+    module, dm = build_from_config([CFG], ["--data.root", str(ag_tiny), "--data.image_short_side", "48",
+                                           "--data.tile_resize", "64"])
+    load_weights(module, tiny_checkpoint)
+    dm.setup("test")
+    loader = DataLoader(dm.ground("test"), 8, collate_fn=collate)
+    drops = ("none", "image", "lidar")
+    joint = ground_descriptors_by_drop(module, loader, drops, progress=False, symmetries=(0, 3), bird_eye=True)
+    for d in drops:
+        alone = ground_descriptors(module, loader, d, progress=False, symmetries=(0, 3), bird_eye=True)
+        np.testing.assert_array_equal(joint[d], alone)
+    assert not np.allclose(joint["none"], joint["image"]) and not np.allclose(joint["none"], joint["lidar"])
+    batch = next(iter(loader))
+    one = module.describe_ground_drops(batch["image"], batch["points"], ("lidar",))
+    assert set(one) == {"lidar"}
+    torch.testing.assert_close(one["lidar"].descriptor, module.describe_ground(batch["image"], batch["points"],
+                                                                               "lidar").descriptor, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="unknown drop"):
+        module.describe_ground_drops(batch["image"], batch["points"], ("camera",))
+    module.train()
+    with pytest.raises(RuntimeError, match="eval mode"):
+        module.describe_ground_drops(batch["image"], batch["points"], drops)
+
+
 def _fails(capsys, argv) -> str:
     with pytest.raises(SystemExit) as e:
         agp_eval.main(argv)

@@ -42,34 +42,49 @@ def _join(parts: list[torch.Tensor]) -> torch.Tensor:
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1) / len(parts) ** 0.5
 
 
-@torch.no_grad()
 def ground_descriptors(module: AGPlaceModule, loader: DataLoader, drop: str = "none", progress: bool = True,
                        desc: str = "ground", symmetries: Sequence[int] = (0,), bird_eye: bool = False) -> np.ndarray:
     """Ground descriptors [N, D x len(symmetries)] float32 of every query in ``loader`` (row i = dataset
-    index i).
+    index i) with sensor failure ``drop``; :func:`ground_descriptors_by_drop` with one drop."""
+    return ground_descriptors_by_drop(module, loader, (drop,), progress, desc, symmetries, bird_eye)[drop]
 
-    drop: ``"image"`` zeroes the camera, ``"lidar"`` empties the cloud (the paper's Table 2 sensor failure).
+
+@torch.no_grad()
+def ground_descriptors_by_drop(module: AGPlaceModule, loader: DataLoader, drops: Sequence[str] = ("none",),
+                               progress: bool = True, desc: str = "ground", symmetries: Sequence[int] = (0,),
+                               bird_eye: bool = False) -> dict[str, np.ndarray]:
+    """{drop: ground descriptors [N, D x len(symmetries)] float32} of every query in ``loader`` (row i =
+    dataset index i), all drops from one pass over the loader (:meth:`AGPlaceModule.describe_ground_drops`:
+    each backbone sees a batch once; the descriptors equal one pass per drop).
+
+    drops: ``"none"``; ``"image"`` zeroes the camera, ``"lidar"`` empties the cloud (the paper's Table 2
+        sensor failure).
     symmetries: the test-time symmetries of the (north-up) cloud and its image, see the module docstring;
         (0,) = none.
     bird_eye: the images are bird's-eye rasters in the tile's frame (``data.camera_view: bev``), turned as
         tiles are (:func:`agplace.data.datasets.dihedral_image`).
     """
-    if drop not in DROPS:
-        raise ValueError(f"unknown drop {drop!r}; choose one of {DROPS}")
+    drops = tuple(drops)
+    bad = [d for d in drops if d not in DROPS]
+    if bad or not drops or len(set(drops)) != len(drops):
+        raise ValueError(f"drops must be distinct names out of {DROPS}, got {list(drops)}")
     symmetries = _check_symmetries(symmetries)
     module.eval()
-    out: np.ndarray | None = None
+    out: dict[str, np.ndarray] = {}
     for batch in tqdm(loader, desc=desc, disable=not progress, leave=False):
         images = batch["image"].to(module.device)
-        parts = []
+        parts: dict[str, list[torch.Tensor]] = {d: [] for d in drops}
         for k in symmetries:
             points = [dihedral_points(p, k) for p in batch["points"]] if k else batch["points"]
-            parts.append(module.describe_ground(dihedral_image(images, k, bird_eye), points, drop).descriptor)
-        d = _join(parts).float().cpu().numpy()
-        if out is None:
-            out = np.zeros((len(loader.dataset), d.shape[1]), np.float32)
-        out[batch["index"].numpy()] = d
-    if out is None:
+            for d, o in module.describe_ground_drops(dihedral_image(images, k, bird_eye), points, drops).items():
+                parts[d].append(o.descriptor)
+        idx = batch["index"].numpy()
+        for d in drops:
+            joined = _join(parts[d]).float().cpu().numpy()
+            if d not in out:
+                out[d] = np.zeros((len(loader.dataset), joined.shape[1]), np.float32)
+            out[d][idx] = joined
+    if not out:
         raise ValueError("no ground queries to describe (empty split)")
     return out
 

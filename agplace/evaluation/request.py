@@ -110,7 +110,7 @@ class EvalRequest:
         _choice("--embedding", self.embedding, EMBEDDINGS)
         _choice("--backend", self.backend, BACKENDS)
         _choice("--index", self.index, INDEXES)
-        self.drop = list(self.drop)
+        self.drop = list(dict.fromkeys(self.drop))  # asked twice, scored once
         for d in self.drop:
             _choice("--drop", d, DROPS)
         if not self.drop or not self.thresholds or not self.ks:

@@ -23,7 +23,7 @@ from agplace.data import GroundDataset, TileDataset, collate
 from agplace.common.files import atomic_write_text
 
 from .baseline import check_baseline_drops, geometric_rows, table_rows
-from .extract import aerial_descriptors, fuse_aerial, ground_descriptors
+from .extract import aerial_descriptors, fuse_aerial, ground_descriptors_by_drop
 from .loading import database_items, load_data, load_model, model_maptype_sets, split_queries
 from .metrics import average_recall_over_pairs, recall_table_from_index
 from .plots import embed_2d, embedding_plot, recall_curve, retrieval_examples
@@ -132,9 +132,9 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
     aerial = aerial_descriptors(module, _loader(TileDataset(proto.db_items, needed, dm.tile_tf), bs, workers), needed,
                                 req.progress, desc=f"aerial ({req.database})", symmetries=symmetries)
     ground_ds = GroundDataset(queries, dm.image_tf, dm.point_tf)
-    ground = {d: ground_descriptors(module, _loader(ground_ds, bs, workers), d, req.progress, desc=f"ground, drop {d}",
-                                    symmetries=symmetries, bird_eye=dm.image_tf.bird_eye)
-              for d in req.drop}
+    ground = ground_descriptors_by_drop(module, _loader(ground_ds, bs, workers), tuple(req.drop), req.progress,
+                                        desc=f"ground ({', '.join(SENSORS[d] for d in req.drop)})",
+                                        symmetries=symmetries, bird_eye=dm.image_tf.bird_eye)
     rows, csv_rows, tables = _score(req, module, proto, aerial, ground, sets)
     first_label, first_drop = next(iter(sets)), req.drop[0]  # the figures show the first asked for
     first = tables[(first_label, first_drop)]

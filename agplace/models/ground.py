@@ -212,6 +212,27 @@ class GroundModel(nn.Module):
         parts = {f.name: getattr(both, f.name) for f in fields(GroundOutput)}
         return GroundOutput(**{k: v[:b] for k, v in parts.items()}), GroundOutput(**{k: v[b:] for k, v in parts.items()})
 
+    def forward_drops(self, images: Tensor, voxels: SparseTensor, drops: tuple[str, ...]) -> dict[str, GroundOutput]:
+        """{drop: forward with that sensor failed} for drops out of ``none``, ``image`` (camera zeroed,
+        :func:`drop_image`), ``lidar`` (cloud emptied, :func:`drop_lidar`), each field [B, embedding_dim].
+
+        Each backbone runs once on the real input and once on the failed one where a drop asks for it, and
+        the decoders once per drop: in eval mode every output equals ``forward`` on that drop's input
+        (evaluation of Table 2's rows in one pass)."""
+        self._check_batch(images, voxels)
+        maps = {}
+        if {"none", "lidar"} & set(drops):
+            maps["real"] = self.image_backbone(images)
+        if "image" in drops:
+            maps["failed"] = self.image_backbone(drop_image(images))
+        vox = {}
+        if {"none", "image"} & set(drops):
+            vox["real"] = self.voxel_backbone(voxels)
+        if "lidar" in drops:
+            vox["failed"] = self.voxel_backbone(drop_lidar(voxels))
+        inputs = {"none": ("real", "real"), "image": ("failed", "real"), "lidar": ("real", "failed")}
+        return {d: self._decode(maps[inputs[d][0]], vox[inputs[d][1]]) for d in drops}
+
     def _decode(self, maps_2d: list[Tensor], vox: VoxelBackboneOutput) -> GroundOutput:
         """Stage 1, stage 2 and the descriptor from the image maps and the voxel backbone's output."""
         e_fuse = None
