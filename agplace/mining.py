@@ -5,17 +5,101 @@ Nothing here is stored with a dataset (positives for evaluation are radius queri
 negatives come from a cache of descriptors of random aerial tiles, refreshed as training moves on, the
 way the official AGPlace code mines them (1000 random tiles, refreshed every 4000 queries, the 10 nearest in
 descriptor space among those farther than 25 m from the query).
+
+The miner is a component chosen in the config (``model.miner``), like the ground model and the loss: the
+config names a factory (:class:`MinerFactory`, shipped: :class:`HardNegativeMining`) that holds the
+settings, and the training module calls its ``build`` once the training database is known (``on_fit_start``)
+to get the :class:`Miner` it mines with.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["HardNegativeMiner"]
+__all__ = ["HardNegativeMiner", "HardNegativeMining", "Miner", "MinerFactory"]
+
+
+@runtime_checkable
+class Miner(Protocol):
+    """What :class:`agplace.module.AGPlaceModule` needs from a built miner: ``training_step`` mines the
+    negatives of each batch, :mod:`agplace.resume` saves and restores the miner's state in checkpoints."""
+
+    def mine(self, query_desc: Tensor, query_xy: Tensor) -> Tensor:
+        """Negatives of a batch: query descriptors [B, C] (detached, on the model's device) and metric
+        positions [B, 2] (float64, CPU) -> LongTensor [B, K] of training-database indices (K fixed per
+        run), none of them the query's own place."""
+        ...
+
+    def state_dict(self) -> dict:
+        """What a resumed run needs to mine as the uninterrupted run would; tensors, ints, floats, lists and
+        dicts only (checkpoints load weights-only)."""
+        ...
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict`'s output into a miner just built on the same database."""
+        ...
+
+
+@runtime_checkable
+class MinerFactory(Protocol):
+    """What ``model.miner`` names: the settings, and ``build`` to make the :class:`Miner` once the
+    training database is known. ``build`` is left unannotated on purpose: jsonargparse checks a
+    ``class_path`` against this signature and would require equal annotations; unannotated, a ``build``
+    whose parameters are named ``db_xy`` and ``embed`` passes whatever its annotations."""
+
+    def build(self, db_xy, embed):
+        """``db_xy``: [Nd, 2] metric positions (float64 numpy array) of the training database;
+        ``embed(indices: LongTensor [n]) -> Tensor [n, C]``: aerial descriptors of those tiles (eval mode, no
+        gradient; costly, call it on a sample). Returns a :class:`Miner` of indices into ``db_xy``."""
+        ...
+
+
+def _check_settings(n_candidates, refresh_every, n_negatives, exclusion_radius, n_near, near_band) -> None:
+    """The mining settings' ranges, refused with the values (shared by the factory and the miner)."""
+    counts = {"n_candidates": n_candidates, "refresh_every": refresh_every, "n_negatives": n_negatives,
+              "n_near": n_near}
+    wrong = [f"{k}={v!r}" for k, v in counts.items() if isinstance(v, bool) or not isinstance(v, (int, np.integer))]
+    if wrong:
+        raise TypeError(f"mining counts must be integers, got {', '.join(wrong)}")
+    if n_candidates < 1 or refresh_every < 1 or n_negatives < 1:
+        raise ValueError(
+            f"n_candidates, refresh_every and n_negatives must be >= 1, got {n_candidates}, "
+            f"{refresh_every}, {n_negatives}"
+        )
+    if n_near < 0 or not near_band > 0:
+        raise ValueError(f"n_near must be >= 0 and near_band positive, got {n_near} and {near_band}")
+    if not exclusion_radius >= 0:
+        raise ValueError(f"exclusion_radius must be >= 0, got {exclusion_radius}")
+
+
+class HardNegativeMining:
+    """The paper's mining as a config component (``model.miner``): holds the settings of
+    :class:`HardNegativeMiner` (the same names and meaning; the defaults are the official ones) and checks
+    them when the config is read, not at the first training step. ``build(db_xy, embed)`` returns the
+    miner."""
+
+    def __init__(self, n_candidates: int = 1000, refresh_every: int = 4000, n_negatives: int = 10,
+                 exclusion_radius: float = 25.0, seed: int = 0, n_near: int = 0, near_band: float = 15.0) -> None:
+        _check_settings(n_candidates, refresh_every, n_negatives, exclusion_radius, n_near, near_band)
+        self.n_candidates, self.refresh_every, self.n_negatives = int(n_candidates), int(refresh_every), int(n_negatives)
+        self.exclusion_radius, self.seed = float(exclusion_radius), int(seed)
+        self.n_near, self.near_band = int(n_near), float(near_band)
+
+    def build(self, db_xy, embed):
+        """A :class:`HardNegativeMiner` on ``db_xy`` [Nd, 2] with ``embed`` (see :class:`MinerFactory`)."""
+        return HardNegativeMiner(db_xy, embed, n_candidates=self.n_candidates, refresh_every=self.refresh_every,
+                                 n_negatives=self.n_negatives, exclusion_radius=self.exclusion_radius,
+                                 seed=self.seed, n_near=self.n_near, near_band=self.near_band)
+
+    def __repr__(self) -> str:
+        return (f"HardNegativeMining(n_candidates={self.n_candidates}, refresh_every={self.refresh_every}, "
+                f"n_negatives={self.n_negatives}, exclusion_radius={self.exclusion_radius}, seed={self.seed}, "
+                f"n_near={self.n_near}, near_band={self.near_band})")
 
 
 def _as_xy(name: str, xy: Tensor | np.ndarray) -> np.ndarray:
@@ -71,15 +155,7 @@ class HardNegativeMiner:
         xy = _as_xy("db_xy", db_xy)
         if len(xy) == 0:
             raise ValueError("db_xy is empty: the aerial database has no tiles")
-        if n_candidates < 1 or refresh_every < 1 or n_negatives < 1:
-            raise ValueError(
-                f"n_candidates, refresh_every and n_negatives must be >= 1, got {n_candidates}, "
-                f"{refresh_every}, {n_negatives}"
-            )
-        if n_near < 0 or not near_band > 0:
-            raise ValueError(f"n_near must be >= 0 and near_band positive, got {n_near} and {near_band}")
-        if exclusion_radius < 0:
-            raise ValueError(f"exclusion_radius must be >= 0, got {exclusion_radius}")
+        _check_settings(n_candidates, refresh_every, n_negatives, exclusion_radius, n_near, near_band)
         if not callable(embed):
             raise TypeError("embed must be a callable indices -> descriptors")
         self.db_xy = torch.from_numpy(xy.copy())  # [Nd, 2] float64, CPU

@@ -1,8 +1,9 @@
 """The LightningModule: AGPlace training (MVMM + triplet over mined hard negatives) and validation recall.
 
-Components are injected (ground model, aerial model, loss), so configs pick classes, not string switches.
-Training: each query's positive is the tile centred on its own GNSS position; negatives are mined from a
-cache of random training tiles (:class:`agplace.mining.HardNegativeMiner`). Validation: ground
+Components are injected (ground model, aerial model, loss, hard-negative miner), so configs pick classes,
+not string switches. Training: each query's positive is the tile centred on its own GNSS position;
+negatives come from the miner the config's factory builds on the training frames (default: the paper's,
+:class:`agplace.mining.HardNegativeMining`, a cache of random training tiles). Validation: ground
 descriptors of the validation queries are searched among the aerial descriptors of the validation
 frames; R@1/5/10 at ``eval_threshold`` metres are logged as ``val/R@1`` ... (gathered over ranks). The
 test split is evaluated the same way (``test/R@K``) by ``train.py test``.
@@ -21,7 +22,7 @@ from .contract import GroundOutput, LossBatch, ground_inputs
 from .diagnostics import TrainingDiagnostics
 from .evaluation import recall_at_k
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
-from .mining import HardNegativeMiner
+from .mining import HardNegativeMining, Miner, MinerFactory
 from .models.ground import CONFIG_KEY as GROUND_KEY
 from .models.ground import drop_image, drop_lidar
 from .resume import KEY as RESUME_KEY
@@ -63,22 +64,24 @@ class AGPlaceModule(pl.LightningModule):
         loss: any loss of the contract, ``loss(LossBatch) -> {"loss": total, <term>: ...}``; every term is
             logged as ``train/<term>`` (default :class:`AGPlaceLoss`: MVMM(10 m, 25 m, 0.01) + triplet(0.1),
             alpha 1).
+        miner: the hard-negative mining, a :class:`~agplace.mining.MinerFactory` whose ``build(train_xy,
+            embed)`` gives the :class:`~agplace.mining.Miner` at the start of fit (kept as ``self.mining``;
+            the built miner is ``self.miner``, saved in checkpoints by :mod:`agplace.resume`); default
+            :class:`~agplace.mining.HardNegativeMining` with the official settings (1000 candidates
+            refreshed every 4000 queries, 10 negatives, none within 25 m).
         voxel_size / voxel_features: voxelisation of the clouds (on the model's device).
-        n_candidates / refresh_every / n_negatives / exclusion_radius: hard-negative mining
-            (official: 1000, 4000, 10, 25 m).
         lr_image: image branch, fusion and stage-2 (official 1e-5); lr_voxel: voxel backbone (1e-4);
             lr_aerial: aerial model (1e-5).
         eval_threshold / ks: validation recall at K within this distance (25 m; 1, 5, 10).
         warmup_steps / cosine_schedule: a linear learning-rate warm-up over the first steps, then (with
             ``cosine_schedule``) a cosine decay to zero at the last training step; off by default (the paper
             trains at constant rates).
-        n_near_negatives / near_band: per query, this many more negatives drawn at random from the training
-            tiles between ``exclusion_radius`` and ``exclusion_radius + near_band`` metres away (the miner's
-            ``n_near``): the same street just beyond the radius, which the random candidate cache seldom
-            holds (0: off, the paper's mining).
         sensor_dropout: probability that a training query loses one sensor (the camera zeroed or the cloud
             emptied, each half of the time, as eval's ``--drop`` does), so that each branch must carry the
             place on its own and a failing sensor at test time is a condition seen in training (0: off).
+        sensor_dropout_seed: seed of the sensor-dropout generator, the module's own (the miner seeds its
+            own draws). Default 1: the seed it had when it was the mining seed (0) + 1, so runs trained
+            before the miner became a component keep their numbers.
         camera_only_weight: weight of a second contrastive term on each training query's camera-only
             descriptor (its LiDAR failed, :meth:`GroundModel.forward_with_camera_only`: the image maps are
             shared, only stage 1 and stage 2 run twice) against the same positives and mined tiles; queries
@@ -91,14 +94,17 @@ class AGPlaceModule(pl.LightningModule):
     """
 
     def __init__(self, ground: nn.Module, aerial: nn.Module, loss: nn.Module | None = None,
-                 voxel_size: float = 0.5, voxel_features: tuple[str, ...] = ("ones",), n_candidates: int = 1000,
-                 refresh_every: int = 4000, n_negatives: int = 10, exclusion_radius: float = 25.0,
-                 lr_image: float = 1e-5, lr_voxel: float = 1e-4, lr_aerial: float = 1e-5, weight_decay: float = 0.0,
-                 eval_threshold: float = 25.0, ks: tuple[int, ...] = (1, 5, 10), mining_seed: int = 0,
-                 warmup_steps: int = 0, cosine_schedule: bool = False, sensor_dropout: float = 0.0,
-                 n_near_negatives: int = 0, near_band: float = 15.0, diagnostics: bool = True,
+                 miner: MinerFactory | None = None, voxel_size: float = 0.5,
+                 voxel_features: tuple[str, ...] = ("ones",), lr_image: float = 1e-5, lr_voxel: float = 1e-4,
+                 lr_aerial: float = 1e-5, weight_decay: float = 0.0, eval_threshold: float = 25.0,
+                 ks: tuple[int, ...] = (1, 5, 10), warmup_steps: int = 0, cosine_schedule: bool = False,
+                 sensor_dropout: float = 0.0, sensor_dropout_seed: int = 1, diagnostics: bool = True,
                  camera_only_weight: float = 0.0) -> None:
         super().__init__()
+        miner = miner if miner is not None else HardNegativeMining()
+        if not isinstance(miner, MinerFactory):
+            raise TypeError(f"miner must be a mining factory with build(db_xy, embed) (agplace.mining."
+                            f"MinerFactory), got {type(miner).__name__}")
         if not 0.0 <= sensor_dropout <= 1.0:
             raise ValueError(f"sensor_dropout must lie in [0, 1], got {sensor_dropout}")
         if camera_only_weight < 0:
@@ -113,11 +119,12 @@ class AGPlaceModule(pl.LightningModule):
         if warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps}")
         check_wiring(ground, aerial, voxel_size, voxel_features)
-        self.save_hyperparameters(ignore=["ground", "aerial", "loss"])
+        self.save_hyperparameters(ignore=["ground", "aerial", "loss", "miner"])
         self.ground = ground
         self.aerial = aerial
         self.loss = loss if loss is not None else AGPlaceLoss(MVMMLoss(), TripletLoss())
-        self.miner: HardNegativeMiner | None = None
+        self.mining = miner
+        self.miner: Miner | None = None  # built in on_fit_start, on the training frames
         self._val: dict[int, list] = {0: [], 1: []}
         self.last_eval: dict | None = None  # the last validation's descriptors and recall, for diagnostics
 
@@ -165,11 +172,11 @@ class AGPlaceModule(pl.LightningModule):
         dm = self.trainer.datamodule
         hp = self.hparams
         self._train_xy = torch.as_tensor(dm.train_xy, dtype=torch.float64)
-        self.miner = HardNegativeMiner(dm.train_xy, self._embed_train_tiles, n_candidates=hp.n_candidates,
-                                       refresh_every=hp.refresh_every, n_negatives=hp.n_negatives,
-                                       exclusion_radius=hp.exclusion_radius, seed=hp.mining_seed,
-                                       n_near=hp.n_near_negatives, near_band=hp.near_band)
-        self._sensor_gen = torch.Generator().manual_seed(hp.mining_seed + 1)
+        self.miner = self.mining.build(dm.train_xy, self._embed_train_tiles)
+        if not isinstance(self.miner, Miner):
+            raise TypeError(f"{type(self.mining).__name__}.build returned {type(self.miner).__name__}, which lacks "
+                            "mine, state_dict or load_state_dict (agplace.mining.Miner)")
+        self._sensor_gen = torch.Generator().manual_seed(hp.sensor_dropout_seed)
         # resuming: the miner, generator and random states of the checkpoint (agplace.resume)
         apply_training_state(self, getattr(self, "_resumed_state", None))
         self._resumed_state = None

@@ -28,12 +28,11 @@ model:
   ground: model/ground_agplace_position.yaml
   aerial: model/aerial_sat_road.yaml
   loss: model/loss_agplace_infonce.yaml
+  miner:
+    class_path: agplace.mining.HardNegativeMining
+    init_args: {n_candidates: 200, refresh_every: 160, n_negatives: 2, exclusion_radius: 25.0}
   voxel_size: 1.0
   voxel_features: [ones, position]
-  n_candidates: 200
-  refresh_every: 160
-  n_negatives: 2
-  exclusion_radius: 25.0
   lr_image: 1.0e-4
   lr_voxel: 1.0e-3
   lr_aerial: 1.0e-4

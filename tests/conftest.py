@@ -55,7 +55,8 @@ def ag_tiny(synthtown_tiny: Path, tmp_path_factory) -> Path:
 
 
 TINY_TRAIN_CLI = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--data.batch_size", "4",
-                  "--data.num_workers", "0", "--model.n_candidates", "50", "--model.n_negatives", "2"]
+                  "--data.num_workers", "0", "--model.miner.init_args.n_candidates", "50",
+                  "--model.miner.init_args.n_negatives", "2"]
 
 
 @pytest.fixture(scope="session")

@@ -28,7 +28,8 @@ from datasets_tools.verify import verify
 ROOT = Path(__file__).resolve().parents[1]
 CFG = str(ROOT / "configs/synthtown.yaml")
 SMALL = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--data.batch_size", "4",
-         "--data.num_workers", "0", "--model.n_candidates", "8", "--model.n_negatives", "2",
+         "--data.num_workers", "0", "--model.miner.init_args.n_candidates", "8",
+         "--model.miner.init_args.n_negatives", "2",
          "--trainer.accelerator", "cpu", "--trainer.max_steps", "2", "--trainer.limit_val_batches", "0",
          "--trainer.enable_progress_bar", "false", "--trainer.logger", "false"]
 

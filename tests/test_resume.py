@@ -13,7 +13,7 @@ from pytorch_lightning.callbacks import ModelCheckpoint
 from agplace.checkpoint_io import load_checkpoint
 from agplace.data import AGDataModule
 from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss
-from agplace.mining import HardNegativeMiner
+from agplace.mining import HardNegativeMiner, HardNegativeMining
 from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, \
     VoxelBackbone
 from agplace.module import AGPlaceModule
@@ -31,8 +31,8 @@ def _module() -> AGPlaceModule:
                          Stage2(channels_3d=64, fusion_dim=64, out_dim=64), embedding_dim=64)
     aerial = AerialModel({"satellite": AerialEncoder(out_dim=64), "roadmap": AerialEncoder(out_dim=64)})
     loss = AGPlaceLoss(MVMMLoss(), TripletLoss(), contrastive=InfoNCELoss())
-    return AGPlaceModule(ground, aerial, loss, voxel_features=("ones", "position"), n_candidates=24,
-                         refresh_every=12, n_negatives=2, voxel_size=1.0, lr_image=3e-4, lr_aerial=3e-4,
+    return AGPlaceModule(ground, aerial, loss, HardNegativeMining(n_candidates=24, refresh_every=12, n_negatives=2),
+                         voxel_features=("ones", "position"), voxel_size=1.0, lr_image=3e-4, lr_aerial=3e-4,
                          lr_voxel=1e-3, sensor_dropout=0.3, diagnostics=False)
 
 
@@ -113,7 +113,8 @@ def test_miner_state_round_trip():
 # ------------------------------------------------------------------ train.py --ckpt_path last, failed setups
 ROOT = Path(__file__).resolve().parents[1]
 CLI = ["--data.image_short_side", "32", "--data.tile_resize", "32", "--data.batch_size", "4", "--data.num_workers",
-       "0", "--model.n_candidates", "20", "--model.n_negatives", "2", "--trainer.accelerator", "cpu",
+       "0", "--model.miner.init_args.n_candidates", "20", "--model.miner.init_args.n_negatives", "2",
+       "--trainer.accelerator", "cpu",
        "--trainer.limit_val_batches", "0", "--trainer.enable_progress_bar", "false"]
 
 

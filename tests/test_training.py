@@ -21,12 +21,14 @@ from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundMod
     VoxelBackbone
 from agplace.contract import LossBatch
 from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss
+from agplace.mining import HardNegativeMining
 from agplace.module import AGPlaceModule
 
 ROOT = Path(__file__).resolve().parents[1]
 EPOCHS_TO_LEARN = 6
 SMALL_CLI = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--data.batch_size", "4",
-             "--data.num_workers", "0", "--model.n_candidates", "50", "--model.n_negatives", "2"]
+             "--data.num_workers", "0", "--model.miner.init_args.n_candidates", "50",
+             "--model.miner.init_args.n_negatives", "2"]
 
 
 def _small_module(seed: int = 0) -> AGPlaceModule:
@@ -39,8 +41,8 @@ def _small_module(seed: int = 0) -> AGPlaceModule:
                          Stage2(channels_3d=128, fusion_dim=128, out_dim=128), embedding_dim=128)
     aerial = AerialModel({"satellite": AerialEncoder(out_dim=128), "roadmap": AerialEncoder(out_dim=128)})
     loss = AGPlaceLoss(MVMMLoss(), TripletLoss(), contrastive=InfoNCELoss(), modal_beta=0.5)
-    return AGPlaceModule(ground, aerial, loss, voxel_features=("ones", "position"), n_candidates=100,
-                         refresh_every=80, n_negatives=2, voxel_size=1.0, lr_image=3e-4, lr_aerial=3e-4,
+    return AGPlaceModule(ground, aerial, loss, HardNegativeMining(n_candidates=100, refresh_every=80, n_negatives=2),
+                         voxel_features=("ones", "position"), voxel_size=1.0, lr_image=3e-4, lr_aerial=3e-4,
                          lr_voxel=1e-3, warmup_steps=5, cosine_schedule=True, sensor_dropout=0.2)
 
 

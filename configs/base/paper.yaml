@@ -11,10 +11,9 @@ model:
   ground: ../model/ground_agplace.yaml
   aerial: ../model/aerial_sat_road.yaml
   loss: ../model/loss_agplace.yaml
-  n_candidates: 1000
-  refresh_every: 4000
-  n_negatives: 10
-  exclusion_radius: 25.0
+  miner:
+    class_path: agplace.mining.HardNegativeMining
+    init_args: {n_candidates: 1000, refresh_every: 4000, n_negatives: 10, exclusion_radius: 25.0}
   lr_image: 1.0e-5
   lr_voxel: 1.0e-4
   lr_aerial: 1.0e-5
