@@ -1,11 +1,19 @@
-"""The model and loss contract (agplace.contract): a user's own ground model and loss, defined only in this
-file, train through `train.py fit`; a model is fed only the inputs it reads; every loss returns named terms
-the module logs; late fusion trains and evaluates; the aerial model fuses map types in one place."""
+"""The model, loss and miner contracts (agplace.contract, agplace.mining): a user's own ground model, loss
+and hard-negative miner, defined only in this file, train through `train.py fit`; a model is fed only the
+inputs it reads; every loss returns named terms the module logs; the paper's mining factory builds its
+miner and refuses bad settings when the config is read; late fusion trains and evaluates; the aerial model
+fuses map types in one place."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
+import sys
 from pathlib import Path
+from unittest import mock
+
+import numpy as np
 
 import pytest
 import torch
@@ -16,6 +24,7 @@ from torch import nn
 import agplace.module
 from agplace.contract import GroundOutput, LossBatch, ground_inputs
 from agplace.losses import InfoNCELoss, MVMMLoss, PlainTripletLoss, Sample4GeoLoss, TripletLoss
+from agplace.mining import HardNegativeMiner, HardNegativeMining, Miner, MinerFactory
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = str(ROOT / "configs/synthtown.yaml")
@@ -46,17 +55,66 @@ class ToyLoss(nn.Module):
         return {"loss": trip, "toy_triplet": trip, "toy_norm": batch.ground.descriptor.norm(dim=1).mean().detach()}
 
 
+class FarRandomMiner:
+    """A user's miner (agplace.mining.Miner): k random training tiles farther than ``radius`` from each
+    query, whatever the descriptors; it checks what it is given and counts its calls in its state (so the
+    checkpoint shows them)."""
+
+    def __init__(self, db_xy, k: int, radius: float, seed: int) -> None:
+        self.db_xy = torch.as_tensor(db_xy, dtype=torch.float64)  # [Nd, 2]
+        self.k, self.radius = k, radius
+        self.generator = torch.Generator().manual_seed(seed)
+        self.calls = self.queries = 0
+
+    def mine(self, query_desc: torch.Tensor, query_xy: torch.Tensor) -> torch.Tensor:
+        assert query_desc.dim() == 2 and not query_desc.requires_grad
+        assert query_xy.shape == (len(query_desc), 2) and query_xy.dtype == torch.float64
+        dist = torch.cdist(query_xy, self.db_xy)  # [B, Nd]
+        key = torch.rand(dist.shape, generator=self.generator, dtype=torch.float64).masked_fill(dist <= self.radius, 2.0)
+        out = key.topk(self.k, dim=1, largest=False).indices  # [B, k], random far tiles
+        assert bool((dist.gather(1, out) > self.radius).all())
+        self.calls += 1
+        self.queries += len(query_xy)
+        return out.to(query_desc.device)
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state(), "calls": self.calls, "queries": self.queries}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+        self.calls, self.queries = state["calls"], state["queries"]
+
+
+class FarRandomMining:
+    """The factory a config names for :class:`FarRandomMiner` (agplace.mining.MinerFactory)."""
+
+    def __init__(self, k: int = 2, radius: float = 25.0, seed: int = 0) -> None:
+        self.k, self.radius, self.seed = k, radius, seed
+
+    def build(self, db_xy, embed):
+        return FarRandomMiner(db_xy, self.k, self.radius, self.seed)
+
+
+class NoBuild:
+    def __init__(self, k: int = 2) -> None:
+        self.k = k
+
+
 def _fit(tmp_path: Path, model: dict, steps: int = 2, extra: tuple = ()) -> Path:
     import train
     from conftest import TINY_TRAIN_CLI
 
+    cli = list(TINY_TRAIN_CLI)
+    if "miner" in model:  # the shared options set HardNegativeMining's arguments: not this miner's
+        keep = [i for i in range(0, len(cli), 2) if not cli[i].startswith("--model.miner.")]
+        cli = [a for i in keep for a in cli[i:i + 2]]
     override = tmp_path / "override.yaml"
     # another class than the base config's: its init_args are not carried over (jsonargparse)
     model = {k: dict(v if isinstance(v, dict) else yaml.safe_load(Path(v).read_text()), prior_init_args="discard")
              for k, v in model.items()}
     override.write_text(yaml.safe_dump({"model": model}))
     train.main(["fit", "--config", CFG, "--config", str(override), "--data.root", str(tmp_path.parent / "ag"),
-                *TINY_TRAIN_CLI, *extra, "--trainer.accelerator", "cpu", "--trainer.max_steps", str(steps),
+                *cli, *extra, "--trainer.accelerator", "cpu", "--trainer.max_steps", str(steps),
                 "--trainer.limit_val_batches", "0", "--trainer.enable_progress_bar", "false",
                 "--trainer.log_every_n_steps", "1", "--trainer.default_root_dir", str(tmp_path),
                 "--trainer.logger.init_args.save_dir", str(tmp_path)])
@@ -88,6 +146,111 @@ def test_a_toy_image_model_and_loss_from_this_file_train_through_train_py(run_di
         assert float(r["train/toy_norm"]) == pytest.approx(1.0, abs=1e-4)  # unit descriptors
         assert float(r["train/loss"]) == pytest.approx(float(r["train/toy_triplet"]), rel=1e-6)
     assert next(out.rglob("last.ckpt")).is_file()
+
+
+def test_a_toy_miner_from_this_file_trains_through_train_py(run_dir):
+    """class_path to a mining factory defined here: its miner gives every training step's negatives
+    (it asserts they are far from the queries) and agplace.resume saves its own state in the checkpoint."""
+    from agplace.checkpoint_io import load_checkpoint
+    from agplace.resume import KEY
+
+    steps = 3
+    out = _fit(run_dir, {"miner": {"class_path": "test_contract.FarRandomMining",
+                                   "init_args": {"k": 3, "radius": 30.0, "seed": 5}}}, steps=steps)
+    state = load_checkpoint(next(out.rglob("last.ckpt")))[KEY]["miner"]
+    assert set(state) == {"generator", "calls", "queries"}  # the toy's state, not HardNegativeMiner's
+    assert state["calls"] == steps and state["queries"] == steps * 4  # batch size 4 (TINY_TRAIN_CLI)
+    config = yaml.safe_load(next(out.rglob("config.yaml")).read_text())
+    assert config["model"]["miner"] == {"class_path": "test_contract.FarRandomMining",
+                                        "init_args": {"k": 3, "radius": 30.0, "seed": 5}}
+    rows = list(csv.DictReader(next(out.rglob("metrics.csv")).open()))
+    assert len([r for r in rows if r.get("train/loss")]) == steps
+
+
+def test_jsonargparse_takes_a_miner_by_class_path_and_refuses_a_class_without_build():
+    from jsonargparse import ArgumentParser
+
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_argument("--miner", type=MinerFactory)
+    cfg = parser.parse_args(["--miner", '{"class_path": "test_contract.FarRandomMining", "init_args": {"k": 4}}'])
+    factory = parser.instantiate_classes(cfg).miner
+    assert type(factory).__name__ == "FarRandomMining" and factory.k == 4 and isinstance(factory, MinerFactory)
+    with pytest.raises(Exception, match="does not implement protocol MinerFactory"):
+        parser.parse_args(["--miner", '{"class_path": "test_contract.NoBuild"}'])
+
+
+def test_the_paper_mining_builds_a_hard_negative_miner_with_its_values():
+    settings = dict(n_candidates=7, refresh_every=5, n_negatives=3, exclusion_radius=12.5, seed=4, n_near=1,
+                    near_band=9.0)
+    factory = HardNegativeMining(**settings)
+    xy = np.random.default_rng(0).uniform(0, 200, (40, 2))
+
+    def embed(idx):
+        return F.normalize(torch.randn(len(idx), 8, generator=torch.Generator().manual_seed(len(idx))), dim=1)
+
+    miner = factory.build(xy, embed)
+    assert isinstance(factory, MinerFactory) and isinstance(miner, HardNegativeMiner) and isinstance(miner, Miner)
+    got = {k: getattr(miner, k) for k in settings if k != "seed"}
+    assert got == {k: v for k, v in settings.items() if k != "seed"}
+    direct = HardNegativeMiner(xy, embed, **settings)  # same seed: the same negatives
+    q, q_xy = F.normalize(torch.randn(6, 8), dim=1), torch.as_tensor(xy[:6])
+    neg = miner.mine(q, q_xy)
+    assert neg.shape == (6, 4) and neg.dtype == torch.long
+    assert torch.equal(neg, direct.mine(q, q_xy))
+    # the defaults are the official mining, and the module's default miner
+    paper = HardNegativeMining()
+    assert (paper.n_candidates, paper.refresh_every, paper.n_negatives, paper.exclusion_radius, paper.seed,
+            paper.n_near) == (1000, 4000, 10, 25.0, 0, 0)
+    from agplace.models import AerialEncoder, AerialModel
+
+    module = agplace.module.AGPlaceModule(ToyImageGround(), AerialModel({"satellite": AerialEncoder(layers=3)}),
+                                          PlainTripletLoss())
+    assert isinstance(module.mining, HardNegativeMining) and module.mining.n_negatives == 10
+    assert module.miner is None  # built at the start of fit, on the training frames
+    with pytest.raises(TypeError, match="miner must be a mining factory with build"):
+        agplace.module.AGPlaceModule(ToyImageGround(), AerialModel({"satellite": AerialEncoder(layers=3)}),
+                                     PlainTripletLoss(), miner=NoBuild())
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"n_negatives": 0}, r"n_candidates, refresh_every and n_negatives must be >= 1, got 1000, 4000, 0"),
+    ({"n_candidates": -5}, r"must be >= 1, got -5, 4000, 10"),
+    ({"exclusion_radius": -1.0}, r"exclusion_radius must be >= 0, got -1.0"),
+    ({"exclusion_radius": float("nan")}, r"exclusion_radius must be >= 0, got nan"),
+    ({"n_near": -1}, r"n_near must be >= 0 and near_band positive, got -1 and 15.0"),
+    ({"near_band": 0.0}, r"n_near must be >= 0 and near_band positive, got 0 and 0.0"),
+    ({"n_negatives": 2.5}, r"mining counts must be integers, got n_negatives=2.5"),
+])
+def test_bad_mining_settings_are_refused_at_construction(bad, message):
+    with pytest.raises((ValueError, TypeError), match=message):
+        HardNegativeMining(**bad)
+
+
+def test_a_bad_mining_setting_in_a_config_is_one_error_line(tmp_path, capsys):
+    """Refused when the config is read (before any data is loaded): one line, status 2, the value."""
+    import train
+
+    with mock.patch.object(sys, "argv", ["train.py"]), pytest.raises(SystemExit) as e:
+        train.main(["fit", "--config", CFG, "--model.miner.init_args.n_negatives", "0",
+                    "--data.root", str(tmp_path / "absent"), "--trainer.default_root_dir", str(tmp_path),
+                    "--trainer.logger", "false"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("error: ") and "n_negatives must be >= 1, got 200, 160, 0" in err
+
+
+def test_the_miner_option_is_spelled_through_init_args():
+    """`--model.miner.init_args.<name>` (what the docs and tests use) sets the config's miner."""
+    import train
+
+    out = io.StringIO()
+    with mock.patch.object(sys, "argv", ["train.py"]), contextlib.redirect_stdout(out), \
+            pytest.raises(SystemExit):
+        train.main(["fit", "--config", CFG, "--model.miner.init_args.n_near", "2", "--print_config"])
+    miner = yaml.safe_load(out.getvalue())["model"]["miner"]
+    assert miner["class_path"] == "agplace.mining.HardNegativeMining"
+    assert miner["init_args"] == {"n_candidates": 200, "refresh_every": 160, "n_negatives": 2,
+                                  "exclusion_radius": 25.0, "seed": 0, "n_near": 2, "near_band": 15.0}
 
 
 def test_late_fusion_trains_and_evaluates(run_dir, tmp_path):
