@@ -151,10 +151,12 @@ class AGPlaceModule(pl.LightningModule):
         return out
 
     def describe_ground_drops(self, images: torch.Tensor, points: list[torch.Tensor],
-                              drops: tuple[str, ...] = ("none",)) -> dict[str, GroundOutput]:
+                              drops: tuple[str, ...] = ("none",), failed_camera: dict | None = None
+                              ) -> dict[str, GroundOutput]:
         """{drop: :meth:`describe_ground` ``(images, points, drop)``} for every drop in ``drops``. The clouds
         are voxelised once, and a ground model with ``forward_drops`` (AGPlace's) runs each backbone once
-        per batch (eval mode: the outputs equal one :meth:`describe_ground` per drop)."""
+        per batch (eval mode: the outputs equal one :meth:`describe_ground` per drop); ``failed_camera``: a
+        dict kept over the batches of one evaluation, in which it keeps the failed camera's image maps."""
         bad = [d for d in drops if d not in ("none", "image", "lidar")]
         if bad:
             raise ValueError(f"unknown drop {bad[0]!r}; choose none, image or lidar")
@@ -162,7 +164,7 @@ class AGPlaceModule(pl.LightningModule):
             return {d: self.describe_ground(images, points, d) for d in drops}
         if self.ground.training:
             raise RuntimeError("describe_ground_drops shares the backbones' passes: call it in eval mode")
-        outs = self.ground.forward_drops(images, self.voxelize(points), tuple(drops))
+        outs = self.ground.forward_drops(images, self.voxelize(points), tuple(drops), failed_camera)
         for o in outs.values():
             if not isinstance(o, GroundOutput):
                 raise TypeError(f"ground model {type(self.ground).__name__}.forward_drops returned "

@@ -44,6 +44,9 @@ def test_eval_writes_every_artifact(full_report, ag_tiny, tiny_checkpoint):
     assert saved["checkpoint"] == str(tiny_checkpoint.resolve()) and saved["thresholds_m"] == [10.0, 25.0]
     assert saved["counts"]["queries"] == n_test == saved["counts"]["database"]
     assert len(saved["git"]["commit"]) == 40
+    import torch
+    env = saved["environment"]  # where a seeded table is expected to repeat: same CPU and builds
+    assert env["packages"]["torch"] == torch.__version__.split("+")[0] and env["cpu"] and env["cpu_count"] >= 1
     assert saved["model_selection"]["val_ratio"] == 0.1
     combos = {(r["maptype"], r["drop"]) for r in saved["results"]}
     assert combos == {(m, d) for m in ("satellite", "roadmap", "both") for d in ("none", "image", "lidar")}
@@ -140,7 +143,14 @@ def test_drops_in_one_pass_equal_one_pass_per_drop(tiny_checkpoint, ag_tiny):
     dm.setup("test")
     loader = DataLoader(dm.ground("test"), 8, collate_fn=collate)
     drops = ("none", "image", "lidar")
+    calls = []  # the image backbone's inputs: all-zero ones (the failed camera) once per batch shape
+    hook = module.ground.image_backbone.register_forward_hook(
+        lambda m, args, out: calls.append((tuple(args[0].shape), bool((args[0] == 0).all()))))
     joint = ground_descriptors_by_drop(module, loader, drops, progress=False, symmetries=(0, 3), bird_eye=True)
+    hook.remove()
+    shapes = {(len(b["points"]), *b["image"].shape[1:]) for b in loader}
+    assert sorted(c for c in calls if c[1]) == sorted((s, True) for s in shapes)
+    assert len([c for c in calls if not c[1]]) == 2 * len(loader)  # the real camera, per batch and symmetry
     for d in drops:
         alone = ground_descriptors(module, loader, d, progress=False, symmetries=(0, 3), bird_eye=True)
         np.testing.assert_array_equal(joint[d], alone)

@@ -71,12 +71,14 @@ def ground_descriptors_by_drop(module: AGPlaceModule, loader: DataLoader, drops:
     symmetries = _check_symmetries(symmetries)
     module.eval()
     out: dict[str, np.ndarray] = {}
+    failed_camera: dict = {}  # the all-zero camera's image maps, once per batch shape (the weights are fixed)
     for batch in tqdm(loader, desc=desc, disable=not progress, leave=False):
         images = batch["image"].to(module.device)
         parts: dict[str, list[torch.Tensor]] = {d: [] for d in drops}
         for k in symmetries:
             points = [dihedral_points(p, k) for p in batch["points"]] if k else batch["points"]
-            for d, o in module.describe_ground_drops(dihedral_image(images, k, bird_eye), points, drops).items():
+            turned = dihedral_image(images, k, bird_eye)
+            for d, o in module.describe_ground_drops(turned, points, drops, failed_camera).items():
                 parts[d].append(o.descriptor)
         idx = batch["index"].numpy()
         for d in drops:

@@ -29,6 +29,33 @@ def git_state(repo: Path) -> dict:
         return {"commit": None, "dirty": None}
 
 
+def environment() -> dict:
+    """The machine and library builds an evaluation ran on. Seeded training is repeatable on the same CPU
+    and builds, but float results of the convolution kernels differ between CPU types (e.g. AVX-512 and
+    AVX2 code paths) and library versions, and training amplifies those last bits: a table is only
+    expected to repeat where these fields agree."""
+    import importlib.metadata as md
+    import os
+    import platform
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    versions = {}
+    for name in ("torch", "torchvision", "torch-scatter", "numpy", "pillow", "opencv-python-headless", "open3d"):
+        try:
+            versions[name] = md.version(name)
+        except md.PackageNotFoundError:
+            versions[name] = None
+    return {"cpu": cpu, "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "python": platform.python_version(), "packages": versions}
+
+
 def _fmt(v: float) -> str:
     return "  -  " if v is None or not np.isfinite(v) else f"{v:5.1f}"
 

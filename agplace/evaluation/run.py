@@ -27,7 +27,7 @@ from .extract import aerial_descriptors, fuse_aerial, ground_descriptors_by_drop
 from .loading import database_items, load_data, load_model, model_maptype_sets, split_queries
 from .metrics import average_recall_over_pairs, recall_table_from_index
 from .plots import embed_2d, embedding_plot, recall_curve, retrieval_examples
-from .report import SENSORS, git_state, recall_table_text, write_json, write_per_query_csv
+from .report import SENSORS, environment, git_state, recall_table_text, write_json, write_per_query_csv
 from .request import EvalError, EvalRequest
 from .retrieval import DescriptorIndex
 from .rows import Protocol
@@ -173,6 +173,7 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
         "checkpoint_epoch": ckpt_info.get("epoch"), "checkpoint_step": ckpt_info.get("global_step"),
         "model_selection": _model_selection(ckpt_info, dm.hparams.val_ratio),
         "config": [str(Path(c).resolve()) for c in req.config], "git": git_state(CODE_ROOT),
+        "environment": environment(),
         "thresholds_m": proto.thresholds, "ks": proto.ks, "device": str(module.device),
         "search": {"backend": req.backend, "index": req.index, "nprobe": req.nprobe, "nlist": req.nlist},
         "test_time_symmetries": {"name": req.tta, "symmetries": list(symmetries)},
@@ -230,6 +231,7 @@ def _evaluate_baseline(req: EvalRequest, log: Callable[[str], None]) -> EvalResu
         "dataset": ds.meta.get("dataset"), "dataset_root": str(ds.root), "split": req.split,
         "database": req.database, "checkpoint": None, "baseline": geo.info,
         "config": [str(Path(c).resolve()) for c in req.config], "git": git_state(CODE_ROOT),
+        "environment": environment(),
         "thresholds_m": proto.thresholds, "ks": proto.ks, "device": "cpu",
         "search": {"backend": "scores", "index": "precomputed"},
         "counts": proto.counts(first),

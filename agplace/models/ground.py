@@ -212,19 +212,26 @@ class GroundModel(nn.Module):
         parts = {f.name: getattr(both, f.name) for f in fields(GroundOutput)}
         return GroundOutput(**{k: v[:b] for k, v in parts.items()}), GroundOutput(**{k: v[b:] for k, v in parts.items()})
 
-    def forward_drops(self, images: Tensor, voxels: SparseTensor, drops: tuple[str, ...]) -> dict[str, GroundOutput]:
+    def forward_drops(self, images: Tensor, voxels: SparseTensor, drops: tuple[str, ...],
+                      failed_camera: dict | None = None) -> dict[str, GroundOutput]:
         """{drop: forward with that sensor failed} for drops out of ``none``, ``image`` (camera zeroed,
         :func:`drop_image`), ``lidar`` (cloud emptied, :func:`drop_lidar`), each field [B, embedding_dim].
 
         Each backbone runs once on the real input and once on the failed one where a drop asks for it, and
         the decoders once per drop: in eval mode every output equals ``forward`` on that drop's input
-        (evaluation of Table 2's rows in one pass)."""
+        (evaluation of Table 2's rows in one pass). ``failed_camera``: a dict the caller keeps while the
+        weights stay fixed (eval mode); the image maps of an all-zero batch depend on its shape alone, so
+        they are computed once per shape and reused from it."""
         self._check_batch(images, voxels)
         maps = {}
         if {"none", "lidar"} & set(drops):
             maps["real"] = self.image_backbone(images)
         if "image" in drops:
-            maps["failed"] = self.image_backbone(drop_image(images))
+            key = (tuple(images.shape), images.dtype, images.device)
+            cache = failed_camera if failed_camera is not None else {}
+            if key not in cache:
+                cache[key] = self.image_backbone(drop_image(images))
+            maps["failed"] = cache[key]
         vox = {}
         if {"none", "image"} & set(drops):
             vox["real"] = self.voxel_backbone(voxels)
