@@ -11,8 +11,9 @@ PIP    := $(PY) -m pip
 # pip on some machines warns about configured local index folders that do not exist; drop that noise
 # (pipefail keeps pip's own exit status)
 QUIET_PIP := 2>&1 | { grep -v 'is ignored: it is neither a file nor a directory' || true; }
-# The environment is rebuilt when a dependency file changes: the stamp is keyed on their hash.
-DEPS_HASH := $(shell cat pyproject.toml Makefile 2>/dev/null | sha1sum | cut -c1-12)
+# The environment is rebuilt when a dependency file changes: the stamp is keyed on their hash. The releases
+# are those of constraints.txt (the ones the README's numbers were measured with).
+DEPS_HASH := $(shell cat pyproject.toml constraints.txt Makefile 2>/dev/null | sha1sum | cut -c1-12)
 STAMP  := $(VENV)/.agplace-deps-$(DEPS_HASH)
 
 DEMO_DIR    ?= data/synthtown-demo
@@ -61,7 +62,7 @@ $(STAMP):
 	  set -o pipefail; $(PIP) install -q --no-build-isolation --no-cache-dir --force-reinstall --no-deps \
 	    torch-scatter==2.1.2 $(QUIET_PIP); }
 	@echo "[setup] agplace (editable) and its dependencies"
-	@set -o pipefail; $(PIP) install -q -e '.[test]' $(QUIET_PIP)
+	@set -o pipefail; $(PIP) install -q -c constraints.txt -e '.[test]' $(QUIET_PIP)
 	@$(PY) -c 'import torch, torch_scatter, open3d, torchvision' || { echo "[setup] import check failed"; exit 1; }
 	@rm -f $(VENV)/.agplace-deps-*
 	@touch $@

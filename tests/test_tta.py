@@ -113,6 +113,9 @@ class LayoutModule:
         assert drop == "none"
         return self.ground(images, self.voxelize(points))
 
+    def describe_ground_drops(self, images, points, drops=("none",), failed_camera=None):  # as AGPlaceModule's
+        return {d: self.describe_ground(images, points, d) for d in drops}
+
 
 @pytest.mark.parametrize("bird_eye", [False, True])
 @pytest.mark.parametrize("turn", [1, 6])
