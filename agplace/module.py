@@ -24,7 +24,7 @@ from .evaluation import recall_at_k
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
 from .mining import HardNegativeMining, Miner, MinerFactory
 from .models.ground import CONFIG_KEY as GROUND_KEY
-from .models.ground import drop_image, drop_lidar
+from .models.ground import DROPS, drop_image, drop_lidar
 from .resume import KEY as RESUME_KEY
 from .resume import apply_training_state, training_state
 from .sparse import voxelize
@@ -136,7 +136,7 @@ class AGPlaceModule(pl.LightningModule):
         """The ground model on a batch's images [B, 3, H, W] and clouds (B tensors [N_i, >=3]), fed only the
         inputs it reads; ``drop``: ``"image"`` zeroes the camera, ``"lidar"`` empties the cloud (a failed
         sensor, the paper's Table 2), ``"none"``."""
-        if drop not in ("none", "image", "lidar"):
+        if drop not in DROPS:
             raise ValueError(f"unknown drop {drop!r}; choose none, image or lidar")
         inputs = {}
         if "images" in self._ground_inputs:
@@ -157,7 +157,7 @@ class AGPlaceModule(pl.LightningModule):
         are voxelised once, and a ground model with ``forward_drops`` (AGPlace's) runs each backbone once
         per batch (eval mode: the outputs equal one :meth:`describe_ground` per drop); ``failed_camera``: a
         dict kept over the batches of one evaluation, in which it keeps the failed camera's image maps."""
-        bad = [d for d in drops if d not in ("none", "image", "lidar")]
+        bad = [d for d in drops if d not in DROPS]
         if bad:
             raise ValueError(f"unknown drop {bad[0]!r}; choose none, image or lidar")
         if not (hasattr(self.ground, "forward_drops") and set(self._ground_inputs) == {"images", "voxels"}):

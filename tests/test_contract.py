@@ -287,8 +287,8 @@ def test_inputs_are_declared_or_read_from_forward():
     class Lidar(nn.Module):
         inputs = ("voxels",)
 
-        def forward(self, *args):
-            raise NotImplementedError
+        def forward(self, *args):  # no named parameters: only the declaration says what it reads
+            return args[0]
 
     assert ground_inputs(Lidar()) == ("voxels",)
 

@@ -21,11 +21,11 @@ from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
 from agplace.data.datasets import N_DIHEDRAL, dihedral_image, dihedral_points, dihedral_tile
+from agplace.models.ground import DROPS
 
 if TYPE_CHECKING:  # agplace.module imports agplace.evaluation
     from agplace.module import AGPlaceModule
 
-DROPS = ("none", "image", "lidar")
 TTA_SYMMETRIES = {"none": (0,), "dihedral": tuple(range(N_DIHEDRAL))}
 """Test-time symmetry sets by name: none, or the 8 symmetries of the square."""
 

@@ -38,6 +38,11 @@ CONFIG_KEY = "model.ground.init_args"
 """Where a :class:`GroundModel`'s arguments sit in a train.py config; its wiring errors name keys under it."""
 
 
+DROPS = ("none", "image", "lidar")
+"""Sensor conditions by name: full sensors, the camera failed (:func:`drop_image`), the LiDAR failed
+(:func:`drop_lidar`)."""
+
+
 def drop_image(images: Tensor) -> Tensor:
     """A failed camera: the same batch of images, all zeros, [B, 3, H, W]."""
     return torch.zeros_like(images)
