@@ -6,13 +6,16 @@ e.g. ``--trainer.max_epochs 5``, ``--trainer.strategy ddp --trainer.devices 2``,
 Checkpoints are selected on the validation split (``val/R@1``), never on the test split.
 A checkpoint given with ``--ckpt_path`` is loaded weights-only (``agplace.checkpoint_io``): a crafted file
 cannot run code, it is refused in one line. Mistakes (an unknown option, a value of the wrong type, a
-negative batch size, a bad dataset file) are one ``error:`` line and exit status 2, not a usage dump or a
-traceback.
+negative batch size, a bad dataset file, ``weights: imagenet`` when torchvision's ImageNet file can be
+neither found in the torch hub cache nor downloaded) are one ``error:`` line and exit status 2, not a usage
+dump or a traceback. With ``--ckpt_path`` the backbones' pretrained ``weights`` are not read: the
+checkpoint replaces every weight.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import shutil
 import sys
 from pathlib import Path
@@ -21,6 +24,7 @@ from pytorch_lightning.cli import LightningCLI
 
 from agplace.checkpoint_io import UnsafeCheckpoint, allow_checkpoint_classes, load_checkpoint
 from agplace.data import AGDataModule, DatasetError, SampleError, error_line
+from agplace.models import PretrainedWeightsUnavailable, defer_pretrained_weights
 from agplace.module import AGPlaceModule
 
 
@@ -50,8 +54,14 @@ class AGPlaceCLI(LightningCLI):
                 sys.exit(f"error: --ckpt_path: {e}")
 
     def instantiate_classes(self) -> None:
+        sub = self.config.get("subcommand")
+        resuming = bool(sub and self.config[sub].get("ckpt_path"))
         try:
-            super().instantiate_classes()
+            # a checkpoint replaces every weight: the ImageNet file is then neither needed nor downloaded
+            with defer_pretrained_weights() if resuming else contextlib.nullcontext():
+                super().instantiate_classes()
+        except PretrainedWeightsUnavailable as e:
+            raise ConfigError(str(e)) from None
         except (ValueError, TypeError) as e:
             raise ConfigError(f"{type(e).__name__}: {' '.join(str(e).split())}") from None
 

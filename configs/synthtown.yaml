@@ -22,6 +22,8 @@
 #     64 px (paper: 256), batch 16, 2 hard negatives (paper: 10) mined from 200 candidates refreshed every
 #     160 queries (paper: 1000 / 4000), 1 m voxels (the clouds are pre-averaged on the same 1 m grid in
 #     the loader workers), learning rates 10x the paper's, 3 epochs.
+#   - random initialisation (weights: null in the model files): the paper configs start the image
+#     backbone and the aerial encoders from ImageNet (configs/base/paper.yaml), the demo needs no download.
 # The model itself is the paper's (configs/model/*.yaml), with 4 voxel input channels.
 seed_everything: 0
 model:

@@ -2,7 +2,9 @@
 --print_config`` prints it) and builds a model whose widths agree, the two paper datasets share all but
 their own facts, eval.py's YAML reader of the data section sees what the CLI resolves, and each file that
 is applied over another states only what it changes. Widths that disagree are refused when the model is
-built, naming the key to set."""
+built, naming the key to set. The paper configs start the ResNet-18s from ImageNet, the demo from random
+initialisation; the ImageNet file the paper configs' models read here is a stand-in in a temporary
+TORCH_HOME (tests/fixtures_weights.py), and downloads are refused."""
 
 from __future__ import annotations
 
@@ -15,7 +17,10 @@ from pathlib import Path
 from unittest import mock
 
 import pytest
+import torch
 import yaml
+
+from fixtures_weights import refuse_download, write_imagenet_stand_in
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -27,6 +32,16 @@ ABLATIONS = tuple(sorted(f"ablations/{p.name}" for p in (CONFIGS / "ablations").
 PAPER = ("kitti360_ag.yaml", "nuscenes_ag.yaml")
 PAPER_OWN = {"data.root", "model.voxel_size", "trainer.default_root_dir", "trainer.logger.init_args.save_dir"}
 """Where the two paper dataset configs differ; all else is the same (model and trainer: one base)."""
+
+
+@pytest.fixture(scope="module", autouse=True)
+def imagenet_stand_in(tmp_path_factory):
+    """``weights: imagenet`` of the paper configs reads a stand-in file (the right names and shapes) from a
+    temporary TORCH_HOME; nothing is downloaded."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TORCH_HOME", str(tmp_path_factory.mktemp("torch_home")))
+        mp.setattr(torch.hub, "download_url_to_file", refuse_download)
+        yield write_imagenet_stand_in()
 
 
 def combinations() -> list[tuple[str, ...]]:
@@ -85,6 +100,17 @@ def test_paper_datasets_differ_only_in_their_own_facts():
     assert resolve("nuscenes_ag.yaml")["model"]["voxel_size"] == 2.0  # the official nuScenes quantisation
 
 
+@pytest.mark.parametrize("configs", combinations(), ids="+".join)
+def test_the_paper_starts_from_imagenet_and_the_demo_from_random_initialisation(configs):
+    """Every ResNet-18 (the image backbone, each aerial encoder) of a paper config asks for ImageNet, with
+    every ablation; the demo's (and its long run's) say null."""
+    weights = {k: v for k, v in flatten(resolve(*configs)).items() if k.endswith(".init_args.weights")}
+    assert {k.split(".init_args.")[-2] for k in weights} == {"image_backbone", "encoders.satellite",
+                                                             "encoders.roadmap"}
+    expected = "imagenet" if configs[0] in PAPER else None
+    assert set(weights.values()) == {expected}, weights
+
+
 def _build_model(model_section: dict):
     """The AGPlaceModule of a resolved config's model section (built as LightningCLI builds it)."""
     from jsonargparse import ArgumentParser
@@ -97,12 +123,15 @@ def _build_model(model_section: dict):
 
 
 @pytest.mark.parametrize("configs", [c for c in combinations() if c[-1] not in OVERRIDES], ids="+".join)
-def test_every_combination_builds_its_model_and_its_widths_agree(configs):
+def test_every_combination_builds_its_model_and_its_widths_agree(configs, imagenet_stand_in):
     from agplace.sparse.voxelize import feature_width
 
     module = _build_model(resolve(*configs)["model"])
     g = module.ground
     img, vox = g.image_backbone, g.voxel_backbone
+    backbones = [img, *(enc.backbone for enc in module.aerial.encoders.values())]
+    assert {b.weights_source for b in backbones} == {
+        str(imagenet_stand_in) if configs[0] in PAPER else "random"}
     assert vox.in_channels == feature_width(module.hparams.voxel_features)
     if g.fusion is not None:
         assert g.fusion.channels_2d == tuple(img.level_channels)
@@ -154,22 +183,36 @@ def _bases() -> list[str]:
     return [n for n in DATASETS + tuple(OVERRIDES) if "config" in raw(n)]
 
 
+def _base_chain(name: str) -> list[dict]:
+    """The files a config applies first, nearest first: its ``config:``, that file's ``config:``, ..."""
+    chain, path = [], CONFIGS / name
+    while "config" in (own := yaml.safe_load(path.read_text()) or {}):
+        path = path.parent / own["config"]
+        chain.append(yaml.safe_load(path.read_text()) or {})
+    return chain
+
+
 def test_the_paper_configs_name_the_paper_base():
     assert set(_bases()) == set(PAPER) and all(raw(n)["config"] == "base/paper.yaml" for n in PAPER)
 
 
-@pytest.mark.parametrize("name", _bases())
+@pytest.mark.parametrize("name", [*_bases(), "base/paper.yaml"])
 def test_a_config_on_a_base_states_only_its_own_facts(name):
-    """A config that names a base (`config: <file>`) applies it first, then its own keys: a key before
-    `config:` would be overwritten by the base, a section of the base written out as a mapping would
-    replace that whole section, and a key both files state would be stated twice."""
+    """A config that names a base (`config: <file>`, which may name its own) applies it first, then its
+    own keys: a key before `config:` would be overwritten by the base, a section of the base written out as
+    a mapping would replace that whole section, and a key both files state would be stated twice. A dotted
+    key may change a key inside a section file the base names (base/paper.yaml's `weights: imagenet`)."""
     own = raw(name)
     assert next(iter(own)) == "config", f"{name}: `config:` must come first"
-    base = yaml.safe_load(((CONFIGS / name).parent / own.pop("config")).read_text())
-    replaced = [k for k in own if "." not in k and isinstance(own[k], dict) and k in base]
+    own.pop("config")
+    bases = _base_chain(name)
+    sections = {k for base in bases for k in base if k != "config"}
+    replaced = [k for k in own if "." not in k and isinstance(own[k], dict) and k in sections]
     assert not replaced, f"{name}: the base's sections {replaced} written out as mappings (use dotted keys)"
-    mine, theirs = flatten(own), flatten(base)
-    twice = [k for k in mine for t in theirs if k == t or t.startswith(k + ".") or k.startswith(t + ".")]
+    mine = flatten(own)
+    theirs = {k: v for base in bases for k, v in flatten(base).items() if k != "config"}
+    twice = [k for k in mine for t, v in theirs.items() if k == t or t.startswith(k + ".")
+             or (k.startswith(t + ".") and not (isinstance(v, str) and v.endswith(".yaml")))]
     assert not twice, f"{name}: states again what its base states: {twice}"
 
 

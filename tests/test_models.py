@@ -20,7 +20,7 @@ from agplace.models.fusion import (
     level_order,
 )
 from agplace.models.ground import GroundModel, GroundOutput, build_ground_model, drop_image, drop_lidar
-from agplace.models.image_backbone import ImageBackbone, imagenet_cache_path
+from agplace.models.image_backbone import ImageBackbone
 from agplace.models.pooling import GeM2d
 from agplace.models.stage2 import Stage2
 from agplace.models.voxel_backbone import VoxelBackbone
@@ -122,26 +122,6 @@ def test_wrong_weights_files_give_clear_errors(tmp_path):
     torch.save(state, shapes)
     with pytest.raises(ValueError, match="shapes.pth"):
         ImageBackbone(weights=shapes)
-
-
-def test_imagenet_weights_come_from_the_cache_only(tmp_path, monkeypatch, caplog):
-    def no_download(*args, **kwargs):
-        raise AssertionError("a download was attempted")
-
-    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
-    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", no_download)
-    monkeypatch.setattr(torch.hub, "download_url_to_file", no_download)
-    expected = imagenet_cache_path()
-    assert expected.parent == tmp_path / "checkpoints" and expected.name.startswith("resnet18-")
-    with caplog.at_level(logging.WARNING, logger=LOGGER):
-        assert ImageBackbone(weights="imagenet").weights_source == "random"
-    assert any(str(expected) in r.message for r in caplog.records)
-    resnet = torchvision.models.resnet18(weights=None)
-    expected.parent.mkdir(parents=True)
-    torch.save(resnet.state_dict(), expected)
-    net = ImageBackbone(weights="imagenet")
-    assert net.weights_source == str(expected)
-    assert torch.equal(net.conv1.weight, resnet.conv1.weight)
 
 
 # ----- GeM -----------------------------------------------------------------------------------------

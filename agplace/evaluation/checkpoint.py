@@ -3,7 +3,8 @@
 The config (the YAML(s) ``train.py fit`` was given, plus any overrides) builds the model and the data
 module exactly as training did; the checkpoint must then fit that model key for key and shape for shape.
 A mismatch is an error that names the checkpoint, the config and the first differing keys, instead of a
-silently half-loaded model.
+silently half-loaded model. The backbones' pretrained ``weights`` (e.g. ImageNet) are not read when the
+model is built here: the checkpoint replaces them all, so evaluating needs neither the file nor a network.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from pathlib import Path
 
 from agplace.checkpoint_io import UnsafeCheckpoint, load_checkpoint
 from agplace.data import AGDataModule
+from agplace.models import defer_pretrained_weights
 from agplace.module import AGPlaceModule
 
 
@@ -23,7 +25,9 @@ class CheckpointMismatch(ValueError):
 
 def build_from_config(configs: Sequence[str | Path], overrides: Sequence[str] = ()) -> tuple[AGPlaceModule,
                                                                                           AGDataModule]:
-    """(module, datamodule) from LightningCLI configs and ``--key value`` overrides (no trainer is run)."""
+    """(module, datamodule) from LightningCLI configs and ``--key value`` overrides (no trainer is run).
+    The backbones' pretrained weights are left unread (:func:`agplace.models.defer_pretrained_weights`):
+    the module is built for a checkpoint's weights (:func:`load_weights`)."""
     from pytorch_lightning.cli import LightningCLI
 
     for c in configs:
@@ -32,7 +36,8 @@ def build_from_config(configs: Sequence[str | Path], overrides: Sequence[str] = 
     args = [a for c in configs for a in ("--config", str(c))]
     args += [*overrides, "--trainer.logger", "false", "--trainer.callbacks", "null"]
     try:
-        cli = parse_cli(LightningCLI, args)
+        with defer_pretrained_weights():
+            cli = parse_cli(LightningCLI, args)
     except (argparse.ArgumentError, TypeError) as e:  # an unknown key, a wrong type, a class refusing its values
         raise ValueError(f"{', '.join(str(c) for c in configs)}: {' '.join(str(e).split())}") from None
     return cli.model, cli.datamodule

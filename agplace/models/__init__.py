@@ -10,14 +10,19 @@ from agplace.models.fusion import (
     StateUpdate,
 )
 from agplace.models.ground import GroundModel, GroundOutput, build_ground_model, drop_image, drop_lidar
-from agplace.models.image_backbone import ImageBackbone
+from agplace.models.image_backbone import (
+    ImageBackbone,
+    PretrainedWeightsUnavailable,
+    defer_pretrained_weights,
+)
 from agplace.models.pooling import GeM2d
 from agplace.models.stage2 import Stage2
 from agplace.models.voxel_backbone import VoxelBackbone, VoxelBackboneOutput
 
 __all__ = [
     "AerialEncoder", "AerialModel", "AttentionUpdate", "FusionManifold", "GeM2d", "GroundModel", "GroundOutput",
-    "ImageBackbone", "MLPUpdate", "ODEUpdate", "ReLULinearField", "Stage2", "StateUpdate", "VoxelBackbone",
-    "VoxelBackboneOutput", "build_ground_model", "drop_image", "drop_lidar",
+    "ImageBackbone", "MLPUpdate", "ODEUpdate", "PretrainedWeightsUnavailable", "ReLULinearField", "Stage2",
+    "StateUpdate", "VoxelBackbone", "VoxelBackboneOutput", "build_ground_model", "defer_pretrained_weights",
+    "drop_image", "drop_lidar",
 ]
 from agplace.models.late_fusion import LateFusionModel, build_late_fusion_model  # noqa: F401 (re-export)

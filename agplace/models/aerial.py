@@ -30,7 +30,9 @@ class AerialEncoder(nn.Module):
     """Aerial tile -> unit descriptor: ResNet-18, GeM, MLP (Linear, LayerNorm, ReLU, Linear), L2 norm.
 
     Args:
-        weights: ResNet-18 weights, as :class:`ImageBackbone` takes them (None, "imagenet" or a path).
+        weights: ResNet-18 weights, as :class:`ImageBackbone` takes them: None (random initialisation),
+            "imagenet" (torchvision's IMAGENET1K_V1, cached or downloaded; an error naming the cache path
+            when neither works) or a path to a state-dict file.
         layers: ResNet stages kept: 3 (through layer3, 256 channels, official) or 4 (layer4, 512).
         out_dim: descriptor width (256, the ground descriptor's).
         gem_p: initial GeM exponent (learnable).

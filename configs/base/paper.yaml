@@ -2,39 +2,13 @@
 # datasets (kitti360_ag.yaml, nuscenes_ag.yaml). Each of them names this file with `config: base/paper.yaml`
 # and states only its own facts: its dataset folder (data.root), voxel size and run folder. Not a config to
 # train with alone (data.root is the dataset's).
-# Mining: 10 hard negatives from 1000 candidates refreshed every 4000 queries, none within 25 m; Adam 1e-5
-# (image + fusion, aerial) / 1e-4 (voxel); validation recall within 25 m. For ImageNet initialisation put
-# torchvision's resnet18 weights file in the torch hub cache (or pass a path) and set
-# model.ground.init_args.image_backbone.init_args.weights / the aerial encoders' weights.
-seed_everything: 0
-model:
-  ground: ../model/ground_agplace.yaml
-  aerial: ../model/aerial_sat_road.yaml
-  loss: ../model/loss_agplace.yaml
-  miner:
-    class_path: agplace.mining.HardNegativeMining
-    init_args: {n_candidates: 1000, refresh_every: 4000, n_negatives: 10, exclusion_radius: 25.0}
-  lr_image: 1.0e-5
-  lr_voxel: 1.0e-4
-  lr_aerial: 1.0e-5
-  eval_threshold: 25.0
-trainer:
-  accelerator: auto
-  devices: auto
-  max_epochs: 40
-  precision: 32-true          # "16-mixed" on GPU halves memory for the 2D branches
-  gradient_clip_val: 1.0
-  log_every_n_steps: 50
-  logger:
-    class_path: pytorch_lightning.loggers.CSVLogger
-    init_args: {name: logs}   # save_dir: the dataset config's run folder
-  callbacks: ../trainer/checkpoint.yaml
-data:                          # query images 256 px on the short side, tiles centre-cropped to 256 px
-  maptypes: [satellite, roadmap]
-  val_ratio: 0.1
-  image_short_side: 256
-  tile_crop: 256
-  max_range: 100.0
-  batch_size: 16
-  eval_batch_size: 64
-  num_workers: 8
+# The model, mining, learning rates and trainer are in paper_recipe.yaml; this file adds what the model
+# files (configs/model/*.yaml, shared with the demo, which trains from random initialisation) leave null:
+# the image backbone and both aerial encoders start from torchvision's ImageNet ResNet-18
+# (IMAGENET1K_V1), read from the torch hub cache ($TORCH_HOME/hub/checkpoints/resnet18-f37072fd.pth,
+# by default under ~/.cache/torch) or downloaded into it. Offline with nothing cached, training stops at
+# start naming that path; put the file there, or override a weights key with a local file or null.
+config: paper_recipe.yaml
+model.ground.init_args.image_backbone.init_args.weights: imagenet
+model.aerial.init_args.encoders.satellite.init_args.weights: imagenet
+model.aerial.init_args.encoders.roadmap.init_args.weights: imagenet

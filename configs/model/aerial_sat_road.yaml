@@ -1,4 +1,5 @@
-# One ResNet-18 + GeM + MLP encoder per map type; satellite and road-map descriptors averaged.
+# One ResNet-18 + GeM + MLP encoder per map type; satellite and road-map descriptors averaged. weights: null
+# (random initialisation, the demo's), "imagenet" (torchvision's; base/paper.yaml sets it) or a state-dict file.
 class_path: agplace.models.AerialModel
 init_args:
   encoders:

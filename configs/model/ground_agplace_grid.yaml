@@ -7,7 +7,7 @@ class_path: agplace.models.GroundModel
 init_args:
   image_backbone:
     class_path: agplace.models.ImageBackbone
-    init_args: {weights: null, layers: 3}      # weights: a local ResNet-18 state dict, "imagenet" (cache only), or null
+    init_args: {weights: null, layers: 3}      # weights: null (random init), "imagenet" (base/paper.yaml) or a state-dict file
   voxel_backbone:
     class_path: agplace.models.VoxelBackbone
     init_args: {in_channels: 4, planes: [64, 128, 256], layers: [1, 1, 1], conv0_kernel_size: 5, top_down: false}
