@@ -2,11 +2,12 @@
 triplet loss (:class:`PlainTripletLoss`, MinkLoc++) and a symmetric InfoNCE (:class:`Sample4GeoLoss`). Each
 takes one :class:`agplace.contract.LossBatch` and returns {"loss": total, <term>: value, ...}.
 
-Paper (``papers/001``) section 3.5: eq. 13 is a binary cross-entropy over descriptor pairs whose logit is the
-Euclidean descriptor distance (label 0 for a pair of places closer than 10 m, 1 for one farther than 25 m),
-eq. 14 sums it over four domain pairings, eq. 15 is a hard-negative triplet loss, eq. 16 combines them as
-``alpha * L_MVMM + L_triplet``. Numbers follow the official implementation (docs/architecture.md section 3): pairs
-between 10 m and 25 m are left out, each MVMM term is weighted 0.01, the triplet margin is 0.1.
+The paper (AGPlace, multi-modal aerial-ground place recognition, CVPR 2025), section 3.5: eq. 13 is a
+binary cross-entropy over descriptor pairs whose logit is the Euclidean descriptor distance (label 0 for a
+pair of places closer than 10 m, 1 for one farther than 25 m), eq. 14 sums it over four domain pairings,
+eq. 15 is a hard-negative triplet loss, eq. 16 combines them as ``alpha * L_MVMM + L_triplet``. Numbers
+follow the official implementation (docs/architecture.md section 3): pairs between 10 m and 25 m are left
+out, each MVMM term is weighted 0.01, the triplet margin is 0.1.
 
 Positions are metric (UTM easting/northing or any local metric frame). Pass them as float64 or as local
 coordinates: float32 UTM northings (~5e6 m) only resolve to about 0.5 m.
