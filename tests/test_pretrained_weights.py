@@ -115,3 +115,22 @@ def test_a_model_for_a_checkpoint_reads_no_pretrained_weights(torch_home):
     assert [b.weights_source for b in backbones] == ["deferred"] * 3
     with pytest.raises(PretrainedWeightsUnavailable):  # outside the context, imagenet is read again
         ImageBackbone("imagenet")
+
+
+def test_a_run_resumed_from_a_checkpoint_reads_no_pretrained_weights(torch_home, tiny_checkpoint, ag_tiny,
+                                                                      tmp_path):
+    """train.py with --ckpt_path: the checkpoint replaces every weight, so a config asking for ImageNet
+    runs offline (here `validate` of the tiny run, its image backbone asking for imagenet)."""
+    import train
+    from conftest import TINY_TRAIN_CLI
+
+    base = ["--config", str(ROOT / "configs/synthtown.yaml"), "--data.root", str(ag_tiny), *TINY_TRAIN_CLI,
+            "--model.ground.init_args.image_backbone.init_args.weights", "imagenet",
+            "--trainer.accelerator", "cpu", "--trainer.logger", "false", "--trainer.enable_progress_bar",
+            "false", "--trainer.limit_val_batches", "1", "--trainer.default_root_dir", str(tmp_path)]
+    with mock.patch.object(sys, "argv", ["train.py"]):
+        cli = train.main(["validate", *base, "--ckpt_path", str(tiny_checkpoint)])
+        assert cli.model.ground.image_backbone.weights_source == "deferred"
+        with pytest.raises(SystemExit) as e:  # without a checkpoint the weights are read, and are not there
+            train.main(["validate", *base])
+    assert e.value.code == 2
