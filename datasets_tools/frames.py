@@ -25,7 +25,9 @@ class FrameRecord:
     ``timestamp`` in seconds (the log's own clock: UNIX time for nuScenes and RobotCar, KITTI-360's
     timestamps files otherwise); ``yaw`` the vehicle heading in radians in ENU (0 = east, counter-clockwise
     positive); ``image`` and ``lidar`` paths relative to the raw dataset root (``lidar`` is ``""`` for a log
-    without a LiDAR); UTM coordinates in metres in ``utm_zone`` (e.g. ``"32U"``).
+    without a LiDAR); UTM coordinates in metres in ``utm_zone`` (e.g. ``"32U"``); ``image_format`` and
+    ``lidar_format`` how the two files are stored (:mod:`agplace.common.camera`, :mod:`agplace.common.lidar`;
+    ``""``: an ordinary image, a scan laid out as its file name says).
     """
 
     seq: str
@@ -40,6 +42,8 @@ class FrameRecord:
     utm_e: float
     utm_n: float
     utm_zone: str
+    image_format: str = ""
+    lidar_format: str = ""
 
     def as_row(self) -> dict:
         return asdict(self)
@@ -83,7 +87,8 @@ def gnss_problem(lat: float, lon: float) -> str | None:
 
 def make_record(seq: str, frame: int, timestamp: float, lat: float, lon: float, alt: float, yaw: float,
                 image: str, lidar: str, zone: tuple[int, str] | None = None,
-                utm_en: tuple[float, float] | None = None) -> FrameRecord:
+                utm_en: tuple[float, float] | None = None, image_format: str = "",
+                lidar_format: str = "") -> FrameRecord:
     """A record with its UTM coordinates; ``zone`` (number, letter) forces one zone for a whole dataset.
     ``utm_en``: the (easting, northing) in that zone when already known (:func:`utm_in_zone`)."""
     if utm_en is not None and zone is not None:
@@ -93,7 +98,7 @@ def make_record(seq: str, frame: int, timestamp: float, lat: float, lon: float, 
     else:
         e, n, num, letter = utm.from_latlon(lat, lon, force_zone_number=zone[0], force_zone_letter=zone[1])
     return FrameRecord(seq, int(frame), float(timestamp), float(lat), float(lon), float(alt), float(yaw),
-                       image, lidar, float(e), float(n), sys.intern(f"{num}{letter}"))
+                       image, lidar, float(e), float(n), sys.intern(f"{num}{letter}"), image_format, lidar_format)
 
 
 def utm_in_zone(lat: list[float], lon: list[float], zone: tuple[int, str]) -> tuple[list[float], list[float]]:

@@ -24,7 +24,9 @@ from pathlib import Path
 import utm
 from tqdm import tqdm
 
-from agplace.common.schema import GRID_FILE, MANIFEST_COLUMNS, META_KEYS, SCHEMA_VERSION, aerial_column
+from agplace.common.camera import check_image_format
+from agplace.common.lidar import parse_format
+from agplace.common.schema import FORMAT_COLUMNS, GRID_FILE, MANIFEST_COLUMNS, META_KEYS, SCHEMA_VERSION, aerial_column
 
 from . import provenance
 from .fetch import decode_image
@@ -89,14 +91,33 @@ def _tile_expectations(meta: dict, meta_path: Path, report: VerifyReport, requir
     return out
 
 
-def _check_lidar(path: Path, report: VerifyReport) -> None:
-    """The scan loads as training loads it (agplace.data.io.load_points: whole points in the layout that
-    agplace.common.lidar gives its name, at least one finite)."""
+def _check_lidar(path: Path, report: VerifyReport, lidar_format: str = "") -> None:
+    """The scan loads as training loads it (agplace.data.io.load_points: whole points in the layout its
+    manifest row's ``lidar_format`` names, or without one the layout agplace.common.lidar gives its file
+    name; at least one finite)."""
     from agplace.data.io import SampleError, load_points
 
     report.saw(path)
     try:
-        load_points(path)
+        load_points(path, lidar_format)
+    except SampleError as e:
+        report.add(str(e))
+
+
+def _check_camera(path: Path, image_format: str, report: VerifyReport) -> None:
+    """The camera image loads as training loads it (agplace.data.io.load_rgb with the row's
+    ``image_format``: a Bayer mosaic must be one channel)."""
+    from agplace.data.io import SampleError, load_rgb
+
+    if not image_format:
+        _check_image(path, None, report, "camera image")
+        return
+    report.saw(path)
+    if not path.is_file():
+        report.add(f"{path}: camera image missing")
+        return
+    try:
+        load_rgb(path, image_format)
     except SampleError as e:
         report.add(str(e))
 
@@ -138,7 +159,8 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
         reader = csv.DictReader(f)
         cols = reader.fieldnames or []
         rows = list(reader)
-    need = list(MANIFEST_COLUMNS) + [aerial_column(m) for m in maptypes]
+    # a manifest written before the format columns lacks them: its rows keep the old formats
+    need = [c for c in MANIFEST_COLUMNS if c not in FORMAT_COLUMNS] + [aerial_column(m) for m in maptypes]
     absent = [c for c in need if c not in cols]
     if absent:
         report.add(f"{man_path}: columns missing: {', '.join(absent)}")
@@ -174,10 +196,23 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
         for m in maptypes:
             _check_image(out / r[aerial_column(m)], size, report, f"{m} tile",
                          provenance.record(expect[m], lat, lon) if expect else None)
+        image_format, lidar_format = (r.get("image_format") or "").strip(), (r.get("lidar_format") or "").strip()
+        try:
+            check_image_format(image_format)
+        except ValueError as ex:
+            report.add(f"{where}: {ex}")
+            image_format = None
+        try:
+            if lidar_format:
+                parse_format(lidar_format)
+        except ValueError as ex:
+            report.add(f"{where}: {ex}")
+            lidar_format = None
         if check_raw:
-            _check_image(root / r["image"], None, report, "camera image")
-            if r["lidar"]:
-                _check_lidar(root / r["lidar"], report)
+            if image_format is not None:
+                _check_camera(root / r["image"], image_format, report)
+            if r["lidar"] and lidar_format is not None:
+                _check_lidar(root / r["lidar"], report, lidar_format)
     if len(zones) > 1:
         report.add(f"{man_path}: several UTM zones {sorted(zones)}: metric positives need one")
     grid = meta.get("grid")
@@ -323,7 +358,7 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
                 rep.skipped.append(f"{where}: {'no LiDAR' if f.lidar is None else 'no heading (yaw)'}")
                 continue
             try:
-                r = rasterise(load_points(f.lidar), f.yaw, grid, params, lidar_to_pose=to_pose, blur=False)
+                r = rasterise(load_points(f.lidar, f.lidar_format), f.yaw, grid, params, lidar_to_pose=to_pose, blur=False)
                 if (r > 0).sum() * grid.cell < min_structure_m:
                     low[f.seq] += 1
                     continue

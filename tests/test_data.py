@@ -130,6 +130,37 @@ def test_grid_database(ag_tiny, tmp_path):
         load_grid(load_ag_dataset(copy))
 
 
+def test_manifest_without_format_columns_loads_and_verifies_as_before(ag_tiny, tmp_path):
+    """A manifest written before image_format / lidar_format: loaded and verified as it always was (the
+    scan layout from the file name); a format the tools do not know is refused, naming the line."""
+    import csv
+
+    from datasets_tools.verify import verify
+
+    copy = tmp_path / "ag"
+    shutil.copytree(ag_tiny, copy, symlinks=True)
+    rows = list(csv.DictReader((copy / "manifest.csv").open()))
+    assert {r["image_format"] for r in rows} == {""} and {r["lidar_format"] for r in rows} == {""}
+    cols = [c for c in rows[0] if c not in ("image_format", "lidar_format")]
+    with (copy / "manifest.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, cols, extrasaction="ignore", lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    old = load_ag_dataset(copy)
+    assert [(f.seq, f.frame, f.image_format, f.lidar_format) for f in old.frames] == \
+        [(f.seq, f.frame, "", "") for f in load_ag_dataset(ag_tiny).frames]
+    assert verify(copy, progress=False).problems == []
+    rows[1]["lidar_format"] = "velodyne_hdl64"
+    with (copy / "manifest.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.raises(DatasetError, match=r"manifest.csv:3: unknown LiDAR layout 'velodyne_hdl64'"):
+        load_ag_dataset(copy)
+    problems = verify(copy, check_raw=False, progress=False).problems
+    assert len(problems) == 1 and "manifest.csv:3" in problems[0] and "velodyne_hdl64" in problems[0]
+
+
 def test_point_transform_north_up_and_square_crop():
     # a point 10 m ahead and one 3 m to the left; the vehicle faces north (ENU yaw pi/2)
     pts = np.array([[10.0, 0.0, 1.0, 0.5], [0.0, 3.0, 2.0, 0.1], [40.0, 0.0, 1.0, 0.0]], np.float32)

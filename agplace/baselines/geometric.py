@@ -439,7 +439,8 @@ def frame_rasters(frames: Sequence, grid: Grid, params: GeometricParams, progres
         if f.lidar is None:
             raise ValueError(f"{f.seq}/{f.frame}: no LiDAR scan, which the geometric baseline needs")
         try:
-            out[i] = rasterise(load_points(Path(f.lidar)), float(f.yaw), grid, params, lidar_to_pose=lidar_to_pose)
+            out[i] = rasterise(load_points(Path(f.lidar), getattr(f, "lidar_format", "")), float(f.yaw), grid, params,
+                               lidar_to_pose=lidar_to_pose)
         except ValueError as e:
             raise ValueError(f"{f.lidar} ({f.seq}/{f.frame}): {e}") from None
     return out

@@ -5,6 +5,11 @@ One row of ``manifest.csv`` per ground frame: :data:`MANIFEST_COLUMNS`, in this 
 :func:`aerial_column` per map type. Paths are relative (raw files to the source root, tiles to the dataset
 root). The frames table of the GNSS readers (:class:`datasets_tools.frames.FrameRecord`) is the manifest
 without ``split``.
+
+``image_format`` and ``lidar_format`` say how the row's camera image and LiDAR scan are stored
+(:mod:`agplace.common.camera`, :mod:`agplace.common.lidar`), as the reader that found them knows it; empty
+means what it meant before the columns existed (an ordinary image; a scan laid out as its file name says),
+and a manifest written before them loads and verifies as it did.
 """
 
 from __future__ import annotations
@@ -13,9 +18,11 @@ SCHEMA_VERSION = 1  # meta.json "schema_version"
 META_KEYS = ("schema_version", "dataset", "source_root", "tile_source", "maptypes", "zoom", "size_px",
              "metres_per_pixel", "split", "created", "tool_version", "attribution")  # what meta.json must hold
 MANIFEST_COLUMNS = ("seq", "frame", "split", "timestamp", "lat", "lon", "alt", "yaw", "utm_e", "utm_n", "utm_zone",
-                    "image", "lidar")
+                    "image", "lidar", "image_format", "lidar_format")
+# columns a manifest written before them lacks (read as empty: the old behaviour) by load and verify alike
+FORMAT_COLUMNS = ("image_format", "lidar_format")
 # what agplace.data loads without: yaw is read when present (NaN otherwise), alt is not read
-OPTIONAL_ON_LOAD = ("alt", "yaw")
+OPTIONAL_ON_LOAD = ("alt", "yaw", *FORMAT_COLUMNS)
 
 # the grid database (build --grid): one row per lattice point, GRID_COLUMNS then one aerial_column per map
 # type; its tiles are aerial/<maptype>/GRID_DIR/<id>.png; meta.json "grid" names the file

@@ -51,11 +51,11 @@ class GroundDataset(Dataset):
         return _loading(f, lambda: self._load(i, f))
 
     def _load(self, i: int, f: Frame) -> dict:
-        pts = load_points(f.lidar) if f.lidar is not None else torch.zeros(0, 4).numpy()
+        pts = load_points(f.lidar, f.lidar_format) if f.lidar is not None else torch.zeros(0, 4).numpy()
         if self.point_tf.north_up and not math.isfinite(f.yaw):
             raise SampleError(f"{f.lidar or f.image}: frame {f.seq}/{f.frame} has no yaw in the manifest, "
                               "and north_up needs the heading (set data.north_up false)")
-        return {"image": self.image_tf(load_rgb(f.image), f.yaw), "points": self.point_tf(pts, f.yaw),
+        return {"image": self.image_tf(load_rgb(f.image, f.image_format), f.yaw), "points": self.point_tf(pts, f.yaw),
                 "xy": torch.tensor(f.xy, dtype=torch.float64), "index": i}
 
 

@@ -1,10 +1,11 @@
 """Reading an aerial-ground (AG) dataset: ``meta.json`` + ``manifest.csv`` (docs/architecture.md section 2).
 
 The columns are those of :mod:`agplace.common.schema`, the one definition that datasets_tools writes and
-verifies against; a manifest without ``alt`` or ``yaw`` still loads. Metric positions are the manifest's UTM
-coordinates; positives are computed from them when a dataset is loaded (thresholds are parameters), never
-read from files. A validation split is carved from the training frames so that model selection never
-looks at the test split.
+verifies against; a manifest without ``alt``, ``yaw``, ``image_format`` or ``lidar_format`` still loads
+(the formats are then the old ones: an ordinary image, the scan layout its file name gives). Metric
+positions are the manifest's UTM coordinates; positives are computed from them when a dataset is loaded
+(thresholds are parameters), never read from files. A validation split is carved from the training frames
+so that model selection never looks at the test split.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agplace.common.camera import check_image_format
+from agplace.common.lidar import parse_format
 from agplace.common.schema import GRID_FILE, MANIFEST_COLUMNS, OPTIONAL_ON_LOAD, aerial_column
 
 REQUIRED_COLUMNS = tuple(c for c in MANIFEST_COLUMNS if c not in OPTIONAL_ON_LOAD)
@@ -39,6 +42,8 @@ class Frame:
     tiles: dict[str, Path] = field(hash=False)  # maptype -> absolute tile path
     yaw: float = float("nan")  # heading in radians, ENU (0 = east, counter-clockwise); NaN when unknown
     line: int = 0  # its line in manifest.csv (0: not from a manifest), for error messages
+    image_format: str = ""  # how the image is stored (agplace.common.camera; "": as it is shown)
+    lidar_format: str = ""  # how the scan is stored (agplace.common.lidar; "": as its file name says)
 
 
 @dataclass
@@ -122,9 +127,17 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
                 raise DatasetError(f"{man_path}:{line}: non-finite UTM position {xy}")
             if r["split"] not in ("train", "test"):
                 raise DatasetError(f"{man_path}:{line}: split {r['split']!r} is neither train nor test")
+            image_format, lidar_format = (r.get("image_format") or "").strip(), (r.get("lidar_format") or "").strip()
+            try:
+                check_image_format(image_format)
+                if lidar_format:
+                    parse_format(lidar_format)
+            except ValueError as e:
+                raise DatasetError(f"{man_path}:{line}: {e}") from None
             frames.append(Frame(r["seq"], frame, r["split"], xy, src / r["image"],
                                 src / r["lidar"] if r["lidar"] else None,
-                                {m: root / r[aerial_column(m)] for m in maptypes}, yaw, line))
+                                {m: root / r[aerial_column(m)] for m in maptypes}, yaw, line,
+                                image_format, lidar_format))
     if not frames:
         raise DatasetError(f"{man_path}: no frames")
     if len(zones) > 1:

@@ -47,11 +47,11 @@ def recall_curve(path: Path, curves: dict[str, np.ndarray], threshold: float, ti
     _save(fig, path)
 
 
-def _bev(ax, cloud: Path | None, extent: float = 40.0) -> None:
+def _bev(ax, cloud: Path | None, extent: float = 40.0, lidar_format: str = "") -> None:
     """LiDAR bird's-eye view in the sensor frame (x forward = up), coloured by height."""
     ax.set_facecolor("black")
     if cloud is not None and cloud.is_file():
-        pts = load_points(cloud)
+        pts = load_points(cloud, lidar_format)
         keep = (np.abs(pts[:, 0]) < extent) & (np.abs(pts[:, 1]) < extent)
         pts = pts[keep]
         if len(pts) > 30000:
@@ -73,15 +73,16 @@ def retrieval_examples(path: Path, queries: Sequence[dict], tile_crop: int, thre
     """One row per query: camera image, LiDAR BEV, then the top-K tiles framed green (within
     ``threshold`` metres of the query) or red, each titled with its rank and distance.
 
-    queries: {"image": Path, "lidar": Path | None, "label": str, "top": [(tile Path, distance m), ...]}.
+    queries: {"image": Path, "lidar": Path | None, "label": str, "top": [(tile Path, distance m), ...]}, and
+    optionally "image_format" / "lidar_format" (how the two files are stored, as in the manifest).
     """
     k = max(len(q["top"]) for q in queries)
     fig, axes = plt.subplots(len(queries), 2 + k, figsize=(2.1 * (2 + k) + 1.6, 2.2 * len(queries)),
                              gridspec_kw={"width_ratios": [2.4, 1] + [1] * k}, squeeze=False)
     for row, q in zip(axes, queries):
-        row[0].imshow(load_rgb(q["image"]))
+        row[0].imshow(load_rgb(q["image"], q.get("image_format", "")))
         row[0].set_title(q["label"], fontsize=8)
-        _bev(row[1], q["lidar"])
+        _bev(row[1], q["lidar"], lidar_format=q.get("lidar_format", ""))
         row[1].set_title("LiDAR BEV", fontsize=8)
         for j, ax in enumerate(row[2:]):
             if j >= len(q["top"]):

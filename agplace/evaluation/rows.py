@@ -95,7 +95,8 @@ class Protocol:
             rank = int(tab.results[self.main_threshold].first_match_rank[i])
             top = [(self.db_items[j].tiles[maptype], float(np.linalg.norm(self.q_xy[i] - self.d_xy[j])))
                    for j in tab.topk[i, :5] if j >= 0]
-            out.append({"image": f.image, "lidar": f.lidar, "top": top,
+            out.append({"image": f.image, "lidar": f.lidar, "image_format": f.image_format,
+                        "lidar_format": f.lidar_format, "top": top,
                         "label": f"{f.seq} #{f.frame} (rank {rank or '>' + str(tab.depth)})"})
         return out
 

@@ -25,7 +25,9 @@ MAX_CENTRAL_MERIDIAN_OFFSET_DEG = 9.0
 
 @dataclass(frozen=True, slots=True)
 class RawFrame:
-    """A frame as read, before validation: seconds, degrees, metres, ENU radians, root-relative paths."""
+    """A frame as read, before validation: seconds, degrees, metres, ENU radians, root-relative paths;
+    how the image and scan are stored (``image_format``, ``lidar_format``: see
+    :class:`datasets_tools.frames.FrameRecord`)."""
 
     seq: str
     frame: int
@@ -37,6 +39,8 @@ class RawFrame:
     image: str
     lidar: str
     source: str = ""  # where the position came from (a file, a row), prefixed to a skip reason
+    image_format: str = ""
+    lidar_format: str = ""
 
 
 def wrap_angle(a: float) -> float:
@@ -108,7 +112,8 @@ def finish(raws: list[RawFrame], skipped: list[SkippedFrame]) -> ReadResult:
         east[idx], north[idx] = e, n
     east_l, north_l = east.tolist(), north.tolist()
     frames = [make_record(raw.seq, raw.frame, raw.timestamp, raw.lat, raw.lon, raw.alt, wrap_angle(raw.yaw),
-                          raw.image, raw.lidar, zone=zones[z], utm_en=(e, n))
+                          raw.image, raw.lidar, zone=zones[z], utm_en=(e, n), image_format=raw.image_format,
+                          lidar_format=raw.lidar_format)
               for raw, z, e, n in zip(valid, zone_of, east_l, north_l)]
     return ReadResult(frames=frames, skipped=sorted(skipped, key=_skip_key))
 
