@@ -198,8 +198,10 @@ def _write_ins(path: Path, t_us, lat, lon, yaw_ned, status) -> None:
 def write_robotcar(root: Path, seed: int = 0) -> dict:
     """Two traversals. ``ROBOTCAR_MAIN``: INS at 50 Hz for 3 s (rows 60-79 INS_BAD_GPS_AGREEMENT), 40
     jittered camera images at ~16 Hz plus one 3.6 s after the start (beyond the INS), ``lms_front`` scans at
-    50 Hz with jitter and a gap from 1.0 to 1.4 s, ``velodyne_left`` .png scans at 20 Hz; the INS row nearest
-    to camera image 5 has a NaN latitude. ``ROBOTCAR_SMALL``: no LiDAR folder. Returns the written arrays."""
+    50 Hz with jitter and a gap from 1.0 to 1.4 s (float64 N x 3), ``velodyne_left`` binary scans at 20 Hz
+    (float32 4 x N), ``velodyne_right`` raw .png scans only, ``pointcloud_20m`` submaps at 1 Hz (float64
+    4096 x 3 in [-1, 1]), ``mono_left`` images at 5 Hz; the INS row nearest to camera image 5 has a NaN
+    latitude. ``ROBOTCAR_SMALL``: no LiDAR folder. Returns the written arrays."""
     rng = np.random.default_rng(seed)
     t0 = 1418131262000000
     ins_t = t0 + np.arange(151) * 20_000
@@ -224,7 +226,14 @@ def write_robotcar(root: Path, seed: int = 0) -> dict:
         _touch(base / "lms_front" / f"{t}.bin", np.zeros((3, 3), np.float64).tobytes())
     velo_t = t0 + np.arange(64) * 50_000 + 1234
     for t in velo_t:
-        _touch(base / "velodyne_left" / f"{t}.png")
+        _touch(base / "velodyne_left" / f"{t}.bin", rng.normal(0, 5, (4, 6)).astype("<f4").tobytes())
+        _touch(base / "velodyne_right" / f"{t}.png", b"\x89PNG\r\n\x1a\n")  # raw scans: not decoded
+    submap_t = t0 + np.array([500_000, 1_500_000, 2_500_000]) + 777
+    for t in submap_t:
+        _touch(base / "pointcloud_20m" / f"{t}.bin", rng.uniform(-1, 1, (4096, 3)).astype("<f8").tobytes())
+    mono_t = t0 + np.arange(15) * 200_000 + 4321
+    for t in mono_t:
+        _touch(base / "mono_left" / f"{t}.png")
     _touch(base / "stereo" / "centre" / "notes.txt")  # not an image: ignored
 
     small = root / ROBOTCAR_SMALL
@@ -236,5 +245,6 @@ def write_robotcar(root: Path, seed: int = 0) -> dict:
     for t in s_cam_t:
         _touch(small / "stereo" / "centre" / f"{t}.png")
     return {"ins_t": ins_t, "lat": lat, "lon": lon, "yaw_ned": yaw_ned, "status": status, "cam_t": cam_t,
-            "lms_t": np.sort(lms_t), "velo_t": velo_t, "nan_row": nan_row, "small_cam_t": s_cam_t,
+            "lms_t": np.sort(lms_t), "velo_t": velo_t, "submap_t": submap_t, "mono_t": mono_t, "nan_row": nan_row,
+            "small_cam_t": s_cam_t,
             "small_ins_t": s_ins_t}

@@ -279,12 +279,13 @@ def test_robotcar_association(robotcar_raw, caplog):
             assert angle_diff(f.yaw, math.pi / 2 - truth["yaw_ned"][i]) < 1e-8
             assert f.image == f"{ROBOTCAR_MAIN}/stereo/centre/{t}.png"
             assert f.lidar == f"{ROBOTCAR_MAIN}/lms_front/{truth['lms_t'][j]}.bin"
+            assert (f.image_format, f.lidar_format) == ("bayer_gbrg", "robotcar_lms_f64x3")
     assert expected_kept == sum(1 for s, _ in got if s == ROBOTCAR_MAIN) and expected_kept >= 30
     assert sum("lms_front" in r for r in why.values()) >= 2  # the LiDAR gap skipped some frames
     assert got[(ROBOTCAR_MAIN, 0)].yaw == pytest.approx(math.pi / 2, abs=1e-8)  # NED north -> ENU pi/2
     assert got[(ROBOTCAR_MAIN, 1)].yaw == pytest.approx(0.0, abs=1e-8)  # NED east -> ENU 0
     small = [f for f in res.frames if f.seq == ROBOTCAR_SMALL]
-    assert len(small) == 3 and all(f.lidar == "" for f in small)
+    assert len(small) == 3 and all(f.lidar == "" and f.lidar_format == "" for f in small)
     assert {f.utm_zone for f in res.frames} == {"30U"}
     assert any("not INS_SOLUTION_GOOD" in r.message for r in caplog.records)
 
@@ -294,7 +295,8 @@ def test_robotcar_options(robotcar_raw):
     every = read_frames("robotcar", root, [ROBOTCAR_MAIN], every=4, lidar="velodyne_left")
     frames = [f.frame for f in every.frames] + [s.frame for s in every.skipped]
     assert sorted(frames) == list(range(0, 41, 4))
-    assert all(f.lidar.endswith(".png") and "/velodyne_left/" in f.lidar for f in every.frames)
+    assert all(f.lidar.endswith(".bin") and "/velodyne_left/" in f.lidar for f in every.frames)
+    assert {f.lidar_format for f in every.frames} == {"robotcar_velodyne_f32_4xN"}
     assert all(f.image.endswith(f"{truth['cam_t'][f.frame]}.png") for f in every.frames)
     none = read_frames("robotcar", root, [ROBOTCAR_MAIN], lidar="")
     assert all(f.lidar == "" for f in none.frames) and not any("scan" in s.reason for s in none.skipped)
@@ -323,6 +325,79 @@ def test_robotcar_errors(robotcar_raw, tmp_path):
         read_frames("robotcar", tmp_path)
     with pytest.raises(ValueError, match="every"):
         read_frames("robotcar", root, every=0)
+
+
+def test_robotcar_yaw_ned_to_enu_hand_values(tmp_path):
+    """INS yaw is NED (0 north, clockwise); the manifest's is ENU (0 east, counter-clockwise), in
+    [-pi, pi): north pi/2, east 0, south -pi/2, west -pi (the wrap), and the diagonals between."""
+    from fixtures_raw import _touch, _write_ins
+
+    ned = [0.0, math.pi / 2, math.pi, -math.pi / 2, math.pi / 4, 3 * math.pi / 4, -3 * math.pi / 4, -math.pi / 4,
+           -math.pi, 2 * math.pi]
+    enu = [math.pi / 2, 0.0, -math.pi / 2, -math.pi, math.pi / 4, -math.pi / 4, -3 * math.pi / 4, 3 * math.pi / 4,
+           -math.pi / 2, math.pi / 2]  # N, E, S, W, NE, SE, SW, NW, S (as -pi), N (as 2 pi)
+    t = 1547131046000000 + np.arange(len(ned)) * 20_000
+    seq = "2019-01-10-11-46-21"
+    _write_ins(tmp_path / seq / "gps" / "ins.csv", t, np.full(len(t), 51.76), np.full(len(t), -1.26), ned,
+               ["INS_SOLUTION_GOOD"] * len(t))
+    for ts in t:
+        _touch(tmp_path / seq / "stereo" / "centre" / f"{ts}.png")
+    res = read_frames("robotcar", tmp_path, lidar="")
+    got = [f.yaw for f in res.frames]
+    np.testing.assert_allclose(got, enu, atol=1e-8)
+    # the heading as a direction: ENU (cos, sin) = (east, north) = NED (sin, cos)
+    np.testing.assert_allclose(np.column_stack([np.cos(got), np.sin(got)]),
+                               np.column_stack([np.sin(ned), np.cos(ned)]), atol=1e-8)
+
+
+def test_robotcar_formats_are_recorded_per_frame(robotcar_raw):
+    """The reader records how each frame's image and scan are stored, from the camera and sensor folders
+    (never the suffix): the SDK's Bayer patterns, each LiDAR folder's layout, submaps with their scale."""
+    from agplace.data.io import load_points
+
+    root, truth = robotcar_raw
+    one = [ROBOTCAR_MAIN]
+    mono = read_frames("robotcar", root, one, camera="mono_left", lidar="")
+    assert len(mono.frames) == len(truth["mono_t"]) and {f.image_format for f in mono.frames} == {"bayer_rggb"}
+    assert {f.image_format for f in read_frames("robotcar", root, one, lidar="", demosaic="none").frames} == {""}
+    assert {f.image_format for f in read_frames("robotcar", root, one, lidar="", demosaic="grbg").frames} == \
+        {"bayer_grbg"}
+    velo = read_frames("robotcar", root, one, lidar="velodyne_left")
+    f = velo.frames[0]
+    raw = np.fromfile(root / f.lidar, np.float32).reshape(4, -1).T  # the SDK's (4, N)
+    np.testing.assert_array_equal(load_points(root / f.lidar, f.lidar_format), raw)
+    ld = read_frames("robotcar", root, one, lidar="ldmrs")  # no such folder here: no scan, no format
+    assert all(f.lidar == "" and f.lidar_format == "" for f in ld.frames)
+
+    submaps = read_frames("robotcar", root, one, lidar="pointcloud_20m", lidar_format="submap_f64x3",
+                          submap_scale=20, anchor="lidar")
+    assert [f.frame for f in submaps.frames] == [0, 1, 2]
+    for f, t in zip(submaps.frames, truth["submap_t"]):
+        assert f.lidar == f"{ROBOTCAR_MAIN}/pointcloud_20m/{t}.bin" and f.timestamp == pytest.approx(t / 1e6)
+        assert f.lidar_format == "submap_f64x3:scale=20.0" and f.image_format == "bayer_gbrg"
+        i, _ = brute_nearest(truth["cam_t"], t)
+        assert f.image == f"{ROBOTCAR_MAIN}/stereo/centre/{truth['cam_t'][i]}.png"
+        pts = load_points(root / f.lidar, f.lidar_format)
+        assert pts.shape == (4096, 4) and 10 < np.abs(pts[:, :3]).max() <= 20
+
+    with pytest.raises(ValueError, match=r"velodyne_right: 64 raw Velodyne scans .*no binary ones.*velodyne.py"):
+        read_frames("robotcar", root, one, lidar="velodyne_right")
+    with pytest.raises(ValueError, match=r"lidar='pointcloud_20m': not a RobotCar sensor folder.*submap_f64x3"):
+        read_frames("robotcar", root, one, lidar="pointcloud_20m")
+    with pytest.raises(ValueError, match=r"submap_scale=<metres per stored unit>.*\[-1, 1\]"):
+        read_frames("robotcar", root, one, lidar="pointcloud_20m", lidar_format="submap_f64x3")
+    with pytest.raises(ValueError, match="submap_scale is for lidar_format=submap_f64x3, not robotcar_lms_f64x3"):
+        read_frames("robotcar", root, one, submap_scale=20)
+    with pytest.raises(ValueError, match=r"robotcar_velodyne_raw_png' \(not decoded"):
+        read_frames("robotcar", root, one, lidar="velodyne_right", lidar_format="robotcar_velodyne_raw_png")
+    with pytest.raises(ValueError, match=r"camera='images'.*pass demosaic="):
+        read_frames("robotcar", root, one, camera="images")
+    with pytest.raises(ValueError, match="demosaic='bayer'"):
+        read_frames("robotcar", root, one, demosaic="bayer")
+    with pytest.raises(ValueError, match="anchor='lidar' makes frames of the LiDAR scans"):
+        read_frames("robotcar", root, one, lidar="", anchor="lidar")
+    with pytest.raises(ValueError, match="anchor='radar'"):
+        read_frames("robotcar", root, one, anchor="radar")
 
 
 def _timestamp_lines(rng, n: int) -> list[str]:
