@@ -4,6 +4,8 @@
         [--split test] [--maptype satellite roadmap both] [--drop none image lidar] \
         [--thresholds 5 10 25] [--database frames|grid] [--out DIR]
     python eval.py --baseline geometric --config configs/synthtown.yaml --data.root DIR [--split test] ...
+    python eval.py --config CFG --ckpt CKPT --data.root DIR --protocol ground-ground \
+        [--query-drives A,B] [--db-drives C,D]
 
 The command over agplace.evaluation.run.evaluate (the library form: agplace.evaluation.EvalRequest).
 
@@ -14,6 +16,14 @@ of the database: the tiles at the split's own frames (``frames``, as in the pape
 the dataset was built with (``grid``, deployment style). Several map types and drops in one call share
 the descriptor extraction. A query is found at K when one of its top-K tiles lies within the threshold
 (25 m in the paper); queries without any database entry that close are left out and counted.
+
+``--protocol ground-ground`` is the paper's Table 3 (the Oxford RobotCar benchmark): no aerial tile; each
+query drive's frames of the split are searched among each other database drive's frames, both described
+by the ground model (the database with both sensors; ``--drop`` fails a sensor of the queries), and R@K
+and R@1% are averaged over the (query drive, database drive) pairs of different drives: AR@1, AR@1%
+(agplace.evaluation.ground_ground). ``--query-drives`` / ``--db-drives`` (comma-separated or several
+words) choose the drives; by default every drive of the split is both. It writes metrics.json,
+per_query.csv (one row per query and pair), recall_curve.png (AR@K), ground_descriptors.npz and table.txt.
 
 ``--tta dihedral`` describes each north-up cloud and each tile under the 8 symmetries of the square
 (quarter turns, with and without a mirror; the transforms ``data.augment_symmetry`` trains with) and joins
@@ -54,6 +64,7 @@ from agplace.evaluation.request import (
     BASELINES,
     DATABASES,
     EMBEDDINGS,
+    PROTOCOLS,
     SPLITS,
     EvalError,
     EvalRequest,
@@ -101,6 +112,15 @@ def parse_args(argv=None) -> EvalRequest:
     p.add_argument("--ks", nargs="+", type=int, default=[1, 5, 10], help="K of recall@K (default: 1 5 10)")
     p.add_argument("--database", default="frames", choices=DATABASES,
                    help="frames: tiles at the split's frames (paper); grid: the dataset's regular grid")
+    p.add_argument("--protocol", default="aerial-ground", choices=PROTOCOLS,
+                   help="aerial-ground: ground queries against aerial tiles (default); ground-ground: query drives "
+                        "against database drives described by the ground model, AR@1 / AR@1%% over the pairs of "
+                        "different drives (the paper's Table 3)")
+    p.add_argument("--query-drives", nargs="+", default=None, metavar="DRIVE",
+                   help="ground-ground: the query drives (comma-separated or several words; default: every drive of "
+                        "the split)")
+    p.add_argument("--db-drives", nargs="+", default=None, metavar="DRIVE",
+                   help="ground-ground: the database drives (default: every drive of the split)")
     p.add_argument("--out", type=Path, default=None, help="report folder")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
     p.add_argument("--backend", default="auto", choices=BACKENDS, help="descriptor search")
@@ -152,7 +172,8 @@ def parse_args(argv=None) -> EvalRequest:
             database=args.database, out=args.out, reports_root=ROOT / "reports", device=args.device,
             backend=args.backend, index=args.index, nprobe=args.nprobe, nlist=args.nlist, examples=args.examples,
             embedding=args.embedding, embedding_seq=args.embedding_seq, progress=not args.quiet,
-            geometric=geometric, geo_lidar_offset=args.geo_lidar_offset)
+            geometric=geometric, geo_lidar_offset=args.geo_lidar_offset, protocol=args.protocol,
+            query_drives=args.query_drives, db_drives=args.db_drives)
     except EvalError as e:
         p.error(str(e))
 

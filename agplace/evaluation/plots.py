@@ -30,7 +30,7 @@ def _save(fig, path: Path, dpi: int = 110) -> None:
 
 
 def recall_curve(path: Path, curves: dict[str, np.ndarray], threshold: float, title: str,
-                 chance: np.ndarray | None = None) -> None:
+                 chance: np.ndarray | None = None, xlabel: str = "K (top-K retrieved tiles)") -> None:
     """curves: label -> recall in percent at K = 1..len(curve); chance: a random ranking's, dashed."""
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for label, r in curves.items():
@@ -38,7 +38,7 @@ def recall_curve(path: Path, curves: dict[str, np.ndarray], threshold: float, ti
         ax.plot(ks, r, marker="o", ms=3, lw=1.5, label=label)
     if chance is not None:
         ax.plot(np.arange(1, len(chance) + 1), chance, "k--", lw=1.2, label="chance (random ranking)")
-    ax.set_xlabel("K (top-K retrieved tiles)")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(f"recall@K (%), positives within {threshold:g} m")
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)

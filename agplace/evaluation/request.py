@@ -19,6 +19,7 @@ from .retrieval import INDEXES, check_index
 
 SPLITS = ("test", "val", "train")
 DATABASES = ("frames", "grid")
+PROTOCOLS = ("aerial-ground", "ground-ground")
 BASELINES = ("geometric",)
 EMBEDDINGS = ("tsne", "pca")
 BACKENDS = ("auto", "faiss", "torch")
@@ -39,6 +40,9 @@ def _choice(name: str, value, choices) -> None:
 @dataclass
 class EvalRequest:
     """One evaluation: a checkpoint (and/or the geometric baseline) on one split against one database.
+
+    With ``protocol="ground-ground"`` (the paper's Table 3) the database is not aerial: the ground
+    descriptors of the database drives' frames of the split (:mod:`agplace.evaluation.ground_ground`).
 
     Args:
         config: the training config file(s), applied in order (as ``train.py --config``).
@@ -66,6 +70,11 @@ class EvalRequest:
         geometric: the baseline's parameters.
         geo_lidar_offset: where the LiDAR sits relative to the GNSS position: ``"auto"`` (the raw log's
             KITTI-360 calibration), ``"none"``, or (forward, left) metres.
+        protocol: ``aerial-ground`` (ground queries against aerial tiles, the default) or ``ground-ground``
+            (query drives against database drives, both described by the ground model; AR@K and AR@1%
+            averaged over the (query drive, database drive) pairs of different drives).
+        query_drives / db_drives: ground-ground only: the drives of the split whose frames are queries /
+            databases (None: every drive of the split).
     """
 
     config: list[str]
@@ -92,6 +101,9 @@ class EvalRequest:
     progress: bool = True
     geometric: GeometricParams = field(default_factory=GeometricParams)
     geo_lidar_offset: str | tuple[float, float] = "auto"
+    protocol: str = "aerial-ground"
+    query_drives: list[str] | None = None
+    db_drives: list[str] | None = None
 
     def __post_init__(self) -> None:
         self.config = [str(c) for c in ([self.config] if isinstance(self.config, (str, Path)) else self.config)]
@@ -124,6 +136,22 @@ class EvalRequest:
                 raise EvalError(f"--{name} must be >= 1, got {getattr(self, name)}")
         if self.nlist is not None and self.index != "ivf":
             raise EvalError(f"--nlist is a parameter of --index ivf, not {self.index}")
+        _choice("--protocol", self.protocol, PROTOCOLS)
+        self.query_drives, self.db_drives = _drives(self.query_drives), _drives(self.db_drives)
+        if self.protocol == "ground-ground":
+            if self.ckpt is None or self.baseline is not None:
+                raise EvalError("--protocol ground-ground describes both sides with a model: it needs --ckpt, and "
+                                "the geometric baseline (LiDAR against tiles) has no ground-ground form")
+            if self.database != "frames":
+                raise EvalError(f"--database {self.database}: the ground-ground database is the database drives' "
+                                "frames (--db-drives), not aerial tiles")
+            if self.maptype is not None:
+                raise EvalError("--maptype: the ground-ground protocol uses no aerial descriptor")
+            if self.index != "flat":
+                raise EvalError(f"--index {self.index}: the ground-ground protocol searches each drive exactly "
+                                "(--index flat)")
+        elif self.query_drives is not None or self.db_drives is not None:
+            raise EvalError("--query-drives / --db-drives belong to --protocol ground-ground")
         bad = [a for a in self.overrides if a.startswith("-") and not a.startswith(OVERRIDE_PREFIXES)
                and not _number(a)]
         if bad:
@@ -134,6 +162,17 @@ class EvalRequest:
     def symmetries(self) -> tuple[int, ...]:
         """The test-time symmetries ``tta`` names."""
         return TTA_SYMMETRIES[self.tta]
+
+
+def _drives(value) -> list[str] | None:
+    """Drive names from a list and/or comma-separated words (``["A,B", "C"]`` -> A, B, C); None stays None."""
+    if value is None:
+        return None
+    words = [value] if isinstance(value, str) else list(value)
+    out = [w.strip() for word in words for w in str(word).split(",") if w.strip()]
+    if not out:
+        raise EvalError("--query-drives / --db-drives need at least one drive name")
+    return list(dict.fromkeys(out))
 
 
 def _number(text: str) -> bool:

@@ -4,12 +4,14 @@
 The report folder holds metrics.json, per_query.csv, recall_curve.png, retrieval_examples.png,
 embedding.png (model only: t-SNE or PCA of one drive's ground descriptors, the paper's Figure 6) and
 table.txt; with the baseline next to a model, also per_query_geometric.csv and the baseline's rows in the
-table, the curves and metrics.json (``baseline``, ``baseline_results``). Every file is written atomically.
-``eval.py`` is the command over this module.
+table, the curves and metrics.json (``baseline``, ``baseline_results``). The ground-ground protocol
+(:mod:`agplace.evaluation.ground_ground`) writes metrics.json, per_query.csv, recall_curve.png, table.txt
+and ground_descriptors.npz. Every file is written atomically. ``eval.py`` is the command over this module.
 """
 
 from __future__ import annotations
 
+import io
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,9 +22,10 @@ from torch.utils.data import DataLoader
 
 from agplace.baselines.geometric import maptype_sets
 from agplace.data import GroundDataset, TileDataset, collate
-from agplace.common.files import atomic_write_text
+from agplace.common.files import atomic_write_bytes, atomic_write_text
 
 from .baseline import check_baseline_drops, geometric_rows, table_rows
+from . import ground_ground as gg
 from .extract import aerial_descriptors, fuse_aerial, ground_descriptors_by_drop
 from .loading import database_items, load_data, load_model, model_maptype_sets, split_queries
 from .metrics import average_recall_over_pairs, recall_table_from_index
@@ -52,6 +55,8 @@ def evaluate(req: EvalRequest, log: Callable[[str], None] = print) -> EvalResult
     file), :class:`agplace.data.DatasetError` / ``SampleError`` for a bad dataset file."""
     if req.ckpt is None:
         return _evaluate_baseline(req, log)
+    if req.protocol == "ground-ground":
+        return _evaluate_ground_ground(req, log)
     return _evaluate_model(req, log)
 
 
@@ -63,7 +68,7 @@ def default_out(req: EvalRequest, dataset_root: Path) -> Path:
     """``reports_root/<run>-<checkpoint stem>/<split>-<database>`` for a checkpoint
     (runs/<run>/logs/version_0/checkpoints/best.ckpt), ``reports_root/geometric-<dataset>/...`` for the
     baseline alone."""
-    leaf = f"{req.split}-{req.database}"
+    leaf = f"{req.split}-{'ground-ground' if req.protocol == 'ground-ground' else req.database}"
     if req.ckpt is None:
         return req.reports_root / f"geometric-{dataset_root.name}" / leaf
     parts = req.ckpt.resolve().parts
@@ -238,6 +243,96 @@ def _evaluate_baseline(req: EvalRequest, log: Callable[[str], None]) -> EvalResu
         "results": geo.rows, "chance": proto.chance_metrics(chance, first),
         "seconds": round(time.time() - t0, 1),
         "files": ["metrics.json", "per_query.csv", "recall_curve.png", "retrieval_examples.png", "table.txt"],
+    }
+    write_json(out / "metrics.json", metrics)
+    atomic_write_text(out / "table.txt", text + "\n")
+    return EvalResult(metrics, text, out)
+
+
+def _evaluate_ground_ground(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
+    """The ground-ground protocol (the paper's Table 3): the split's frames of the query drives searched,
+    pair by pair, among the ground descriptors of each database drive's frames
+    (:mod:`agplace.evaluation.ground_ground`)."""
+    t0 = time.time()
+    module, dm, ckpt_info = load_model(req)
+    ds = dm.dataset
+    frames = split_queries(req, dm)
+    try:
+        pairs = gg.drive_pairs([f.seq for f in frames], req.query_drives, req.db_drives, req.split)
+    except ValueError as e:
+        raise EvalError(str(e)) from None
+    q_drives = list(dict.fromkeys(a for a, _ in pairs))
+    d_drives = list(dict.fromkeys(b for _, b in pairs))
+    used = set(q_drives) | set(d_drives)
+    frames = [f for f in frames if f.seq in used]  # each frame described once, as a query and / or a map
+    seq = np.array([f.seq for f in frames])
+    xy = np.array([f.xy for f in frames], np.float64)
+    q_idx = np.flatnonzero(np.isin(seq, q_drives))
+    d_idx = np.flatnonzero(np.isin(seq, d_drives))
+    symmetries = req.symmetries
+    if len(symmetries) > 1 and not dm.point_tf.north_up:
+        raise EvalError(f"--tta {req.tta} needs north-up clouds (data.north_up: true)")
+    drops = tuple(dict.fromkeys([*req.drop, "none"]))  # the database always has both sensors
+    bs, workers = dm.hparams.eval_batch_size, dm.hparams.num_workers
+    log(f"{req.split} split of {ds.root}: ground-ground, {len(q_idx)} queries in {len(q_drives)} drives against "
+        f"{len(d_idx)} database frames in {len(d_drives)} drives ({len(pairs)} pairs); device {module.device}")
+    desc = ground_descriptors_by_drop(module, _loader(GroundDataset(frames, dm.image_tf, dm.point_tf), bs, workers),
+                                      drops, req.progress, desc=f"ground ({', '.join(SENSORS[d] for d in drops)})",
+                                      symmetries=symmetries, bird_eye=dm.image_tf.bird_eye)
+    thresholds = sorted(set(float(t) for t in req.thresholds))
+    ks = sorted(set(int(k) for k in req.ks))
+    smallest_db = min(int((seq[d_idx] == b).sum()) for b in d_drives)
+    curve_k = min(25, smallest_db)
+    table_ks = sorted(set(ks) | set(range(1, curve_k + 1)))
+    queries, database = [frames[i] for i in q_idx], [frames[i] for i in d_idx]
+    results, rows, csv_rows, curves = {}, [], [], {}
+    for drop in req.drop:
+        res = gg.ground_ground_recall(desc[drop][q_idx], desc["none"][d_idx], xy[q_idx], xy[d_idx], seq[q_idx],
+                                      seq[d_idx], pairs, table_ks, thresholds, backend=req.backend)
+        results[drop] = res
+        rows.append({"drop": drop, "label": SENSORS[drop], "thresholds": gg.result_fields(res, ks)})
+        csv_rows += gg.csv_rows(res, drop, queries, database)
+        curves[SENSORS[drop]] = res.curve(thresholds[-1], curve_k)
+    chance = gg.chance_average(xy[q_idx], xy[d_idx], seq[q_idx], seq[d_idx], pairs, table_ks, thresholds)
+    chance_row = {"label": "chance", "thresholds": {
+        t: {"AR@K": {k: c["AR@K"][k] for k in ks}, "AR@1%": c["AR@1%"]} for t, c in chance.items()}}
+
+    out = req.out or default_out(req, ds.root)
+    out.mkdir(parents=True, exist_ok=True)
+    title = (f"{ds.meta.get('dataset', ds.root.name)} {req.split}, ground-ground: {len(q_drives)} query drives x "
+             f"{len(d_drives)} database drives, {len(pairs)} pairs")
+    if len(symmetries) > 1:
+        title += f", test-time symmetries: {req.tta} ({len(symmetries)})"
+    text = "\n\n".join(gg.table_text([*rows, chance_row], ks, t, title) for t in thresholds)
+    write_per_query_csv(out / "per_query.csv", gg.csv_columns(thresholds), csv_rows)
+    main_t = thresholds[-1]
+    chance_curve = np.array([chance[f"{main_t:g}"]["AR@K"][k] for k in range(1, curve_k + 1)])
+    recall_curve(out / "recall_curve.png", curves, main_t, title + " (AR@K over the pairs)", chance=chance_curve,
+                 xlabel="K (top-K database frames of the pair's database drive)")
+    buf = io.BytesIO()
+    np.savez(buf, seq=seq, frame=np.array([f.frame for f in frames]), xy=xy, query_index=q_idx, db_index=d_idx,
+             **{f"descriptor_{d}": desc[d] for d in drops})
+    atomic_write_bytes(out / "ground_descriptors.npz", buf.getvalue())
+    first = results[req.drop[0]]
+    metrics = {
+        "dataset": ds.meta.get("dataset"), "dataset_root": str(ds.root), "split": req.split,
+        "protocol": "ground-ground", "database": "ground frames of the database drives",
+        "query_drives": q_drives, "db_drives": d_drives, "pairs": [list(p) for p in pairs],
+        "checkpoint": str(req.ckpt.resolve()),
+        "checkpoint_epoch": ckpt_info.get("epoch"), "checkpoint_step": ckpt_info.get("global_step"),
+        "model_selection": _model_selection(ckpt_info, dm.hparams.val_ratio),
+        "config": [str(Path(c).resolve()) for c in req.config], "git": git_state(CODE_ROOT),
+        "environment": environment(),
+        "thresholds_m": thresholds, "ks": ks, "device": str(module.device),
+        "search": {"backend": req.backend, "index": "flat"},
+        "test_time_symmetries": {"name": req.tta, "symmetries": list(symmetries)},
+        "database_sensors": SENSORS["none"],
+        "counts": {"queries": int(len(q_idx)), "database": int(len(d_idx)), "frames_described": len(frames),
+                   "pairs": len(pairs), "queries_with_positive": {
+                       f"{t:g}": int(sum(p.table.results[t].queries for p in first.pairs)) for t in thresholds}},
+        "results": rows, "chance": chance,
+        "seconds": round(time.time() - t0, 1),
+        "files": ["metrics.json", "per_query.csv", "recall_curve.png", "ground_descriptors.npz", "table.txt"],
     }
     write_json(out / "metrics.json", metrics)
     atomic_write_text(out / "table.txt", text + "\n")
