@@ -248,3 +248,118 @@ def write_robotcar(root: Path, seed: int = 0) -> dict:
             "lms_t": np.sort(lms_t), "velo_t": velo_t, "submap_t": submap_t, "mono_t": mono_t, "nan_row": nan_row,
             "small_cam_t": s_cam_t,
             "small_ins_t": s_ins_t}
+
+
+# ------------------------------------------------------------------------ RobotCar drives for end-to-end runs
+ROBOTCAR_DRIVES = ("2019-01-10-11-46-21", "2019-01-10-12-32-52", "2019-01-11-13-24-51")
+DRIVE_ORIGIN = (51.7600, -1.2600)  # lat, lon of the road's west end (Oxford)
+DRIVE_FRAMES = 50  # camera images per drive, 4 m apart (8 m/s at 2 Hz)
+
+
+def _enu_to_latlon(e, n):
+    lat0, lon0 = DRIVE_ORIGIN
+    return lat0 + np.asarray(n) / 111_320.0, lon0 + np.asarray(e) / (111_320.0 * math.cos(math.radians(lat0)))
+
+
+def drive_scene(e: float, n: float, heading_enu: float, hw=(48, 64)) -> np.ndarray:
+    """The camera's view at (e, n) facing ``heading_enu``: an [H, W, 3] uint8 RGB image whose colours
+    change smoothly with the place (sky above, a place-coloured band below)."""
+    h, w = hw
+    cols = np.arange(w) - w / 2
+    along = e * math.cos(heading_enu) + n * math.sin(heading_enu)
+    phase = (e + 0.2 * cols[None, :] * math.cos(heading_enu)) / 25.0
+    img = np.zeros((h, w, 3), np.float64)
+    img[: h // 2] = (120, 170, 230)
+    rows = np.arange(h - h // 2)[:, None] / (h - h // 2)
+    img[h // 2:, :, 0] = 128 + 100 * np.sin(phase)
+    img[h // 2:, :, 1] = 128 + 100 * np.cos(0.7 * phase + rows)
+    img[h // 2:, :, 2] = 128 + 60 * np.sin(0.3 * phase + 0.01 * along)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def bayer_mosaic(rgb: np.ndarray, pattern: str) -> np.ndarray:
+    """The single-channel raw image a sensor with this colour filter pattern records (pattern[0] at (0, 0),
+    [1] at (0, 1), [2] at (1, 0), [3] at (1, 1), as the RobotCar SDK names them)."""
+    out = np.zeros(rgb.shape[:2], rgb.dtype)
+    for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+        out[dy::2, dx::2] = rgb[dy::2, dx::2, "rgb".index(pattern[k])]
+    return out
+
+
+def _posts(seed: int = 7) -> np.ndarray:
+    """[P, 2] world positions (east, north) of posts on both sides of the road."""
+    rng = np.random.default_rng(seed)
+    e = rng.uniform(-40, 240, 90)
+    n = rng.choice([-1, 1], 90) * rng.uniform(5, 14, 90)
+    return np.column_stack([e, n])
+
+
+def velodyne_scan(e: float, n: float, heading_enu: float, rng) -> np.ndarray:
+    """[4, N] float32 (x forward, y left, z up, intensity) in the sensor frame: the posts within 40 m
+    (vertical lines of points) and a ring of ground points, as the Radar RobotCar binaries store them."""
+    posts = _posts()
+    d = posts - (e, n)
+    near = d[np.hypot(d[:, 0], d[:, 1]) < 40]
+    c, s = math.cos(heading_enu), math.sin(heading_enu)
+    pts = []
+    for dx, dy in near:
+        x, y = dx * c + dy * s, -dx * s + dy * c
+        z = np.linspace(-1.8, 1.5, 12)
+        pts.append(np.column_stack([np.full(12, x), np.full(12, y), z, np.full(12, 40.0)]))
+    ang = rng.uniform(0, 2 * math.pi, 200)
+    r = rng.uniform(4, 30, 200)
+    pts.append(np.column_stack([r * np.cos(ang), r * np.sin(ang), np.full(200, -1.8), np.full(200, 5.0)]))
+    return np.concatenate(pts).T.astype("<f4")
+
+
+def write_robotcar_drives(root: Path, drives=ROBOTCAR_DRIVES, seed: int = 0) -> dict:
+    """Several Radar RobotCar-layout traversals of one 200 m road (the second driven the other way, each
+    1 m further north): ``gps/ins.csv`` at 50 Hz (NED yaw), ``stereo/centre`` Bayer-gbrg PNGs at 2 Hz and
+    ``velodyne_left`` float32 4 x N binaries 5 ms after each image. Returns per drive the camera times,
+    the positions (east, north from the road's west end, metres) and the ENU headings."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    truth = {}
+    for k, seq in enumerate(drives):
+        t0 = 1547100000000000 + k * 86_400_000_000 + 3_600_000_000 * k
+        reverse = k % 2 == 1
+        s = 4.0 * np.arange(DRIVE_FRAMES)
+        e = 196.0 - s if reverse else s
+        n = np.full(DRIVE_FRAMES, 1.0 * k)
+        heading = math.pi if reverse else 0.0  # ENU
+        cam_t = t0 + np.arange(DRIVE_FRAMES) * 500_000
+        ins_t = t0 - 100_000 + np.arange(DRIVE_FRAMES * 25 + 10) * 20_000
+        ins_e = np.interp(ins_t, cam_t, e)
+        lat, lon = _enu_to_latlon(ins_e, np.full(len(ins_t), 1.0 * k))
+        yaw_ned = np.full(len(ins_t), math.pi / 2 - heading)  # east: pi/2, west: -pi/2
+        yaw_ned = (yaw_ned + math.pi) % (2 * math.pi) - math.pi
+        _write_ins(root / seq / "gps" / "ins.csv", ins_t, lat, lon, yaw_ned, ["INS_SOLUTION_GOOD"] * len(ins_t))
+        for j, t in enumerate(cam_t):
+            path = root / seq / "stereo" / "centre" / f"{t}.png"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(path), bayer_mosaic(drive_scene(e[j], n[j], heading), "gbrg"))
+            _touch(root / seq / "velodyne_left" / f"{t + 5000}.bin", velodyne_scan(e[j], n[j], heading, rng).tobytes())
+        truth[seq] = {"cam_t": cam_t, "e": e, "n": n, "heading": heading}
+    return truth
+
+
+def write_tile_pyramid(tiles: Path, lat: np.ndarray, lon: np.ndarray, zoom: int, maptypes=("satellite", "roadmap"),
+                       margin_deg: float = 0.0008) -> int:
+    """Random-texture 256 px tiles ``<maptype>/{z}/{x}/{y}.png`` covering the positions plus a margin (a
+    local source for a build); returns the number of tiles per map type."""
+    import cv2
+    import mercantile
+
+    box = (float(np.min(lon)) - margin_deg, float(np.min(lat)) - margin_deg, float(np.max(lon)) + margin_deg,
+           float(np.max(lat)) + margin_deg)
+    found = list(mercantile.tiles(*box, zooms=zoom))
+    for m, maptype in enumerate(maptypes):
+        for t in found:
+            rng = np.random.default_rng((m, t.x, t.y))
+            img = cv2.resize(rng.integers(0, 256, (32, 32, 3), dtype=np.uint8), (256, 256),
+                             interpolation=cv2.INTER_LINEAR)
+            path = tiles / maptype / str(t.z) / str(t.x) / f"{t.y}.png"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(path), img)
+    return len(found)
