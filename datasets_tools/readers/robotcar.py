@@ -26,11 +26,13 @@ Frames are the camera images (``anchor='camera'``) or the LiDAR scans (``anchor=
 ~10 m, each taking the nearest image); each takes the nearest INS row and the nearest scan (or image) in
 time.
 
-Assumptions, not checked against calibration: scans are left in their sensor frame (the SDK's extrinsics
-are not applied), and ``data.north_up`` rotates them by the INS heading as if x pointed forward; the
-submaps of PointNetVLAD were assembled in a world-aligned frame, not the vehicle's, so for them leave
-``data.north_up`` off (``datasets_tools verify --alignment`` shows whether a choice lines scans up with
-the map).
+Assumptions, not checked against calibration or real files here: scans are left in their sensor frame
+(the SDK's extrinsics are not applied), and ``data.north_up`` rotates them by the INS heading as if x
+pointed forward and z up (the SDK's Velodyne conversion gives z up; the forward axis of each sensor is its
+extrinsics'); PointNetVLAD's submaps were, to our understanding, assembled from many scans in the world
+frame before being centred and rescaled, so their axes need not be the vehicle's and a heading rotation
+may be wrong for them. ``datasets_tools verify --alignment`` shows whether a choice lines scans up with
+the map.
 """
 
 from __future__ import annotations
