@@ -5,6 +5,11 @@ with ``grid`` also ``aerial_grid.csv`` and ``aerial/<maptype>/_grid/<id>.png``; 
 something could not be fetched and ``skipped_frames.csv`` for frames the reader rejected. Tiles already
 written are kept (a rerun resumes); fetched source tiles live in a cache keyed by the request.
 
+Ground files the reader asks for (``ReadResult.derived``: nuScenes-AG's six-camera panoramas, LiDAR
+sweeps accumulated into one cloud) are written first, into ``ground/<folder>/<seq>/<frame>``
+(:mod:`datasets_tools.derived`), resumably too. The split is the per-sequence ratio (``split="ratio"``)
+or one of the log's own named scene splits (``ReadResult.splits``, e.g. nuScenes' ``official``).
+
 Every tile records what it was made from (:mod:`datasets_tools.provenance`) and meta.json the build's
 parameters and fingerprints. A rebuild into a folder that holds another build's dataset (other source,
 map types, zoom, size, scale, ``every``, frames, split or grid) is refused, unless ``force``, which rewrites
@@ -31,16 +36,18 @@ import utm
 from tqdm import tqdm
 
 from agplace.common.files import OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
-from agplace.common.schema import GRID_COLUMNS, GRID_DIR, GRID_FILE, MANIFEST_COLUMNS, SCHEMA_VERSION, aerial_column
+from agplace.common.schema import (DERIVED_DIR, DERIVED_KEY, GRID_COLUMNS, GRID_DIR, GRID_FILE, MANIFEST_COLUMNS,
+                                   SCHEMA_VERSION, aerial_column)
 
 from . import __version__
+from . import derived as derived_files
 from . import provenance
 from .fetch import Failure, Fetcher, FetchPolicy, decode_image
-from .frames import FrameRecord, ReadResult
+from .frames import FrameRecord, ReadResult, SkippedFrame
 from .sources.base import TileSource
 from .tiles import metres_per_pixel
 
-
+RATIO_SPLIT = "ratio"
 
 class BuildError(RuntimeError):
     pass
@@ -55,12 +62,14 @@ class BuildConfig:
     zoom: int = 20
     size: int = 320
     train_ratio: float = 0.85
+    split: str = RATIO_SPLIT  # "ratio": per sequence train_ratio; else a split the reader offers (ReadResult.splits)
     every: int = 1
     grid_stride: float | None = None  # metres; None = no grid database
     grid_margin: float = 50.0  # metres around the drives' bounding box
     allow_missing: bool = False
     recommended_crop: int = 256  # what agplace.data centre-crops from each tile
     force: bool = False  # rebuild a folder holding a dataset built with other parameters, rewriting what differs
+    workers: int = 0  # threads making the reader's ground files (0: one per core, up to 8)
 
 
 @dataclass
@@ -71,7 +80,10 @@ class BuildReport:
     skipped_frames: int = 0
     written: int = 0
     reused: int = 0
-    removed: int = 0  # tiles of another build that the new one does not list (force)
+    removed: int = 0  # tiles (and ground files) of another build that the new one does not list (force)
+    derived_written: int = 0  # ground files made by this run (panoramas, accumulated clouds)
+    derived_reused: int = 0
+    derived_failed: int = 0  # frames left out because their ground file could not be made
     temporaries: int = 0  # stale temporary files of an interrupted run, removed
     missing: list[tuple[str, str, str]] = field(default_factory=list)  # (maptype, seq, frame or grid id)
     grid_points: int = 0
@@ -97,6 +109,38 @@ def split_frames(frames: list[FrameRecord], train_ratio: float) -> dict[tuple[st
         for i, f in enumerate(fs):
             out[(seq, f.frame)] = "train" if i < n_train else "test"
     return out
+
+
+def frame_splits(cfg: BuildConfig, frames: list[FrameRecord], result: ReadResult) -> dict[tuple[str, int], str]:
+    """Each frame's split: the per-sequence ratio (``cfg.split == "ratio"``), or the reader's named sequence
+    split ``cfg.split``, which must place every sequence and leave both splits non-empty."""
+    if cfg.split == RATIO_SPLIT:
+        return split_frames(frames, cfg.train_ratio)
+    if cfg.split not in result.splits:
+        offered = ", ".join([RATIO_SPLIT, *sorted(result.splits)])
+        raise BuildError(f"--split {cfg.split}: the {cfg.dataset} reader offers {offered}")
+    named = result.splits[cfg.split]
+    unplaced = sorted({f.seq for f in frames} - set(named.of))
+    if unplaced:
+        shown = ", ".join(unplaced[:5]) + (f" and {len(unplaced) - 5} more" if len(unplaced) > 5 else "")
+        raise BuildError(f"--split {cfg.split} ({named.description}) does not place {shown}")
+    out = {(f.seq, f.frame): named.of[f.seq] for f in frames}
+    for want in ("train", "test"):
+        if want not in out.values():
+            raise BuildError(f"--split {cfg.split} leaves no {want} frame among the {len(frames)} read "
+                             f"({named.description})")
+    return out
+
+
+def split_record(cfg: BuildConfig, result: ReadResult) -> dict:
+    """meta.json's ``split``: the rule in words and its parameters."""
+    if cfg.split == RATIO_SPLIT:
+        return {"rule": "per sequence, in frame order: the first train_ratio of its frames are train, the rest test",
+                "train_ratio": cfg.train_ratio}
+    named = result.splits[cfg.split]
+    return {"rule": f"by sequence: {named.description}", "name": named.name,
+            "train_sequences": sorted(s for s, v in named.of.items() if v == "train"),
+            "test_sequences": sorted(s for s, v in named.of.items() if v == "test")}
 
 
 def subsample(frames: list[FrameRecord], every: int) -> list[FrameRecord]:
@@ -172,6 +216,10 @@ def make_grid(frames: list[FrameRecord], stride: float, margin: float) -> Grid:
     in the first frame's zone; positions by ``utm.to_latlon`` on arrays (the same values as point by point)."""
     if stride <= 0:
         raise BuildError(f"--grid must be a positive stride in metres, got {stride}")
+    zones = sorted({f.utm_zone for f in frames})
+    if len(zones) > 1:
+        raise BuildError(f"--grid: the frames lie in several UTM zones ({', '.join(zones)}: regions far apart); "
+                         "build one dataset per region (nuscenes: --reader-opt locations=...) for a grid database")
     zone = frames[0].utm_zone
     num, letter = int(zone[:-1]), zone[-1]
     e = np.fromiter((f.utm_e for f in frames), dtype=np.float64, count=len(frames))
@@ -272,13 +320,19 @@ def _created() -> str:
     return t.replace(microsecond=0).isoformat()
 
 
-def build_params(cfg: BuildConfig, source: TileSource) -> dict:
+def build_params(cfg: BuildConfig, source: TileSource, result: ReadResult | None = None) -> dict:
     """What a dataset is made from, besides the raw frames themselves: recorded in meta.json
-    (``fingerprint.params``) and compared on a rebuild."""
-    return {"dataset": cfg.dataset, "source_root": str(Path(cfg.root).resolve()), "tile_source": source.identity(),
-            "maptypes": list(cfg.maptypes), "zoom": int(cfg.zoom), "size_px": int(cfg.size),
-            "scale": int(source.scale), "every": int(cfg.every), "train_ratio": float(cfg.train_ratio),
-            "grid": {"stride_m": cfg.grid_stride, "margin_m": cfg.grid_margin} if cfg.grid_stride else None}
+    (``fingerprint.params``) and compared on a rebuild. A named split (``split``) and the reader's ground
+    files (``derived``) appear only when used, so the parameters of a build without them are unchanged."""
+    params = {"dataset": cfg.dataset, "source_root": str(Path(cfg.root).resolve()), "tile_source": source.identity(),
+              "maptypes": list(cfg.maptypes), "zoom": int(cfg.zoom), "size_px": int(cfg.size),
+              "scale": int(source.scale), "every": int(cfg.every), "train_ratio": float(cfg.train_ratio),
+              "grid": {"stride_m": cfg.grid_stride, "margin_m": cfg.grid_margin} if cfg.grid_stride else None}
+    if cfg.split != RATIO_SPLIT:
+        params["split"] = cfg.split
+    if result is not None and result.derived:
+        params["derived"] = {c: d.describe() for c, d in sorted(result.derived.items())}
+    return params
 
 
 def param_changes(meta_path: Path, params: dict) -> list[str]:
@@ -290,14 +344,18 @@ def param_changes(meta_path: Path, params: dict) -> list[str]:
         return []
     if not isinstance(old, dict):
         return []
-    return [f"{k} {json.dumps(old.get(k))} -> {json.dumps(params[k])}" for k in params if old.get(k) != params[k]]
+    return [f"{k} {json.dumps(old.get(k))} -> {json.dumps(params.get(k))}" for k in dict.fromkeys([*params, *old])
+            if old.get(k) != params.get(k)]
 
 
 def _check_folder(out: Path, params: dict, planned: dict[Path, dict], force: bool, report: BuildReport,
-                  log) -> None:
+                  log, result: ReadResult | None = None, ground: set[Path] | None = None,
+                  source_root: Path | None = None) -> None:
     """Refuse (unless ``force``) a folder holding another build's dataset: other parameters in meta.json,
-    tiles recorded as made from other parameters or centres, tiles this build does not list. With
-    ``force`` the tiles not listed are removed (the differing ones are rewritten as the build goes)."""
+    tiles recorded as made from other parameters or centres, tiles this build does not list, ground files
+    (``ground/``) made with other parameters or not listed (``ground``: the ones this build makes). With
+    ``force`` the tiles and ground files not listed are removed, a ground folder made with other parameters
+    is emptied (the differing tiles are rewritten as the build goes)."""
     changes = param_changes(out / "meta.json", params)
     conflicts = []
     for path, expected in planned.items():
@@ -307,7 +365,16 @@ def _check_folder(out: Path, params: dict, planned: dict[Path, dict], force: boo
                 conflicts.append((path, provenance.differences(found, expected)))
     aerial = out / "aerial"
     unlisted = sorted(p for p in aerial.rglob("*.png") if p not in planned) if aerial.is_dir() else []
-    if not (changes or conflicts or unlisted):
+    derived = list(result.derived.values()) if result is not None else []
+    stale = [(d, why) for d in derived if (why := derived_files.conflict(out, d, source_root or out))]
+    stale_folders = {derived_files.folder_of(out, d) for d, _ in stale}
+    current = {derived_files.folder_of(out, d) for d in derived}
+    ground_dir, ground = out / DERIVED_DIR, ground or set()
+    # ground files this build does not make (other frames, a column it no longer derives, that column's marker)
+    unlisted_ground = sorted(p for p in ground_dir.rglob("*") if p.is_file() and p not in ground
+                             and not (p.name == derived_files.MARKER and p.parent in current)
+                             and not any(f in p.parents for f in stale_folders)) if ground_dir.is_dir() else []
+    if not (changes or conflicts or unlisted or stale or unlisted_ground):
         return
     what = []
     if changes:
@@ -317,18 +384,22 @@ def _check_folder(out: Path, params: dict, planned: dict[Path, dict], force: boo
         what.append(f"{len(conflicts)} tiles were made from other parameters (e.g. {path}: {', '.join(diff)})")
     if unlisted:
         what.append(f"{len(unlisted)} tiles are not part of this build (e.g. {unlisted[0]})")
+    what += [why for _, why in stale]
+    if unlisted_ground:
+        what.append(f"{len(unlisted_ground)} ground files are not part of this build (e.g. {unlisted_ground[0]})")
     if not force:
         raise BuildError(f"{out} holds a dataset built with other parameters: " + "; ".join(what)
                          + ". Choose another --out, or pass --force to rewrite what differs")
     log(f"--force: rebuilding {out}: " + "; ".join(what))
     for name in ("meta.json", "manifest.csv"):  # until the rebuild ends, the folder is no dataset at all
         (out / name).unlink(missing_ok=True)
-    for p in unlisted:
+    for p in unlisted + unlisted_ground:
         p.unlink(missing_ok=True)
-    report.removed = len(unlisted)
-    for d in sorted((d for d in aerial.rglob("*") if d.is_dir()), key=lambda d: len(d.parts), reverse=True):
-        if not any(d.iterdir()):
-            d.rmdir()
+    report.removed = len(unlisted) + len(unlisted_ground) + sum(derived_files.clear(out, d) for d, _ in stale)
+    for top in (aerial, ground_dir):
+        for d in sorted((d for d in top.rglob("*") if d.is_dir()), key=lambda d: len(d.parts), reverse=True):
+            if not any(d.iterdir()):
+                d.rmdir()
 
 
 def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: FetchPolicy, cache_dir: Path | None,
@@ -340,6 +411,8 @@ def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: Fetc
     out = Path(cfg.out)
     check_source(cfg, source)
     frames = selected_frames(cfg, result)
+    splits = frame_splits(cfg, frames, result)
+    check_derived(result, frames)
     out.mkdir(parents=True, exist_ok=True)
     with OutputLock(out, "build") as lock:
         if lock.stale:
@@ -347,27 +420,64 @@ def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: Fetc
         report = BuildReport(skipped_frames=len(result.skipped), temporaries=clean_stale_temporaries(out))
         if report.temporaries:
             log(f"{out}: removed {report.temporaries} temporary files left by an interrupted run")
-        return _build_locked(cfg, result, frames, source, policy, cache_dir, progress, log, report)
+        return _build_locked(cfg, result, frames, splits, source, policy, cache_dir, progress, log, report)
 
 
-def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord], source: TileSource,
-                  policy: FetchPolicy, cache_dir: Path | None, progress: bool, log, report: BuildReport) -> BuildReport:
+def check_derived(result: ReadResult, frames: list[FrameRecord]) -> None:
+    """Every selected frame's path in a derived column is its ground file, and has a recipe."""
+    for column, d in result.derived.items():
+        for f in frames:
+            if getattr(f, column) != d.relpath(f.seq, f.frame) or (f.seq, f.frame) not in d.recipes:
+                raise BuildError(f"the reader's {column} of {f.seq}/{f.frame} ({getattr(f, column)}) is not a ground "
+                                 f"file it gave a recipe for")
+
+
+def _make_derived(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord], progress: bool, log,
+                  report: BuildReport) -> tuple[list[FrameRecord], list[SkippedFrame]]:
+    """Write the reader's ground files of ``frames``; returns the frames that have all of theirs and the
+    ones left out, with the reason."""
+    failed: dict[tuple[str, int], str] = {}
+    for column, d in sorted(result.derived.items()):
+        keys = [(f.seq, f.frame) for f in frames if (f.seq, f.frame) not in failed]
+        made = derived_files.make_files(cfg.out, cfg.root, d, keys, cfg.workers, progress)
+        report.derived_written += made.written
+        report.derived_reused += made.reused
+        failed.update({k: f"{column} ({d.folder}) not made: {why}" for k, why in made.failed.items()})
+    report.derived_failed = len(failed)
+    if failed:
+        log(f"{len(failed)} frames left out: their ground files could not be made (see skipped_frames.csv)")
+    return ([f for f in frames if (f.seq, f.frame) not in failed],
+            [SkippedFrame(seq, frame, why) for (seq, frame), why in sorted(failed.items())])
+
+
+def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord], splits: dict[tuple[str, int], str],
+                  source: TileSource, policy: FetchPolicy, cache_dir: Path | None, progress: bool, log,
+                  report: BuildReport) -> BuildReport:
     out = Path(cfg.out)
-    params = build_params(cfg, source)
+    params = build_params(cfg, source, result)
     tparams = {m: provenance.tile_params(source.identity(), m, cfg.zoom, cfg.size, source.scale) for m in cfg.maptypes}
     pts = make_grid(frames, cfg.grid_stride, cfg.grid_margin).records() if cfg.grid_stride else []
     planned = {out / tile_relpath(m, f.seq, f.frame): provenance.record(tparams[m], f.lat, f.lon)
                for m in cfg.maptypes for f in frames}
     planned.update({out / tile_relpath(m, GRID_DIR, p["id"]): provenance.record(tparams[m], p["lat"], p["lon"])
                     for m in cfg.maptypes for p in pts})
-    _check_folder(out, params, planned, cfg.force, report, log)
-    if result.skipped:
+    ground = {out / d.relpath(f.seq, f.frame) for d in result.derived.values() for f in frames}
+    _check_folder(out, params, planned, cfg.force, report, log, result, ground, Path(cfg.root))
+    frames, left_out = _make_derived(cfg, result, frames, progress, log, report)
+    skipped = sorted([*result.skipped, *left_out], key=lambda s: (s.seq, isinstance(s.frame, str),
+                                                                   s.frame if isinstance(s.frame, int) else 0,
+                                                                   str(s.frame)))
+    report.skipped_frames = len(skipped)
+    if skipped:
         atomic_write_text(out / "skipped_frames.csv", _csv_text(
-            ("seq", "frame", "reason"), [{"seq": s.seq, "frame": s.frame, "reason": s.reason} for s in result.skipped]))
-        log(f"{len(result.skipped)} frames skipped by the reader: see {out / 'skipped_frames.csv'}")
+            ("seq", "frame", "reason"), [{"seq": s.seq, "frame": s.frame, "reason": s.reason} for s in skipped]))
+        if result.skipped:
+            log(f"{len(result.skipped)} frames skipped by the reader: see {out / 'skipped_frames.csv'}")
     else:
         (out / "skipped_frames.csv").unlink(missing_ok=True)
-    splits = split_frames(frames, cfg.train_ratio)
+    if not frames:
+        raise BuildError(f"{out}: no frame left: the ground files of all {len(left_out)} could not be made (see "
+                         f"{out / 'skipped_frames.csv'})")
     fetcher = Fetcher(source, cache_dir, policy, progress)
     missing_frames: set[tuple[str, int]] = set()
     failure_rows = []
@@ -433,14 +543,15 @@ def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord
         "size_px": cfg.size,
         "metres_per_pixel": metres_per_pixel(mean_lat, cfg.zoom, source.scale),
         "recommended_crop_px": cfg.recommended_crop,
-        "split": {"rule": "per sequence, in frame order: the first train_ratio of its frames are train, "
-                          "the rest test", "train_ratio": cfg.train_ratio},
+        "split": split_record(cfg, result),
         "every": cfg.every,
         "counts": {"frames": report.frames, "train": report.train, "test": report.test,
                    "frames_missing_tiles": len(missing_frames), "skipped_by_reader": len(result.skipped),
-                   "grid_points": report.grid_points},
+                   "grid_points": report.grid_points}
+        | ({"frames_without_ground_files": report.derived_failed} if result.derived else {}),
         "grid": {"stride_m": cfg.grid_stride, "margin_m": cfg.grid_margin, "file": GRID_FILE}
         if cfg.grid_stride else None,
+        **({DERIVED_KEY: {c: d.describe() for c, d in sorted(result.derived.items())}} if result.derived else {}),
         "created": _created(),
         "tool_version": __version__,
         "attribution": source.attribution,

@@ -94,6 +94,10 @@ def _add_build(sub) -> None:
     p.add_argument("--sequences", nargs="+", help="only these sequences (default: all)")
     p.add_argument("--train-ratio", type=float, default=0.85,
                    help="per sequence, this first fraction of frames is train, the rest test (default: %(default)s)")
+    p.add_argument("--split", default="ratio", metavar="ratio|NAME",
+                   help="ratio: --train-ratio per sequence (default); NAME: a split of whole sequences that the log's "
+                        "release defines, offered by its reader (nuscenes: official = v1.0-trainval train, "
+                        "v1.0-test test, as the AGPlace paper; train-val = the devkit's 700 train / 150 val scenes)")
     p.add_argument("--every", type=int, default=1, help="keep every N-th frame of each sequence")
     p.add_argument("--grid", type=float, metavar="STRIDE_M",
                    help="also a database of tiles on a regular metric grid over the drives (aerial_grid.csv)")
@@ -108,7 +112,11 @@ def _add_build(sub) -> None:
                         "zoom, size, every, frames, split, grid): rewrite the tiles that differ, remove the ones "
                         "not listed; without it such a rebuild is refused")
     p.add_argument("--reader-opt", type=_reader_option, action="append", default=[], metavar="KEY=VALUE",
-                   help="option for the dataset reader (e.g. camera=CAM_FRONT, version=v1.0-mini, tolerance_s=0.05)")
+                   help="option for the dataset reader (e.g. camera=CAM_FRONT, version=v1.0-mini, tolerance_s=0.05; "
+                        "nuscenes: camera=panorama panorama_height=192 lidar_sweeps=10, see the README)")
+    p.add_argument("--workers", type=int, default=0,
+                   help="threads making the reader's ground files, e.g. nuScenes panoramas (default: one per core, "
+                        "up to 8)")
     g = p.add_argument_group("fetching")
     g.add_argument("--cache", type=Path, help="tile cache folder (default: OUT/.tile-cache)")
     g.add_argument("--concurrency", type=int, default=4, help="parallel requests (default: %(default)s)")
@@ -138,8 +146,9 @@ def _run_build(args) -> int:
         source = _make_source(args)
         maptypes = [m.strip() for m in args.maptypes.split(",") if m.strip()]
         cfg = BuildConfig(dataset=args.dataset, root=args.root, out=args.out, maptypes=maptypes, zoom=args.zoom,
-                          size=args.size, train_ratio=args.train_ratio, every=args.every, grid_stride=args.grid,
-                          grid_margin=args.grid_margin, allow_missing=args.allow_missing, force=args.force)
+                          size=args.size, train_ratio=args.train_ratio, split=args.split, every=args.every,
+                          grid_stride=args.grid, grid_margin=args.grid_margin, allow_missing=args.allow_missing,
+                          force=args.force, workers=args.workers)
         result = read_frames(args.dataset, args.root, args.sequences, **dict(args.reader_opt))
         print(f"{args.dataset} at {args.root}: {result.summary()}")
         if args.dry_run:
@@ -159,6 +168,9 @@ def _run_build(args) -> int:
     print(f"{args.out}: {report.frames} frames ({report.train} train, {report.test} test) x {len(maptypes)} map types; "
           f"tiles written {report.written}, kept {report.reused}"
           + (f", removed {report.removed}" if report.removed else "")
+          + (f"; ground files made {report.derived_written}, kept {report.derived_reused}"
+             + (f", {report.derived_failed} frames without theirs" if report.derived_failed else "")
+             if report.derived_written or report.derived_reused or report.derived_failed else "")
           + f"; source requests fetched {st.get('fetched', 0)}, "
           f"cached {st.get('cached', 0)}, retried {st.get('retries', 0)}, failed {st.get('failed', 0)}"
           + (f"; grid {report.grid_points} points" if report.grid_points else ""))

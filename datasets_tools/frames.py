@@ -11,11 +11,15 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import asdict, dataclass, field, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
 import utm
 
 from agplace.common.schema import MANIFEST_COLUMNS
+
+if TYPE_CHECKING:
+    from .derived import DerivedFiles
 
 
 @dataclass(frozen=True, slots=True)
@@ -25,7 +29,8 @@ class FrameRecord:
     ``timestamp`` in seconds (the log's own clock: UNIX time for nuScenes and RobotCar, KITTI-360's
     timestamps files otherwise); ``yaw`` the vehicle heading in radians in ENU (0 = east, counter-clockwise
     positive); ``image`` and ``lidar`` paths relative to the raw dataset root (``lidar`` is ``""`` for a log
-    without a LiDAR); UTM coordinates in metres in ``utm_zone`` (e.g. ``"32U"``).
+    without a LiDAR), except in a column the reader derives (``ReadResult.derived``: the ground file the
+    build writes, relative to the dataset root); UTM coordinates in metres in ``utm_zone`` (e.g. ``"32U"``).
     """
 
     seq: str
@@ -56,12 +61,37 @@ class SkippedFrame:
     reason: str
 
 
+SPLITS = ("train", "test")
+
+
+@dataclass(frozen=True)
+class SequenceSplit:
+    """A split of a log's sequences that the log's own release defines (nuScenes' devkit scene lists):
+    ``of`` maps each sequence it places to ``train`` or ``test``; ``description`` says where it comes from."""
+
+    name: str
+    description: str
+    of: dict[str, str] = field(hash=False)
+
+    def __post_init__(self) -> None:
+        bad = sorted({v for v in self.of.values() if v not in SPLITS})
+        if bad:
+            raise ValueError(f"split {self.name}: values must be train or test, got {bad}")
+
+
 @dataclass
 class ReadResult:
-    """What a reader returns: the valid frames (sorted by seq, frame) and every frame it skipped, with why."""
+    """What a reader returns: the valid frames (sorted by seq, frame) and every frame it skipped, with why.
+
+    ``derived``: per manifest column whose files the build makes (``image``, ``lidar``), how
+    (:class:`datasets_tools.derived.DerivedFiles`); those frames' paths in that column are relative to the
+    dataset root. ``splits``: the named sequence splits the log's release defines, which ``build --split
+    NAME`` can use instead of the per-sequence ratio."""
 
     frames: list[FrameRecord] = field(default_factory=list)
     skipped: list[SkippedFrame] = field(default_factory=list)
+    derived: dict[str, DerivedFiles] = field(default_factory=dict)
+    splits: dict[str, SequenceSplit] = field(default_factory=dict)
 
     def summary(self) -> str:
         seqs = sorted({f.seq for f in self.frames})

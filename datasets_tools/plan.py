@@ -25,7 +25,9 @@ import numpy as np
 
 from agplace.common.schema import GRID_DIR
 
-from .build import BuildConfig, BuildError, Grid, build_params, check_source, make_grid, param_changes, selected_frames
+from . import derived as derived_files
+from .build import (RATIO_SPLIT, BuildConfig, BuildError, Grid, build_params, check_derived, check_source,
+                    frame_splits, make_grid, param_changes, selected_frames)
 from .fetch import Fetcher
 from .frames import FrameRecord, ReadResult
 from .sources.base import TileSource
@@ -68,6 +70,7 @@ class BuildPlan:
     cacheable: bool
     maptypes: list[MaptypePlan] = field(default_factory=list)
     param_changes: list[str] = field(default_factory=list)
+    derived: list[dict] = field(default_factory=list)  # per derived column: column, folder, files, on_disk, conflict
     seconds: float = 0.0
     unit: str = "requests"  # "tiles" when the source's requests are XYZ tiles
 
@@ -97,7 +100,7 @@ class BuildPlan:
                 "grid_shape": list(self.grid_shape) if self.grid_shape else None, "zoom": self.zoom,
                 "source": self.source, "unit": self.unit, "crops": self.crops, "requests": self.requests,
                 "to_fetch": self.to_fetch, "missing": self.missing, "maptypes": [dict(vars(m)) for m in self.maptypes],
-                "param_changes": self.param_changes, "seconds": self.seconds}
+                "param_changes": self.param_changes, "derived": self.derived, "seconds": self.seconds}
 
     def summary(self) -> str:
         what = self.unit
@@ -106,6 +109,10 @@ class BuildPlan:
                  f"{self.skipped} skipped by the reader"
                  + (f"; grid: {self.grid_shape[0]} x {self.grid_shape[1]} = {self.grid_points} points"
                     if self.grid_shape else "")]
+        for d in self.derived:
+            lines.append(f"ground files ({d['column']}, ground/{d['folder']}): {d['files']}, {d['on_disk']} already "
+                         f"in --out, {d['files'] - d['on_disk']} to make from the raw log"
+                         + (f"; {d['conflict']}: the build would be refused without --force" if d["conflict"] else ""))
         for m in self.maptypes:
             line = (f"{m.maptype}: {m.crops} crops, {m.on_disk} already in --out; the other {m.crops - m.on_disk} "
                     f"need {m.requests} distinct {what} (zoom {self.zoom}), ")
@@ -194,7 +201,13 @@ def plan_build(cfg: BuildConfig, result: ReadResult, source: TileSource, cache_d
     out = Path(cfg.out)
     check_source(cfg, source)
     frames = selected_frames(cfg, result)
-    train, test = split_counts(frames, cfg.train_ratio)
+    if cfg.split == RATIO_SPLIT:
+        train, test = split_counts(frames, cfg.train_ratio)
+    else:
+        splits = frame_splits(cfg, frames, result)
+        train = sum(v == "train" for v in splits.values())
+        test = len(splits) - train
+    check_derived(result, frames)
     grid = make_grid(frames, cfg.grid_stride, cfg.grid_margin) if cfg.grid_stride else None
     lat = np.fromiter((f.lat for f in frames), dtype=np.float64, count=len(frames))
     lon = np.fromiter((f.lon for f in frames), dtype=np.float64, count=len(frames))
@@ -203,7 +216,15 @@ def plan_build(cfg: BuildConfig, result: ReadResult, source: TileSource, cache_d
     plan = BuildPlan(out=out, frames=len(frames), sequences=len({f.seq for f in frames}), train=train, test=test,
                      skipped=len(result.skipped), grid_shape=grid.shape if grid is not None else None,
                      zoom=cfg.zoom, source=source.name, cacheable=source.cacheable,
-                     param_changes=param_changes(out / "meta.json", build_params(cfg, source)))
+                     param_changes=param_changes(out / "meta.json", build_params(cfg, source, result)))
+    for column, d in sorted(result.derived.items()):
+        names = {}
+        for f in frames:
+            if f.seq not in names:
+                names[f.seq] = _names_present(derived_files.folder_of(out, d) / f.seq)
+        on_disk = sum(Path(d.relpath(f.seq, f.frame)).name in names[f.seq] for f in frames)
+        plan.derived.append({"column": column, "folder": d.folder, "files": len(frames), "on_disk": on_disk,
+                             "conflict": derived_files.conflict(out, d, cfg.root)})
     for maptype in cfg.maptypes:
         done = _on_disk(out, maptype, frames, grid)
         todo = source.plan(lat[~done], lon[~done], maptype)

@@ -24,7 +24,8 @@ from pathlib import Path
 import utm
 from tqdm import tqdm
 
-from agplace.common.schema import GRID_FILE, MANIFEST_COLUMNS, META_KEYS, SCHEMA_VERSION, aerial_column
+from agplace.common.schema import (DERIVED_KEY, GRID_FILE, MANIFEST_COLUMNS, META_KEYS, SCHEMA_VERSION,
+                                   aerial_column, column_root)
 
 from . import provenance
 from .fetch import decode_image
@@ -46,9 +47,10 @@ class VerifyReport:
         self.checked.append(path)
 
 
-def _check_image(path: Path, size: int | None, report: VerifyReport, what: str, expected: dict | None = None) -> None:
+def _check_image(path: Path, size: int | None, report: VerifyReport, what: str, expected: dict | None = None,
+                 height: int | None = None) -> None:
     """A present, decodable image of ``size``; with ``expected`` (a :func:`provenance.record`), also a tile
-    whose recorded provenance is that one."""
+    whose recorded provenance is that one; with ``height``, an image that many pixels high."""
     report.saw(path)
     if not path.is_file():
         report.add(f"{path}: {what} missing")
@@ -57,6 +59,8 @@ def _check_image(path: Path, size: int | None, report: VerifyReport, what: str, 
     img = decode_image(data)
     if img is None:
         report.add(f"{path}: {what} not decodable (truncated or corrupt)")
+    elif height is not None and img.shape[0] != height:
+        report.add(f"{path}: {what} is {img.shape[0]} px high, meta.json's derived image says {height}")
     elif size is not None and img.shape[:2] != (size, size):
         report.add(f"{path}: {what} is {img.shape[1]}x{img.shape[0]}, meta.json says {size}x{size}")
     elif expected is not None:
@@ -129,6 +133,14 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
     size = meta.get("size_px")
     expect = _tile_expectations(meta, meta_path, report, require_provenance)
     root = Path(source_root) if source_root else Path(meta.get("source_root", "."))
+    derived = meta.get(DERIVED_KEY) or {}
+    if not isinstance(derived, dict) or not all(isinstance(v, dict) for v in derived.values()):
+        report.add(f"{meta_path}: '{DERIVED_KEY}' must map manifest columns to the parameters of their files")
+        derived = {}
+    image_root, lidar_root = (column_root(meta, c, out, root) for c in ("image", "lidar"))
+    pano_height = (derived.get("image") or {}).get("height_px")
+    # ground files the build made are part of the dataset: checked even with check_raw=False
+    check_image, check_lidar = check_raw or "image" in derived, check_raw or "lidar" in derived
 
     man_path = out / "manifest.csv"
     if not man_path.is_file():
@@ -147,6 +159,7 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
         report.add(f"{man_path}: no rows")
     report.rows = len(rows)
     zones = set()
+    zone_points: list[tuple[str, float, float]] = []
     for i, r in enumerate(tqdm(rows, desc="verify", disable=not progress, leave=False), start=2):
         where = f"{man_path}:{i} ({r['seq']}/{r['frame']})"
         try:
@@ -163,6 +176,7 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
             continue
         zone = r["utm_zone"]
         zones.add(zone)
+        zone_points.append((zone, lat, lon))
         try:
             e2, n2, _, _ = utm.from_latlon(lat, lon, force_zone_number=int(zone[:-1]), force_zone_letter=zone[-1])
             if math.hypot(e2 - e, n2 - n) > 1.0:
@@ -174,12 +188,18 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
         for m in maptypes:
             _check_image(out / r[aerial_column(m)], size, report, f"{m} tile",
                          provenance.record(expect[m], lat, lon) if expect else None)
-        if check_raw:
-            _check_image(root / r["image"], None, report, "camera image")
-            if r["lidar"]:
-                _check_lidar(root / r["lidar"], report)
-    if len(zones) > 1:
-        report.add(f"{man_path}: several UTM zones {sorted(zones)}: metric positives need one")
+        if check_image:
+            _check_image(image_root / r["image"], None, report,
+                         "panorama" if "image" in derived else "camera image", height=pano_height)
+        if check_lidar and r["lidar"]:
+            _check_lidar(lidar_root / r["lidar"], report)
+    if len(zones) > 1:  # one zone per region (nuScenes: Boston, Singapore); regions apart (agplace.data.manifest)
+        from agplace.data.manifest import DatasetError, zone_offsets
+
+        try:
+            zone_offsets(*zip(*zone_points), man_path)
+        except DatasetError as e:
+            report.add(str(e))
     grid = meta.get("grid")
     if grid:
         gpath = out / grid.get("file", GRID_FILE)

@@ -1,7 +1,8 @@
 """Small raw driving logs written in the real formats (KITTI-360, nuScenes, Oxford RobotCar) for reader tests.
 
 Each writer returns what it wrote (the truth the tests compare against); sensor payloads are tiny but of the
-right type (float32 point clouds), images are empty placeholder files since the readers only locate them.
+right type (float32 point clouds); the KITTI-360 and RobotCar images are empty placeholder files (their readers only
+locate them), nuScenes' are small JPEGs (its panorama is made from them).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import math
 from datetime import datetime, timedelta
 from pathlib import Path
 
+import cv2
 import numpy as np
 import utm
 
@@ -104,22 +106,47 @@ NUSC_SCENES = {
     "scene-0999": ("mars-base", [(10.0, 10.0, 0.0, quat_z(0.0))]),
 }
 NUSC_MISSING = ("scene-0103", 1, "CAM_FRONT")  # this keyframe's camera file is not on disk
+NUSC_CAM_SIZE = (64, 36)  # width, height of the fixture's camera images (nuScenes: 1600 x 900, same aspect)
+NUSC_CAM_STRIPE = 8  # the leftmost columns of every camera image are black (left-right orientation)
+NUSC_CAM_COLOURS = {  # BGR, one per camera: which camera sits where in a panorama
+    "CAM_FRONT": (0, 0, 255), "CAM_FRONT_LEFT": (0, 255, 0), "CAM_FRONT_RIGHT": (255, 0, 0),
+    "CAM_BACK": (0, 255, 255), "CAM_BACK_LEFT": (255, 0, 255), "CAM_BACK_RIGHT": (255, 255, 0)}
+# LIDAR_TOP mounted 1 m forward, 2 m up, its x axis along the car's y (90 deg about z): the sweeps' transforms
+NUSC_LIDAR_CALIB = ([1.0, 0.0, 2.0], quat_z(math.pi / 2))
+# float32 x 5 (x, y, z, intensity, ring) of every keyframe scan and of every sweep scan; the second point of
+# each lies within 1 m of the sensor in x and y (the devkit's remove_close drops it)
+NUSC_KEY_POINTS = np.array([[5.0, 0.0, 0.0, 10.0, 1.0], [0.5, -0.5, 0.0, 20.0, 2.0], [-3.0, 4.0, 1.0, 30.0, 3.0]],
+                           np.float32)
+NUSC_SWEEP_POINTS = np.array([[5.0, 0.0, 0.0, 40.0, 4.0], [0.2, 0.3, 0.0, 50.0, 5.0], [2.0, -7.0, 0.5, 60.0, 6.0]],
+                             np.float32)
+
+
+def nusc_camera_image(ch: str) -> np.ndarray:
+    """The fixture's image of camera ``ch`` (BGR): its colour, the leftmost columns black."""
+    w, h = NUSC_CAM_SIZE
+    img = np.empty((h, w, 3), np.uint8)
+    img[:] = NUSC_CAM_COLOURS[ch]
+    img[:, :NUSC_CAM_STRIPE] = 0
+    return img
 
 
 def write_nuscenes(root: Path, version: str = "v1.0-mini") -> dict:
     """A schema-true ``<version>/`` (scene, log, sample, sample_data, ego_pose, calibrated_sensor, sensor)
-    with :data:`NUSC_SCENES`: per sample seven keyframes and one LIDAR_TOP sweep (not a keyframe, other
-    pose) between samples; sample records are written out of order. Returns the sample timestamps."""
+    with :data:`NUSC_SCENES`: per sample seven keyframes (six camera JPEGs of :func:`nusc_camera_image`, a
+    LIDAR_TOP scan of :data:`NUSC_KEY_POINTS`) and one LIDAR_TOP sweep (not a keyframe; a scan of
+    :data:`NUSC_SWEEP_POINTS` in ``sweeps/LIDAR_TOP``) between samples, taken 2 m south of the next keyframe
+    with its heading; sample records are written out of order. Returns the sample timestamps."""
     tables = {name: [] for name in ("scene", "log", "sample", "sample_data", "ego_pose",
                                     "calibrated_sensor", "sensor", "map")}
     for ch in NUSC_CHANNELS:
-        tables["sensor"].append({"token": f"sensor-{ch}", "channel": ch,
-                                 "modality": "lidar" if ch.startswith("LIDAR") else "camera"})
+        lidar = ch.startswith("LIDAR")
+        tables["sensor"].append({"token": f"sensor-{ch}", "channel": ch, "modality": "lidar" if lidar else "camera"})
         tables["calibrated_sensor"].append({
-            "token": f"cs-{ch}", "sensor_token": f"sensor-{ch}", "translation": [0.9, 0.0, 1.8],
-            "rotation": [1.0, 0.0, 0.0, 0.0],
-            "camera_intrinsic": [] if ch.startswith("LIDAR") else [[1266.4, 0, 816.3], [0, 1266.4, 491.5],
-                                                                    [0, 0, 1]]})
+            "token": f"cs-{ch}", "sensor_token": f"sensor-{ch}",
+            "translation": NUSC_LIDAR_CALIB[0] if lidar else [0.9, 0.0, 1.8],
+            "rotation": NUSC_LIDAR_CALIB[1] if lidar else [1.0, 0.0, 0.0, 0.0],
+            "camera_intrinsic": [] if lidar else [[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1]]})
+    jpegs = {ch: cv2.imencode(".jpg", nusc_camera_image(ch))[1].tobytes() for ch in NUSC_CAMERAS}
     stamps: dict[tuple[str, int], int] = {}
     last_sd: dict[str, dict] = {}
     for si, (name, (location, poses)) in enumerate(NUSC_SCENES.items()):
@@ -149,14 +176,15 @@ def write_nuscenes(root: Path, version: str = "v1.0-mini") -> dict:
                 filename = f"{folder}/{ch}/{tables['log'][-1]['logfile']}__{ch}__{t}{ext}"
                 _add_sd(tables, last_sd, ch, token, f"sample-{si}-{k}", t, pose, filename, True)
                 if (name, k, ch) != NUSC_MISSING:
-                    data = np.zeros((4, 5), np.float32).tobytes() if lidar else b""
-                    _touch(root / filename, data)
+                    _touch(root / filename, NUSC_KEY_POINTS.tobytes() if lidar else jpegs[ch])
             if k + 1 < len(poses):  # a LIDAR_TOP sweep between keyframes, attached to the next sample
                 token = f"sd-{si}-{k}-sweep"
-                pose = {"token": token, "timestamp": t + 250_000, "translation": [x - 50.0, y + 50.0, z],
-                        "rotation": quat_z(3.0)}
-                _add_sd(tables, last_sd, "LIDAR_TOP", token, f"sample-{si}-{k + 1}", t + 250_000, pose,
-                        f"sweeps/LIDAR_TOP/sweep__{t + 250_000}.pcd.bin", False)
+                nx, ny, nz, nq = poses[k + 1]
+                pose = {"token": token, "timestamp": t + 250_000, "translation": [nx, ny - 2.0, nz], "rotation": nq}
+                filename = f"sweeps/LIDAR_TOP/{tables['log'][-1]['logfile']}__LIDAR_TOP__{t + 250_000}.pcd.bin"
+                _add_sd(tables, last_sd, "LIDAR_TOP", token, f"sample-{si}-{k + 1}", t + 250_000, pose, filename,
+                        False)
+                _touch(root / filename, NUSC_SWEEP_POINTS.tobytes())
     tables["sample"].reverse()  # readers must follow first_sample_token / next, not the file order
     (root / version).mkdir(parents=True, exist_ok=True)
     for name, rows in tables.items():
@@ -169,7 +197,8 @@ def _add_sd(tables, last_sd, ch, token, sample_token, t, pose, filename, key):
     sd = {"token": token, "sample_token": sample_token, "ego_pose_token": pose["token"],
           "calibrated_sensor_token": f"cs-{ch}", "timestamp": t,
           "fileformat": "pcd" if ch.startswith("LIDAR") else "jpg", "is_key_frame": key,
-          "height": 0 if ch.startswith("LIDAR") else 900, "width": 0 if ch.startswith("LIDAR") else 1600,
+          "height": 0 if ch.startswith("LIDAR") else NUSC_CAM_SIZE[1],
+          "width": 0 if ch.startswith("LIDAR") else NUSC_CAM_SIZE[0],
           "filename": filename, "prev": last_sd[ch]["token"] if ch in last_sd else "", "next": ""}
     if ch in last_sd:
         last_sd[ch]["next"] = token

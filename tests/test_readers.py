@@ -68,8 +68,11 @@ def test_registry_and_unknown_dataset(tmp_path):
         read_frames("waymo", tmp_path)
     with pytest.raises(ValueError, match=r"robotcar reader: unknown option\(s\) tolerance; .*tolerance_s=0.1"):
         read_frames("robotcar", tmp_path, tolerance=0.2)
-    assert reader_options(READERS["nuscenes"]) == {"version": "v1.0-trainval", "camera": "CAM_FRONT",
-                                                   "check_files": True}
+    assert reader_options(READERS["nuscenes"]) == {
+        "version": "v1.0-trainval", "camera": "CAM_FRONT", "panorama_height": 192,
+        "panorama_cameras": "CAM_FRONT_LEFT,CAM_FRONT,CAM_FRONT_RIGHT,CAM_BACK_LEFT,CAM_BACK,CAM_BACK_RIGHT",
+        "panorama_format": "jpg", "lidar_sweeps": 1, "lidar_min_distance": 1.0, "locations": "",
+        "check_files": True}
 
 
 def test_one_zone_per_region():
@@ -218,7 +221,7 @@ def test_nuscenes_camera_option_and_tilted_quaternion(nusc_raw, tmp_path):
     files = keyframe_files(root, "v1.0-mini")
     assert len(files[("scene-0061", 0)]) == 7
     assert files[("scene-0061", 0)]["CAM_BACK"].startswith("samples/CAM_BACK/")
-    with pytest.raises(ValueError, match="CAM_FRONT, CAM_FRONT_LEFT"):
+    with pytest.raises(ValueError, match="CAM_FRONT, CAM_FRONT_LEFT.* or panorama"):
         read_frames("nuscenes", root, version="v1.0-mini", camera="CAM_TOP")
     with pytest.raises(ValueError, match="scene-7.*available: scene-0061"):
         read_frames("nuscenes", root, ["scene-7"], version="v1.0-mini")

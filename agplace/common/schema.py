@@ -5,6 +5,10 @@ One row of ``manifest.csv`` per ground frame: :data:`MANIFEST_COLUMNS`, in this 
 :func:`aerial_column` per map type. Paths are relative (raw files to the source root, tiles to the dataset
 root). The frames table of the GNSS readers (:class:`datasets_tools.frames.FrameRecord`) is the manifest
 without ``split``.
+
+Ground files the build made itself (nuScenes-AG's six-camera panoramas, LiDAR sweeps accumulated into one
+cloud) live in the dataset, under :data:`DERIVED_DIR`; meta.json's :data:`DERIVED_KEY` names the manifest
+columns holding such paths, and :func:`column_root` says which root a column's paths are relative to.
 """
 
 from __future__ import annotations
@@ -22,6 +26,19 @@ OPTIONAL_ON_LOAD = ("alt", "yaw")
 GRID_FILE = "aerial_grid.csv"
 GRID_DIR = "_grid"
 GRID_COLUMNS = ("id", "row", "col", "lat", "lon", "utm_e", "utm_n", "utm_zone")
+
+
+# ground files made by the build (``datasets_tools.derived``): ``ground/<folder>/<seq>/<frame:010d><suffix>``;
+# meta.json "derived" = {column: {"folder": ..., "kind": ..., parameters}} for each such manifest column
+DERIVED_DIR = "ground"
+DERIVED_KEY = "derived"
+DERIVABLE_COLUMNS = ("image", "lidar")
+
+
+def column_root(meta: dict, column: str, dataset_root, source_root):
+    """The root the ``column`` paths of a manifest are relative to: the dataset folder for a column whose
+    files the build made (named in meta.json's ``derived``), else the raw log's root."""
+    return dataset_root if column in (meta.get(DERIVED_KEY) or {}) else source_root
 
 
 def aerial_column(maptype: str) -> str:

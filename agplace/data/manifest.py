@@ -18,10 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from agplace.common.schema import GRID_FILE, MANIFEST_COLUMNS, OPTIONAL_ON_LOAD, aerial_column
+from agplace.common.schema import GRID_FILE, MANIFEST_COLUMNS, OPTIONAL_ON_LOAD, aerial_column, column_root
 
 REQUIRED_COLUMNS = tuple(c for c in MANIFEST_COLUMNS if c not in OPTIONAL_ON_LOAD)
 SPLITS = ("train", "val", "test")
+ZONE_GAP_M = 100_000.0
+"""Frames in several UTM zones load only when each zone's frames lie this far from every other zone's."""
+ZONE_OFFSET_M = 1.0e8
+"""...and then each zone after the first (in sorted order) is moved this far east per place in that order."""
+EARTH_RADIUS_M = 6_371_008.8
 
 
 class DatasetError(ValueError):
@@ -100,6 +105,8 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
     if absent:
         raise DatasetError(f"{meta_path}: map type(s) {absent} not in this dataset (it has {available})")
     src = Path(source_root) if source_root else Path(meta.get("source_root", root))
+    # paths of ground files the build made (meta.json "derived": nuScenes-AG's panoramas) are the dataset's
+    image_root, lidar_root = (column_root(meta, c, root, src) for c in ("image", "lidar"))
     if not man_path.is_file():
         raise DatasetError(f"{man_path}: missing")
     with man_path.open(newline="") as f:
@@ -110,8 +117,12 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
             raise DatasetError(f"{man_path}: columns missing: {', '.join(missing)}")
         frames = []
         zones = set()
+        frame_zones, lat, lon = [], [], []
         for line, r in enumerate(reader, start=2):
             zones.add(r["utm_zone"])
+            frame_zones.append(r["utm_zone"])
+            lat.append(r["lat"])  # parsed only when there are several zones (the check reports bad ones)
+            lon.append(r["lon"])
             try:
                 xy = (float(r["utm_e"]), float(r["utm_n"]))
                 frame = int(r["frame"])
@@ -122,15 +133,52 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
                 raise DatasetError(f"{man_path}:{line}: non-finite UTM position {xy}")
             if r["split"] not in ("train", "test"):
                 raise DatasetError(f"{man_path}:{line}: split {r['split']!r} is neither train nor test")
-            frames.append(Frame(r["seq"], frame, r["split"], xy, src / r["image"],
-                                src / r["lidar"] if r["lidar"] else None,
+            frames.append(Frame(r["seq"], frame, r["split"], xy, image_root / r["image"],
+                                lidar_root / r["lidar"] if r["lidar"] else None,
                                 {m: root / r[aerial_column(m)] for m in maptypes}, yaw, line))
     if not frames:
         raise DatasetError(f"{man_path}: no frames")
     if len(zones) > 1:
-        raise DatasetError(f"{man_path}: frames in several UTM zones {sorted(zones)}; metric positives need one")
+        try:
+            lat, lon = [float(v) for v in lat], [float(v) for v in lon]
+        except ValueError as e:
+            raise DatasetError(f"{man_path}: bad lat/lon ({e}); run `datasets_tools verify` on it") from None
+        offsets = zone_offsets(frame_zones, lat, lon, man_path)
+        frames = [dataclasses.replace(f, xy=(f.xy[0] + offsets[z], f.xy[1])) for f, z in zip(frames, frame_zones)]
     meta = dict(meta, maptypes=maptypes)
     return AGDataset(root, meta, carve_validation(frames, val_ratio), src)
+
+
+def zone_offsets(zones: list[str], lat: list[float], lon: list[float], where: Path | str) -> dict[str, float]:
+    """Eastings to add per UTM zone so that frames of several zones share one metric plane without meeting.
+
+    A dataset spanning continents (nuScenes: Boston and Singapore) has one zone per region
+    (``datasets_tools.readers._common``); metres are only meaningful within a zone. Each zone keeps its own
+    coordinates, moved :data:`ZONE_OFFSET_M` east per place in the sorted zone names, so every distance within a
+    zone is unchanged and every distance across zones exceeds thousands of kilometres (never a positive,
+    always a negative). Refused (:class:`DatasetError`) when two zones' frames come within
+    :data:`ZONE_GAP_M` of each other (neighbouring zones of one drive: their metres must be one zone's)."""
+    names = sorted(set(zones))
+    if len(names) < 2:
+        return dict.fromkeys(names, 0.0)
+    la, lo = np.radians(np.asarray(lat, np.float64)), np.radians(np.asarray(lon, np.float64))
+    unit = np.stack([np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)], 1)
+    z = np.asarray(zones)
+    centre, radius = {}, {}
+    for name in names:
+        u = unit[z == name]
+        c = u.mean(0)
+        c /= np.linalg.norm(c)
+        centre[name] = c
+        radius[name] = float(np.arccos(np.clip(u @ c, -1.0, 1.0)).max()) * EARTH_RADIUS_M
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            gap = float(np.arccos(np.clip(centre[a] @ centre[b], -1.0, 1.0))) * EARTH_RADIUS_M - radius[a] - radius[b]
+            if gap < ZONE_GAP_M:
+                raise DatasetError(f"{where}: frames in UTM zones {a} and {b} come within {max(gap, 0) / 1000:.0f} km "
+                                   f"of each other (less than {ZONE_GAP_M / 1000:.0f} km): metric positives need "
+                                   "them in one zone")
+    return {name: k * ZONE_OFFSET_M for k, name in enumerate(names)}
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,11 @@
 """GNSS readers: raw driving logs -> the frames table (``datasets_tools.frames``).
 
 Every reader is ``read(root, sequences=None, **options) -> ReadResult``: records sorted by (seq, frame),
-paths relative to ``root``, yaw in ENU radians, one UTM zone per dataset, and every frame it could not use
-listed in ``ReadResult.skipped`` with the reason (missing or invalid GNSS is never turned into zeros).
+paths relative to ``root``, yaw in ENU radians, one UTM zone per dataset (per region, for a log spanning
+continents), and every frame it could not use listed in ``ReadResult.skipped`` with the reason (missing or
+invalid GNSS is never turned into zeros). A reader may also ask the build for ground files of its own
+(``ReadResult.derived``, :mod:`datasets_tools.derived`: nuScenes' six-camera panorama) and offer named
+sequence splits (``ReadResult.splits``: nuScenes' official scene split) for ``build --split``.
 
 Readers are found by name in :data:`READERS` (a :class:`~datasets_tools.registry.Registry`), which is
 also where ``build --dataset`` takes its choices from. Adding a format is one new module with its
