@@ -9,6 +9,7 @@
 # section.
 config: base/paper.yaml
 model.voxel_size: 0.5
+data.image_short_side: 256
 trainer.default_root_dir: runs/kitti360_ag
 trainer.logger.init_args.save_dir: runs/kitti360_ag
 data.root: data/kitti360-ag

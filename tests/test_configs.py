@@ -25,7 +25,8 @@ OVERRIDES = {"synthtown_long.yaml": "synthtown.yaml"}
 """The top-level configs passed after another one: file -> the config it goes after."""
 ABLATIONS = tuple(sorted(f"ablations/{p.name}" for p in (CONFIGS / "ablations").glob("*.yaml")))
 PAPER = ("kitti360_ag.yaml", "nuscenes_ag.yaml")
-PAPER_OWN = {"data.root", "model.voxel_size", "trainer.default_root_dir", "trainer.logger.init_args.save_dir"}
+PAPER_OWN = {"data.root", "model.voxel_size", "data.image_short_side", "trainer.default_root_dir",
+             "trainer.logger.init_args.save_dir"}
 """Where the two paper dataset configs differ; all else is the same (model and trainer: one base)."""
 
 
@@ -83,6 +84,8 @@ def test_paper_datasets_differ_only_in_their_own_facts():
         assert {k for k in kitti if kitti[k] != nuscenes[k]} == PAPER_OWN, ablation
     assert resolve("kitti360_ag.yaml")["model"]["voxel_size"] == 0.5  # the official KITTI-360 downsampling
     assert resolve("nuscenes_ag.yaml")["model"]["voxel_size"] == 2.0  # the official nuScenes quantisation
+    assert resolve("kitti360_ag.yaml")["data"]["image_short_side"] == 256  # the paper's query images
+    assert resolve("nuscenes_ag.yaml")["data"]["image_short_side"] == 192  # the six-camera panorama, 192 px high
 
 
 def _build_model(model_section: dict):

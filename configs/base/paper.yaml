@@ -1,7 +1,7 @@
 # The paper's recipe (its official settings; README, "Training"), shared by the configs of the real
 # datasets (kitti360_ag.yaml, nuscenes_ag.yaml). Each of them names this file with `config: base/paper.yaml`
-# and states only its own facts: its dataset folder (data.root), voxel size and run folder. Not a config to
-# train with alone (data.root is the dataset's).
+# and states only its own facts: its dataset folder (data.root), query image size, voxel size and run folder.
+# Not a config to train with alone (data.root is the dataset's).
 # Mining: 10 hard negatives from 1000 candidates refreshed every 4000 queries, none within 25 m; Adam 1e-5
 # (image + fusion, aerial) / 1e-4 (voxel); validation recall within 25 m. For ImageNet initialisation put
 # torchvision's resnet18 weights file in the torch hub cache (or pass a path) and set
@@ -29,10 +29,9 @@ trainer:
     class_path: pytorch_lightning.loggers.CSVLogger
     init_args: {name: logs}   # save_dir: the dataset config's run folder
   callbacks: ../trainer/checkpoint.yaml
-data:                          # query images 256 px on the short side, tiles centre-cropped to 256 px
+data:          # tiles centre-cropped to 256 px; the query image size is each dataset's (image_short_side)
   maptypes: [satellite, roadmap]
   val_ratio: 0.1
-  image_short_side: 256
   tile_crop: 256
   max_range: 100.0
   batch_size: 16
