@@ -36,6 +36,8 @@ from datasets_tools.readers.nuscenes import (
     REFERENCE_COORDINATES,
     PanoramaRecipe,
     derive_latlon,
+    derive_latlon_official,
+    derive_latlon_wgs84,
     make_panorama,
     make_sweeps,
     transform_matrix,
@@ -104,6 +106,47 @@ def test_reference_coordinates_are_the_devkits_and_follow_the_logs_location(nusc
     assert {f.seq for f in only.frames} == {"scene-0103"} and not any(s.seq == "scene-0061" for s in only.skipped)
     with pytest.raises(ValueError, match="locations: unknown mars-base"):
         read_frames("nuscenes", root, **MINI, locations="mars-base")
+
+
+def test_positions_on_wgs84_and_as_the_official_code(nusc, tmp_path):
+    import utm
+
+    a, e2 = 6378137.0, 6.69437999014e-3  # WGS84
+    for loc, (lat0, lon0) in REFERENCE_COORDINATES.items():
+        meridian = a * (1 - e2) / (1 - e2 * math.sin(math.radians(lat0)) ** 2) ** 1.5  # radius of curvature
+        lat, lon = derive_latlon_wgs84(loc, 0.0, 100.0)
+        assert lat - lat0 == pytest.approx(math.degrees(100.0 / meridian), rel=1e-4) and lon == pytest.approx(lon0)
+        assert derive_latlon_wgs84(loc, 0.0, 0.0) == (lat0, lon0)
+    # the devkit's sphere (R = a) near the equator: a metre north is 0.67 % too few degrees, ~25 m at the
+    # far (north) edge of singapore-queenstown (3687 m)
+    lat_d, _ = derive_latlon("singapore-queenstown", 0.0, 3687.1)
+    lat_w, _ = derive_latlon_wgs84("singapore-queenstown", 0.0, 3687.1)
+    assert 24.0 < math.radians(lat_w - lat_d) * 6335500.0 < 25.5
+    # official: the UTM coordinates of the corner plus the translation; Boston's turned 1.5 deg clockwise
+    e0, n0, zn, zl = utm.from_latlon(*REFERENCE_COORDINATES["singapore-onenorth"])
+    e, n, _, _ = utm.from_latlon(*derive_latlon_official("singapore-onenorth", 300.0, 400.0), force_zone_number=zn)
+    assert (e, n) == pytest.approx((e0 + 300.0, n0 + 400.0), abs=1e-4)
+    e0, n0, zn, zl = utm.from_latlon(*REFERENCE_COORDINATES["boston-seaport"])
+    e, n, _, _ = utm.from_latlon(*derive_latlon_official("boston-seaport", 1000.0, 0.0), force_zone_number=zn)
+    turn = math.radians(1.5)
+    assert (e, n) == pytest.approx((e0 + 1000.0 * math.cos(turn), n0 - 1000.0 * math.sin(turn)), abs=1e-4)
+    root = _copy(nusc, tmp_path)
+    _edit_table(root, "v1.0-mini", "log",
+                lambda rows: [r.update(location="boston-seaport") for r in rows if r["token"] == "log-1"])
+    devkit = {(f.seq, f.frame): f for f in read_frames("nuscenes", root, **MINI).frames}
+    official = {(f.seq, f.frame): f for f in read_frames("nuscenes", root, **MINI, positions="official").frames}
+    for key, f in official.items():
+        x, y, _, _ = NUSC_SCENES[key[0]][1][key[1]]
+        location = "boston-seaport" if key[0] == "scene-0103" else "singapore-onenorth"
+        assert (f.lat, f.lon) == pytest.approx(derive_latlon_official(location, x, y), abs=1e-12)
+        turned = math.radians(1.5) if location == "boston-seaport" else 0.0
+        assert (devkit[key].yaw - f.yaw - turned + math.pi) % (2 * math.pi) - math.pi == pytest.approx(0.0, abs=1e-12)
+    wgs = read_frames("nuscenes", root, **MINI, positions="wgs84").frames
+    assert [(f.lat, f.lon) for f in wgs] == [derive_latlon_wgs84(
+        "boston-seaport" if f.seq == "scene-0103" else "singapore-onenorth", *NUSC_SCENES[f.seq][1][f.frame][:2])
+        for f in wgs]
+    with pytest.raises(ValueError, match="positions must be one of devkit, wgs84, official"):
+        read_frames("nuscenes", root, **MINI, positions="utm")
 
 
 # ----------------------------------------------------------------------------------------------- panorama

@@ -72,7 +72,7 @@ def test_registry_and_unknown_dataset(tmp_path):
         "version": "v1.0-trainval", "camera": "CAM_FRONT", "panorama_height": 192,
         "panorama_cameras": "CAM_FRONT_LEFT,CAM_FRONT,CAM_FRONT_RIGHT,CAM_BACK_LEFT,CAM_BACK,CAM_BACK_RIGHT",
         "panorama_format": "jpg", "lidar_sweeps": 1, "lidar_min_distance": 1.0, "locations": "",
-        "check_files": True}
+        "positions": "devkit", "check_files": True}
 
 
 def test_one_zone_per_region():

@@ -3,10 +3,17 @@
 Positions. nuScenes has no GNSS: the devkit's ``python-sdk/nuscenes/scripts/export_poses.py`` turns the
 map-frame ego translation into lat/lon by placing the map origin at a reference coordinate (the south-west
 corner of each map, :data:`REFERENCE_COORDINATES`, chosen by the ``location`` of the scene's log) and
-moving ``hypot(x, y)`` metres along the bearing of (x east, y north) on a sphere of radius 6378137 m. This
-reader reproduces that formula (:func:`get_coordinate`, :func:`derive_latlon`) so its positions match the
-devkit's. The ego pose is the one of the LIDAR_TOP keyframe; yaw is the heading of the vehicle's x axis in
-the (ENU) map frame.
+moving ``hypot(x, y)`` metres along the bearing of (x east, y north) on a sphere of radius 6378137 m. By
+default (``positions=devkit``) this reader reproduces that formula (:func:`get_coordinate`,
+:func:`derive_latlon`) so its positions match the devkit's. The sphere's equatorial radius makes a metre
+north 0.67 % too few degrees near the equator (0.2 % in Boston): across a map that is up to ~25 m in
+Singapore and ~6 m in Boston from the same distance and bearing on the WGS84 ellipsoid, which
+``positions=wgs84`` uses instead (:func:`derive_latlon_wgs84`). ``positions=official`` places them as the
+official AGPlace code does (:func:`derive_latlon_official`): the map translation added to the UTM
+coordinates of the same reference corner, Boston's turned 1.5 degrees clockwise first; it is within
+~2.5 m of ``wgs84`` in Singapore and ~7 m in Boston. The ego pose is the one of the LIDAR_TOP keyframe;
+yaw is the heading of the vehicle's x axis in the (ENU) map frame (with ``official``, Boston's turned the
+same 1.5 degrees).
 
 Camera. ``camera`` is one of the six cameras (its keyframe JPEG is the frame's image, read in place) or
 ``panorama``: the six keyframe images, each resized to ``panorama_height`` pixels high (aspect kept: a
@@ -91,6 +98,45 @@ def derive_latlon(location: str, x: float, y: float) -> tuple[float, float]:
         raise KeyError(location)
     ref_lat, ref_lon = REFERENCE_COORDINATES[location]
     return get_coordinate(ref_lat, ref_lon, math.atan2(x, y), math.hypot(x, y))
+
+
+OFFICIAL_ROTATION_DEG = {"boston-seaport": 1.5}
+"""The official AGPlace code turns these maps' translations clockwise by so many degrees before adding them
+to the reference corner's UTM coordinates."""
+POSITIONS = ("devkit", "wgs84", "official")
+_WGS84 = None
+
+
+def derive_latlon_wgs84(location: str, x: float, y: float) -> tuple[float, float]:
+    """The devkit's construction (``hypot(x, y)`` metres from the map's reference corner along the bearing
+    of (x east, y north)) on the WGS84 ellipsoid instead of its sphere (pyproj's geodesic)."""
+    global _WGS84
+    if _WGS84 is None:
+        from pyproj import Geod
+
+        _WGS84 = Geod(ellps="WGS84")
+    ref_lat, ref_lon = REFERENCE_COORDINATES[location]
+    if x == 0.0 and y == 0.0:
+        return ref_lat, ref_lon
+    lon, lat, _ = _WGS84.fwd(ref_lon, ref_lat, math.degrees(math.atan2(x, y)), math.hypot(x, y))
+    return float(lat), float(lon)
+
+
+def derive_latlon_official(location: str, x: float, y: float) -> tuple[float, float]:
+    """As the official AGPlace code: the map translation (turned clockwise by
+    :data:`OFFICIAL_ROTATION_DEG` for Boston) added to the UTM easting and northing of the reference corner,
+    back to lat/lon in that corner's zone."""
+    import utm
+
+    ref_lat, ref_lon = REFERENCE_COORDINATES[location]
+    e0, n0, number, letter = utm.from_latlon(ref_lat, ref_lon)
+    a = math.radians(OFFICIAL_ROTATION_DEG.get(location, 0.0))
+    dx, dy = x * math.cos(a) + y * math.sin(a), -x * math.sin(a) + y * math.cos(a)
+    lat, lon = utm.to_latlon(e0 + dx, n0 + dy, number, letter, strict=False)
+    return float(lat), float(lon)
+
+
+LATLON = {"devkit": derive_latlon, "wgs84": derive_latlon_wgs84, "official": derive_latlon_official}
 
 
 def yaw_of_quaternion(q_wxyz) -> float:
@@ -290,6 +336,7 @@ def _sweeps_recipe(tables: _Tables, key_sd: dict, n: int, min_distance: float) -
 @dataclass(frozen=True)
 class _Options:
     cameras: tuple[str, ...]  # the frame's image: one camera, or the panorama's
+    positions: str
     panorama: DerivedFiles | None
     sweeps: DerivedFiles | None
     lidar_sweeps: int
@@ -333,7 +380,9 @@ def _frame(tables: _Tables, root: Path, seq: str, index: int, sample: dict, loca
     except ValueError as e:
         return None, f"ego_pose {pose['token']!r}: {e}"
     finite = math.isfinite(x) and math.isfinite(y)
-    lat, lon = derive_latlon(location, x, y) if finite else (math.nan, math.nan)
+    lat, lon = LATLON[opt.positions](location, x, y) if finite else (math.nan, math.nan)
+    if opt.positions == "official":
+        yaw -= math.radians(OFFICIAL_ROTATION_DEG.get(location, 0.0))
     image, lidar = cams[0]["filename"], lidar_sd["filename"]
     if opt.panorama is not None:
         image = opt.panorama.relpath(seq, index)
@@ -382,7 +431,7 @@ def _splits(versions: dict[str, list[str]]) -> dict[str, SequenceSplit]:
 def read(root: Path, sequences: list[str] | None = None, *, version: str = "v1.0-trainval",
          camera: str = "CAM_FRONT", panorama_height: int = 192, panorama_cameras: str = ",".join(PANORAMA_CAMERAS),
          panorama_format: str = "jpg", lidar_sweeps: int = 1, lidar_min_distance: float = 1.0,
-         locations: str = "", check_files: bool = True) -> ReadResult:
+         locations: str = "", positions: str = "devkit", check_files: bool = True) -> ReadResult:
     """Read nuScenes keyframes from ``<root>/<version>/*.json`` (``version``: one folder, or several
     comma-separated, e.g. ``v1.0-trainval,v1.0-test``; their scene names must differ).
 
@@ -393,7 +442,10 @@ def read(root: Path, sequences: list[str] | None = None, *, version: str = "v1.0
     ``lidar_sweeps`` > 1 the build's accumulation of that many scans (see the module docstring). A sample of
     an unknown location, without the keyframes it needs, or (``check_files``) whose files are missing is
     skipped with the reason. ``locations``: only the scenes of these maps (comma-separated; default all).
+    ``positions``: ``devkit``, ``wgs84`` or ``official`` (how map metres become lat/lon; module docstring).
     """
+    if positions not in POSITIONS:
+        raise ValueError(f"positions must be one of {', '.join(POSITIONS)}, got {positions!r}")
     versions = _names(version, "version")
     wanted = set(_names(locations, "locations")) if locations else None
     if wanted and not wanted <= set(REFERENCE_COORDINATES):
@@ -426,7 +478,7 @@ def read(root: Path, sequences: list[str] | None = None, *, version: str = "v1.0
                               {"kind": "nuscenes-lidar-sweeps", "sweeps": lidar_sweeps,
                                "min_distance_m": float(lidar_min_distance),
                                "values": ["x", "y", "z", "intensity", "time_lag_s"]}, {}, make_sweeps)
-    opt = _Options(cameras, panorama, sweeps, lidar_sweeps, float(lidar_min_distance), check_files)
+    opt = _Options(cameras, positions, panorama, sweeps, lidar_sweeps, float(lidar_min_distance), check_files)
     root = Path(root)
     tables = [_Tables(root, v) for v in versions]
     scenes: dict[str, tuple[_Tables, dict]] = {}
@@ -480,6 +532,8 @@ __all__ = [
     "PANORAMA_CAMERAS",
     "REFERENCE_COORDINATES",
     "derive_latlon",
+    "derive_latlon_official",
+    "derive_latlon_wgs84",
     "get_coordinate",
     "keyframe_files",
     "make_panorama",
