@@ -1,7 +1,7 @@
 # The paper's recipe (its official settings; README, "Training"), shared by the configs of the real
 # datasets (kitti360_ag.yaml, nuscenes_ag.yaml). Each of them names this file with `config: base/paper.yaml`
-# and states only its own facts: its dataset folder (data.root), voxel size and run folder. Not a config to
-# train with alone (data.root is the dataset's).
+# and states only its own facts: its dataset folder (data.root), query image size, voxel size and run
+# folder. Not a config to train with alone (data.root is the dataset's).
 # The model, mining, learning rates and trainer are in paper_recipe.yaml; this file adds what the model
 # files (configs/model/*.yaml, shared with the demo, which trains from random initialisation) leave null:
 # the image backbone and both aerial encoders start from torchvision's ImageNet ResNet-18

@@ -27,10 +27,9 @@ trainer:
     class_path: pytorch_lightning.loggers.CSVLogger
     init_args: {name: logs}   # save_dir: the dataset config's run folder
   callbacks: ../trainer/checkpoint.yaml
-data:                          # query images 256 px on the short side, tiles centre-cropped to 256 px
+data:          # tiles centre-cropped to 256 px; the query image size is each dataset's (image_short_side)
   maptypes: [satellite, roadmap]
   val_ratio: 0.1
-  image_short_side: 256
   tile_crop: 256
   max_range: 100.0
   batch_size: 16
