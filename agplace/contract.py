@@ -13,6 +13,8 @@ An **aerial model** maps ``{maptype: tiles [B, 3, h, w]}`` to unit descriptors [
 A **loss** is any ``nn.Module`` called with one :class:`LossBatch` that returns a dict of 0-d tensors: the
 total under ``"loss"`` and any named terms beside it; the module logs every term as ``train/<name>``
 (:mod:`agplace.losses`: AGPlace's MVMM + triplet, a plain triplet loss, Sample4Geo's symmetric InfoNCE).
+Under mixed precision the module hands a loss its :class:`LossBatch` in float32, with autocast off
+(:mod:`agplace.precision`); in a float32 run the batch is passed as it is.
 """
 
 from __future__ import annotations

@@ -21,7 +21,23 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["HardNegativeMiner", "HardNegativeMining", "Miner", "MinerFactory"]
+from .precision import autocast_off
+
+__all__ = ["HardNegativeMiner", "HardNegativeMining", "Miner", "MinerFactory", "rank_seed"]
+
+
+def rank_seed(seed: int, rank: int) -> int:
+    """The seed of process ``rank``'s random draws in a multi-process (DDP) run: ``seed`` itself on rank 0,
+    so a single-process run draws exactly what it always did; for rank r > 0 a 32-bit value mixed from
+    (seed, r) by numpy's ``SeedSequence``, so ranks draw independent streams (``seed + r`` would give
+    rank 1 of seed 0 the stream of rank 0 of seed 1, and torch's CPU generator reads only the low 32 bits
+    of a seed, so ``seed + r * 2**32`` would give every rank the same one)."""
+    rank = int(rank)
+    if rank < 0:
+        raise ValueError(f"rank must be >= 0, got {rank}")
+    if rank == 0:
+        return int(seed)
+    return int(np.random.SeedSequence([int(seed) % 2**64, rank]).generate_state(1, np.uint32)[0])
 
 
 @runtime_checkable
@@ -30,9 +46,10 @@ class Miner(Protocol):
     negatives of each batch, :mod:`agplace.resume` saves and restores the miner's state in checkpoints."""
 
     def mine(self, query_desc: Tensor, query_xy: Tensor) -> Tensor:
-        """Negatives of a batch: query descriptors [B, C] (detached, on the model's device) and metric
-        positions [B, 2] (float64, CPU) -> LongTensor [B, K] of training-database indices (K fixed per
-        run), none of them the query's own place."""
+        """Negatives of a batch: query descriptors [B, C] (detached, on the model's device; in the autocast
+        dtype under mixed precision) and metric positions [B, 2] (float64, CPU) -> LongTensor [B, K] of
+        training-database indices (K fixed per run, on either device: the module moves them), none of them
+        the query's own place."""
         ...
 
     def state_dict(self) -> dict:
@@ -55,7 +72,10 @@ class MinerFactory(Protocol):
     def build(self, db_xy, embed):
         """``db_xy``: [Nd, 2] metric positions (float64 numpy array) of the training database;
         ``embed(indices: LongTensor [n]) -> Tensor [n, C]``: aerial descriptors of those tiles (eval mode, no
-        gradient; costly, call it on a sample). Returns a :class:`Miner` of indices into ``db_xy``."""
+        gradient; costly, call it on a sample). Returns a :class:`Miner` of indices into ``db_xy``.
+
+        A ``build`` may also take a keyword ``rank`` (optional, default 0): the module then passes the
+        process's global rank, so that each DDP rank can seed its own draws (:func:`rank_seed`)."""
         ...
 
 
@@ -80,8 +100,9 @@ def _check_settings(n_candidates, refresh_every, n_negatives, exclusion_radius, 
 class HardNegativeMining:
     """The paper's mining as a config component (``model.miner``): holds the settings of
     :class:`HardNegativeMiner` (the same names and meaning; the defaults are the official ones) and checks
-    them when the config is read, not at the first training step. ``build(db_xy, embed)`` returns the
-    miner."""
+    them when the config is read, not at the first training step. ``build(db_xy, embed, rank=0)`` returns
+    the miner; ``rank`` (the module passes the global rank) seeds it with ``rank_seed(seed, rank)``: each
+    DDP rank draws its own candidates and fills, rank 0 those of a single-process run."""
 
     def __init__(self, n_candidates: int = 1000, refresh_every: int = 4000, n_negatives: int = 10,
                  exclusion_radius: float = 25.0, seed: int = 0, n_near: int = 0, near_band: float = 15.0) -> None:
@@ -90,11 +111,12 @@ class HardNegativeMining:
         self.exclusion_radius, self.seed = float(exclusion_radius), int(seed)
         self.n_near, self.near_band = int(n_near), float(near_band)
 
-    def build(self, db_xy, embed):
-        """A :class:`HardNegativeMiner` on ``db_xy`` [Nd, 2] with ``embed`` (see :class:`MinerFactory`)."""
+    def build(self, db_xy, embed, rank: int = 0):
+        """A :class:`HardNegativeMiner` on ``db_xy`` [Nd, 2] with ``embed`` (see :class:`MinerFactory`), for
+        process ``rank`` (seeded with ``rank_seed(seed, rank)``)."""
         return HardNegativeMiner(db_xy, embed, n_candidates=self.n_candidates, refresh_every=self.refresh_every,
                                  n_negatives=self.n_negatives, exclusion_radius=self.exclusion_radius,
-                                 seed=self.seed, n_near=self.n_near, near_band=self.near_band)
+                                 seed=self.seed, n_near=self.n_near, near_band=self.near_band, rank=rank)
 
     def __repr__(self) -> str:
         return (f"HardNegativeMining(n_candidates={self.n_candidates}, refresh_every={self.refresh_every}, "
@@ -121,8 +143,14 @@ class HardNegativeMiner:
     refresh; :meth:`refresh` forces it. A query's negatives are the ``n_negatives`` cached tiles nearest in
     descriptor space among those farther than ``exclusion_radius`` metres from it, nearest first; when fewer
     cached tiles qualify, the rest are random (distinct where possible) database tiles beyond the radius.
-    Randomness comes from one ``torch.Generator`` seeded with ``seed``: the same seed, embeddings and
-    queries give the same negatives.
+    Randomness comes from one CPU ``torch.Generator`` seeded with ``rank_seed(seed, rank)`` (``seed`` on
+    rank 0): the same seed, rank, embeddings and queries give the same negatives, on any device.
+
+    Devices: the positions, the candidate indices and every random draw live on the CPU; the cached
+    descriptors move to the queries' device at the first :meth:`mine` there and stay; the returned indices
+    are on the queries' device. Descriptor distances are computed in float32 at least, with autocast off
+    (a bfloat16 cache would rank candidates by rounding noise). Under DDP every rank keeps its own cache
+    and counts its own queries: rank r refreshes after ``refresh_every`` of its queries.
 
     Args:
         db_xy: [Nd, 2] metric positions of the aerial database.
@@ -138,6 +166,7 @@ class HardNegativeMiner:
             ones (0: none, the official mining). A random cache seldom holds the tiles just beyond the
             radius, along the same street, which are the ones a coarse descriptor confuses with the query.
         near_band: width in metres of the ring the near negatives come from.
+        rank: the process's global rank (DDP); see :func:`rank_seed`.
     """
 
     def __init__(
@@ -151,6 +180,7 @@ class HardNegativeMiner:
         seed: int = 0,
         n_near: int = 0,
         near_band: float = 15.0,
+        rank: int = 0,
     ) -> None:
         xy = _as_xy("db_xy", db_xy)
         if len(xy) == 0:
@@ -165,9 +195,10 @@ class HardNegativeMiner:
         self.n_negatives = int(n_negatives)
         self.exclusion_radius = float(exclusion_radius)
         self.n_near, self.near_band = int(n_near), float(near_band)
-        self.generator = torch.Generator().manual_seed(int(seed))
+        self.rank = int(rank)
+        self.generator = torch.Generator().manual_seed(rank_seed(int(seed), self.rank))
         self.candidate_indices: Tensor | None = None  # [M] long, CPU
-        self.candidate_desc: Tensor | None = None  # [M, C]
+        self.candidate_desc: Tensor | None = None  # [M, C], on the queries' device after the first mine
         self.queries_since_refresh = 0
         self.n_refreshes = 0
 
@@ -216,8 +247,11 @@ class HardNegativeMiner:
             )
         device = query_desc.device
         q_xy = query_xy.detach().to(device="cpu", dtype=torch.float64)
-        cand = self.candidate_desc.to(device=device, dtype=query_desc.dtype)
-        feat = torch.cdist(query_desc.detach(), cand)  # [B, M]
+        if self.candidate_desc.device != device:  # e.g. a cache restored from a checkpoint (on the CPU)
+            self.candidate_desc = self.candidate_desc.to(device)
+        work = torch.promote_types(query_desc.dtype, torch.float32)  # the identity in a float32 run
+        with autocast_off(device.type):
+            feat = torch.cdist(query_desc.detach().to(work), self.candidate_desc.to(work))  # [B, M]
         place = torch.cdist(q_xy, self.db_xy[self.candidate_indices])  # [B, M], CPU float64
         far = (place > self.exclusion_radius).to(device)
         feat = feat.masked_fill(~far, float("inf"))
@@ -274,9 +308,11 @@ class HardNegativeMiner:
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict:
         """What a resumed run needs to mine exactly what the uninterrupted run would: the generator, the
-        cache (indices and descriptors) and the query counter. Tensors and ints only (weights-only loadable)."""
+        cache (indices and descriptors, on the CPU) and the query counter. Tensors and ints only (weights-only
+        loadable)."""
+        desc = self.candidate_desc.cpu() if self.candidate_desc is not None else None
         return {"generator": self.generator.get_state(), "candidate_indices": self.candidate_indices,
-                "candidate_desc": self.candidate_desc, "queries_since_refresh": self.queries_since_refresh,
+                "candidate_desc": desc, "queries_since_refresh": self.queries_since_refresh,
                 "n_refreshes": self.n_refreshes}
 
     def load_state_dict(self, state: dict) -> None:

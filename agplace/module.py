@@ -11,6 +11,8 @@ test split is evaluated the same way (``test/R@K``) by ``train.py test``.
 
 from __future__ import annotations
 
+import inspect
+import logging
 import math
 
 import numpy as np
@@ -22,13 +24,51 @@ from .contract import GroundOutput, LossBatch, ground_inputs
 from .diagnostics import TrainingDiagnostics
 from .evaluation import recall_at_k
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
-from .mining import HardNegativeMining, Miner, MinerFactory
+from .mining import HardNegativeMining, Miner, MinerFactory, rank_seed
 from .models.ground import CONFIG_KEY as GROUND_KEY
 from .models.ground import DROPS, drop_image, drop_lidar
+from .precision import at_least_float32, autocast_off, float32_fields
 from .resume import KEY as RESUME_KEY
 from .resume import apply_training_state, training_state
 from .sparse import voxelize
 from .sparse.voxelize import feature_width
+
+logger = logging.getLogger(__name__)
+
+
+def same_device(a: torch.device, b: torch.device) -> bool:
+    """Whether two devices are the same one (``cuda`` without an index matches any ``cuda:N``)."""
+    return a.type == b.type and (a.index is None or b.index is None or a.index == b.index)
+
+
+def _batch_tensors(value, name: str):
+    """(name, tensor) for every tensor in a batch (dicts, lists, tuples), names as ``['tiles']['satellite']``."""
+    if isinstance(value, torch.Tensor):
+        yield name, value
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            yield from _batch_tensors(v, f"{name}[{k!r}]")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            yield from _batch_tensors(v, f"{name}[{i}]")
+
+
+def check_batch_device(batch: dict, device: torch.device, where: str) -> None:
+    """Refuse a batch that is not on the module's ``device``, naming the first tensor that is elsewhere.
+
+    Every tensor of the batch must be on ``device``, except the clouds (``batch['points']``), which may also
+    be on the CPU: they are voxelised onto the module's device (:meth:`AGPlaceModule.voxelize`). Lightning
+    moves each batch to the module's device before the step; a direct caller of ``training_step`` /
+    ``validation_step`` must do the same (``module.transfer_batch_to_device(batch, module.device, 0)``).
+    Without this check such a batch fails deep inside an operation, with an error that names neither."""
+    for name, t in _batch_tensors(batch, "batch"):
+        if same_device(t.device, device):
+            continue
+        if name.startswith("batch['points']") and t.device.type == "cpu":
+            continue
+        raise RuntimeError(f"{where}: {name} is on {t.device} but the module is on {device}: move the batch to "
+                           "the module's device first (Lightning does; a direct caller can use "
+                           "module.transfer_batch_to_device(batch, module.device, 0))")
 
 
 def check_wiring(ground: nn.Module, aerial: nn.Module, voxel_size: float, voxel_features) -> None:
@@ -192,15 +232,36 @@ class AGPlaceModule(pl.LightningModule):
     def on_fit_start(self) -> None:
         dm = self.trainer.datamodule
         hp = self.hparams
+        # CPU, float64: indexed on the CPU with the mined indices (training_step), never with device tensors
         self._train_xy = torch.as_tensor(dm.train_xy, dtype=torch.float64)
-        self.miner = self.mining.build(dm.train_xy, self._embed_train_tiles)
+        self.miner = self._build_miner(dm.train_xy)
         if not isinstance(self.miner, Miner):
             raise TypeError(f"{type(self.mining).__name__}.build returned {type(self.miner).__name__}, which lacks "
                             "mine, state_dict or load_state_dict (agplace.mining.Miner)")
-        self._sensor_gen = torch.Generator().manual_seed(hp.sensor_dropout_seed)
+        # the draws are made on the CPU (the same on every device); under DDP each rank has its own stream,
+        # rank 0 the configured seed itself (agplace.mining.rank_seed)
+        self._sensor_gen = torch.Generator().manual_seed(rank_seed(hp.sensor_dropout_seed, self.global_rank))
         # resuming: the miner, generator and random states of the checkpoint (agplace.resume)
         apply_training_state(self, getattr(self, "_resumed_state", None))
         self._resumed_state = None
+
+    def _build_miner(self, train_xy: np.ndarray) -> Miner:
+        """The factory's miner for this process: a factory whose ``build`` takes ``rank`` is given the global
+        rank, so that DDP ranks draw their own candidates (:class:`~agplace.mining.HardNegativeMining` seeds
+        rank r with :func:`~agplace.mining.rank_seed`; rank 0 keeps the configured seed); one without it
+        builds the same miner on every rank, which a multi-process run warns about."""
+        build = self.mining.build
+        try:
+            takes_rank = "rank" in inspect.signature(build).parameters
+        except (TypeError, ValueError):
+            takes_rank = False
+        if takes_rank:
+            return build(train_xy, self._embed_train_tiles, rank=self.global_rank)
+        if self.trainer.world_size > 1 and self.global_rank == 0:
+            logger.warning("%s.build takes no rank: every one of the %d processes builds the same miner and draws "
+                           "the same candidates; give build a `rank` parameter to seed each rank's draws "
+                           "(docs/extending.md)", type(self.mining).__name__, self.trainer.world_size)
+        return build(train_xy, self._embed_train_tiles)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[RESUME_KEY] = training_state(self)
@@ -211,24 +272,27 @@ class AGPlaceModule(pl.LightningModule):
     # ------------------------------------------------------------------------------------------ training
     def _drop_sensors(self, batch: dict) -> tuple[dict, torch.Tensor]:
         """The batch with, per query and with probability ``sensor_dropout``, the camera zeroed or the cloud
-        emptied (half and half), and which queries lost their camera [B] bool; draws from the module's own
-        seeded generator."""
+        emptied (half and half), and which queries lost their camera [B] bool on the module's device; draws
+        from the module's own seeded generator, on the CPU (the same draws whatever the device)."""
         p = self.hparams.sensor_dropout
         b = len(batch["points"])
         drop = torch.rand(b, generator=self._sensor_gen) < p
         camera = torch.rand(b, generator=self._sensor_gen) < 0.5
         if not bool(drop.any()):
-            return batch, torch.zeros(b, dtype=torch.bool)
+            return batch, torch.zeros(b, dtype=torch.bool, device=self.device)
         images = batch["image"].clone()
-        images[(drop & camera).to(images.device)] = 0.0
-        points = [pts[:0] if bool(d and not c) else pts for pts, d, c in zip(batch["points"], drop, camera)]
-        return dict(batch, image=images, points=points), drop & camera
+        lost_camera = (drop & camera).to(images.device)
+        images[lost_camera] = 0.0
+        points = [pts[:0] if bool(d and not c) else pts for pts, d, c in zip(batch["points"], drop.tolist(),
+                                                                             camera.tolist())]
+        return dict(batch, image=images, points=points), lost_camera
 
     def _camera_only_term(self, camera: torch.Tensor, keep: torch.Tensor, xy: torch.Tensor, positive: torch.Tensor,
                           pool: torch.Tensor, pool_xy: torch.Tensor) -> torch.Tensor | None:
         """The contrastive term of the camera-only descriptors [B, C] of the queries ``keep`` [B] bool against
         every positive [B, C] and the mined pool [U, C] (the kept queries' own positives first); None when no
-        query is kept."""
+        query is kept. The descriptors are taken in float32 (agplace.precision)."""
+        camera, positive, pool = (at_least_float32(t) for t in (camera, positive, pool))
         keep = keep.to(camera.device)
         if not bool(keep.any()):
             return None
@@ -237,7 +301,8 @@ class AGPlaceModule(pl.LightningModule):
         return self.loss.contrastive(camera[keep], xy[keep], cand, cand_xy)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        camera_dropped = torch.zeros(len(batch["points"]), dtype=torch.bool)
+        check_batch_device(batch, self.device, "training_step")
+        camera_dropped = torch.zeros(len(batch["points"]), dtype=torch.bool, device=self.device)
         if self.hparams.sensor_dropout > 0:
             batch, camera_dropped = self._drop_sensors(batch)
         camera_only = None
@@ -246,8 +311,10 @@ class AGPlaceModule(pl.LightningModule):
         else:
             g = self.ground_descriptors(batch)
         xy = batch["xy"].to(torch.float64)
+        # the miner takes the positions on the CPU and may return its indices on any device: they index the
+        # CPU positions on the CPU and the aerial descriptors on the module's device
         neg_idx = self.miner.mine(g.descriptor.detach(), xy.cpu())  # [B, K] training-frame indices
-        uniq, inverse = torch.unique(neg_idx, return_inverse=True)
+        uniq, inverse = torch.unique(neg_idx.cpu(), return_inverse=True)
         neg_tiles = self._train_tiles(uniq)
         # positives and negatives in ONE aerial forward: separate passes would give BatchNorm different
         # batch statistics for each, a shortcut that tells them apart without looking at the place
@@ -255,16 +322,20 @@ class AGPlaceModule(pl.LightningModule):
         aerial = self.aerial({m: torch.cat([batch["tiles"][m], neg_tiles[m]]) for m in batch["tiles"]})
         positive, negatives = aerial[:b], aerial[b:][inverse.to(self.device)]  # [B, C], [B, K, C]
         neg_xy = self._train_xy[neg_idx.cpu()].to(xy.device)
-        pool_xy = self._train_xy[uniq.cpu()].to(xy.device)
-        out = self.loss(LossBatch(g, xy, positive, negatives, neg_xy, pool=aerial[b:], pool_xy=pool_xy))
-        if not isinstance(out, dict) or "loss" not in out:
-            raise TypeError(f"loss {type(self.loss).__name__} returned {type(out).__name__}; a loss returns "
-                            "{'loss': total, <term>: value, ...} (agplace.contract)")
-        if camera_only is not None:
-            term = self._camera_only_term(camera_only.descriptor, ~camera_dropped, xy, positive, aerial[b:], pool_xy)
-            if term is not None:
-                out["contrastive_camera"] = term
-                out["loss"] = out["loss"] + self.hparams.camera_only_weight * term
+        pool_xy = self._train_xy[uniq].to(xy.device)
+        # the loss in float32 with autocast off (agplace.precision): the identity in a float32 run
+        with autocast_off(self.device.type):
+            out = self.loss(float32_fields(LossBatch(g, xy, positive, negatives, neg_xy, pool=aerial[b:],
+                                                     pool_xy=pool_xy)))
+            if not isinstance(out, dict) or "loss" not in out:
+                raise TypeError(f"loss {type(self.loss).__name__} returned {type(out).__name__}; a loss returns "
+                                "{'loss': total, <term>: value, ...} (agplace.contract)")
+            if camera_only is not None:
+                term = self._camera_only_term(camera_only.descriptor, ~camera_dropped, xy, positive, aerial[b:],
+                                              pool_xy)
+                if term is not None:
+                    out["contrastive_camera"] = term
+                    out["loss"] = out["loss"] + self.hparams.camera_only_weight * term
         for name, value in out.items():  # the total and whatever terms the loss returned
             self.log(f"train/{name}", value, prog_bar=name == "loss", batch_size=b)
         # what the diagnostics callback reads (agplace.diagnostics): the terms and the batch's descriptors
@@ -278,7 +349,8 @@ class AGPlaceModule(pl.LightningModule):
 
     # ------------------------------------------------------------------------------------------ validation
     # dataloader 0: ground queries of the split; dataloader 1: the aerial tiles of the same split's frames
-    def _eval_step(self, batch: dict, dataloader_idx: int) -> None:
+    def _eval_step(self, batch: dict, dataloader_idx: int, where: str = "validation_step") -> None:
+        check_batch_device(batch, self.device, where)
         if dataloader_idx == 0:
             desc = self.ground_descriptors(batch).descriptor
         else:
@@ -327,7 +399,7 @@ class AGPlaceModule(pl.LightningModule):
         self._val = {0: [], 1: []}
 
     def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
-        self._eval_step(batch, dataloader_idx)
+        self._eval_step(batch, dataloader_idx, "test_step")
 
     def on_test_epoch_end(self) -> None:
         self._eval_end("test")

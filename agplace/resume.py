@@ -11,16 +11,26 @@ with a new sample order: Lightning restarts a non-resumable loader from its star
 remaining number of batches, so such a resume is not the uninterrupted run (its next epochs are not
 either). Resume from epoch-end checkpoints (``last.ckpt`` of a run stopped between epochs) for an exact
 continuation.
+
+Multi-process (DDP) runs: every rank has its own miner and sensor-dropout streams (seeded per rank,
+:func:`agplace.mining.rank_seed`) and its own global random states, so the checkpoint (written by rank 0)
+holds every rank's under ``"ranks"``, gathered from all ranks when it is written; a resumed rank r takes
+entry r. The top-level entries are rank 0's, as in a single-process checkpoint. A rank with no entry of
+its own (a single-process checkpoint resumed on several processes, or on more processes than wrote it)
+keeps its freshly seeded miner and generator and says so: its draws continue, but not from where they
+stopped.
 """
 
 from __future__ import annotations
 
+import logging
 import random
 
 import numpy as np
 import torch
 
 KEY = "agplace_training_state"
+logger = logging.getLogger(__name__)
 
 
 def collect_rng() -> dict:
@@ -47,17 +57,50 @@ def restore_rng(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def training_state(module) -> dict:
-    """What :class:`agplace.module.AGPlaceModule` adds to a checkpoint (its ``on_save_checkpoint``)."""
+def _own_state(module) -> dict:
+    """This process's miner, sensor-dropout generator and global random states."""
     miner = getattr(module, "miner", None)
     gen = getattr(module, "_sensor_gen", None)
     return {"miner": miner.state_dict() if miner is not None else None,
             "sensor_generator": gen.get_state() if gen is not None else None, "rng": collect_rng()}
 
 
+def _world_size(module) -> int:
+    trainer = getattr(module, "_trainer", None)
+    return int(getattr(trainer, "world_size", 1)) if trainer is not None else 1
+
+
+def gather_states(own: dict, world_size: int) -> list[dict] | None:
+    """Every rank's :func:`_own_state`, in rank order, on every rank (a collective: all ranks call it, as
+    Lightning has each rank dump the checkpoint); None in a single-process run."""
+    if world_size <= 1 or not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+        return None
+    states: list = [None] * torch.distributed.get_world_size()
+    torch.distributed.all_gather_object(states, own)
+    return states
+
+
+def training_state(module) -> dict:
+    """What :class:`agplace.module.AGPlaceModule` adds to a checkpoint (its ``on_save_checkpoint``): this
+    process's states and, in a multi-process run, every rank's under ``"ranks"``."""
+    own = _own_state(module)
+    ranks = gather_states(own, _world_size(module))
+    return {**own, "ranks": ranks} if ranks is not None else own
+
+
 def apply_training_state(module, state: dict | None) -> None:
-    """Restore :func:`training_state` into a module whose miner has just been built (``on_fit_start``)."""
+    """Restore :func:`training_state` into a module whose miner has just been built (``on_fit_start``):
+    rank r of a multi-process run takes entry r of ``"ranks"`` where the checkpoint has one."""
     if not state:
+        return
+    rank = int(getattr(module, "global_rank", 0) or 0)
+    ranks = state.get("ranks")
+    if ranks is not None and rank < len(ranks) and ranks[rank] is not None:
+        state = ranks[rank]
+    elif rank > 0:  # the top-level entries are rank 0's: never give them to another rank
+        logger.warning("the checkpoint holds no training state of rank %d (it was written by %s): this rank keeps "
+                       "its freshly seeded miner and sensor-dropout generator, so the resume is not exact on it",
+                       rank, f"{len(ranks)} processes" if ranks is not None else "a single process")
         return
     if state.get("miner") is not None and getattr(module, "miner", None) is not None:
         module.miner.load_state_dict(state["miner"])

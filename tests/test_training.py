@@ -75,18 +75,38 @@ def _cli(args: list[str], env_extra: dict | None = None, timeout: int = 600) -> 
 
 def test_ddp_two_cpu_processes_end_identical(ag_tiny, tmp_path):
     """`--trainer.strategy ddp --trainer.devices 2` with the synthtown config: two gloo processes, two
-    steps, and both ranks end with identical weights."""
+    steps, and both ranks end with identical weights; each rank mined from its own candidate draw and
+    dropped sensors from its own stream, rank 0 from exactly the single-process ones (the configured
+    seeds), and a checkpoint holds both ranks' states (agplace.resume)."""
+    from agplace.checkpoint_io import load_checkpoint
+    from agplace.resume import KEY
+
     extra = tmp_path / "callbacks.yaml"
     extra.write_text(yaml.safe_dump({"trainer": {"callbacks": [
-        {"class_path": "agplace.callbacks.WeightDigest", "init_args": {"dirpath": str(tmp_path / "digests")}}]}}))
+        {"class_path": "agplace.callbacks.WeightDigest", "init_args": {"dirpath": str(tmp_path / "digests")}},
+        {"class_path": "ddp_probe.RankDraws", "init_args": {"dirpath": str(tmp_path / "draws")}}]}}))
+    tests = str(Path(__file__).resolve().parent)
     res = _cli(["fit", "--config", "configs/synthtown.yaml", "--config", str(extra), "--data.root", str(ag_tiny),
                 *SMALL_CLI, "--trainer.accelerator", "cpu", "--trainer.strategy", "ddp", "--trainer.devices", "2",
                 "--trainer.max_steps", "2", "--trainer.limit_val_batches", "0",
-                "--trainer.default_root_dir", str(tmp_path / "run"), "--trainer.logger", "false"])
+                "--trainer.default_root_dir", str(tmp_path / "run"), "--trainer.logger", "false"],
+               env_extra={"PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])})
     assert res.returncode == 0, res.stderr[-3000:]
     ranks = [json.loads((tmp_path / f"digests/rank{r}.json").read_text()) for r in (0, 1)]
     assert [r["world_size"] for r in ranks] == [2, 2] and [r["step"] for r in ranks] == [2, 2]
     assert ranks[0]["digest"] == ranks[1]["digest"]
+    draws = [json.loads((tmp_path / f"draws/draws{r}.json").read_text()) for r in (0, 1)]
+    assert draws[0]["candidates"] != draws[1]["candidates"]
+    assert draws[0]["miner_generator"] != draws[1]["miner_generator"]
+    assert draws[0]["sensor_generator"] != draws[1]["sensor_generator"]
+    d = draws[0]
+    single = torch.randperm(d["db"], generator=torch.Generator().manual_seed(d["seed"]))[:d["n_candidates"]]
+    assert d["candidates"] == single.tolist()  # rank 0 draws what a single-process run draws
+    state = load_checkpoint(tmp_path / "draws/end.ckpt")[KEY]
+    assert len(state["ranks"]) == 2
+    for r in (0, 1):
+        assert state["ranks"][r]["miner"]["candidate_indices"].tolist() == draws[r]["candidates"]
+    assert torch.equal(state["miner"]["generator"], state["ranks"][0]["miner"]["generator"])
 
 
 def test_cli_config_trains_and_checkpoints(ag_tiny, tmp_path):

@@ -107,9 +107,14 @@ class ODEUpdate(StateUpdate):
         }
 
     def forward(self, state: Tensor, charts: Tensor | None = None) -> Tensor:
-        """state [B, C] -> end state [B, C]; ``charts`` is not used (the dynamics are autonomous)."""
-        t_dtype = torch.promote_types(state.dtype, torch.float32)  # a half-precision grid would drift
-        t = torch.tensor([0.0, self.t_end], dtype=t_dtype, device=state.device)
+        """state [B, C] -> end state [B, C]; ``charts`` is not used (the dynamics are autonomous).
+
+        The state is integrated in float32 at least (under mixed precision the field's Linear still runs in
+        the autocast dtype, but the sum of the steps is not rounded to it; a half-precision grid or state
+        would drift), and the end state is returned in float32 at least."""
+        dtype = torch.promote_types(state.dtype, torch.float32)  # the identity in a float32 run
+        state = state.to(dtype)
+        t = torch.tensor([0.0, self.t_end], dtype=dtype, device=state.device)
         kwargs = self._solver_kwargs
         if self.adjoint:
             path = odeint_adjoint(

@@ -17,7 +17,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from agplace.sparse.conv_ops import sparse_conv
+from agplace.sparse.conv_ops import pointwise_conv, sparse_conv
 from agplace.sparse.tensor import SparseTensor
 
 
@@ -100,7 +100,7 @@ class SparseConv3d(_SparseConvBase):
         if self.stride == 1:
             out_key = x.coord_key
             if self.kernel_size == 1:
-                return x.replace_feats(self._finish(x.feats @ self.weight[0]))
+                return x.replace_feats(self._finish(pointwise_conv(x.feats, self.weight[0])))
         else:
             out_key = manager.downsample(x.coord_key, self.stride)
         kmap = manager.kernel_map(x.coord_key, out_key, self.kernel_size, self.stride, self.dilation)

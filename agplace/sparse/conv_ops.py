@@ -188,6 +188,16 @@ def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
     return _SparseConv.apply(feats, weight, kmap)
 
 
+def pointwise_conv(feats: Tensor, weight: Tensor) -> Tensor:
+    """A kernel-1 conv: ``feats [N, C_in] @ weight [C_in, C_out]``; under autocast in float32 like
+    :func:`sparse_conv`, so every sparse convolution is computed the same way whatever the kernel."""
+    device = feats.device.type
+    if torch.is_autocast_enabled(device):
+        with torch.autocast(device, enabled=False):
+            return feats.float() @ weight.float()
+    return feats @ weight
+
+
 def offset_loop_conv(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
     """Forward-only per-offset gather / GEMM / ``index_add_`` (benchmarks compare it with the table)."""
     return _offset_loop_forward(feats, weight, kmap)

@@ -58,19 +58,30 @@ class SparseLinear(FeatureWise):
         super().__init__(nn.Linear(in_features, out_features, bias=bias))
 
 
-def _counts(x: SparseTensor) -> Tensor:
-    return torch.bincount(x.batch_index, minlength=x.batch_size).to(x.feats.dtype)
+def _work(feats: Tensor) -> Tensor:
+    """The features in float32 at least: sums over thousands of voxels (and their counts) overflow or lose
+    their units in half precision; the identity for float32 features."""
+    return feats.to(torch.promote_types(feats.dtype, torch.float32))
+
+
+def _counts(x: SparseTensor, dtype: torch.dtype) -> Tensor:
+    return torch.bincount(x.batch_index, minlength=x.batch_size).to(dtype)
+
+
+def _sum(x: SparseTensor, feats: Tensor) -> Tensor:
+    return feats.new_zeros(x.batch_size, feats.shape[1]).index_add(0, x.batch_index, feats)
 
 
 def global_sum_pool(x: SparseTensor) -> Tensor:
-    """Per-item sum of features, [B, C]."""
-    out = x.feats.new_zeros(x.batch_size, x.num_channels)
-    return out.index_add(0, x.batch_index, x.feats)
+    """Per-item sum of features, [B, C], in float32 at least (a sum outgrows half precision)."""
+    return _sum(x, _work(x.feats))
 
 
 def global_avg_pool(x: SparseTensor) -> Tensor:
-    """Per-item mean of features, [B, C]; zeros for an empty item."""
-    return global_sum_pool(x) / _counts(x).clamp(min=1)[:, None]
+    """Per-item mean of features, [B, C], in the features' dtype (computed in float32 at least); zeros for
+    an empty item."""
+    feats = _work(x.feats)
+    return (_sum(x, feats) / _counts(x, feats.dtype).clamp(min=1)[:, None]).to(x.feats.dtype)
 
 
 def global_max_pool(x: SparseTensor) -> Tensor:
@@ -81,14 +92,17 @@ def global_max_pool(x: SparseTensor) -> Tensor:
 
 
 def gem_pool(x: SparseTensor, p: Tensor | float, eps: float = 1e-6) -> Tensor:
-    """Generalised mean ``(mean clamp(f, eps)^p)^(1/p)`` per item, [B, C]; zeros for an empty item."""
-    powered = x.replace_feats(x.feats.clamp(min=eps).pow(p))
-    counts = _counts(x)[:, None]
-    mean = global_sum_pool(powered) / counts.clamp(min=1)
+    """Generalised mean ``(mean clamp(f, eps)^p)^(1/p)`` per item, [B, C], in the features' dtype (computed
+    in float32 at least, as :func:`agplace.models.pooling.gem2d`: ``f^3`` overflows float16); zeros for an
+    empty item."""
+    feats = _work(x.feats)
+    powered = feats.clamp(min=eps).pow(p)
+    counts = _counts(x, feats.dtype)[:, None]
+    mean = _sum(x, powered) / counts.clamp(min=1)
     present = counts > 0
     # An empty item would give 0^(1/p), whose gradient w.r.t. p is NaN: evaluate it at 1 and mask it.
     root = torch.where(present, mean, torch.ones_like(mean)).pow(1.0 / p)
-    return torch.where(present, root, torch.zeros_like(root))
+    return torch.where(present, root, torch.zeros_like(root)).to(x.feats.dtype)
 
 
 def grid_cells(x: SparseTensor, grid: int, half_width: float) -> Tensor:
@@ -119,9 +133,10 @@ def grid_avg_pool(x: SparseTensor, grid: int, half_width: float) -> Tensor:
     """
     cells = grid * grid
     index = x.batch_index * cells + grid_cells(x, grid, half_width)
-    sums = x.feats.new_zeros(x.batch_size * cells, x.num_channels).index_add(0, index, x.feats)
-    counts = torch.bincount(index, minlength=x.batch_size * cells).to(x.feats.dtype)
-    means = sums / counts.clamp(min=1)[:, None]  # [B * cells, C]
+    feats = _work(x.feats)  # float32 at least, as global_avg_pool; the result in the features' dtype
+    sums = feats.new_zeros(x.batch_size * cells, x.num_channels).index_add(0, index, feats)
+    counts = torch.bincount(index, minlength=x.batch_size * cells).to(feats.dtype)
+    means = (sums / counts.clamp(min=1)[:, None]).to(x.feats.dtype)  # [B * cells, C]
     return means.view(x.batch_size, cells, x.num_channels).transpose(1, 2).reshape(x.batch_size, -1)
 
 

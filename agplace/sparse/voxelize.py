@@ -107,7 +107,9 @@ def voxelize(
                 f"point cloud {i} has shape {tuple(cloud.shape)}; features {features} need at least "
                 f"{need_cols} columns (x, y, z{', reflectance' if need_cols == 4 else ''})"
             )
-    device = torch.device(device) if device is not None else clouds[0].device
+    # the caller's torch.device object itself where it is one (agplace.device_audit follows device objects)
+    device = (device if isinstance(device, torch.device) else torch.device(device)) if device is not None \
+        else clouds[0].device
     batch_size = len(clouds)
 
     p, counts = _stack_finite(clouds, need_cols, device)
