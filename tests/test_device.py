@@ -60,8 +60,8 @@ def _module(seed: int = 0, miner: HardNegativeMining | None = None, camera_only:
                          camera_only_weight=camera_only)
 
 
-def _dm(ag_tiny: Path) -> AGDataModule:
-    return AGDataModule(str(ag_tiny), image_short_side=32, tile_crop=256, tile_resize=32, batch_size=6,
+def _dm(ag_tiny: Path, px: int = 32) -> AGDataModule:
+    return AGDataModule(str(ag_tiny), image_short_side=px, tile_crop=256, tile_resize=px, batch_size=6,
                         eval_batch_size=32, num_workers=0, val_ratio=0.3, north_up=True, crop_to_tile=True,
                         grid_downsample=1.0, cache_tiles=True)
 
@@ -236,17 +236,19 @@ def test_a_batch_on_another_device_than_the_module_fails_with_our_message():
 
 
 # --------------------------------------------------------------------------------- mixed precision
-def _fit_mixed(ag_tiny: Path, **precision) -> tuple[AGPlaceModule, Steps, pl.Trainer, str]:
+def _fit_mixed(ag_tiny: Path, n_steps: int = 3, px: int = 32, **precision) -> tuple:
+    """(module, Steps, trainer, weight digest before) of a seeded fit of ``n_steps`` and a validation."""
     pl.seed_everything(0)
     module, steps = _module(), Steps()
     before = state_digest(module, buffers=False)
-    trainer = _trainer(max_steps=3, limit_val_batches=2, val_check_interval=3, callbacks=[steps], **precision)
-    trainer.fit(module, _dm(ag_tiny))
+    trainer = _trainer(max_steps=n_steps, limit_val_batches=1, val_check_interval=n_steps, callbacks=[steps],
+                       **precision)
+    trainer.fit(module, _dm(ag_tiny, px))
     return module, steps, trainer, before
 
 
-def _check_mixed_fit(module, steps, before, half_descriptors: bool = True) -> None:
-    assert len(steps.steps) == 3 and steps.recalls and all(np.isfinite(v) for v in steps.recalls[-1].values())
+def _check_mixed_fit(module, steps, before, half_descriptors: bool = True, n_steps: int = 3) -> None:
+    assert len(steps.steps) == n_steps and steps.recalls and all(np.isfinite(v) for v in steps.recalls[-1].values())
     for s in steps.steps:
         assert torch.isfinite(s["loss"]) and s["loss"].dtype == torch.float32
         # the losses run in float32 (agplace.precision), whatever the autocast dtype of the descriptors
@@ -266,11 +268,13 @@ def test_bf16_mixed_trains_and_validates_on_the_cpu(ag_tiny):
 def test_16_mixed_trains_and_validates_on_the_cpu(ag_tiny):
     """Lightning turns ``precision='16-mixed'`` on the CPU into bf16-mixed; its plugin, given directly, runs
     float16 autocast and the gradient scaler on the CPU. At a scale of 1024 no step is skipped for inf/NaN
-    gradients (at the default 65536 the scaler halves it twice in three steps, as it is meant to, before
-    settling)."""
+    gradients (at the default 65536 the scaler halves it in the first steps, as it is meant to, before
+    settling). Two steps on 16 px inputs: torch's float16 convolution backward on the CPU is a slow
+    fallback (15 s a step at 32 px)."""
     scaler = torch.amp.GradScaler("cpu", init_scale=1024.0)
-    module, steps, trainer, before = _fit_mixed(ag_tiny, plugins=[MixedPrecision("16-mixed", "cpu", scaler=scaler)])
-    _check_mixed_fit(module, steps, before)
+    module, steps, trainer, before = _fit_mixed(ag_tiny, 2, 16,
+                                                plugins=[MixedPrecision("16-mixed", "cpu", scaler=scaler)])
+    _check_mixed_fit(module, steps, before, n_steps=2)
     assert any(s["negatives"].dtype == torch.float16 for s in steps.steps)
     assert scaler.get_scale() == 1024.0
 
