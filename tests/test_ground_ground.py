@@ -1,36 +1,15 @@
 """The ground-ground protocol's metric (agplace.evaluation.ground_ground, the paper's Table 3): AR@1 and
-AR@1% over (query drive, database drive) pairs, checked against a brute-force computation written out
-here, and the request's checks."""
+AR@1% over (query drive, database drive) pairs, checked against a brute-force computation
+(tests/ground_ground_reference.py), and the request's checks."""
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pytest
 
 from agplace.evaluation import EvalError, EvalRequest
 from agplace.evaluation.ground_ground import chance_average, drive_pairs, ground_ground_recall
-
-
-def brute_force(qd, dd, q_xy, d_xy, q_seq, d_seq, pairs, threshold=25.0):
-    """Per pair: (R@1, R@1%, counted queries) by hand: a query with no database frame of the pair's drive
-    within the threshold is left out; K of R@1% = max(1, round(frames / 100)), halves up."""
-    out = []
-    for a, b in pairs:
-        qi, di = np.flatnonzero(q_seq == a), np.flatnonzero(d_seq == b)
-        k1 = max(1, math.floor(len(di) / 100 + 0.5))
-        n = top1 = top_pct = 0
-        for i in qi:
-            dist = np.linalg.norm(d_xy[di] - q_xy[i], axis=1)
-            if not (dist <= threshold).any():
-                continue
-            n += 1
-            order = np.argsort(((dd[di] - qd[i]) ** 2).sum(axis=1), kind="stable")
-            top1 += bool(dist[order[0]] <= threshold)
-            top_pct += bool((dist[order[:k1]] <= threshold).any())
-        out.append((100.0 * top1 / n if n else math.nan, 100.0 * top_pct / n if n else math.nan, n))
-    return out
+from ground_ground_reference import brute_force
 
 
 @pytest.fixture(scope="module")

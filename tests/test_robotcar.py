@@ -20,6 +20,7 @@ from fixtures_raw import (
     write_robotcar_drives,
     write_tile_pyramid,
 )
+from ground_ground_reference import brute_force
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = str(REPO / "configs/synthtown.yaml")
@@ -90,24 +91,6 @@ def checkpoint(robotcar, tmp_path_factory):
                 "--trainer.enable_progress_bar", "false", "--trainer.default_root_dir", str(run),
                 "--trainer.logger.init_args.save_dir", str(run)])
     return next(run.rglob("last.ckpt"))
-
-
-def brute_force(desc_q, desc_d, xy_q, xy_d, seq_q, seq_d, pairs, threshold=25.0):
-    """Per pair by hand: (R@1, R@1%, queries counted); K of R@1% = max(1, round(frames / 100))."""
-    out = []
-    for a, b in pairs:
-        qi, di = np.flatnonzero(seq_q == a), np.flatnonzero(seq_d == b)
-        k1 = max(1, math.floor(len(di) / 100 + 0.5))
-        n = top1 = top_k = 0
-        for i in qi:
-            dist = np.linalg.norm(xy_d[di] - xy_q[i], axis=1)
-            if (dist <= threshold).any():
-                order = np.argsort(((desc_d[di] - desc_q[i]) ** 2).sum(axis=1), kind="stable")
-                n += 1
-                top1 += bool(dist[order[0]] <= threshold)
-                top_k += bool((dist[order[:k1]] <= threshold).any())
-        out.append((100.0 * top1 / n, 100.0 * top_k / n, n))
-    return out
 
 
 def test_eval_ground_ground_all_against_all(robotcar, checkpoint, tmp_path):
