@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .precision import autocast_off
+from .precision import at_least_float32, autocast_off
 
 __all__ = ["HardNegativeMiner", "HardNegativeMining", "Miner", "MinerFactory", "rank_seed"]
 
@@ -249,9 +249,9 @@ class HardNegativeMiner:
         q_xy = query_xy.detach().to(device="cpu", dtype=torch.float64)
         if self.candidate_desc.device != device:  # e.g. a cache restored from a checkpoint (on the CPU)
             self.candidate_desc = self.candidate_desc.to(device)
-        work = torch.promote_types(query_desc.dtype, torch.float32)  # the identity in a float32 run
+        query = at_least_float32(query_desc.detach())  # the identity in a float32 run
         with autocast_off(device.type):
-            feat = torch.cdist(query_desc.detach().to(work), self.candidate_desc.to(work))  # [B, M]
+            feat = torch.cdist(query, self.candidate_desc.to(query.dtype))  # [B, M]
         place = torch.cdist(q_xy, self.db_xy[self.candidate_indices])  # [B, M], CPU float64
         far = (place > self.exclusion_radius).to(device)
         feat = feat.masked_fill(~far, float("inf"))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -102,14 +103,10 @@ def conflict(out: Path, d: DerivedFiles, source_root: Path | str) -> str | None:
 def clear(out: Path, d: DerivedFiles) -> int:
     """Remove the folder's files (a ``force`` rebuild with other parameters); returns how many."""
     folder = folder_of(out, d)
-    n = 0
-    if folder.is_dir():
-        for p in sorted(folder.rglob("*"), key=lambda p: len(p.parts), reverse=True):
-            if p.is_dir():
-                p.rmdir()
-            else:
-                p.unlink()
-                n += p.name != MARKER
+    if not folder.is_dir():
+        return 0
+    n = sum(1 for p in folder.rglob("*") if p.is_file() and p.name != MARKER)
+    shutil.rmtree(folder)
     return n
 
 

@@ -135,37 +135,37 @@ def _xyzi(path: Path, layout: LidarLayout, values: np.ndarray, scale: float = 1.
     return np.ascontiguousarray(out, dtype=np.float32)
 
 
-def load_kitti_bin(path: Path) -> np.ndarray:
+def load_kitti_bin(path: Path, scale: float = 1.0) -> np.ndarray:
     """KITTI-360 / synthtown ``.bin``: float32 N x 4 (x, y, z, reflectance) -> [N, 4] float32."""
     lay = LAYOUTS[KITTI_BIN]
-    return _xyzi(path, lay, _read_values(path, lay))
+    return _xyzi(path, lay, _read_values(path, lay), scale)
 
 
-def load_nuscenes_pcd_bin(path: Path) -> np.ndarray:
+def load_nuscenes_pcd_bin(path: Path, scale: float = 1.0) -> np.ndarray:
     """nuScenes ``.pcd.bin``: float32 N x 5 (x, y, z, intensity, ring) -> [N, 4] (the ring dropped)."""
     lay = LAYOUTS[NUSCENES_PCD_BIN]
-    return _xyzi(path, lay, _read_values(path, lay))
+    return _xyzi(path, lay, _read_values(path, lay), scale)
 
 
-def load_robotcar_velodyne(path: Path) -> np.ndarray:
+def load_robotcar_velodyne(path: Path, scale: float = 1.0) -> np.ndarray:
     """Radar RobotCar Velodyne binary ``<t>.bin``: float32 stored 4 x N (all x, all y, all z, all
     intensities: the SDK's ``np.fromfile(path, np.float32).reshape((4, -1))``) -> [N, 4]. The points are in
     the sensor frame as the SDK gives them (no extrinsics applied, not motion compensated)."""
     lay = LAYOUTS[ROBOTCAR_VELODYNE]
-    return _xyzi(path, lay, _read_values(path, lay))
+    return _xyzi(path, lay, _read_values(path, lay), scale)
 
 
-def load_robotcar_lms(path: Path) -> np.ndarray:
+def load_robotcar_lms(path: Path, scale: float = 1.0) -> np.ndarray:
     """RobotCar SICK LMS-151 ``<t>.bin``: float64 N x 3 (x, y, reflectance) in the scan plane -> [N, 4]
     with z = 0 (one push-broom line: the SDK builds 3D clouds from many such scans and the INS poses)."""
     lay = LAYOUTS[ROBOTCAR_LMS]
-    return _xyzi(path, lay, _read_values(path, lay))
+    return _xyzi(path, lay, _read_values(path, lay), scale)
 
 
-def load_robotcar_ldmrs(path: Path) -> np.ndarray:
+def load_robotcar_ldmrs(path: Path, scale: float = 1.0) -> np.ndarray:
     """RobotCar SICK LD-MRS ``<t>.bin``: float64 N x 3 (x, y, z) -> [N, 4] with intensity 0."""
     lay = LAYOUTS[ROBOTCAR_LDMRS]
-    return _xyzi(path, lay, _read_values(path, lay))
+    return _xyzi(path, lay, _read_values(path, lay), scale)
 
 
 def load_submap(path: Path, scale: float = 1.0) -> np.ndarray:
@@ -178,7 +178,8 @@ def load_submap(path: Path, scale: float = 1.0) -> np.ndarray:
 
 _LOADERS = {KITTI_BIN: load_kitti_bin, NUSCENES_PCD_BIN: load_nuscenes_pcd_bin,
             ROBOTCAR_VELODYNE: load_robotcar_velodyne, ROBOTCAR_LMS: load_robotcar_lms,
-            ROBOTCAR_LDMRS: load_robotcar_ldmrs}
+            ROBOTCAR_LDMRS: load_robotcar_ldmrs, SUBMAP: load_submap}
+"""One loader per loadable layout, each ``(path, scale) -> [N, 4]`` float32 (coordinates times ``scale``)."""
 
 
 def load_points(path: Path, lidar_format: str | LidarFormat | None = None) -> np.ndarray:
@@ -203,9 +204,4 @@ def load_points(path: Path, lidar_format: str | LidarFormat | None = None) -> np
     if not fmt.layout.loadable:
         raise SampleError(f"{path}: a {fmt.layout.what} ({fmt.name}), which agplace does not decode; "
                           f"{fmt.layout.hint}")
-    if fmt.name == SUBMAP:
-        return load_submap(path, fmt.scale)
-    pts = _LOADERS[fmt.name](path)
-    if fmt.scale != 1.0:
-        pts[:, :3] *= np.float32(fmt.scale)
-    return pts
+    return _LOADERS[fmt.name](path, fmt.scale)

@@ -20,6 +20,7 @@ from torch import Tensor, nn
 from torchdiffeq import odeint, odeint_adjoint
 
 from agplace.models.pooling import projection
+from agplace.precision import at_least_float32
 from agplace.sparse import SparseTensor, global_avg_pool, grid_avg_pool
 
 FIXED_STEP_METHODS = ("euler", "midpoint", "heun2", "heun3", "rk4", "explicit_adams", "implicit_adams")
@@ -112,9 +113,8 @@ class ODEUpdate(StateUpdate):
         The state is integrated in float32 at least (under mixed precision the field's Linear still runs in
         the autocast dtype, but the sum of the steps is not rounded to it; a half-precision grid or state
         would drift), and the end state is returned in float32 at least."""
-        dtype = torch.promote_types(state.dtype, torch.float32)  # the identity in a float32 run
-        state = state.to(dtype)
-        t = torch.tensor([0.0, self.t_end], dtype=dtype, device=state.device)
+        state = at_least_float32(state)  # the identity in a float32 run
+        t = torch.tensor([0.0, self.t_end], dtype=state.dtype, device=state.device)
         kwargs = self._solver_kwargs
         if self.adjoint:
             path = odeint_adjoint(

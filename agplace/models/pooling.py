@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from agplace.precision import at_least_float32
+
 
 def projection(in_features: int, out_features: int) -> nn.Module:
     """``nn.Linear(in, out)`` where the widths differ, ``nn.Identity`` where they already agree.
@@ -33,7 +35,7 @@ def gem2d(x: Tensor, p: Tensor | float, eps: float = 1e-6) -> Tensor:
     Returns:
         [B, C], in ``x``'s dtype; computed in float32 at least, so ``x^3`` cannot overflow half precision.
     """
-    work = x.to(torch.promote_types(x.dtype, torch.float32))
+    work = at_least_float32(x)
     pooled = work.clamp(min=eps).pow(p).mean(dim=(-2, -1)).pow(1.0 / p)
     return pooled.to(x.dtype)
 
@@ -44,7 +46,7 @@ def grid_gem2d(x: Tensor, p: Tensor | float, grid: int, eps: float = 1e-6) -> Te
     The output is the [B, C, grid, grid] map flattened (rows top to bottom, as the image); ``grid=1``
     is :func:`gem2d`. Computed in float32 at least, as :func:`gem2d`.
     """
-    work = x.to(torch.promote_types(x.dtype, torch.float32))
+    work = at_least_float32(x)
     pooled = nn.functional.adaptive_avg_pool2d(work.clamp(min=eps).pow(p), grid).pow(1.0 / p)
     return pooled.flatten(1).to(x.dtype)
 

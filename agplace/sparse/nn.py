@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from agplace.precision import at_least_float32
 from agplace.sparse.tensor import SparseTensor
 
 
@@ -58,12 +59,6 @@ class SparseLinear(FeatureWise):
         super().__init__(nn.Linear(in_features, out_features, bias=bias))
 
 
-def _work(feats: Tensor) -> Tensor:
-    """The features in float32 at least: sums over thousands of voxels (and their counts) overflow or lose
-    their units in half precision; the identity for float32 features."""
-    return feats.to(torch.promote_types(feats.dtype, torch.float32))
-
-
 def _counts(x: SparseTensor, dtype: torch.dtype) -> Tensor:
     return torch.bincount(x.batch_index, minlength=x.batch_size).to(dtype)
 
@@ -74,13 +69,13 @@ def _sum(x: SparseTensor, feats: Tensor) -> Tensor:
 
 def global_sum_pool(x: SparseTensor) -> Tensor:
     """Per-item sum of features, [B, C], in float32 at least (a sum outgrows half precision)."""
-    return _sum(x, _work(x.feats))
+    return _sum(x, at_least_float32(x.feats))
 
 
 def global_avg_pool(x: SparseTensor) -> Tensor:
     """Per-item mean of features, [B, C], in the features' dtype (computed in float32 at least); zeros for
     an empty item."""
-    feats = _work(x.feats)
+    feats = at_least_float32(x.feats)
     return (_sum(x, feats) / _counts(x, feats.dtype).clamp(min=1)[:, None]).to(x.feats.dtype)
 
 
@@ -95,7 +90,7 @@ def gem_pool(x: SparseTensor, p: Tensor | float, eps: float = 1e-6) -> Tensor:
     """Generalised mean ``(mean clamp(f, eps)^p)^(1/p)`` per item, [B, C], in the features' dtype (computed
     in float32 at least, as :func:`agplace.models.pooling.gem2d`: ``f^3`` overflows float16); zeros for an
     empty item."""
-    feats = _work(x.feats)
+    feats = at_least_float32(x.feats)
     powered = feats.clamp(min=eps).pow(p)
     counts = _counts(x, feats.dtype)[:, None]
     mean = _sum(x, powered) / counts.clamp(min=1)
@@ -133,7 +128,7 @@ def grid_avg_pool(x: SparseTensor, grid: int, half_width: float) -> Tensor:
     """
     cells = grid * grid
     index = x.batch_index * cells + grid_cells(x, grid, half_width)
-    feats = _work(x.feats)  # float32 at least, as global_avg_pool; the result in the features' dtype
+    feats = at_least_float32(x.feats)  # float32 at least, as global_avg_pool; the result in the features' dtype
     sums = feats.new_zeros(x.batch_size * cells, x.num_channels).index_add(0, index, feats)
     counts = torch.bincount(index, minlength=x.batch_size * cells).to(feats.dtype)
     means = (sums / counts.clamp(min=1)[:, None]).to(x.feats.dtype)  # [B * cells, C]

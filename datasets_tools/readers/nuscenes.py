@@ -139,22 +139,24 @@ def derive_latlon_official(location: str, x: float, y: float) -> tuple[float, fl
 LATLON = {"devkit": derive_latlon, "wgs84": derive_latlon_wgs84, "official": derive_latlon_official}
 
 
-def yaw_of_quaternion(q_wxyz) -> float:
-    """ENU heading (radians) of the rotated x axis for a nuScenes quaternion (w, x, y, z)."""
+def rotation_of_quaternion(q_wxyz) -> Rotation:
+    """The rotation of a nuScenes quaternion (w, x, y, z); ValueError for a non-finite or zero one."""
     w, x, y, z = (float(v) for v in q_wxyz)
     if not all(math.isfinite(v) for v in (w, x, y, z)) or math.hypot(w, x, y, z) == 0.0:
-        raise ValueError(f"invalid quaternion {q_wxyz}")
-    axis = Rotation.from_quat([x, y, z, w]).apply([1.0, 0.0, 0.0])
+        raise ValueError(f"invalid quaternion {list(q_wxyz)}")
+    return Rotation.from_quat([x, y, z, w])
+
+
+def yaw_of_quaternion(q_wxyz) -> float:
+    """ENU heading (radians) of the rotated x axis for a nuScenes quaternion (w, x, y, z)."""
+    axis = rotation_of_quaternion(q_wxyz).apply([1.0, 0.0, 0.0])
     return math.atan2(axis[1], axis[0])
 
 
 def transform_matrix(translation, rotation_wxyz, inverse: bool = False) -> np.ndarray:
     """The 4 x 4 homogeneous matrix of a nuScenes pose (translation, quaternion w x y z), or of its inverse:
     the devkit's ``geometry_utils.transform_matrix``."""
-    w, x, y, z = (float(v) for v in rotation_wxyz)
-    if not all(math.isfinite(v) for v in (w, x, y, z)) or math.hypot(w, x, y, z) == 0.0:
-        raise ValueError(f"invalid quaternion {list(rotation_wxyz)}")
-    r = Rotation.from_quat([x, y, z, w]).as_matrix()
+    r = rotation_of_quaternion(rotation_wxyz).as_matrix()
     t = np.asarray(translation, dtype=np.float64)
     if t.shape != (3,) or not np.isfinite(t).all():
         raise ValueError(f"invalid translation {list(translation)}")
