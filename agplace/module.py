@@ -111,7 +111,8 @@ class AGPlaceModule(pl.LightningModule):
             refreshed every 4000 queries, 10 negatives, none within 25 m).
         voxel_size / voxel_features: voxelisation of the clouds (on the model's device).
         lr_image: image branch, fusion and stage-2 (official 1e-5); lr_voxel: voxel backbone (1e-4);
-            lr_aerial: aerial model (1e-5).
+            lr_aerial: aerial model (1e-5). A ground model that reads only the voxels is trained wholly at
+            ``lr_voxel``; one without a voxel backbone wholly at ``lr_image``.
         eval_threshold / ks: validation recall at K within this distance (25 m; 1, 5, 10).
         warmup_steps / cosine_schedule: a linear learning-rate warm-up over the first steps, then (with
             ``cosine_schedule``) a cosine decay to zero at the last training step; off by default (the paper
@@ -159,6 +160,11 @@ class AGPlaceModule(pl.LightningModule):
         if warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps}")
         check_wiring(ground, aerial, voxel_size, voxel_features)
+        if sensor_dropout > 0 and len(self._ground_inputs) == 1:
+            logger.warning("model.sensor_dropout %g with a ground model that reads only %s: the drops of that "
+                           "sensor leave its queries empty and the drops of the other one do nothing (set "
+                           "model.sensor_dropout 0 for a single-sensor model)", sensor_dropout,
+                           self._ground_inputs[0])
         self.save_hyperparameters(ignore=["ground", "aerial", "loss", "miner"])
         self.ground = ground
         self.aerial = aerial
@@ -412,10 +418,17 @@ class AGPlaceModule(pl.LightningModule):
         return [TrainingDiagnostics()]
 
     # ------------------------------------------------------------------------------------------ optimiser
+    def _voxel_parameters(self) -> list[nn.Parameter]:
+        """The ground parameters trained at ``lr_voxel``: the voxel backbone's, and for a model that reads only
+        the voxels (a LiDAR-only baseline) all of its parameters (its head is part of the LiDAR network)."""
+        if self._ground_inputs == ("voxels",):
+            return [p for p in self.ground.parameters() if p.requires_grad]
+        backbone = getattr(self.ground, "voxel_backbone", None)
+        return [p for p in backbone.parameters() if p.requires_grad] if backbone is not None else []
+
     def configure_optimizers(self):
         hp = self.hparams
-        voxel = [p for p in self.ground.voxel_backbone.parameters() if p.requires_grad] \
-            if hasattr(self.ground, "voxel_backbone") else []
+        voxel = self._voxel_parameters()
         voxel_ids = {id(p) for p in voxel}
         image_fusion = [p for p in self.ground.parameters() if p.requires_grad and id(p) not in voxel_ids]
         groups = [{"params": image_fusion, "lr": hp.lr_image, "name": "image+fusion"},

@@ -17,6 +17,24 @@ from agplace.common.files import atomic_write_text
 SENSORS = {"none": "camera+LiDAR", "image": "camera failing", "lidar": "LiDAR failing"}  # --drop -> label
 
 
+def sensors_note(inputs: Sequence[str], drops: Sequence[str]) -> str | None:
+    """One line saying what the sensor rows mean for a ground model that reads one sensor only (``inputs``:
+    :func:`agplace.contract.ground_inputs`), for the ``drops`` of the table; None for a model that reads
+    both. A model that does not read a sensor is not changed by that sensor failing: those rows equal its
+    full rows by construction, not by robustness."""
+    if set(inputs) >= {"images", "voxels"}:
+        return None
+    camera = "images" in inputs
+    read, unread, own, other = (("camera", "LiDAR", "image", "lidar") if camera else
+                                ("LiDAR", "camera", "lidar", "image"))
+    parts = [f"note: the ground model reads the {read} only: '{SENSORS['none']}' rows describe the {read} alone"]
+    if other in drops:
+        parts.append(f"its '{SENSORS[other]}' rows equal them (it never reads the {unread})")
+    if own in drops:
+        parts.append(f"'{SENSORS[own]}' gives it {'all-zero images' if camera else 'empty clouds'}")
+    return "; ".join(parts)
+
+
 def git_state(repo: Path) -> dict:
     """{"commit": sha or None, "dirty": bool or None} of the repository holding this code."""
     try:

@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader
 from agplace.baselines.geometric import maptype_sets
 from agplace.data import GroundDataset, TileDataset, collate
 from agplace.common.files import atomic_write_bytes, atomic_write_text
+from agplace.contract import ground_inputs
 
 from .baseline import check_baseline_drops, geometric_rows, table_rows
 from . import ground_ground as gg
@@ -30,7 +31,8 @@ from .extract import aerial_descriptors, fuse_aerial, ground_descriptors_by_drop
 from .loading import database_items, load_data, load_model, model_maptype_sets, split_queries
 from .metrics import average_recall_over_pairs, recall_table_from_index
 from .plots import embed_2d, embedding_plot, recall_curve, retrieval_examples
-from .report import SENSORS, environment, git_state, recall_table_text, write_json, write_per_query_csv
+from .report import (SENSORS, environment, git_state, recall_table_text, sensors_note, write_json,
+                     write_per_query_csv)
 from .request import EvalError, EvalRequest
 from .retrieval import DescriptorIndex
 from .rows import Protocol
@@ -156,6 +158,11 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
         title += f", test-time symmetries: {req.tta} ({len(symmetries)})"
     text = "\n\n".join(recall_table_text([*rows, *table_rows(geo.rows if geo else []), chance_row], proto.ks, t, title)
                        for t in proto.thresholds)
+    inputs = ground_inputs(module.ground)
+    note = sensors_note(inputs, req.drop)
+    if note:
+        text += "\n\n" + note
+        log(note)
     write_per_query_csv(out / "per_query.csv", proto.csv_columns(), csv_rows)
     if geo:
         write_per_query_csv(out / "per_query_geometric.csv", proto.csv_columns(), geo.csv_rows)
@@ -180,6 +187,7 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
         "config": [str(Path(c).resolve()) for c in req.config], "git": git_state(CODE_ROOT),
         "environment": environment(),
         "thresholds_m": proto.thresholds, "ks": proto.ks, "device": str(module.device),
+        "ground_inputs": list(inputs),
         "search": {"backend": req.backend, "index": req.index, "nprobe": req.nprobe, "nlist": req.nlist},
         "test_time_symmetries": {"name": req.tta, "symmetries": list(symmetries)},
         "counts": proto.counts(first),

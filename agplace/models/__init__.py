@@ -1,6 +1,7 @@
 """Model components: backbones, fusion, aggregators (see docs/architecture.md section 3)."""
 
 from agplace.models.aerial import AerialEncoder, AerialModel
+from agplace.models.aggregators import GeMLinear, MixVPR, NetVLAD
 from agplace.models.fusion import (
     AttentionUpdate,
     FusionManifold,
@@ -16,13 +17,14 @@ from agplace.models.image_backbone import (
     defer_pretrained_weights,
 )
 from agplace.models.pooling import GeM2d
+from agplace.models.single_modal import ImageOnlyModel, LidarOnlyModel
 from agplace.models.stage2 import Stage2
 from agplace.models.voxel_backbone import VoxelBackbone, VoxelBackboneOutput
 
 __all__ = [
-    "AerialEncoder", "AerialModel", "AttentionUpdate", "FusionManifold", "GeM2d", "GroundModel", "GroundOutput",
-    "ImageBackbone", "MLPUpdate", "ODEUpdate", "PretrainedWeightsUnavailable", "ReLULinearField", "Stage2",
-    "StateUpdate", "VoxelBackbone", "VoxelBackboneOutput", "build_ground_model", "defer_pretrained_weights",
-    "drop_image", "drop_lidar",
+    "AerialEncoder", "AerialModel", "AttentionUpdate", "FusionManifold", "GeM2d", "GeMLinear", "GroundModel",
+    "GroundOutput", "ImageBackbone", "ImageOnlyModel", "LidarOnlyModel", "MLPUpdate", "MixVPR", "NetVLAD",
+    "ODEUpdate", "PretrainedWeightsUnavailable", "ReLULinearField", "Stage2", "StateUpdate", "VoxelBackbone",
+    "VoxelBackboneOutput", "build_ground_model", "defer_pretrained_weights", "drop_image", "drop_lidar",
 ]
 from agplace.models.late_fusion import LateFusionModel, build_late_fusion_model  # noqa: F401 (re-export)
