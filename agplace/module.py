@@ -202,12 +202,17 @@ class AGPlaceModule(pl.LightningModule):
         """{drop: :meth:`describe_ground` ``(images, points, drop)``} for every drop in ``drops``. The clouds
         are voxelised once, and a ground model with ``forward_drops`` (AGPlace's) runs each backbone once
         per batch (eval mode: the outputs equal one :meth:`describe_ground` per drop); ``failed_camera``: a
-        dict kept over the batches of one evaluation, in which it keeps the failed camera's image maps."""
+        dict kept over the batches of one evaluation, in which it keeps the failed camera's image maps. For a
+        model that does not read a sensor, that sensor's drop is its ``"none"`` output (computed once)."""
         bad = [d for d in drops if d not in DROPS]
         if bad:
             raise ValueError(f"unknown drop {bad[0]!r}; choose none, image or lidar")
         if not (hasattr(self.ground, "forward_drops") and set(self._ground_inputs) == {"images", "voxels"}):
-            return {d: self.describe_ground(images, points, d) for d in drops}
+            # a failing sensor the model does not read changes nothing: that drop is described as "none", once
+            read = {"image": "images" in self._ground_inputs, "lidar": "voxels" in self._ground_inputs}
+            same = {d: d if read.get(d, True) else "none" for d in drops}
+            outs = {d: self.describe_ground(images, points, d) for d in dict.fromkeys(same.values())}
+            return {d: outs[same[d]] for d in drops}
         if self.ground.training:
             raise RuntimeError("describe_ground_drops shares the backbones' passes: call it in eval mode")
         outs = self.ground.forward_drops(images, self.voxelize(points), tuple(drops), failed_camera)

@@ -225,6 +225,8 @@ VARIANTS = {  # a model file -> (the file it varies, the keys in which they diff
     "model/ground_agplace_grid.yaml": ("model/ground_agplace.yaml", {
         "init_args.voxel_backbone.init_args.in_channels", "init_args.fusion.init_args.grid",
         "init_args.fusion.init_args.grid_half_width", "init_args.fusion.init_args.voxel_size"}),
+    "model/ground_late_fusion_position.yaml": ("model/ground_late_fusion.yaml", {
+        "init_args.voxel_backbone.init_args.in_channels", "prior_init_args"}),
     "model/aerial_sat_road_grid.yaml": ("model/aerial_sat_road.yaml", {
         "init_args.encoders.satellite.init_args.grid", "init_args.encoders.roadmap.init_args.grid"}),
     "model/loss_agplace_infonce.yaml": ("model/loss_agplace.yaml", {

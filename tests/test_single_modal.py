@@ -298,7 +298,11 @@ def test_the_module_feeds_a_lidar_only_model_its_voxels_and_fails_its_lidar():
         full = module.describe_ground(imgs, points).descriptor
         torch.testing.assert_close(module.describe_ground(torch.zeros_like(imgs), points).descriptor, full)
         blind = module.describe_ground(imgs, points, drop="lidar").descriptor
+        drops = module.describe_ground_drops(imgs, points, ("lidar", "image", "none"))
     torch.testing.assert_close(blind, F.normalize(module.ground.proj.bias, dim=0).expand(2, 256))
+    assert drops["image"] is drops["none"]  # the camera it never reads: described once, as "none"
+    torch.testing.assert_close(drops["none"].descriptor, full)
+    torch.testing.assert_close(drops["lidar"].descriptor, blind)
 
 
 def test_the_descriptor_only_loss_takes_a_ground_output_without_modal_embeddings():
