@@ -2,9 +2,12 @@
 
 A **ground model** is any ``nn.Module`` whose ``forward`` takes some of the inputs :data:`GROUND_INPUTS` by
 name (``images`` [B, 3, H, W], ImageNet-normalised; ``voxels``, a :class:`agplace.sparse.SparseTensor` of
-batch size B) and returns a :class:`GroundOutput`. It may declare what it reads in a class attribute
-``inputs`` (e.g. ``("images",)``); otherwise the names of its ``forward`` parameters say it. The module
-feeds it only those: an image-only model's batches are never voxelised.
+batch size B; ``points``, the batch's raw clouds: a list of B float tensors [N_i, >=3], columns x, y, z
+[, intensity, ...] in the loader's frame (north-up and cropped when the data config says so), on the
+model's device, a failed LiDAR being an empty [0, C] tensor) and returns a :class:`GroundOutput`. It may
+declare what it reads in a class attribute ``inputs`` (e.g. ``("images",)``); otherwise the names of its
+``forward`` parameters say it. The module feeds it only those: an image-only model's batches are never
+voxelised, and only a model that reads ``points`` is given the clouds (moved to its device).
 
 An **aerial model** maps ``{maptype: tiles [B, 3, h, w]}`` to unit descriptors [B, D], and has
 ``maptypes``, ``out_channels``, ``descriptors(tiles, maptypes) -> {maptype: [B, D]}`` and
@@ -24,7 +27,7 @@ from dataclasses import dataclass
 
 from torch import Tensor, nn
 
-GROUND_INPUTS = ("images", "voxels")
+GROUND_INPUTS = ("images", "voxels", "points")
 """What a ground model may read, by ``forward`` parameter name."""
 
 

@@ -57,7 +57,8 @@ def check_batch_device(batch: dict, device: torch.device, where: str) -> None:
     """Refuse a batch that is not on the module's ``device``, naming the first tensor that is elsewhere.
 
     Every tensor of the batch must be on ``device``, except the clouds (``batch['points']``), which may also
-    be on the CPU: they are voxelised onto the module's device (:meth:`AGPlaceModule.voxelize`). Lightning
+    be on the CPU: they are voxelised onto the module's device (:meth:`AGPlaceModule.voxelize`), or moved
+    there for a ground model that reads ``points`` (:meth:`AGPlaceModule.describe_ground`). Lightning
     moves each batch to the module's device before the step; a direct caller of ``training_step`` /
     ``validation_step`` must do the same (``module.transfer_batch_to_device(batch, module.device, 0)``).
     Without this check such a batch fails deep inside an operation, with an error that names neither."""
@@ -96,10 +97,10 @@ def check_wiring(ground: nn.Module, aerial: nn.Module, voxel_size: float, voxel_
 
 class AGPlaceModule(pl.LightningModule):
     """Args:
-        ground: the ground model (:mod:`agplace.contract`): ``forward`` takes some of ``images`` [B,3,H,W] and
-            ``voxels`` by name and returns a :class:`~agplace.contract.GroundOutput` (descriptor [B, C], and
-            emb_2d, emb_3d, emb_fuse where it has them); it is fed only what it reads (an image-only model's
-            clouds are never voxelised).
+        ground: the ground model (:mod:`agplace.contract`): ``forward`` takes some of ``images`` [B,3,H,W],
+            ``voxels`` and ``points`` (B clouds [N_i, >=3]) by name and returns a
+            :class:`~agplace.contract.GroundOutput` (descriptor [B, C], and emb_2d, emb_3d, emb_fuse where it
+            has them); it is fed only what it reads (an image-only model's clouds are never voxelised).
         aerial: the aerial model, ``forward({maptype: [B,3,h,w]}) -> [B, C]`` (L2-normalised).
         loss: any loss of the contract, ``loss(LossBatch) -> {"loss": total, <term>: ...}``; every term is
             logged as ``train/<term>`` (default :class:`AGPlaceLoss`: MVMM(10 m, 25 m, 0.01) + triplet(0.1),
@@ -173,9 +174,10 @@ class AGPlaceModule(pl.LightningModule):
         return voxelize(points, self.hparams.voxel_size, tuple(self.hparams.voxel_features), device=self.device)
 
     def describe_ground(self, images: torch.Tensor, points: list[torch.Tensor], drop: str = "none") -> GroundOutput:
-        """The ground model on a batch's images [B, 3, H, W] and clouds (B tensors [N_i, >=3]), fed only the
-        inputs it reads; ``drop``: ``"image"`` zeroes the camera, ``"lidar"`` empties the cloud (a failed
-        sensor, the paper's Table 2), ``"none"``."""
+        """The ground model on a batch's images [B, 3, H, W] and clouds (B tensors [N_i, >=3], on any device),
+        fed only the inputs it reads (``points``: the clouds moved to the module's device); ``drop``:
+        ``"image"`` zeroes the camera, ``"lidar"`` empties the cloud (a failed sensor, the paper's Table 2),
+        ``"none"``."""
         if drop not in DROPS:
             raise ValueError(f"unknown drop {drop!r}; choose none, image or lidar")
         inputs = {}
@@ -184,6 +186,9 @@ class AGPlaceModule(pl.LightningModule):
         if "voxels" in self._ground_inputs:
             voxels = self.voxelize(points)
             inputs["voxels"] = drop_lidar(voxels) if drop == "lidar" else voxels
+        if "points" in self._ground_inputs:
+            clouds = [p.to(self.device) for p in points]
+            inputs["points"] = [p[:0] for p in clouds] if drop == "lidar" else clouds
         out = self.ground(**inputs)
         if not isinstance(out, GroundOutput):
             raise TypeError(f"ground model {type(self.ground).__name__} returned {type(out).__name__}, not a "
