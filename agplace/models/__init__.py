@@ -26,3 +26,6 @@ __all__ = [
     "drop_image", "drop_lidar",
 ]
 from agplace.models.late_fusion import LateFusionModel, build_late_fusion_model  # noqa: F401 (re-export)
+from agplace.models.pdpr import PDPRModel  # noqa: F401,E402 (re-export)
+from agplace.models.range_image import RangeProjection  # noqa: F401,E402 (re-export)
+from agplace.models.range_image_model import RangeImageModel  # noqa: F401,E402 (re-export)

@@ -176,9 +176,12 @@ class ImageBackbone(nn.Module):
             )
 
     def forward(self, images: Tensor) -> list[Tensor]:
-        """images [B, 3, H, W] -> maps [B, level_channels[l], H / 2^(l+2), W / 2^(l+2)], finest first."""
-        if images.ndim != 4 or images.shape[1] != 3:
-            raise ValueError(f"images must be [B, 3, H, W], got shape {tuple(images.shape)}")
+        """images [B, 3, H, W] -> maps [B, level_channels[l], H / 2^(l+2), W / 2^(l+2)], finest first (C
+        channels instead of 3 where ``conv1`` was replaced for C: :func:`agplace.models.range_image_model.
+        adapt_input_channels`)."""
+        c = self.conv1.in_channels
+        if images.ndim != 4 or images.shape[1] != c:
+            raise ValueError(f"images must be [B, {c}, H, W], got shape {tuple(images.shape)}")
         x = self.maxpool(self.relu(self.bn1(self.conv1(images))))
         maps = []
         for stage in self._stages():
