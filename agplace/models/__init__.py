@@ -28,3 +28,6 @@ __all__ = [
     "VoxelBackboneOutput", "build_ground_model", "defer_pretrained_weights", "drop_image", "drop_lidar",
 ]
 from agplace.models.late_fusion import LateFusionModel, build_late_fusion_model  # noqa: F401 (re-export)
+from agplace.models.pdpr import PDPRModel  # noqa: F401,E402 (re-export)
+from agplace.models.range_image import RangeProjection  # noqa: F401,E402 (re-export)
+from agplace.models.range_image_model import RangeImageModel  # noqa: F401,E402 (re-export)
