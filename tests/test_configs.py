@@ -227,6 +227,12 @@ VARIANTS = {  # a model file -> (the file it varies, the keys in which they diff
         "init_args.fusion.init_args.grid_half_width", "init_args.fusion.init_args.voxel_size"}),
     "model/aerial_sat_road_grid.yaml": ("model/aerial_sat_road.yaml", {
         "init_args.encoders.satellite.init_args.grid", "init_args.encoders.roadmap.init_args.grid"}),
+    "model/aerial_sat.yaml": ("model/aerial_sat_road.yaml", {
+        f"init_args.encoders.roadmap.{k}" for k in ("class_path", "init_args.weights", "init_args.layers",
+                                                    "init_args.out_dim")}),
+    "model/aerial_road.yaml": ("model/aerial_sat_road.yaml", {
+        f"init_args.encoders.satellite.{k}" for k in ("class_path", "init_args.weights", "init_args.layers",
+                                                      "init_args.out_dim")}),
     "model/loss_agplace_infonce.yaml": ("model/loss_agplace.yaml", {
         "init_args.contrastive.class_path", "init_args.contrastive.init_args.temperature",
         "init_args.contrastive.init_args.label_smoothing", "init_args.contrastive.init_args.exclusion_radius",
