@@ -73,7 +73,7 @@ def test_miniature_is_resumed_without_retraining_the_finished_row(ag_tiny, tmp_p
     assert mvmm["verdict"] == cl.UNDETERMINED and mvmm["comparisons"][0]["seeds"] == [0]
     md = job.out_md.read_text()
     assert "full (AGPlace)" in md and "full w/o L_MVMM" in md and md == render_markdown(on_disk)
-    assert f"{ag_tiny.resolve()}" in md and "1 epochs" in md
+    assert f"{ag_tiny.resolve()}" in md and "1 epoch(s)" in md
 
     third = InProcessExecutor(REPO)  # everything finished: nothing runs
     TablesRunner(job, third, progress=False, log=lambda line: None).run()
@@ -93,7 +93,8 @@ def test_verdicts_on_hand_made_differences():
     assert cl.combine([cl.HOLDS, cl.HOLDS]) == cl.HOLDS
     assert cl.combine([cl.HOLDS, cl.NOISE]) == cl.NOISE
     assert cl.combine([cl.HOLDS, cl.FAILS, cl.NOT_RUN]) == cl.FAILS
-    assert cl.combine([cl.HOLDS, cl.NOT_RUN]) == cl.UNDETERMINED
+    assert cl.combine([cl.HOLDS, cl.NOT_RUN]) == cl.INCOMPLETE
+    assert cl.combine([cl.HOLDS, cl.UNDETERMINED]) == cl.UNDETERMINED
     assert cl.combine([cl.NOT_RUN, cl.NOT_RUN]) == cl.NOT_RUN
 
 

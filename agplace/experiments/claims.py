@@ -9,8 +9,9 @@ initialisation seed), with their mean m and sample standard deviation s (ddof = 
 - **within noise**: |m| <= 2 s;
 - **undetermined**: one common seed only (no noise estimate); **not run**: no common seed.
 
-A claim with several comparisons does not hold when any of them does not hold, holds when all hold, is
-within noise when all are either, and is otherwise undetermined or not run.
+A claim with several comparisons does not hold when any of them does not hold; otherwise it is not run
+when none was run, incomplete when some were not, undetermined when some had one seed only, holds when all
+hold and is within noise when all are either.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from typing import Sequence
 from .paper_numbers import PaperCell, paper_cell
 
 HOLDS, FAILS, NOISE = "holds", "does not hold", "within noise"
-UNDETERMINED, NOT_RUN = "undetermined (one seed)", "not run"
+UNDETERMINED, NOT_RUN, INCOMPLETE = "undetermined (one seed)", "not run", "incomplete (some comparisons not run)"
 METRIC = "R@1"
 SD_FACTOR = 2.0
 
@@ -82,13 +83,13 @@ def combine(verdicts: Sequence[str]) -> str:
     """The verdict of a claim from those of its comparisons (module docstring)."""
     if any(v == FAILS for v in verdicts):
         return FAILS
-    if verdicts and all(v == HOLDS for v in verdicts):
-        return HOLDS
-    if verdicts and all(v in (HOLDS, NOISE) for v in verdicts):
-        return NOISE
     if all(v == NOT_RUN for v in verdicts):
         return NOT_RUN
-    return UNDETERMINED
+    if any(v == NOT_RUN for v in verdicts):
+        return INCOMPLETE
+    if any(v == UNDETERMINED for v in verdicts):
+        return UNDETERMINED
+    return HOLDS if all(v == HOLDS for v in verdicts) else NOISE
 
 
 def _pc(table: str, row: str, column: str) -> PaperCell:

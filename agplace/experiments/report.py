@@ -123,7 +123,7 @@ def _n(rows_cells: dict) -> str:
 def _table_md(t: dict) -> list[str]:
     cols = t["columns"]
     has_paper = any(r["paper"].get(c) for r in t["rows"] for c in cols)
-    head = ["row", "seeds", *[f"{c} R@1 / R@5 / R@10" for c in cols]]
+    head = ["row", "n seeds", *[f"{c} R@1 / R@5 / R@10" for c in cols]]
     if has_paper:
         head += [f"paper {c}" for c in cols] + ["paper row"]
     lines = [f"## {t['title']}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -154,7 +154,7 @@ def _claims_md(claims: list[dict]) -> list[str]:
              f"(ddof = 1) of that difference over the seeds both have: **{HOLDS}** when the mean exceeds "
              f"{SD_FACTOR:g} sd, **{FAILS}** when it is below -{SD_FACTOR:g} sd, **{NOISE}** in between; "
              "one seed gives no noise estimate (undetermined). A claim holds when all its comparisons hold and "
-             "does not hold when any does not. The paper's difference (its KITTI360-AG / nuScenes-AG numbers, "
+             "does not hold when any does not (incomplete: some of its comparisons not run yet). The paper's difference (its KITTI360-AG / nuScenes-AG numbers, "
              "one run each) is given for reference.", "",
              "| claim | verdict | comparison (A > B) | ours: A - B | verdict | paper: A - B |",
              "|---|---|---|---|---|---|"]
@@ -201,7 +201,7 @@ def render_markdown(report: dict) -> str:
         f"- **Dataset**: `{d.get('root')}` ({d.get('name')}; {counts.get('train', '?')} training frames, of which "
         f"a validation fraction selects the checkpoint, {counts.get('test', '?')} test queries; map types "
         f"{', '.join(d.get('maptypes', []))}).",
-        f"- **Budget** (the same for every row): dataset config `{b['dataset_config']}`, {epochs} epochs"
+        f"- **Budget** (the same for every row): dataset config `{b['dataset_config']}`, {epochs} epoch(s)"
         + (f", at most {b['max_steps']} steps" if b.get("max_steps") else "")
         + f", seeds {' '.join(map(str, report['seeds']))}"
         + (f", extra arguments `{' '.join(b['config_args'] + b['train_args'])}`" if b['config_args'] or b['train_args']
