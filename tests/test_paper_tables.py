@@ -15,7 +15,7 @@ from agplace.experiments import claims as cl
 from agplace.experiments.cli import main as tables_main
 from agplace.experiments.executor import InProcessExecutor, StepFailed
 from agplace.experiments.paper_numbers import PAPER_CELLS, paper_cell
-from agplace.experiments.plan import TABLES, PlanError, select_rows, trainings_of
+from agplace.experiments.plan import TABLES, PlanError, select_rows, training, trainings_of
 from agplace.experiments.report import load_report, render_markdown
 from agplace.experiments.runner import TablesJob, TablesRunner
 from agplace.experiments.runs import Budget
@@ -126,6 +126,9 @@ def test_every_rows_paper_reference_is_transcribed():
 def test_row_selection_and_the_full_plan():
     assert [r.key for r in select_rows(["4"], ["agplace", "4:no_mvmm"])] == ["4:agplace", "4:no_mvmm"]
     assert len(trainings_of(select_rows())) == 23
+    assert training("agplace", "roadmap").overrides() == ["--data.maptypes", "[roadmap]", "--model.aerial",
+                                                          "configs/model/aerial_road.yaml"]
+    assert training("agplace", "both").overrides() == []  # the dataset config's two-encoder model
     with pytest.raises(PlanError, match="no row 'nope'"):
         select_rows(["4"], ["nope"])
 

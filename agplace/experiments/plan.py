@@ -33,12 +33,16 @@ class PlanError(ValueError):
 
 @dataclass(frozen=True)
 class Method:
-    """A model recipe: config files after the dataset config, then CLI overrides (train.py spelling)."""
+    """A model recipe: config files after the dataset config, then CLI overrides (train.py spelling).
+    ``aerial``: (map-type set, aerial model file) pairs replacing :data:`AERIAL_FILES` for this method (for
+    a method whose overlay brings an aerial model of its own; by default the one-map-type files replace
+    whatever aerial model the configs set)."""
 
     key: str
     label: str
     configs: tuple[str, ...] = ()
     overrides: tuple[str, ...] = ()
+    aerial: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -55,9 +59,11 @@ class Training:
     def overrides(self) -> list[str]:
         """The CLI overrides of train.py and eval.py: the method's, then the map-type set's."""
         out = list(self.method.overrides)
+        aerial = dict(self.method.aerial).get(self.maptypes, AERIAL_FILES[self.maptypes])
         if self.maptypes != "both":
-            out += ["--data.maptypes", "[" + ", ".join(MAPTYPE_SETS[self.maptypes]) + "]",
-                    "--model.aerial", str(AERIAL_FILES[self.maptypes])]
+            out += ["--data.maptypes", "[" + ", ".join(MAPTYPE_SETS[self.maptypes]) + "]"]
+        if aerial:
+            out += ["--model.aerial", aerial]
         return out
 
 
