@@ -30,6 +30,14 @@ from torch import Tensor, nn
 GROUND_INPUTS = ("images", "voxels", "points")
 """What a ground model may read, by ``forward`` parameter name."""
 
+LIDAR_INPUTS = ("voxels", "points")
+"""The inputs that come from the LiDAR (a failed LiDAR empties both); ``images`` is the camera's."""
+
+
+def reads_sensors(inputs: tuple[str, ...] | list[str]) -> dict[str, bool]:
+    """Which sensors a ground model with these ``inputs`` reads: ``{"camera": bool, "lidar": bool}``."""
+    return {"camera": "images" in inputs, "lidar": any(i in LIDAR_INPUTS for i in inputs)}
+
 
 @dataclass
 class GroundOutput:

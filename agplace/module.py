@@ -20,7 +20,7 @@ import pytorch_lightning as pl
 import torch
 from torch import nn
 
-from .contract import GroundOutput, LossBatch, ground_inputs
+from .contract import GroundOutput, LossBatch, ground_inputs, reads_sensors
 from .diagnostics import TrainingDiagnostics
 from .evaluation import recall_at_k
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
@@ -214,7 +214,8 @@ class AGPlaceModule(pl.LightningModule):
             raise ValueError(f"unknown drop {bad[0]!r}; choose none, image or lidar")
         if not (hasattr(self.ground, "forward_drops") and set(self._ground_inputs) == {"images", "voxels"}):
             # a failing sensor the model does not read changes nothing: that drop is described as "none", once
-            read = {"image": "images" in self._ground_inputs, "lidar": "voxels" in self._ground_inputs}
+            sensors = reads_sensors(self._ground_inputs)
+            read = {"image": sensors["camera"], "lidar": sensors["lidar"]}
             same = {d: d if read.get(d, True) else "none" for d in drops}
             outs = {d: self.describe_ground(images, points, d) for d in dict.fromkeys(same.values())}
             return {d: outs[same[d]] for d in drops}

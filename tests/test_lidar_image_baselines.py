@@ -18,9 +18,10 @@ import torch.nn.functional as F
 from torch import nn
 
 import agplace.module
-from agplace.contract import GroundOutput, ground_inputs
+from agplace.contract import GroundOutput, ground_inputs, reads_sensors
 from agplace.device_audit import DeviceAudit
 from agplace.evaluation.extract import ground_descriptors_by_drop
+from agplace.evaluation.report import sensors_note
 from agplace.losses import PlainTripletLoss
 from agplace.models import (AerialEncoder, AerialModel, ImageBackbone, PDPRModel, RangeImageModel,
                             RangeProjection, build_ground_model)
@@ -391,3 +392,21 @@ def test_projection_and_pdpr_on_cuda_match_the_cpu():
         gpu = module.describe_ground(imgs.cuda(), pts).descriptor
     assert gpu.device.type == "cuda"
     torch.testing.assert_close(gpu.cpu(), cpu, atol=1e-3, rtol=1e-3)
+
+
+def test_sensor_rows_of_points_models_count_the_points_as_the_lidar():
+    """A model reading points reads the LiDAR: its LiDAR-failing description empties the clouds (not a copy
+    of the full one), its camera-failing one is the full one when it has no camera; the table's note agrees."""
+    assert reads_sensors(("points",)) == {"camera": False, "lidar": True}
+    assert reads_sensors(("images", "points")) == {"camera": True, "lidar": True}
+    assert sensors_note(("images", "points"), ("none", "image", "lidar")) is None
+    assert "reads the LiDAR only" in sensors_note(("points",), ("none", "image", "lidar"))
+    torch.manual_seed(0)
+    module = AGPlaceModule(range_model(), _aerial(), PlainTripletLoss(), diagnostics=False).eval()
+    pts, imgs = clouds(2, n=400), images(2)
+    with torch.no_grad():
+        outs = module.describe_ground_drops(imgs, pts, ("none", "image", "lidar"))
+        empty = module.describe_ground(imgs, [p[:0] for p in pts])
+    assert torch.equal(outs["image"].descriptor, outs["none"].descriptor)
+    assert torch.equal(outs["lidar"].descriptor, empty.descriptor)
+    assert not torch.equal(outs["lidar"].descriptor, outs["none"].descriptor)

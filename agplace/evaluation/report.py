@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from agplace.common.files import atomic_write_text
+from agplace.contract import reads_sensors
 
 SENSORS = {"none": "camera+LiDAR", "image": "camera failing", "lidar": "LiDAR failing"}  # --drop -> label
 
@@ -22,9 +23,10 @@ def sensors_note(inputs: Sequence[str], drops: Sequence[str]) -> str | None:
     :func:`agplace.contract.ground_inputs`), for the ``drops`` of the table; None for a model that reads
     both. A model that does not read a sensor is not changed by that sensor failing: those rows equal its
     full rows by construction, not by robustness."""
-    if set(inputs) >= {"images", "voxels"}:
+    sensors = reads_sensors(inputs)
+    if sensors["camera"] and sensors["lidar"]:
         return None
-    camera = "images" in inputs
+    camera = sensors["camera"]
     read, unread, own, other = (("camera", "LiDAR", "image", "lidar") if camera else
                                 ("LiDAR", "camera", "lidar", "image"))
     parts = [f"note: the ground model reads the {read} only: '{SENSORS['none']}' rows describe the {read} alone"]
