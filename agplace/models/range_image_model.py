@@ -1,7 +1,6 @@
 """LiDAR place recognition with a 2-D image-retrieval network on the scan's range image.
 
-Following "Evaluation of Long-term LiDAR Place Recognition" (Peltomäki, Alijani, Puura, Huttunen, Rahtu,
-Kämäräinen; IROS 2021): the LiDAR scan is exported as a 360-degree range (depth) or intensity image and
+Following the study "Evaluation of Long-term LiDAR Place Recognition": the LiDAR scan is exported as a 360-degree range (depth) or intensity image and
 described by an image-retrieval network, CNNRetr (Radenovic et al.): a fully convolutional backbone, GeM
 pooling, L2 normalisation (the paper finds it on a par with NetVLAD, and the range image more robust to
 long-term change than the intensity image). Here: the range image of

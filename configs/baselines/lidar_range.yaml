@@ -1,5 +1,5 @@
 # Baseline: LiDAR place recognition on the range image with a 2-D image-retrieval network (ResNet-18 +
-# GeM), after Peltomäki et al., "Evaluation of Long-term LiDAR Place Recognition" (IROS 2021); the model
+# GeM), after "Evaluation of Long-term LiDAR Place Recognition"; the model
 # is configs/model/ground_lidar_range.yaml. Pass it after the dataset config:
 #   python train.py fit --config configs/synthtown.yaml --config configs/baselines/lidar_range.yaml
 # What it changes:

@@ -1,5 +1,5 @@
-# LiDAR only, the scan as an image (agplace.models.RangeImageModel; Peltomäki et al., "Evaluation of
-# Long-term LiDAR Place Recognition", IROS 2021): the cloud's spherical projection, range and intensity
+# LiDAR only, the scan as an image (agplace.models.RangeImageModel, after "Evaluation of
+# Long-term LiDAR Place Recognition"): the cloud's spherical projection, range and intensity
 # channels, 32 rows over the HDL-64E-like +2 to -24.9 degrees and 256 columns over the turn, range / 20 m
 # (the synthtown demo's clouds are cropped to the 25 m tile: no range beyond ~18 m) -> ResNet-18 to
 # layer3 (its first convolution taking the 2 channels) -> GeM + Linear to 256 -> L2. It reads the raw
