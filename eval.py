@@ -2,7 +2,7 @@
 
     python eval.py --config configs/synthtown.yaml --ckpt runs/synthtown/.../best.ckpt \
         [--split test] [--maptype satellite roadmap both] [--drop none image lidar] \
-        [--thresholds 5 10 25] [--database frames|grid] [--out DIR]
+        [--thresholds 5 10 25] [--database frames|grid] [--whiten [--whiten-dims D]] [--out DIR]
     python eval.py --baseline geometric --config configs/synthtown.yaml --data.root DIR [--split test] ...
     python eval.py --config CFG --ckpt CKPT --data.root DIR --protocol ground-ground \
         [--query-drives A,B] [--db-drives C,D]
@@ -29,6 +29,16 @@ per_query.csv (one row per query and pair), recall_curve.png (AR@K), ground_desc
 (quarter turns, with and without a mirror; the transforms ``data.augment_symmetry`` trains with) and joins
 the descriptors, so a pair's score is the mean of its 8 scores: test-time augmentation, 8x the extraction
 time (agplace.evaluation.extract).
+
+``--whiten`` fits a learned whitening on the training split (the same dataset root's train frames, each
+ground descriptor with both sensors against its own tile's aerial descriptor, extracted as the queries
+are, ``--tta`` included) and evaluates with whitened descriptors: x -> normalise(P (x - m)), P the inverse
+square root of the within-place covariance of the pairs followed by the PCA of the between-place one
+(agplace.evaluation.whitening). One whitening per ``--maptype`` label, applied to the database and to
+every ``--drop`` row; ``--whiten-dims D`` keeps the D dimensions of largest between-place variance. The
+table's header line, metrics.json (``whitening``, each row's ``whitened``) and the default report folder
+(``<split>-<database>-whitened``) say so, and each label's fitted whitening is saved as
+whitening_<label>.npz in the report folder.
 
 ``--baseline geometric`` evaluates the non-learned geometric baseline (agplace.baselines.geometric: a LiDAR
 occupancy raster, rotated north-up with the manifest's heading, matched against each tile's edges by
@@ -70,6 +80,7 @@ from agplace.evaluation.request import (
     EvalRequest,
 )
 from agplace.evaluation.retrieval import INDEXES
+from agplace.evaluation.whitening import DEFAULT_SHRINKAGE
 from agplace.evaluation.run import evaluate
 
 ROOT = Path(__file__).resolve().parent
@@ -107,6 +118,15 @@ def parse_args(argv=None) -> EvalRequest:
                    help="test-time symmetries: none, or dihedral (each north-up cloud and each tile described "
                         "under the 8 symmetries of the square and the descriptors joined, 8x the extraction "
                         "time; for models trained with data.augment_symmetry; default: none)")
+    p.add_argument("--whiten", action="store_true",
+                   help="learned whitening fitted on the train split's (ground, own tile) pairs, one per map type "
+                        "label, applied to queries and database (the report says so; default: raw descriptors)")
+    p.add_argument("--whiten-dims", type=int, default=None, metavar="D",
+                   help="with --whiten: keep the D whitened dimensions of largest between-place variance "
+                        "(default: all)")
+    p.add_argument("--whiten-shrinkage", type=float, default=DEFAULT_SHRINKAGE, metavar="S",
+                   help="with --whiten: S x the mean eigenvalue is added to the within-place covariance before its "
+                        "inverse square root, for fewer pairs than dimensions (default: %(default)s)")
     p.add_argument("--thresholds", nargs="+", type=float, default=[25.0],
                    help="positive distances in metres (default: 25); tables and plots use the largest")
     p.add_argument("--ks", nargs="+", type=int, default=[1, 5, 10], help="K of recall@K (default: 1 5 10)")
@@ -173,7 +193,8 @@ def parse_args(argv=None) -> EvalRequest:
             backend=args.backend, index=args.index, nprobe=args.nprobe, nlist=args.nlist, examples=args.examples,
             embedding=args.embedding, embedding_seq=args.embedding_seq, progress=not args.quiet,
             geometric=geometric, geo_lidar_offset=args.geo_lidar_offset, protocol=args.protocol,
-            query_drives=args.query_drives, db_drives=args.db_drives)
+            query_drives=args.query_drives, db_drives=args.db_drives, whiten=args.whiten,
+            whiten_dims=args.whiten_dims, whiten_shrinkage=args.whiten_shrinkage)
     except EvalError as e:
         p.error(str(e))
 

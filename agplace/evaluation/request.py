@@ -16,6 +16,7 @@ from agplace.baselines.geometric import GeometricParams
 
 from .extract import DROPS, TTA_SYMMETRIES
 from .retrieval import INDEXES, check_index
+from .whitening import DEFAULT_SHRINKAGE
 
 SPLITS = ("test", "val", "train")
 DATABASES = ("frames", "grid")
@@ -75,6 +76,10 @@ class EvalRequest:
             averaged over the (query drive, database drive) pairs of different drives).
         query_drives / db_drives: ground-ground only: the drives of the split whose frames are queries /
             databases (None: every drive of the split).
+        whiten: learned whitening (:mod:`agplace.evaluation.whitening`) fitted on the training split's
+            matching pairs, one per map-type label, applied to the queries and the database.
+        whiten_dims: keep this many whitened dimensions (None: all).
+        whiten_shrinkage: the whitening's shrinkage (a fraction of the mean within-place eigenvalue).
     """
 
     config: list[str]
@@ -104,6 +109,9 @@ class EvalRequest:
     protocol: str = "aerial-ground"
     query_drives: list[str] | None = None
     db_drives: list[str] | None = None
+    whiten: bool = False
+    whiten_dims: int | None = None
+    whiten_shrinkage: float = DEFAULT_SHRINKAGE
 
     def __post_init__(self) -> None:
         self.config = [str(c) for c in ([self.config] if isinstance(self.config, (str, Path)) else self.config)]
@@ -152,11 +160,27 @@ class EvalRequest:
                                 "(--index flat)")
         elif self.query_drives is not None or self.db_drives is not None:
             raise EvalError("--query-drives / --db-drives belong to --protocol ground-ground")
+        self._check_whitening()
         bad = [a for a in self.overrides if a.startswith("-") and not a.startswith(OVERRIDE_PREFIXES)
                and not _number(a)]
         if bad:
             raise EvalError(f"unrecognized arguments: {' '.join(bad)} (config overrides must start with "
                             f"{', '.join(OVERRIDE_PREFIXES)})")
+
+    def _check_whitening(self) -> None:
+        if self.whiten_dims is not None and self.whiten_dims < 1:
+            raise EvalError(f"--whiten-dims must be >= 1, got {self.whiten_dims}")
+        if not (self.whiten_shrinkage >= 0 and self.whiten_shrinkage != float("inf")):
+            raise EvalError(f"--whiten-shrinkage must be a finite number >= 0, got {self.whiten_shrinkage}")
+        if not self.whiten:
+            if self.whiten_dims is not None or self.whiten_shrinkage != DEFAULT_SHRINKAGE:
+                raise EvalError("--whiten-dims / --whiten-shrinkage are parameters of --whiten")
+            return
+        if self.ckpt is None:
+            raise EvalError("--whiten whitens a model's descriptors: it needs --ckpt")
+        if self.protocol != "aerial-ground":
+            raise EvalError(f"--whiten: the learned whitening is fitted on ground-aerial pairs, not for --protocol "
+                            f"{self.protocol}")
 
     @property
     def symmetries(self) -> tuple[int, ...]:

@@ -4,7 +4,9 @@
 The report folder holds metrics.json, per_query.csv, recall_curve.png, retrieval_examples.png,
 embedding.png (model only: t-SNE or PCA of one drive's ground descriptors, the paper's Figure 6) and
 table.txt; with the baseline next to a model, also per_query_geometric.csv and the baseline's rows in the
-table, the curves and metrics.json (``baseline``, ``baseline_results``). The ground-ground protocol
+table, the curves and metrics.json (``baseline``, ``baseline_results``); with ``whiten``, one
+whitening_<map type>.npz per map-type label and metrics.json's ``whitening``
+(:mod:`agplace.evaluation.whiten_eval`). The ground-ground protocol
 (:mod:`agplace.evaluation.ground_ground`) writes metrics.json, per_query.csv, recall_curve.png, table.txt
 and ground_descriptors.npz. Every file is written atomically. ``eval.py`` is the command over this module.
 """
@@ -26,6 +28,7 @@ from agplace.common.files import atomic_write_bytes, atomic_write_text
 
 from .baseline import check_baseline_drops, geometric_rows, table_rows
 from . import ground_ground as gg
+from . import whiten_eval
 from .extract import aerial_descriptors, fuse_aerial, ground_descriptors_by_drop
 from .loading import database_items, load_data, load_model, model_maptype_sets, split_queries
 from .metrics import average_recall_over_pairs, recall_table_from_index
@@ -69,6 +72,8 @@ def default_out(req: EvalRequest, dataset_root: Path) -> Path:
     (runs/<run>/logs/version_0/checkpoints/best.ckpt), ``reports_root/geometric-<dataset>/...`` for the
     baseline alone."""
     leaf = f"{req.split}-{'ground-ground' if req.protocol == 'ground-ground' else req.database}"
+    if req.whiten:  # never the raw report's folder
+        leaf += "-whitened"
     if req.ckpt is None:
         return req.reports_root / f"geometric-{dataset_root.name}" / leaf
     parts = req.ckpt.resolve().parts
@@ -88,11 +93,17 @@ def _model_selection(ckpt_info: dict, val_ratio: float) -> dict:
     return out
 
 
-def _score(req: EvalRequest, module, proto: Protocol, aerial: dict, ground: dict, sets: dict):
-    """Recall of every (map type, drop): (metrics rows, per-query CSV rows, {(label, drop): RecallTable})."""
+def _score(req: EvalRequest, module, proto: Protocol, aerial: dict, ground: dict, sets: dict,
+           whitenings: dict | None = None):
+    """Recall of every (map type, drop): (metrics rows, per-query CSV rows, {(label, drop): RecallTable});
+    with ``whitenings`` ({label: Whitening}) each label's queries and database are whitened first."""
     rows, csv_rows, tables = [], [], {}
+    raw_ground, blocks = ground, len(req.symmetries)
     for label, types in sets.items():
         db_desc = fuse_aerial(module, aerial, types)
+        if whitenings:
+            db_desc = whitenings[label].transform(db_desc, blocks)
+            ground = {d: whitenings[label].transform(raw_ground[d], blocks) for d in req.drop}
         try:  # once per database, searched for every drop
             db_index = DescriptorIndex(db_desc, req.index, req.backend, nprobe=req.nprobe, nlist=req.nlist)
         except ValueError as e:  # an --nlist larger than the database
@@ -107,6 +118,8 @@ def _score(req: EvalRequest, module, proto: Protocol, aerial: dict, ground: dict
                 row["cross_drive"] = average_recall_over_pairs(ground[drop], db_desc, proto.q_xy, proto.d_xy,
                                                                proto.q_seq, proto.q_seq,
                                                                threshold=proto.main_threshold, backend=req.backend)
+            if whitenings:
+                row["whitened"] = True
             rows.append(row)
             csv_rows += proto.csv_rows(tab, label, drop)
     return rows, csv_rows, tables
@@ -134,13 +147,14 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
 
     log(f"{req.split} split of {ds.root}: {len(queries)} queries in {len(seqs)} drives; database "
         f"{req.database}: {len(proto.db_items)} tiles; device {module.device}")
+    whitenings = _fit_whitenings(req, module, dm, needed, sets, log) if req.whiten else None
     aerial = aerial_descriptors(module, _loader(TileDataset(proto.db_items, needed, dm.tile_tf), bs, workers), needed,
                                 req.progress, desc=f"aerial ({req.database})", symmetries=symmetries)
     ground_ds = GroundDataset(queries, dm.image_tf, dm.point_tf)
     ground = ground_descriptors_by_drop(module, _loader(ground_ds, bs, workers), tuple(req.drop), req.progress,
                                         desc=f"ground ({', '.join(SENSORS[d] for d in req.drop)})",
                                         symmetries=symmetries, bird_eye=dm.image_tf.bird_eye)
-    rows, csv_rows, tables = _score(req, module, proto, aerial, ground, sets)
+    rows, csv_rows, tables = _score(req, module, proto, aerial, ground, sets, whitenings)
     first_label, first_drop = next(iter(sets)), req.drop[0]  # the figures show the first asked for
     first = tables[(first_label, first_drop)]
     chance, chance_row = proto.chance(first)
@@ -154,6 +168,8 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
     title = f"{ds.meta.get('dataset', ds.root.name)} {req.split}, database {req.database} ({len(proto.db_items)} tiles)"
     if len(symmetries) > 1:
         title += f", test-time symmetries: {req.tta} ({len(symmetries)})"
+    if whitenings:
+        title += whiten_eval.title_note(whitenings, len(dm.frames["train"]))
     text = "\n\n".join(recall_table_text([*rows, *table_rows(geo.rows if geo else []), chance_row], proto.ks, t, title)
                        for t in proto.thresholds)
     write_per_query_csv(out / "per_query.csv", proto.csv_columns(), csv_rows)
@@ -165,12 +181,16 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
     shown_type = sets[first_label][0]
     retrieval_examples(out / "retrieval_examples.png", proto.examples(first, shown_type, req.examples),
                        dm.tile_tf.crop, main_t,
-                       f"top-5 {shown_type} tiles, {first_label} descriptor, {SENSORS[first_drop]}; "
+                       f"top-5 {shown_type} tiles, {first_label} {'whitened ' if whitenings else ''}descriptor, "
+                       f"{SENSORS[first_drop]}; "
                        f"green within {main_t:g} m")
     sel = np.flatnonzero(proto.q_seq == emb_seq)
-    embedding_plot(out / "embedding.png", embed_2d(ground[first_drop][sel], req.embedding),
-                   np.array([queries[i].frame for i in sel]),
-                   f"{req.embedding.upper()} of ground descriptors, {emb_seq} ({len(sel)} frames)", req.embedding)
+    shown, what = ground[first_drop][sel], "ground descriptors"
+    if whitenings:  # the descriptors the first label scored
+        shown = whitenings[first_label].transform(shown, len(symmetries))
+        what = f"whitened ({first_label}) ground descriptors"
+    embedding_plot(out / "embedding.png", embed_2d(shown, req.embedding), np.array([queries[i].frame for i in sel]),
+                   f"{req.embedding.upper()} of {what}, {emb_seq} ({len(sel)} frames)", req.embedding)
 
     metrics = {
         "dataset": ds.meta.get("dataset"), "dataset_root": str(ds.root), "split": req.split,
@@ -191,9 +211,39 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
     if geo:
         metrics.update(baseline=geo.info, baseline_results=geo.rows)
         metrics["files"].append("per_query_geometric.csv")
+    if whitenings:
+        metrics["whitening"] = whiten_eval.describe(whitenings, len(dm.frames["train"]), req.tta, req.whiten_dims)
+        metrics["files"] += whiten_eval.save_all(out, whitenings)
     write_json(out / "metrics.json", metrics)
     atomic_write_text(out / "table.txt", text + "\n")
     return EvalResult(metrics, text, out)
+
+
+def _fit_whitenings(req: EvalRequest, module, dm, needed: list[str], sets: dict,
+                    log: Callable[[str], None]) -> dict:
+    """{label: Whitening} fitted on the training frames and their own tiles, described as the queries and
+    the database are (same symmetries, both sensors): :mod:`agplace.evaluation.whiten_eval`."""
+    train = dm.frames["train"]
+    if len(train) < 2:
+        raise EvalError(f"--whiten: the train split of {dm.dataset.root} has {len(train)} frame(s); the whitening "
+                        "is fitted on at least 2")
+    width = int(module.aerial.out_channels)
+    if req.whiten_dims is not None and req.whiten_dims > width:
+        raise EvalError(f"--whiten-dims {req.whiten_dims}: the model's descriptors have {width} dimensions")
+    if req.split == "train":
+        log("note: --whiten --split train: the whitening is fitted on the queries it is evaluated on")
+    bs, workers, symmetries = dm.hparams.eval_batch_size, dm.hparams.num_workers, req.symmetries
+    log(f"whitening: fitting on {len(train)} train frames and their own tiles ({', '.join(sets)})")
+    aerial = aerial_descriptors(module, _loader(TileDataset(train, needed, dm.tile_tf), bs, workers), needed,
+                                req.progress, desc="aerial (train, whitening)", symmetries=symmetries)
+    ground = ground_descriptors_by_drop(module, _loader(GroundDataset(train, dm.image_tf, dm.point_tf), bs, workers),
+                                        ("none",), req.progress, desc="ground (train, whitening)",
+                                        symmetries=symmetries, bird_eye=dm.image_tf.bird_eye)["none"]
+    whitenings = whiten_eval.fit_per_maptype(module, ground, aerial, sets, len(symmetries), req.whiten_dims,
+                                             req.whiten_shrinkage)
+    for line in whiten_eval.rank_notes(whitenings):
+        log(line)
+    return whitenings
 
 
 def _evaluate_baseline(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
