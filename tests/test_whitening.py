@@ -60,9 +60,9 @@ def covariances(g: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return df.T @ df / len(g), c.T @ c / len(g)
 
 
-@pytest.mark.parametrize("shrinkage, dims, route", [(0.0, None, "pooled"), (0.0, 5, "pooled"),
-                                                    (0.0, None, "generalised"), (DEFAULT_SHRINKAGE, None, "generalised"),
-                                                    (0.3, 7, "generalised")])
+@pytest.mark.parametrize("shrinkage, dims, route", [
+    (0.0, None, "pooled"), (0.0, 5, "pooled"), (0.0, None, "generalised"), (DEFAULT_SHRINKAGE, None, "generalised"),
+    (0.3, 7, "generalised")])
 def test_matches_the_reference(shrinkage, dims, route):
     g, a = pairs()
     w = fit_whitening(g, a, dims=dims, shrinkage=shrinkage)

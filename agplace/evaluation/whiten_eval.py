@@ -71,7 +71,8 @@ def describe(whitenings: dict[str, Whitening], frames: int, tta: str, dims: int 
 def title_note(whitenings: dict[str, Whitening], frames: int) -> str:
     """What the table's header line says of the whitening."""
     first = next(iter(whitenings.values()))
-    return f", whitened descriptors (learned whitening fitted on {frames} train frames, {first.dim_out} of {first.dim_in} dims)"
+    return (f", whitened descriptors (learned whitening fitted on {frames} train frames, {first.dim_out} of "
+            f"{first.dim_in} dims)")
 
 
 def rank_notes(whitenings: dict[str, Whitening]) -> list[str]:
