@@ -16,6 +16,7 @@ import agplace.module
 import eval as agp_eval
 import train
 from conftest import TINY_TRAIN_CLI
+from test_lidar_image_baselines import POINTS_OVERLAYS
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = str(ROOT / "configs/synthtown.yaml")
@@ -33,7 +34,10 @@ COARSE = ["--model.voxel_size", "2.0"]
 
 
 def test_every_overlay_in_the_folder_is_tested():
-    assert {p.stem for p in (ROOT / "configs/baselines").glob("*.yaml")} == set(BASELINES)
+    """Here, or (the models that read the raw clouds) in tests/test_lidar_image_baselines.py."""
+    tested = set(BASELINES) | set(POINTS_OVERLAYS)
+    assert not set(BASELINES) & set(POINTS_OVERLAYS)
+    assert {p.stem for p in (ROOT / "configs/baselines").glob("*.yaml")} == tested
 
 
 READS_LIDAR = {n for n, (_, inputs) in BASELINES.items() if "voxels" in inputs}

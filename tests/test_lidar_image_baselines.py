@@ -344,7 +344,12 @@ TINY = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--data.bat
         "--data.num_workers", "0", "--model.miner.init_args.n_candidates", "50"]
 
 
-@pytest.mark.parametrize("overlay", ["lidar_range", "pdpr"])
+POINTS_OVERLAYS = ("lidar_range", "pdpr")
+"""The overlays of configs/baselines/ whose models read the raw clouds, tested here (the others: tests/
+test_baseline_configs.py)."""
+
+
+@pytest.mark.parametrize("overlay", POINTS_OVERLAYS)
 def test_overlay_trains_through_train_py_and_evaluates_through_eval_py(overlay, ag_tiny, tmp_path):
     import eval as agp_eval
     import train
