@@ -21,7 +21,10 @@
 #   - CPU sizes: 64 px camera rasters (paper: 256 px images), tiles centre-cropped 256 of 320 then resized to
 #     64 px (paper: 256), batch 16, 2 hard negatives (paper: 10) mined from 200 candidates refreshed every
 #     160 queries (paper: 1000 / 4000), 1 m voxels (the clouds are pre-averaged on the same 1 m grid in
-#     the loader workers), learning rates 10x the paper's, 3 epochs;
+#     the loader workers), 3 epochs; learning rates 30x the paper's for the image branch, the fusion and the
+#     aerial encoders (3e-4) and 10x for the voxel branch (1e-3): at the paper's ratio (1e-4 / 1e-3 / 1e-4)
+#     the randomly initialised ResNets learn too little in 234 steps (three seeds: headline test R@1
+#     89.5 +- 0.6 -> see docs/training.md, "Faster image and aerial branches");
 #   - the learning rates decay to zero along a cosine over the run (model.cosine_schedule; the paper keeps
 #     them constant): the last steps settle instead of leaving the checkpoint to the noise of the last
 #     batches (seed 2: test R@1 76.7 -> 89.6);
@@ -38,9 +41,9 @@ model:
     init_args: {n_candidates: 200, refresh_every: 160, n_negatives: 2, exclusion_radius: 25.0}
   voxel_size: 1.0
   voxel_features: [ones, position]
-  lr_image: 1.0e-4
+  lr_image: 3.0e-4
   lr_voxel: 1.0e-3
-  lr_aerial: 1.0e-4
+  lr_aerial: 3.0e-4
   sensor_dropout: 0.2
   cosine_schedule: true
   eval_threshold: 25.0
