@@ -1,7 +1,7 @@
 """Learned whitening of descriptors from matching pairs (a linear discriminant projection), as in the
 learned whitening of Radenovic, Tolias and Chum ("Fine-tuning CNN Image Retrieval with No Human
-Annotation", TPAMI 2018) that "Evaluation of Long-term LiDAR Place Recognition" (Peltomäki et al.,
-IROS 2021) applies to place recognition.
+Annotation", TPAMI 2019) that "Evaluation of Long-term LiDAR Place Recognition" applies to LiDAR place
+recognition.
 
 For cross-view retrieval a matching pair is (ground descriptor g_i of a frame, aerial descriptor a_i of
 its own tile), both [D]. :func:`fit_whitening` learns, from N pairs:
