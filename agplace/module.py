@@ -161,11 +161,11 @@ class AGPlaceModule(pl.LightningModule):
         if warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps}")
         check_wiring(ground, aerial, voxel_size, voxel_features)
-        if sensor_dropout > 0 and len(self._ground_inputs) == 1:
+        if sensor_dropout > 0 and not all(reads_sensors(self._ground_inputs).values()):
             logger.warning("model.sensor_dropout %g with a ground model that reads only %s: the drops of that "
                            "sensor leave its queries empty and the drops of the other one do nothing (set "
                            "model.sensor_dropout 0 for a single-sensor model)", sensor_dropout,
-                           self._ground_inputs[0])
+                           " + ".join(self._ground_inputs))
         self.save_hyperparameters(ignore=["ground", "aerial", "loss", "miner"])
         self.ground = ground
         self.aerial = aerial

@@ -152,10 +152,8 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
     whitenings = _fit_whitenings(req, module, dm, needed, sets, log) if req.whiten else None
     aerial = aerial_descriptors(module, _loader(TileDataset(proto.db_items, needed, dm.tile_tf), bs, workers), needed,
                                 req.progress, desc=f"aerial ({req.database})", symmetries=symmetries)
-    ground_ds = GroundDataset(queries, dm.image_tf, dm.point_tf)
-    ground = ground_descriptors_by_drop(module, _loader(ground_ds, bs, workers), tuple(req.drop), req.progress,
-                                        desc=f"ground ({', '.join(SENSORS[d] for d in req.drop)})",
-                                        symmetries=symmetries, bird_eye=dm.image_tf.bird_eye)
+    ground = _describe_ground(module, dm, req, queries, tuple(req.drop),
+                              f"ground ({', '.join(SENSORS[d] for d in req.drop)})")
     rows, csv_rows, tables = _score(req, module, proto, aerial, ground, sets, whitenings)
     first_label, first_drop = next(iter(sets)), req.drop[0]  # the figures show the first asked for
     first = tables[(first_label, first_drop)]
@@ -227,6 +225,16 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
     return EvalResult(metrics, text, out)
 
 
+def _describe_ground(module, dm, req: EvalRequest, frames: list, drops: tuple[str, ...], desc: str) -> dict:
+    """{drop: ground descriptors} of ``frames``, extracted as every evaluation extracts them (the data
+    module's transforms and extraction batch, the request's symmetries and progress): the queries, the
+    ground-ground database and the whitening's training pairs are described alike."""
+    loader = _loader(GroundDataset(frames, dm.image_tf, dm.point_tf), dm.hparams.eval_batch_size,
+                     dm.hparams.num_workers)
+    return ground_descriptors_by_drop(module, loader, drops, req.progress, desc=desc, symmetries=req.symmetries,
+                                      bird_eye=dm.image_tf.bird_eye)
+
+
 def _fit_whitenings(req: EvalRequest, module, dm, needed: list[str], sets: dict,
                     log: Callable[[str], None]) -> dict:
     """{label: Whitening} fitted on the training frames and their own tiles, described as the queries and
@@ -244,9 +252,7 @@ def _fit_whitenings(req: EvalRequest, module, dm, needed: list[str], sets: dict,
     log(f"whitening: fitting on {len(train)} train frames and their own tiles ({', '.join(sets)})")
     aerial = aerial_descriptors(module, _loader(TileDataset(train, needed, dm.tile_tf), bs, workers), needed,
                                 req.progress, desc="aerial (train, whitening)", symmetries=symmetries)
-    ground = ground_descriptors_by_drop(module, _loader(GroundDataset(train, dm.image_tf, dm.point_tf), bs, workers),
-                                        ("none",), req.progress, desc="ground (train, whitening)",
-                                        symmetries=symmetries, bird_eye=dm.image_tf.bird_eye)["none"]
+    ground = _describe_ground(module, dm, req, train, ("none",), "ground (train, whitening)")["none"]
     whitenings = whiten_eval.fit_per_maptype(module, ground, aerial, sets, len(symmetries), req.whiten_dims,
                                              req.whiten_shrinkage)
     for line in whiten_eval.rank_notes(whitenings):
@@ -331,12 +337,9 @@ def _evaluate_ground_ground(req: EvalRequest, log: Callable[[str], None]) -> Eva
     if len(symmetries) > 1 and not dm.point_tf.north_up:
         raise EvalError(f"--tta {req.tta} needs north-up clouds (data.north_up: true)")
     drops = tuple(dict.fromkeys([*req.drop, "none"]))  # the database always has both sensors
-    bs, workers = dm.hparams.eval_batch_size, dm.hparams.num_workers
     log(f"{req.split} split of {ds.root}: ground-ground, {len(q_idx)} queries in {len(q_drives)} drives against "
         f"{len(d_idx)} database frames in {len(d_drives)} drives ({len(pairs)} pairs); device {module.device}")
-    desc = ground_descriptors_by_drop(module, _loader(GroundDataset(frames, dm.image_tf, dm.point_tf), bs, workers),
-                                      drops, req.progress, desc=f"ground ({', '.join(SENSORS[d] for d in drops)})",
-                                      symmetries=symmetries, bird_eye=dm.image_tf.bird_eye)
+    desc = _describe_ground(module, dm, req, frames, drops, f"ground ({', '.join(SENSORS[d] for d in drops)})")
     thresholds = sorted(set(float(t) for t in req.thresholds))
     ks = sorted(set(int(k) for k in req.ks))
     smallest_db = min(int((seq[d_idx] == b).sum()) for b in d_drives)
