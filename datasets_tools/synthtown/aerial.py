@@ -63,22 +63,30 @@ def _pixel_grid(tile: mercantile.Tile, frame: MercatorFrame, centre_xy, pad: int
 def _cast_down(scene: Scene, x: np.ndarray, y: np.ndarray):
     xx, yy = np.meshgrid(x, y)  # rows run north -> south
     origins = np.stack([xx.ravel(), yy.ravel(), np.full(xx.size, _CAMERA_Z)], 1)
-    dirs = np.tile([0.0, 0.0, -1.0], (len(origins), 1))
+    dirs = np.broadcast_to(np.array([0.0, 0.0, -1.0]), origins.shape)  # a read-only view, not N copies
     return origins, dirs, scene.cast(origins, dirs)
 
 
 def render_satellite(scene: Scene, tile: mercantile.Tile, frame: MercatorFrame, centre_xy, light: Lighting,
                      seed: int) -> np.ndarray:
-    """A 256 x 256 RGB uint8 orthophoto tile: lit, shadowed, textured, with sensor noise."""
+    """A 256 x 256 RGB uint8 orthophoto tile: lit, shadowed, textured, with sensor noise.
+
+    Hits are gathered once by index and the image finished in place (same operations, fewer copies).
+    """
     x, y = _pixel_grid(tile, frame, centre_xy)
     origins, dirs, hit = _cast_down(scene, x, y)
     img = np.tile(np.asarray(MATERIALS[MATERIAL_ID["field"]].colour) * 0.8, (len(origins), 1))
-    ok = hit["prim"] >= 0
-    pts = origins[ok] + dirs[ok] * hit["t"][ok, None]
-    img[ok] = shade(scene, pts, hit["normal"][ok], dirs[ok], hit["prim"][ok], light, seed)
+    hits = np.flatnonzero(hit["prim"] >= 0)
+    d_hit = np.take(dirs, hits, axis=0)
+    pts = np.take(origins, hits, axis=0)
+    pts += d_hit * hit["t"][hits, None]
+    img[hits] = shade(scene, pts, np.take(hit["normal"], hits, axis=0), d_hit, hit["prim"][hits], light, seed)
     rng = np.random.default_rng([seed, 5, tile.z, tile.x, tile.y])
-    img = img * 0.95 + rng.normal(0.0, 0.015, img.shape)
-    return np.round(np.clip(img, 0, 1) * 255).astype(np.uint8).reshape(TILE_SIZE, TILE_SIZE, 3)
+    img *= 0.95
+    img += rng.normal(0.0, 0.015, img.shape)
+    np.clip(img, 0, 1, out=img)
+    img *= 255
+    return np.round(img, out=img).astype(np.uint8).reshape(TILE_SIZE, TILE_SIZE, 3)
 
 
 def render_roadmap(scene: Scene, tile: mercantile.Tile, frame: MercatorFrame, centre_xy) -> np.ndarray:

@@ -171,6 +171,15 @@ def cars_mesh(cars: list[Car]) -> MeshArrays:
     return mb.build()
 
 
+def _rays(origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """[N, 6] float32 rays: each half cast straight into place (as concatenating in float64 and casting,
+    without the float64 copy); either input may be a broadcast view."""
+    rays = np.empty((len(dirs), 6), np.float32)
+    rays[:, :3] = origins
+    rays[:, 3:] = dirs
+    return rays
+
+
 class Scene:
     """A ray-casting scene over a mesh, with the per-triangle attributes to shade its hits."""
 
@@ -182,8 +191,7 @@ class Scene:
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
         """Rays [N, 3] + [N, 3] (unit) -> t_hit [N] (inf on a miss), prim [N] (-1 on a miss), normal [N, 3]."""
-        rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
-        ans = self._scene.cast_rays(o3d.core.Tensor(rays))
+        ans = self._scene.cast_rays(o3d.core.Tensor(_rays(origins, dirs)))
         t = ans["t_hit"].numpy()
         prim = ans["primitive_ids"].numpy().astype(np.int64)
         prim[~np.isfinite(t)] = -1
@@ -191,5 +199,4 @@ class Scene:
 
     def occluded(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """[N] bool: does anything lie along each ray (shadow test)."""
-        rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
-        return self._scene.test_occlusions(o3d.core.Tensor(rays)).numpy().astype(bool)
+        return self._scene.test_occlusions(o3d.core.Tensor(_rays(origins, dirs))).numpy().astype(bool)

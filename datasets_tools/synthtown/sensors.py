@@ -13,7 +13,7 @@ import numpy as np
 
 from .materials import MATERIAL_ID
 from .mesh import Scene
-from .shading import Lighting, lidar_reflectance, shade, sky
+from .shading import Lighting, lidar_reflectance, rows_matmul, shade, sky
 
 # camera axes (right, down, forward) expressed in the pose frame (forward, left, up)
 _CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -70,20 +70,39 @@ def _camera_rays(rig: Rig) -> tuple[np.ndarray, np.ndarray]:
 
 def render_camera(scene: Scene, cam_to_world: np.ndarray, rig: Rig, light: Lighting, seed: int,
                   rng: np.random.Generator) -> np.ndarray:
-    """A pinhole image [h, w, 3] uint8 of the scene from a camera pose (4x4, camera -> world)."""
+    """A pinhole image [h, w, 3] uint8 of the scene from a camera pose (4x4, camera -> world).
+
+    Hits and misses are gathered once through index arrays and the image is finished in place: the same
+    float operations on the same values as masking each array in turn, with fewer copies.
+    """
     w, h = rig.image_size
     d_cam, vignette = _camera_rays(rig)
-    dirs = d_cam @ cam_to_world[:3, :3].T
-    origins = np.broadcast_to(cam_to_world[:3, 3], dirs.shape)
-    hit = scene.cast(origins, dirs)
+    dirs = rows_matmul(d_cam, cam_to_world[:3, :3].T)
+    origin = cam_to_world[:3, 3]
+    hit = scene.cast(np.broadcast_to(origin, dirs.shape), dirs)
     ok = hit["prim"] >= 0
+    hits, misses = np.flatnonzero(ok), np.flatnonzero(~ok)
     img = np.empty((len(dirs), 3))
-    img[~ok] = sky(dirs[~ok], light)
-    pts = origins[ok] + dirs[ok] * hit["t"][ok, None]
-    img[ok] = shade(scene, pts, hit["normal"][ok], dirs[ok], hit["prim"][ok], light, seed)
+    img[misses] = sky(np.take(dirs, misses, axis=0), light)
+    d_hit = np.take(dirs, hits, axis=0)
+    pts = origin + d_hit * hit["t"][hits, None]
+    img[hits] = shade(scene, pts, np.take(hit["normal"], hits, axis=0), d_hit, hit["prim"][hits], light, seed)
     img *= vignette[:, None]
     img += rng.normal(0.0, 0.012, img.shape)
-    return np.round(np.clip(img, 0, 1) * 255).astype(np.uint8).reshape(h, w, 3)
+    np.clip(img, 0, 1, out=img)
+    img *= 255
+    return np.round(img, out=img).astype(np.uint8).reshape(h, w, 3)
+
+
+@lru_cache(maxsize=8)
+def _lidar_rays(fov_deg: tuple[float, float], beams: int, columns: int) -> np.ndarray:
+    """Unit beam directions [beams * columns, 3] in the Velodyne frame, beam-major (cached, read-only)."""
+    el = np.radians(np.linspace(fov_deg[0], fov_deg[1], beams))
+    az = np.arange(columns) * (2 * np.pi / columns)
+    ee, aa = np.meshgrid(el, az, indexing="ij")
+    d = np.stack([np.cos(ee) * np.cos(aa), np.cos(ee) * np.sin(aa), np.sin(ee)], -1).reshape(-1, 3)
+    d.flags.writeable = False
+    return d
 
 
 def scan_lidar(scene: Scene, velo_to_world: np.ndarray, rig: Rig, beams: int, columns: int, max_range: float,
@@ -91,21 +110,22 @@ def scan_lidar(scene: Scene, velo_to_world: np.ndarray, rig: Rig, beams: int, co
     """A 360-degree scan [N, 4] float32 (x, y, z, reflectance) in the Velodyne frame.
 
     Range noise 2 cm; dropouts that grow at grazing incidence and on glass; no return past ``max_range``.
+    The beam directions are cached per rig and the kept returns gathered once by index; the float64
+    columns are cast into the float32 output as ``astype`` would.
     """
-    el = np.radians(np.linspace(rig.velo_fov_deg[0], rig.velo_fov_deg[1], beams))
-    az = np.arange(columns) * (2 * np.pi / columns)
-    ee, aa = np.meshgrid(el, az, indexing="ij")
-    d_sensor = np.stack([np.cos(ee) * np.cos(aa), np.cos(ee) * np.sin(aa), np.sin(ee)], -1).reshape(-1, 3)
-    dirs = d_sensor @ velo_to_world[:3, :3].T
-    origins = np.tile(velo_to_world[:3, 3], (len(dirs), 1))
-    hit = scene.cast(origins, dirs)
+    d_sensor = _lidar_rays(tuple(rig.velo_fov_deg), beams, columns)
+    dirs = rows_matmul(d_sensor, velo_to_world[:3, :3].T)
+    hit = scene.cast(np.broadcast_to(velo_to_world[:3, 3], dirs.shape), dirs)
     t = hit["t"]
     ok = (hit["prim"] >= 0) & (t < max_range) & (t > 1.0)
     mat = scene.mesh.material[np.where(ok, hit["prim"], 0)]
     cos = np.abs((hit["normal"] * dirs).sum(1))
     p_drop = 0.03 + 0.25 * (1 - cos) ** 3 + 0.6 * (mat == MATERIAL_ID["car_glass"])
     ok &= rng.random(len(t)) >= p_drop
-    rng_noisy = t[ok] + rng.normal(0.0, 0.02, int(ok.sum()))
-    xyz = d_sensor[ok] * rng_noisy[:, None]
-    refl = lidar_reflectance(mat[ok]) * (0.55 + 0.45 * cos[ok]) * (1 + rng.normal(0.0, 0.05, int(ok.sum())))
-    return np.column_stack([xyz, np.clip(refl, 0.0, 1.0)]).astype(np.float32)
+    keep = np.flatnonzero(ok)
+    rng_noisy = t[keep] + rng.normal(0.0, 0.02, len(keep))
+    refl = lidar_reflectance(mat[keep]) * (0.55 + 0.45 * cos[keep]) * (1 + rng.normal(0.0, 0.05, len(keep)))
+    out = np.empty((len(keep), 4), np.float32)
+    out[:, :3] = np.take(d_sensor, keep, axis=0) * rng_noisy[:, None]
+    out[:, 3] = np.clip(refl, 0.0, 1.0)
+    return out

@@ -38,58 +38,107 @@ class Lighting:
 
 
 _LATTICE = 128  # period of the noise lattice, in lattice units
+_ROW_BLOCK = 2048  # rows per BLAS call in rows_matmul
 
 
-@lru_cache(maxsize=4)
+def rows_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` for ``a`` [N, k] with k = 3 and ``b`` [3, m] or [3], in blocks of rows.
+
+    Why: OpenBLAS hands a product this size to a second thread, and on a busy machine the caller then
+    waits tens of milliseconds for that thread to be scheduled. A block of 2048 rows stays under OpenBLAS's
+    threading thresholds (m * n * k for gemm, m * n for gemv), so it runs on the calling thread with the
+    same kernel; rows are independent, so the values are those of the one-call product (checked bit for
+    bit in tests/test_synthtown.py).
+    """
+    out = np.empty((len(a),) + b.shape[1:], np.result_type(a, b))
+    for s in range(0, len(a), _ROW_BLOCK):
+        np.matmul(a[s:s + _ROW_BLOCK], b, out=out[s:s + _ROW_BLOCK])
+    return out
+
+
 def _lattice(seed: int) -> np.ndarray:
     """Random values on a periodic 128^3 lattice (flattened float32), one per seed."""
     return np.random.default_rng([seed, 99]).random(_LATTICE**3, dtype=np.float32)
 
 
-def value_noise(p: np.ndarray, seed: int) -> np.ndarray:
-    """Smooth 3D value noise in [0, 1] at points [N, 3] (lattice spacing 1, period 128), float32."""
+@lru_cache(maxsize=4)
+def _lattice_pairs(seed: int) -> np.ndarray:
+    """[128^3, 2] float32: each lattice value beside its +z neighbour (periodic), cached per seed.
+
+    z is the lattice's fastest axis, so one gathered row gives both ends of a cell's z edge: value
+    noise does 4 gathers instead of 8, of the same values.
+    """
     lat = _lattice(seed)
-    f = np.floor(p)
-    i = f.astype(np.int64) & (_LATTICE - 1)
-    w = (p - f).astype(np.float32)
-    w = w * w * (3 - 2 * w)
-    j = (i + 1) & (_LATTICE - 1)
-    ix = [i[:, 0] * _LATTICE * _LATTICE, j[:, 0] * _LATTICE * _LATTICE]
-    iy = [i[:, 1] * _LATTICE, j[:, 1] * _LATTICE]
-    iz = [i[:, 2], j[:, 2]]
-    wx = [1 - w[:, 0], w[:, 0]]
-    wy = [1 - w[:, 1], w[:, 1]]
-    wz = [1 - w[:, 2], w[:, 2]]
+    pairs = np.empty((_LATTICE**3, 2), np.float32)
+    pairs[:, 0] = lat
+    pairs[:, 1] = np.roll(lat.reshape(-1, _LATTICE), -1, axis=1).reshape(-1)
+    return pairs
+
+
+def value_noise(p: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth 3D value noise in [0, 1] at points [N, 3] (lattice spacing 1, period 128), float32.
+
+    Works on the coordinates as three contiguous rows (``p.T`` copied once by ``floor``) and in place
+    where a temporary would be thrown away; every float operation is the one of the plain formula.
+    """
+    pairs = _lattice_pairs(seed)
+    pt = p.T
+    f = np.floor(pt, order="C")  # [3, N]
+    i = f.astype(np.int64)
+    i &= _LATTICE - 1
+    np.subtract(pt, f, out=f)
+    w = f.astype(np.float32)
+    t = 2 * w
+    np.subtract(3, t, out=t)
+    w *= w
+    w *= t  # w * w * (3 - 2 * w)
+    j = i + 1
+    j &= _LATTICE - 1
+    ix = [i[0] * (_LATTICE * _LATTICE), j[0] * (_LATTICE * _LATTICE)]
+    iy = [i[1] * _LATTICE, j[1] * _LATTICE]
+    wx = [1 - w[0], w[0]]
+    wy = [1 - w[1], w[1]]
+    wz = [1 - w[2], w[2]]
     out = np.zeros(len(p), np.float32)
     for a in (0, 1):
         for b in (0, 1):
             base = ix[a] + iy[b]
-            wab = wx[a] * wy[b]
-            out += wab * (wz[0] * lat[base + iz[0]] + wz[1] * lat[base + iz[1]])
+            base += i[2]
+            z01 = np.take(pairs, base, axis=0)  # lattice values at z and z + 1
+            s = wz[0] * z01[:, 0]
+            s += wz[1] * z01[:, 1]
+            s *= wx[a] * wy[b]
+            out += s
     return out
 
 
 def texture(points: np.ndarray, material: np.ndarray, seed: int) -> np.ndarray:
     """Multiplicative texture factor [N] from two octaves of noise at each material's frequency."""
     freq = NOISE_FREQ[material][:, None].astype(np.float64)
-    n = 0.65 * value_noise(points * freq, seed) + 0.35 * value_noise(points * freq * 4.1, seed + 1)
+    p = points * freq
+    n = 0.65 * value_noise(p, seed) + 0.35 * value_noise(p * 4.1, seed + 1)
     return 1.0 + NOISE_AMP[material] * (2.0 * n - 1.0) * 1.6
 
 
 def albedo(scene: Scene, points: np.ndarray, prim: np.ndarray, seed: int) -> np.ndarray:
-    """Base colour x texture at hits [N, 3] of primitives [N] (all valid); facades get windows."""
+    """Base colour x texture at hits [N, 3] of primitives [N] (all valid); facades get windows.
+
+    The glass noise is computed at window hits only (it is per point, so their values are unchanged).
+    """
     mesh = scene.mesh
     mat = mesh.material[prim]
-    col = mesh.colour[prim].astype(np.float64) * texture(points, mat, seed)[:, None]
-    facade = mat == MATERIAL_ID["facade"]
-    if facade.any():
+    col = np.multiply(mesh.colour[prim], texture(points, mat, seed)[:, None], dtype=np.float64)
+    facade = np.flatnonzero(mat == MATERIAL_ID["facade"])
+    if len(facade):
+        pf = np.take(points, facade, axis=0)
         tan = mesh.tangent[prim[facade]]
-        u = points[facade, 0] * tan[:, 0] + points[facade, 1] * tan[:, 1]
-        v = points[facade, 2] - CURB_HEIGHT
-        window = ((u % 2.6) > 0.7) & ((u % 2.6) < 1.9) & ((v % FLOOR_HEIGHT) > 0.9) & (
-            (v % FLOOR_HEIGHT) < 2.3)
-        glass = np.array([0.16, 0.20, 0.26]) * (0.8 + 0.4 * value_noise(points[facade] * 0.5, seed + 2))[:, None]
-        col[facade] = np.where(window[:, None], glass, col[facade])
+        u = pf[:, 0] * tan[:, 0] + pf[:, 1] * tan[:, 1]
+        v = pf[:, 2] - CURB_HEIGHT
+        u %= 2.6
+        v %= FLOOR_HEIGHT
+        window = (u > 0.7) & (u < 1.9) & (v > 0.9) & (v < 2.3)
+        glass = np.array([0.16, 0.20, 0.26]) * (0.8 + 0.4 * value_noise(pf[window] * 0.5, seed + 2))[:, None]
+        col[facade[window]] = glass
     return col
 
 
@@ -98,16 +147,20 @@ def shade(scene: Scene, points: np.ndarray, normals: np.ndarray, dirs: np.ndarra
     """Lit colour [N, 3] in [0, 1] of hits: albedo * (ambient + sun * cos * not-in-shadow)."""
     n = normals * np.where((normals * dirs).sum(1) > 0, -1.0, 1.0)[:, None]  # face the viewer
     sun = light.sun_dir
-    cos = np.clip(n @ sun, 0.0, None)
-    lit = cos > 0
+    cos = np.clip(rows_matmul(n, sun), 0.0, None)
+    lit = np.flatnonzero(cos > 0)
     shadow = np.zeros(len(points), bool)
-    if lit.any():
-        origins = points[lit] + n[lit] * 0.02
-        shadow[lit] = scene.occluded(origins, np.tile(sun, (int(lit.sum()), 1)))
+    if len(lit):
+        origins = np.take(points, lit, axis=0)
+        origins += np.take(n, lit, axis=0) * 0.02
+        shadow[lit] = scene.occluded(origins, np.broadcast_to(sun, origins.shape))
     sky_fill = 0.75 + 0.25 * n[:, 2]  # surfaces facing up see more sky
     light_rgb = light.ambient * sky_fill[:, None] + (light.direct * cos * ~shadow)[:, None] * np.asarray(
         light.sun_colour)
-    return np.clip(albedo(scene, points, prim, seed) * light_rgb * 1.15, 0.0, 1.0)
+    col = albedo(scene, points, prim, seed)
+    col *= light_rgb
+    col *= 1.15
+    return np.clip(col, 0.0, 1.0, out=col)
 
 
 def sky(dirs: np.ndarray, light: Lighting) -> np.ndarray:
@@ -115,7 +168,7 @@ def sky(dirs: np.ndarray, light: Lighting) -> np.ndarray:
     el = np.clip(dirs[:, 2], 0.0, 1.0)[:, None] ** 0.6
     horizon, zenith = np.array([0.80, 0.85, 0.90]), np.array([0.33, 0.52, 0.82])
     col = horizon * (1 - el) + zenith * el
-    glow = np.clip(dirs @ light.sun_dir, 0, 1)[:, None] ** 8 * 0.35
+    glow = np.clip(rows_matmul(dirs, light.sun_dir), 0, 1)[:, None] ** 8 * 0.35
     return np.clip(col * (0.85 + 0.15 * np.asarray(light.sun_colour)) + glow * np.asarray(light.sun_colour), 0, 1)
 
 
