@@ -31,6 +31,10 @@ from .shading import Lighting, shade
 STYLES = ("satellite", "roadmap")
 _CAMERA_Z = 500.0
 _PAD = 3  # extra pixels rendered around a road-map tile so outlines are seamless across tiles
+# road-map fill colour [material id] -> RGB uint8: the background unless the palette names the material
+_ROADMAP_FILL = np.tile(np.array(ROADMAP_BACKGROUND, np.uint8), (len(MATERIALS), 1))
+for _name, _colour in ROADMAP_COLOURS.items():
+    _ROADMAP_FILL[MATERIAL_ID[_name]] = _colour
 
 
 def tile_set(frame: MercatorFrame, centre_xy: tuple[float, float], half_extent: float,
@@ -95,10 +99,7 @@ def render_roadmap(scene: Scene, tile: mercantile.Tile, frame: MercatorFrame, ce
     n = len(x)
     _, _, hit = _cast_down(scene, x, y)
     mat = np.where(hit["prim"] >= 0, scene.mesh.material[np.maximum(hit["prim"], 0)], 0).reshape(n, n)
-    img = np.empty((n, n, 3), np.uint8)
-    img[:] = ROADMAP_BACKGROUND
-    for name, colour in ROADMAP_COLOURS.items():
-        img[mat == MATERIAL_ID[name]] = colour
+    img = np.take(_ROADMAP_FILL, mat, axis=0)  # one lookup instead of a masked write per colour
     kernel = np.ones((5, 5), np.uint8)  # 2 px outlines (0.2 m at zoom 20)
     for names, colour in (({"asphalt", "marking"}, ROADMAP_ROAD_CASING),
                           ({"roof", "facade"}, ROADMAP_BUILDING_OUTLINE)):

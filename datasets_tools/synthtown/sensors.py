@@ -85,7 +85,8 @@ def render_camera(scene: Scene, cam_to_world: np.ndarray, rig: Rig, light: Light
     img = np.empty((len(dirs), 3))
     img[misses] = sky(np.take(dirs, misses, axis=0), light)
     d_hit = np.take(dirs, hits, axis=0)
-    pts = origin + d_hit * hit["t"][hits, None]
+    pts = d_hit * hit["t"][hits].astype(np.float64)[:, None]  # the float32 t widened once, exactly
+    pts += origin
     img[hits] = shade(scene, pts, np.take(hit["normal"], hits, axis=0), d_hit, hit["prim"][hits], light, seed)
     img *= vignette[:, None]
     img += rng.normal(0.0, 0.012, img.shape)

@@ -63,15 +63,19 @@ def _lattice(seed: int) -> np.ndarray:
 
 @lru_cache(maxsize=4)
 def _lattice_pairs(seed: int) -> np.ndarray:
-    """[128^3, 2] float32: each lattice value beside its +z neighbour (periodic), cached per seed.
+    """The lattice re-laid for gathering, cached per seed: [128^3, 2] float32, row ``(z * 128 + y) * 128 + x``
+    holding the values at (x, y, z) and (x + 1, y, z) (periodic).
 
-    z is the lattice's fastest axis, so one gathered row gives both ends of a cell's z edge: value
-    noise does 4 gathers instead of 8, of the same values.
+    The lattice's own order (value ``x * 128^2 + y * 128 + z``) puts x neighbours 64 KiB apart, so on the
+    ground, where x and y vary, every gather missed the cache (an aerial tile's gathers took 20x longer);
+    here x is the fastest axis and one row gives both ends of a cell's x edge, so value noise does 4
+    gathers instead of 8, of the same values.
     """
-    lat = _lattice(seed)
+    xyz = _lattice(seed).reshape(_LATTICE, _LATTICE, _LATTICE)  # [x, y, z]
+    zyx = np.ascontiguousarray(xyz.transpose(2, 1, 0))
     pairs = np.empty((_LATTICE**3, 2), np.float32)
-    pairs[:, 0] = lat
-    pairs[:, 1] = np.roll(lat.reshape(-1, _LATTICE), -1, axis=1).reshape(-1)
+    pairs[:, 0] = zyx.reshape(-1)
+    pairs[:, 1] = np.roll(zyx, -1, axis=2).reshape(-1)
     return pairs
 
 
@@ -79,7 +83,8 @@ def value_noise(p: np.ndarray, seed: int) -> np.ndarray:
     """Smooth 3D value noise in [0, 1] at points [N, 3] (lattice spacing 1, period 128), float32.
 
     Works on the coordinates as three contiguous rows (``p.T`` copied once by ``floor``) and in place
-    where a temporary would be thrown away; every float operation is the one of the plain formula.
+    where a temporary would be thrown away; every float operation is the one of the plain trilinear
+    formula, in its order (sum over x then y corners of ``wx * wy * (wz0 * v(z0) + wz1 * v(z1))``).
     """
     pairs = _lattice_pairs(seed)
     pt = p.T
@@ -92,21 +97,22 @@ def value_noise(p: np.ndarray, seed: int) -> np.ndarray:
     np.subtract(3, t, out=t)
     w *= w
     w *= t  # w * w * (3 - 2 * w)
-    j = i + 1
+    j = i[1:] + 1  # +1 cells in y and z (x's comes with the pairs)
     j &= _LATTICE - 1
-    ix = [i[0] * (_LATTICE * _LATTICE), j[0] * (_LATTICE * _LATTICE)]
-    iy = [i[1] * _LATTICE, j[1] * _LATTICE]
+    yx = [i[1] * _LATTICE, j[0] * _LATTICE]
+    yx[0] += i[0]
+    yx[1] += i[0]
+    zs = [i[2] * (_LATTICE * _LATTICE), j[1] * (_LATTICE * _LATTICE)]
+    # v[b][c][:, a]: the lattice value at corner (x_a, y_b, z_c)
+    v = [[np.take(pairs, zs[c] + yx[b], axis=0) for c in (0, 1)] for b in (0, 1)]
     wx = [1 - w[0], w[0]]
     wy = [1 - w[1], w[1]]
     wz = [1 - w[2], w[2]]
     out = np.zeros(len(p), np.float32)
     for a in (0, 1):
         for b in (0, 1):
-            base = ix[a] + iy[b]
-            base += i[2]
-            z01 = np.take(pairs, base, axis=0)  # lattice values at z and z + 1
-            s = wz[0] * z01[:, 0]
-            s += wz[1] * z01[:, 1]
+            s = wz[0] * v[b][0][:, a]
+            s += wz[1] * v[b][1][:, a]
             s *= wx[a] * wy[b]
             out += s
     return out
