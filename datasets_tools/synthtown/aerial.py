@@ -83,7 +83,7 @@ def render_satellite(scene: Scene, tile: mercantile.Tile, frame: MercatorFrame, 
     hits = np.flatnonzero(hit["prim"] >= 0)
     d_hit = np.take(dirs, hits, axis=0)
     pts = np.take(origins, hits, axis=0)
-    pts += d_hit * hit["t"][hits, None]
+    pts += d_hit * hit["t"][hits].astype(np.float64)[:, None]  # the float32 t widened once, exactly
     img[hits] = shade(scene, pts, np.take(hit["normal"], hits, axis=0), d_hit, hit["prim"][hits], light, seed)
     rng = np.random.default_rng([seed, 5, tile.z, tile.x, tile.y])
     img *= 0.95

@@ -42,13 +42,14 @@ _ROW_BLOCK = 2048  # rows per BLAS call in rows_matmul
 
 
 def rows_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a @ b`` for ``a`` [N, k] with k = 3 and ``b`` [3, m] or [3], in blocks of rows.
+    """``a @ b`` for ``a`` [N, 3] and ``b`` [3, 3] or [3], in blocks of rows.
 
-    Why: OpenBLAS hands a product this size to a second thread, and on a busy machine the caller then
-    waits tens of milliseconds for that thread to be scheduled. A block of 2048 rows stays under OpenBLAS's
-    threading thresholds (m * n * k for gemm, m * n for gemv), so it runs on the calling thread with the
-    same kernel; rows are independent, so the values are those of the one-call product (checked bit for
-    bit in tests/test_synthtown.py).
+    Why: OpenBLAS hands a product this size (a camera's 132k rays) to a second thread, and on a busy
+    machine the caller then waits for that thread to be scheduled: ~40 ms a frame measured on the loaded
+    2-core machine, against ~1.5 ms on one thread. A block of 2048 rows stays under OpenBLAS's threading
+    thresholds (m * n * k for gemm, m * n for gemv), so it runs on the calling thread; each row's dot
+    product is the same kernel's, so the values are the one-call product's (checked bit for bit in
+    tests/test_synthtown_exact.py, with whatever BLAS numpy has there).
     """
     out = np.empty((len(a),) + b.shape[1:], np.result_type(a, b))
     for s in range(0, len(a), _ROW_BLOCK):
@@ -67,9 +68,10 @@ def _lattice_pairs(seed: int) -> np.ndarray:
     holding the values at (x, y, z) and (x + 1, y, z) (periodic).
 
     The lattice's own order (value ``x * 128^2 + y * 128 + z``) puts x neighbours 64 KiB apart, so on the
-    ground, where x and y vary, every gather missed the cache (an aerial tile's gathers took 20x longer);
-    here x is the fastest axis and one row gives both ends of a cell's x edge, so value noise does 4
-    gathers instead of 8, of the same values.
+    ground, where x and y vary, nearly every gather misses the cache (measured on a z20 aerial tile: a
+    gather of z-paired values in that order 1.0 ms, of these 0.05 ms). Here x is the fastest axis and one
+    row gives both ends of a cell's x edge, so value noise does 4 gathers instead of 8, of the same
+    values. 16 MiB per seed, where the plain lattice took 8.
     """
     xyz = _lattice(seed).reshape(_LATTICE, _LATTICE, _LATTICE)  # [x, y, z]
     zyx = np.ascontiguousarray(xyz.transpose(2, 1, 0))
