@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from .contract import GroundOutput, LossBatch, ground_inputs, reads_sensors
+from .data.candidate_tiles import CandidateTiles
 from .diagnostics import TrainingDiagnostics
 from .evaluation import recall_at_k
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
@@ -172,6 +173,7 @@ class AGPlaceModule(pl.LightningModule):
         self.loss = loss if loss is not None else AGPlaceLoss(MVMMLoss(), TripletLoss())
         self.mining = miner
         self.miner: Miner | None = None  # built in on_fit_start, on the training frames
+        self._candidates: CandidateTiles | None = None  # the miner's candidates' tiles, during fit
         self._val: dict[int, list] = {0: [], 1: []}
         self.last_eval: dict | None = None  # the last validation's descriptors and recall, for diagnostics
 
@@ -232,14 +234,22 @@ class AGPlaceModule(pl.LightningModule):
         return self.describe_ground(batch["image"], batch["points"])
 
     def _train_tiles(self, indices: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Tiles of training frames ``indices`` [N] as {maptype: [N, 3, h, w]} on the model's device."""
+        """Tiles of training frames ``indices`` [N] as {maptype: [N, 3, h, w]} on the model's device: during
+        fit from the candidate tiles the loader workers decoded (:mod:`agplace.data.candidate_tiles`),
+        otherwise (a probe outside fit) loaded here. Either way the same tensors and the same symmetry draws."""
+        if self._candidates is not None:
+            return self._candidates.get(indices, self.device)
         ds = self.trainer.datamodule.train_tiles
         items = [ds.tiles(int(i)) for i in indices.tolist()]
         return {m: torch.stack([it[m] for it in items]).to(self.device) for m in ds.maptypes}
 
     @torch.no_grad()
     def _embed_train_tiles(self, indices: torch.Tensor, chunk: int = 64) -> torch.Tensor:
-        """Aerial descriptors [N, C] of training tiles (eval mode, no gradient), for the miner's cache."""
+        """Aerial descriptors [N, C] of training tiles (eval mode, no gradient), for the miner's cache. The
+        tiles embedded are the miner's new candidates: the loader workers load them (and the held tiles of
+        the previous candidates are let go), so that the negatives mined from them are in memory."""
+        if self._candidates is not None:
+            self._candidates.retain(indices.tolist())
         was_training = self.aerial.training
         self.aerial.eval()
         out = [self.aerial(self._train_tiles(indices[i:i + chunk])) for i in range(0, len(indices), chunk)]
@@ -249,6 +259,10 @@ class AGPlaceModule(pl.LightningModule):
     def on_fit_start(self) -> None:
         dm = self.trainer.datamodule
         hp = self.hparams
+        # the mined negatives' tiles are decoded in loader workers, as the batches are (data.num_workers)
+        workers = int(getattr(getattr(dm, "hparams", None), "num_workers", 0) or 0)
+        self._close_candidates()
+        self._candidates = CandidateTiles(dm.train_tiles, num_workers=workers)
         # CPU, float64: indexed on the CPU with the mined indices (training_step), never with device tensors
         self._train_xy = torch.as_tensor(dm.train_xy, dtype=torch.float64)
         self.miner = self._build_miner(dm.train_xy)
@@ -261,6 +275,20 @@ class AGPlaceModule(pl.LightningModule):
         # resuming: the miner, generator and random states of the checkpoint (agplace.resume)
         apply_training_state(self, getattr(self, "_resumed_state", None))
         self._resumed_state = None
+        resumed = getattr(self.miner, "candidate_indices", None)  # a resumed miner's cache: its tiles now
+        if self._candidates is not None and isinstance(resumed, torch.Tensor) and len(resumed):
+            self._candidates.retain(resumed.tolist())
+
+    def on_fit_end(self) -> None:
+        self._close_candidates()
+
+    def teardown(self, stage: str) -> None:
+        self._close_candidates()  # also after a failed fit: stops the candidate loader's workers
+
+    def _close_candidates(self) -> None:
+        if getattr(self, "_candidates", None) is not None:
+            self._candidates.close()
+        self._candidates = None
 
     def _build_miner(self, train_xy: np.ndarray) -> Miner:
         """The factory's miner for this process: a factory whose ``build`` takes ``rank`` is given the global

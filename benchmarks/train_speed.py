@@ -11,12 +11,22 @@ latency is the ground model's forward per query at batch 1 and at batch 16 (eval
 Peak memory: RSS high-water mark on CPU (ru_maxrss, whole process, so it grows monotonically over the
 settings), max allocated on CUDA. With a GPU, also FPS of the ground model at the paper's input size
 (paper Table 7: 62 FPS, 0.61 GB on an A100).
+
+Data path (``--fit-steps``, 0 to skip): real ``Trainer.fit`` steps of configs/synthtown.yaml on the AG
+dataset (the demo's when it exists, else the generated tiny one), with the mined negatives' tiles loaded
+by the loader workers (agplace.data.candidate_tiles, "after") against the training step loading them
+itself (the code before issue 13, "before"), alternated in this process, with and without
+``data.cache_tiles``. Reported per run: training queries/s over the timed steps, and where the main
+process's time went: waiting for the batch loader, loading tiles (decoding them, or waiting for the
+candidate loader's workers), the rest of the step (forward, loss, backward, optimiser). The final
+weights of a before/after pair are compared: the same run, so the same digest.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import sys
@@ -27,6 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import pytorch_lightning as pl  # noqa: E402
 import torch  # noqa: E402
 
 from agplace.data import AGDataModule  # noqa: E402
@@ -130,26 +141,150 @@ def measure(ag: Path, name: str, cfg: dict, steps: int, device: torch.device) ->
     return res
 
 
+class _Clock(pl.Callback):
+    """Wall time of each training step and the wait for its batch (the time from the previous step's end),
+    and of the main process's tile loading inside the step, from step ``skip`` on."""
+
+    def __init__(self, skip: int) -> None:
+        self.skip = skip
+        self.steps: list[float] = []
+        self.waits: list[float] = []
+        self.tiles: list[float] = []
+        self._end: float | None = None
+        self._start = 0.0
+        self.tile_s = 0.0  # accumulated by the wrapped loaders while a step runs
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        now = time.perf_counter()
+        if self._end is not None and batch_idx >= self.skip:
+            self.waits.append(now - self._end)
+        self._start, self.tile_s = now, 0.0
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        now = time.perf_counter()
+        if batch_idx >= self.skip:
+            self.steps.append(now - self._start)
+            self.tiles.append(self.tile_s)
+        self._end = now
+
+
+def _timed(clock: _Clock, fn):
+    def wrapper(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return fn(*a, **k)
+        finally:
+            clock.tile_s += time.perf_counter() - t0
+    return wrapper
+
+
+def fit_run(ag: Path, loading: str, cache_tiles: bool, steps: int, skip: int = 4) -> dict:
+    """``steps`` training steps of configs/synthtown.yaml; ``loading``: "workers" (CandidateTiles) or "step"
+    (TileDataset.tiles in the training step, as before)."""
+    import agplace.module as module_mod
+    import train as train_script
+    from agplace.callbacks import state_digest
+    from agplace.data.candidate_tiles import CandidateTiles
+    from agplace.data.datasets import TileDataset
+
+    clock = _Clock(skip)
+    pid = os.getpid()
+    original_tiles, original_ensure = TileDataset.tiles, CandidateTiles.ensure
+    patched_factory = None
+    if loading == "step":
+        patched_factory = module_mod.CandidateTiles
+        module_mod.CandidateTiles = lambda *a, **k: None
+        timed_tiles = _timed(clock, original_tiles)
+        # only this process's calls count (the loader workers inherit the patch, and run in parallel)
+        TileDataset.tiles = lambda self, i, symmetry=None: (timed_tiles if os.getpid() == pid else original_tiles)(
+            self, i, symmetry)
+    else:
+        CandidateTiles.ensure = _timed(clock, original_ensure)
+    folder = Path(tempfile.mkdtemp())
+    argv, sys.argv = sys.argv, sys.argv[:1]  # the CLI reads its args below, not this script's
+    try:
+        cli = train_script.AGPlaceCLI(
+            module_mod.AGPlaceModule, train_script.AGDataModule,
+            seed_everything_default=0, run=False, save_config_callback=None,
+            args=["--config", str(ROOT / "configs/synthtown.yaml"), "--data.root", str(ag),
+                  "--data.cache_tiles", str(cache_tiles).lower(), "--trainer.max_steps", str(steps + skip),
+                  "--trainer.limit_val_batches", "0", "--trainer.logger", "false",
+                  "--trainer.enable_checkpointing", "false", "--trainer.callbacks", "[]",
+                  "--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false",
+                  "--trainer.default_root_dir", str(folder)])
+        cli.trainer.callbacks.append(clock)
+        cli.trainer.fit(cli.model, cli.datamodule)
+        digest = state_digest(cli.model)
+    finally:
+        sys.argv = argv
+        TileDataset.tiles, CandidateTiles.ensure = original_tiles, original_ensure
+        if patched_factory is not None:
+            module_mod.CandidateTiles = patched_factory
+    step_s, wait_s, tile_s = sum(clock.steps), sum(clock.waits), sum(clock.tiles)
+    total = step_s + wait_s
+    b = cli.datamodule.hparams.batch_size
+    return {"loading": loading, "cache_tiles": cache_tiles, "timed_steps": len(clock.steps), "batch": b,
+            "queries_per_s": b * len(clock.steps) / total, "s_per_step": total / len(clock.steps),
+            "share_waiting_for_batches": wait_s / total, "share_loading_tiles": tile_s / total,
+            "share_forward_backward_rest": (step_s - tile_s) / total, "digest": digest}
+
+
+def data_path(ag: Path, steps: int, repeats: int) -> dict:
+    """Before/after pairs, alternated, with and without the tile cache; ratios from the same process."""
+    out = {}
+    for cache in (False, True):
+        runs = {"step": [], "workers": []}
+        for r in range(repeats):
+            for loading in (("step", "workers") if r % 2 == 0 else ("workers", "step")):
+                res = fit_run(ag, loading, cache, steps)
+                runs[loading].append(res)
+                print(f"  cache_tiles={cache} loading in {loading:7s}: {res['queries_per_s']:.2f} queries/s, "
+                      f"tiles {100 * res['share_loading_tiles']:.1f} %, forward/backward/rest "
+                      f"{100 * res['share_forward_backward_rest']:.1f} %, batch wait "
+                      f"{100 * res['share_waiting_for_batches']:.1f} %", flush=True)
+        qps = {k: sum(x["queries_per_s"] for x in v) / len(v) for k, v in runs.items()}
+        out["cache_tiles" if cache else "no_cache"] = {
+            "runs": runs, "queries_per_s_before": qps["step"], "queries_per_s_after": qps["workers"],
+            "speedup_after_vs_before": qps["workers"] / qps["step"],
+            "same_weights": all(a["digest"] == b["digest"] for a, b in zip(runs["step"], runs["workers"]))}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--town", type=Path, help="an existing synthtown (default: generate tiny in a temp folder)")
     ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/train_speed.json")
+    ap.add_argument("--fit-steps", type=int, default=30,
+                    help="timed Trainer.fit steps per data-path run (after 4 untimed ones); 0 skips the data path")
+    ap.add_argument("--fit-repeats", type=int, default=2, help="before/after pairs per tile-cache setting")
+    ap.add_argument("--ag", type=Path, help="the AG dataset of the data-path runs (default: the demo's "
+                    "data/synthtown-demo-ag when it exists, else the tiny one generated here)")
+    ap.add_argument("--skip-models", action="store_true", help="only the data path")
     args = ap.parse_args()
     device = torch.device(args.device)
-    ag = ensure_dataset(args.town)
+    demo = ROOT / "data/synthtown-demo-ag"
+    fit_ag = args.ag or (demo if (demo / "meta.json").is_file() else None)
+    ag = ensure_dataset(args.town) if not (args.skip_models and fit_ag) else fit_ag
     out = {"device": str(device), "torch": torch.__version__, "threads": torch.get_num_threads(),
            "machine": platform.machine(), "results": []}
-    for name, cfg in SETTINGS.items():
+    for name, cfg in ({} if args.skip_models else SETTINGS).items():
         r = measure(ag, name, cfg, args.steps, device)
         out["results"].append(r)
         print(f"{name:9s}: {r['train_queries_per_s']:.2f} queries/s training, ground model "
               f"{r['batch1_ms_per_query']:.0f} ms/query at batch 1 ({r['fps_batch1']:.1f} FPS), "
               f"{r['batch16_ms_per_query']:.0f} ms/query at batch 16, peak RSS {r['peak_rss_mib']:.0f} MiB")
-    base = out["results"][0]
     for r in out["results"]:
-        r["train_throughput_vs_synthtown"] = r["train_queries_per_s"] / base["train_queries_per_s"]
+        r["train_throughput_vs_synthtown"] = r["train_queries_per_s"] / out["results"][0]["train_queries_per_s"]
+    if args.fit_steps > 0 and device.type == "cpu":
+        fit_ag = fit_ag or ag
+        print(f"data path: {fit_ag}, {args.fit_steps} timed steps per run", flush=True)
+        out["data_path"] = {"dataset": str(fit_ag), **data_path(fit_ag, args.fit_steps, args.fit_repeats)}
+        for key, d in out["data_path"].items():
+            if isinstance(d, dict):
+                print(f"{key}: {d['queries_per_s_before']:.2f} -> {d['queries_per_s_after']:.2f} queries/s "
+                      f"({d['speedup_after_vs_before']:.2f}x), same weights: {d['same_weights']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {args.out}")

@@ -123,9 +123,14 @@ class TileDataset(Dataset):
             out = _loading(item, lambda: {m: self.tile_tf(load_rgb(item.tiles[m])) for m in self.maptypes})
             if self._cache is not None:
                 self._cache[i] = out
+        return self.turn(out, symmetry)
+
+    def turn(self, tiles: dict[str, torch.Tensor], symmetry: int | None = None) -> dict[str, torch.Tensor]:
+        """``tiles`` {maptype: [3, h, w]} under symmetry ``symmetry``, or with ``augment`` (training) under a
+        random one drawn from the global RNG (one draw per call; 0, the identity, without ``augment``)."""
         if symmetry is None:
             symmetry = int(torch.randint(N_DIHEDRAL, ())) if self.augment else 0
-        return {m: dihedral_tile(t, symmetry) for m, t in out.items()} if symmetry else out
+        return {m: dihedral_tile(t, symmetry) for m, t in tiles.items()} if symmetry else tiles
 
     def __getitem__(self, i: int) -> dict:
         return {"tiles": self.tiles(i), "xy": torch.tensor(self.frames[i].xy, dtype=torch.float64), "index": i}
