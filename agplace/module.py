@@ -259,10 +259,13 @@ class AGPlaceModule(pl.LightningModule):
     def on_fit_start(self) -> None:
         dm = self.trainer.datamodule
         hp = self.hparams
-        # the mined negatives' tiles are decoded in loader workers, as the batches are (data.num_workers)
+        # the mined negatives' tiles are decoded in loader workers, as the batches are (data.num_workers);
+        # a data module whose training tiles are not a TileDataset (no ``turn``) has them loaded in the step
         workers = int(getattr(getattr(dm, "hparams", None), "num_workers", 0) or 0)
         self._close_candidates()
-        self._candidates = CandidateTiles(dm.train_tiles, num_workers=workers)
+        tiles = getattr(dm, "train_tiles", None)
+        if tiles is not None and hasattr(tiles, "turn"):
+            self._candidates = CandidateTiles(tiles, num_workers=workers)
         # CPU, float64: indexed on the CPU with the mined indices (training_step), never with device tensors
         self._train_xy = torch.as_tensor(dm.train_xy, dtype=torch.float64)
         self.miner = self._build_miner(dm.train_xy)
