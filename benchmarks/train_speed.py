@@ -261,7 +261,8 @@ def main() -> None:
     ap.add_argument("--fit-repeats", type=int, default=2, help="before/after pairs per tile-cache setting")
     ap.add_argument("--ag", type=Path, help="the AG dataset of the data-path runs (default: the demo's "
                     "data/synthtown-demo-ag when it exists, else the tiny one generated here)")
-    ap.add_argument("--skip-models", action="store_true", help="only the data path")
+    ap.add_argument("--skip-models", action="store_true",
+                    help="only the data path (the model settings' results already in --out are kept)")
     args = ap.parse_args()
     device = torch.device(args.device)
     demo = ROOT / "data/synthtown-demo-ag"
@@ -285,8 +286,15 @@ def main() -> None:
             if isinstance(d, dict):
                 print(f"{key}: {d['queries_per_s_before']:.2f} -> {d['queries_per_s_after']:.2f} queries/s "
                       f"({d['speedup_after_vs_before']:.2f}x), same weights: {d['same_weights']}")
+    if args.skip_models and args.out.is_file():  # keep the model settings of the last full run
+        try:
+            out["results"] = json.loads(args.out.read_text()).get("results", [])
+        except json.JSONDecodeError:
+            pass
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2) + "\n")
+    tmp = args.out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(out, indent=2) + "\n")
+    tmp.replace(args.out)
     print(f"wrote {args.out}")
 
 
