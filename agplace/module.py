@@ -282,14 +282,11 @@ class AGPlaceModule(pl.LightningModule):
         if self._candidates is not None and isinstance(resumed, torch.Tensor) and len(resumed):
             self._candidates.retain(resumed.tolist())
 
-    def on_fit_end(self) -> None:
-        self._close_candidates()
-
     def teardown(self, stage: str) -> None:
-        self._close_candidates()  # also after a failed fit: stops the candidate loader's workers
+        self._close_candidates()  # after every fit, a failed one too: stops the candidate loader's workers
 
     def _close_candidates(self) -> None:
-        if getattr(self, "_candidates", None) is not None:
+        if self._candidates is not None:
             self._candidates.close()
         self._candidates = None
 
