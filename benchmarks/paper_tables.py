@@ -23,7 +23,10 @@ files, overrides and budget; train/ with Lightning's checkpoints; trained.json; 
 eval-<variant>.json). A finished run whose hash matches is reused, a training cut off is resumed from its
 last.ckpt (train.py fit ... --ckpt_path), an eval without its marker is rerun. After every finished run
 benchmarks/results/paper_tables.json is rewritten (atomically) and the Markdown rendered from it, so the
-partial table can be read at any time. Each cell: mean +- sample sd over seeds; each of the paper's
+partial table can be read at any time. Seeds finished on another machine (their run folders not
+here): --carry-from THEIR_REPORT.json takes their evaluated runs from that report's JSON instead of
+retraining them, when it was made with the same budget on the same dataset (name, map types, split
+counts; and the same spec hash where the report records one); a run finished here wins. Each cell: mean +- sample sd over seeds; each of the paper's
 comparative claims: holds / does not hold / within noise (the per-seed paired difference's mean against
 two of its standard deviations), next to the paper's numbers. Exit status 0 when every step finished, 1
 when some failed (listed in the report), 2 for a bad selection or a missing file.

@@ -234,3 +234,50 @@ def test_a_changed_spec_moves_the_old_run_aside(tmp_path):
     TablesRunner(job(2), ex, progress=False, log=lambda line: None).run()
     assert len([c for c in ex.calls if c[0] == "train.py"]) == 2  # another budget: trained again
     assert [p.name for p in (tmp_path / "runs/agplace-satellite").iterdir() if ".stale-" in p.name]
+
+
+def test_runs_of_an_earlier_report_are_carried_not_retrained(tmp_path):
+    """Seeds finished elsewhere (their folders gone) come from the earlier report's JSON; the rest train."""
+    (tmp_path / "ag").mkdir()
+    (tmp_path / "ag/meta.json").write_text(json.dumps({"dataset": "synthtown", "maptypes": ["satellite"],
+                                                       "counts": {"train": 10, "test": 4}}))
+
+    def job(root: str, seeds, carry=None, epochs=1):
+        return TablesJob(repo=REPO, budget=Budget(data_root=str(tmp_path / "ag"), epochs=epochs), seeds=seeds,
+                         tables=("4",), rows=("agplace", "no_mvmm"), results_root=tmp_path / root,
+                         out_json=tmp_path / f"{root}.json", out_md=tmp_path / f"{root}.md", carry_from=carry)
+
+    first = Scripted({"agplace": 40.0, "no_mvmm": 30.0})
+    TablesRunner(job("elsewhere", (0, 1)), first, progress=False, log=lambda line: None).run()
+    earlier = tmp_path / "elsewhere.json"
+    ex = Scripted({"agplace": 46.0, "no_mvmm": 31.0})  # seed 2, here
+    rep = TablesRunner(job("here", (0, 1, 2), earlier), ex, progress=False, log=lambda line: None).run()
+    trained = [a[a.index("--seed_everything") + 1] for s, a in ex.calls if s == "train.py"]
+    assert trained == ["2", "2"]  # seeds 0 and 1 carried, not retrained
+    cell = next(r for r in rep["tables"][0]["rows"] if r["name"] == "agplace")["cells"]["satellite"]
+    assert cell["seeds"] == [0, 1, 2] and cell["R@1"]["values"] == [40.0, 40.0, 46.0]
+    assert cell["R@1"]["mean"] == pytest.approx(42.0)
+    states = {(r["training"], r["seed"]): r["state"] for r in rep["runs"] if r["training"].endswith("satellite")}
+    assert states[("agplace-satellite", 0)] == "carried" and states[("agplace-satellite", 2)] == "evaluated"
+    assert rep["carried_from"]["report"] == str(earlier) and rep["carried_from"]["runs"] == 4
+    assert "4 run(s) are taken from the earlier report" in (tmp_path / "here.md").read_text()
+    # a report carried again keeps its carried runs; nothing is retrained
+    again = Scripted({})
+    TablesRunner(job("third", (0, 1, 2), tmp_path / "here.json"), again, progress=False, log=lambda line: None).run()
+    assert [c for c in again.calls if c[0] == "train.py"] == []
+
+    # a run recorded with another spec hash is not carried (it would be trained)
+    bad = json.loads(earlier.read_text())
+    for r in bad["runs"]:
+        r["hash"] = "0" * 16
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    _, runs = TablesRunner(job("x", (0,), tmp_path / "bad.json"), Scripted({}), progress=False).statuses()
+    assert {r["state"] for r in runs} == {"not run"}
+    # another budget or dataset is refused, naming the file
+    with pytest.raises(PlanError, match=r"elsewhere\.json: made with another budget \(epochs 1 there, 2 here\)"):
+        TablesRunner(job("y", (0,), earlier, epochs=2), Scripted({}), progress=False).run()
+    (tmp_path / "ag/meta.json").write_text(json.dumps({"dataset": "synthtown", "maptypes": ["satellite"],
+                                                       "counts": {"train": 11, "test": 4}}))
+    with pytest.raises(PlanError, match=r"elsewhere\.json: made on another dataset \(counts"):
+        TablesRunner(job("z", (0,), earlier), Scripted({}), progress=False).run()
+    assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()

@@ -50,6 +50,10 @@ def parser(description: str = "", epilog: str = "") -> argparse.ArgumentParser:
                    help="one folder per run: ROOT/<training>/seed<k>/ (default: runs/paper_tables)")
     p.add_argument("--out-json", type=Path, default=Path("benchmarks/results/paper_tables.json"))
     p.add_argument("--out-md", type=Path, default=Path("benchmarks/results/paper_tables.md"))
+    p.add_argument("--carry-from", type=Path, default=None, metavar="REPORT_JSON",
+                   help="an earlier report (its JSON) whose evaluated runs stand in for the runs not finished under "
+                        "--results-root, e.g. seeds run on another machine: they are not retrained. It must have "
+                        "the same budget and dataset (name, map types, split counts); a run finished here wins")
     p.add_argument("--report-only", action="store_true",
                    help="render the Markdown from the JSON report and exit (no run is looked at)")
     p.add_argument("--dry-run", action="store_true",
@@ -68,7 +72,8 @@ def job_of(args: argparse.Namespace, repo: Path = REPO) -> TablesJob:
                     eval_args=tuple(shlex.split(args.eval_args)))
     return TablesJob(repo=repo, budget=budget, seeds=tuple(args.seeds),
                      tables=tuple(args.tables) if args.tables else None, rows=tuple(args.rows) if args.rows else None,
-                     results_root=args.results_root.resolve(), out_json=args.out_json, out_md=args.out_md)
+                     results_root=args.results_root.resolve(), out_json=args.out_json, out_md=args.out_md,
+                     carry_from=args.carry_from)
 
 
 def main(argv: list[str] | None = None, description: str = "", epilog: str = "", executor=None,

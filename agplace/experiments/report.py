@@ -214,8 +214,14 @@ def render_markdown(report: dict) -> str:
         "that map type alone (`--data.maptypes [satellite]` with `configs/model/aerial_sat.yaml`, likewise road "
         "map); Table 6's satellite + road map row is the dataset config's two-encoder model.",
         "- **The paper's numbers** are from its own datasets (KITTI360-AG; Table 2 nuScenes-AG) at its own budget; "
-        "they are a reference for the direction of each comparison, not for the level.", "",
+        "they are a reference for the direction of each comparison, not for the level.",
     ]
+    carried = report.get("carried_from")
+    if carried:
+        lines.append(f"- **Carried runs**: {carried.get('runs')} run(s) are taken from the earlier report "
+                     f"`{carried.get('report')}` (generated {carried.get('generated')}, git {carried.get('git')}), "
+                     "made with the same budget on the same dataset; their checkpoints are that report's.")
+    lines.append("")
     for t in report["tables"]:
         lines += _table_md(t)
     lines += _claims_md(report["claims"])

@@ -15,6 +15,7 @@ from typing import Callable
 import yaml
 from tqdm import tqdm
 
+from .carry import Carried, CarriedRun, CarryError, load_carried
 from .executor import Executor, StepFailed
 from .plan import EVAL_VARIANTS, TABLES, PlanError, Row, Training, evals_of, select_rows, trainings_of
 from .report import build_report, write_report
@@ -37,6 +38,8 @@ class TablesJob:
     results_root: Path = Path("runs/paper_tables")
     out_json: Path = Path("benchmarks/results/paper_tables.json")
     out_md: Path = Path("benchmarks/results/paper_tables.md")
+    carry_from: Path | None = None
+    """An earlier report whose evaluated runs stand in for runs not finished here (:mod:`.carry`)."""
 
     def selected(self) -> list[Row]:
         return select_rows(list(self.tables) if self.tables else None, list(self.rows) if self.rows else None)
@@ -88,6 +91,10 @@ def header(job: TablesJob) -> dict:
             "estimate": {"minutes_per_run": MINUTES_PER_RUN}}
 
 
+def dataset_block(job: TablesJob) -> dict:
+    return header(job)["dataset"]
+
+
 def _all_rows() -> list[Row]:
     return [r for t in TABLES for r in t.rows]
 
@@ -100,6 +107,27 @@ class TablesRunner:
         self.job, self.executor, self.log, self.progress = job, executor, log, progress
         self.failures: list[dict] = []
         self._whiten: bool | None = None
+        self._carried: Carried | None = None
+
+    # ------------------------------------------------------------------ carried runs
+    def carried(self) -> Carried | None:
+        """The job's carried report (loaded once); PlanError naming it when it cannot be carried."""
+        if self.job.carry_from is None:
+            return None
+        if self._carried is None:
+            try:
+                self._carried = load_carried(self.job.carry_from, self.job.budget, dataset_block(self.job))
+            except CarryError as e:
+                raise PlanError(f"--carry-from {e}") from None
+        return self._carried
+
+    def carried_run(self, run: Run) -> CarriedRun | None:
+        """The carried stand-in for ``run`` (None when there is none, or its recorded hash is another)."""
+        carried = self.carried()
+        c = carried.runs.get((run.training.id, run.seed)) if carried else None
+        if c is not None and c.hash is not None and c.hash != run.hash():
+            return None
+        return c
 
     def run_of(self, training: Training, seed: int) -> Run:
         return Run(training, seed, self.job.budget, self.job.repo, self.job.results_root)
@@ -114,9 +142,14 @@ class TablesRunner:
             for t in trainings_of(rows):
                 run = self.run_of(t, seed)
                 st = run.status(variants)
+                carried = None if st.errors or st.trained else self.carried_run(run)
+                if carried is not None:
+                    st = carried.status
                 statuses[(t.id, seed)] = st
                 if st.errors:
                     state = "config missing"
+                elif carried is not None:
+                    state = "carried"
                 elif st.trained and st.evals:
                     state = "evaluated"
                 elif st.trained:
@@ -125,7 +158,9 @@ class TablesRunner:
                     state = "interrupted (resumable)"
                 else:
                     state = "not run"
-                runs.append({"training": t.id, "seed": seed, "state": state, "folder": str(run.dir),
+                runs.append({"training": t.id, "seed": seed, "state": state,
+                             "hash": None if st.errors else run.hash(),
+                             "folder": carried.entry.get("folder") if carried else str(run.dir),
                              "train_seconds": (st.trained or {}).get("seconds"),
                              "checkpoint": (st.trained or {}).get("checkpoint"),
                              "checkpoint_kind": (st.trained or {}).get("checkpoint_kind"),
@@ -134,7 +169,11 @@ class TablesRunner:
 
     def report(self) -> dict:
         statuses, runs = self.statuses()
-        return build_report(statuses, self.job.seeds, header(self.job), runs, self.failures)
+        head = header(self.job)
+        carried = self.carried()
+        if carried is not None:
+            head["carried_from"] = {**carried.source(), "runs": sum(r["state"] == "carried" for r in runs)}
+        return build_report(statuses, self.job.seeds, head, runs, self.failures)
 
     def write(self) -> dict:
         rep = self.report()
@@ -164,6 +203,7 @@ class TablesRunner:
         """Train and evaluate the selected rows; returns the final report (failures listed in it)."""
         rows = self.job.selected()
         check_configs(rows, self.job.budget, self.job.repo)
+        self.carried()
         trainings, evals = trainings_of(rows), evals_of(rows)
         steps = len(self.job.seeds) * (len(trainings) + len(evals))
         self.log(f"{len(rows)} rows, {len(trainings)} trainings x {len(self.job.seeds)} seeds, "
@@ -187,6 +227,11 @@ class TablesRunner:
         run = self.run_of(training, seed)
         mine = {v: md for (tid, v), md in evals.items() if tid == training.id}
         bar.set_postfix_str(f"{training.id} seed {seed}")
+        carried = None if run.trained() else self.carried_run(run)
+        if carried is not None and all(carried.covers(v, maps, drops) for v, (maps, drops) in mine.items()):
+            self.log(f"{training.id} seed {seed}: carried from {self.job.carry_from}")
+            bar.update(1 + len(mine))
+            return
         try:
             run.train(self.executor, self.log)
         except (StepFailed, PlanError) as e:
