@@ -191,7 +191,7 @@ class Scripted:
         maps = args[args.index("--maptype") + 1:args.index("--drop")]
         rows = [{"maptype": m, "drop": "none", "thresholds": {"25": {"recall": {"1": self.r1[name], "5": 90.0,
                                                                                  "10": 95.0}}}} for m in maps]
-        (out / "metrics.json").write_text(json.dumps({"results": rows}))
+        (out / "metrics.json").write_text(json.dumps({"results": rows, "environment": {"cpu": "Test CPU 9000"}}))
 
     def help_text(self, script: str) -> str:
         return "usage: eval.py [--tta {none,dihedral}]"
@@ -261,6 +261,8 @@ def test_runs_of_an_earlier_report_are_carried_not_retrained(tmp_path):
     assert states[("agplace-satellite", 0)] == "carried" and states[("agplace-satellite", 2)] == "evaluated"
     assert rep["carried_from"]["report"] == str(earlier) and rep["carried_from"]["runs"] == 4
     assert "4 run(s) are taken from the earlier report" in (tmp_path / "here.md").read_text()
+    assert {r["cpu"] for r in rep["runs"] if r["state"] in ("carried", "evaluated")} == {"Test CPU 9000"}
+    assert "CPUs of the finished runs: Test CPU 9000 (6)." in (tmp_path / "here.md").read_text()
     # a report carried again keeps its carried runs; nothing is retrained
     again = Scripted({})
     TablesRunner(job("third", (0, 1, 2), tmp_path / "here.json"), again, progress=False, log=lambda line: None).run()

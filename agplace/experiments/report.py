@@ -169,19 +169,28 @@ def _claims_md(claims: list[dict]) -> list[str]:
     return lines + [""]
 
 
+def _cpus_line(runs: list[dict]) -> str:
+    """Where the finished runs were made: a seeded run repeats only on the same CPU and releases."""
+    cpus: dict[str, int] = {}
+    for r in runs:
+        if r["state"] in ("evaluated", "carried"):
+            cpus[r.get("cpu") or "not recorded"] = cpus.get(r.get("cpu") or "not recorded", 0) + 1
+    return "CPUs of the finished runs: " + (", ".join(f"{c} ({n})" for c, n in sorted(cpus.items())) or "none") + "."
+
+
 def _runs_md(report: dict) -> list[str]:
     runs = report.get("runs", [])
     state = {}
     for r in runs:
         state[r["state"]] = state.get(r["state"], 0) + 1
     lines = ["## Runs", "", f"{len(runs)} runs (training x seed) in the plan: "
-             + ", ".join(f"{n} {s}" for s, n in sorted(state.items())) + ".", "",
-             "| training | seed | state | train s | checkpoint | evals |", "|---|---|---|---|---|---|"]
+             + ", ".join(f"{n} {s}" for s, n in sorted(state.items())) + ".", "", _cpus_line(runs), "",
+             "| training | seed | state | train s | checkpoint | evals | CPU |", "|---|---|---|---|---|---|---|"]
     for r in runs:
         evals = ", ".join(f"{v} ({e['seconds']:.0f} s)" for v, e in sorted(r.get("evals", {}).items())) or "-"
         lines.append(f"| {r['training']} | {r['seed']} | {r['state']} | "
                      f"{'-' if r.get('train_seconds') is None else format(r['train_seconds'], '.0f')} | "
-                     f"{r.get('checkpoint_kind') or '-'} | {evals} |")
+                     f"{r.get('checkpoint_kind') or '-'} | {evals} | {r.get('cpu') or 'not recorded'} |")
     if report.get("failures"):
         lines += ["", "Failures of the last invocation:", ""]
         lines += [f"- {f['training']} seed {f['seed']} ({f['step']}): {f['error']}" for f in report["failures"]]

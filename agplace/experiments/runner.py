@@ -95,6 +95,17 @@ def dataset_block(job: TablesJob) -> dict:
     return header(job)["dataset"]
 
 
+def _cpu_of(status: RunStatus) -> str | None:
+    """The CPU an eval of the run ran on (its metrics.json's ``environment``): seeded training repeats only
+    on the same CPU and releases, so the report says where each run was made."""
+    for ev in status.evals.values():
+        try:
+            return json.loads(Path(ev.report).read_text())["environment"]["cpu"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return None
+
+
 def _all_rows() -> list[Row]:
     return [r for t in TABLES for r in t.rows]
 
@@ -164,6 +175,7 @@ class TablesRunner:
                              "train_seconds": (st.trained or {}).get("seconds"),
                              "checkpoint": (st.trained or {}).get("checkpoint"),
                              "checkpoint_kind": (st.trained or {}).get("checkpoint_kind"),
+                             "cpu": carried.entry.get("cpu") if carried else _cpu_of(st),
                              "evals": {v: {"seconds": e.seconds, "report": e.report} for v, e in st.evals.items()}})
         return statuses, runs
 
