@@ -45,7 +45,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from agplace.data.transforms import grid_mean
 from agplace.models import VoxelBackbone
 from agplace.sparse import CoordIndex, CoordinateManager, KeyPacker, SparseConv3d, SparseTensor, voxelize
-from agplace.sparse.conv_ops import TABLE_MAX_CHANNELS, offset_loop_conv, table_conv
+from agplace.sparse.conv_ops import TABLE_MAX_CHANNELS, _group_rows, offset_loop_conv, table_conv
+from agplace.sparse.kernel_map import KernelMap
 from agplace.sparse.voxelize import POSITION_SCALE
 from proc_memory import reset_high_water, status_kib  # benchmarks/, the script's folder
 
@@ -69,37 +70,57 @@ MISMATCH_TOL = 1e-4
 
 
 # ----- data -----------------------------------------------------------------------------------------------
-def kitti_like_scan(
-    seed: int, beams: int = 64, azimuth_steps: int = 2048, max_range: float = 50.0
-) -> torch.Tensor:
-    """One ray-cast scan, float32 [N, 4] (x, y, z, reflectance), sensor at 1.73 m above a gently rolling
-    ground; buildings along a street, cars, poles, bushes and tree canopies."""
-    g = torch.Generator().manual_seed(seed)
+def street_scene(g: torch.Generator, half_length: float = 60.0) -> torch.Tensor:
+    """A seeded street scene: float32 [B, 6] boxes (x0, y0, z0, x1, y1, z1), ground at z = -1.73:
+    buildings along a street (x in [-half_length, half_length]), cars, poles, bushes and tree canopies
+    (150 and 220 per 120 m)."""
+    h = float(half_length)
+    per = h / 60.0
 
     def rnd() -> float:
         return torch.rand(1, generator=g).item()
 
     boxes = []
     for side in (-1, 1):
-        x = -60.0
-        while x < 60.0:
+        x = -h
+        while x < h:
             length, depth, height = 8 + 17 * rnd(), 8 + 10 * rnd(), 4 + 14 * rnd()
             y0 = side * (12 + 20 * rnd())
             y1 = y0 + side * depth
             boxes.append([x, min(y0, y1), -1.73, x + length, max(y0, y1), -1.73 + height])
             x += length + 3 + 15 * rnd()
-    for _ in range(150):
-        kind, cx, cy = rnd(), -50 + 100 * rnd(), -30 + 60 * rnd()
+    for _ in range(round(150 * per)):
+        kind, cx, cy = rnd(), -(h - 10) + 2 * (h - 10) * rnd(), -30 + 60 * rnd()
         sx, sy, sz = (4.5, 1.8, 1.5) if kind < 0.5 else (0.3, 0.3, 6.0) if kind < 0.8 else (2.0, 2.0, 2.5)
         if abs(cx) < 3 and abs(cy) < 2:
             continue
         boxes.append([cx - sx / 2, cy - sy / 2, -1.73, cx + sx / 2, cy + sy / 2, -1.73 + sz])
-    for _ in range(220):
-        cx, cy = -45 + 90 * rnd(), (1 if rnd() < 0.5 else -1) * (9 + 25 * rnd())
+    for _ in range(round(220 * per)):
+        cx, cy = -(h - 15) + 2 * (h - 15) * rnd(), (1 if rnd() < 0.5 else -1) * (9 + 25 * rnd())
         r, z0 = 1.2 + 1.5 * rnd(), 1.5 + 2 * rnd()
         boxes.append([cx - r, cy - r, z0, cx + r, cy + r, z0 + 1.5 * r])
-    box = torch.tensor(boxes, dtype=torch.float32)
+    return torch.tensor(boxes, dtype=torch.float32)
+
+
+def ray_cast(
+    box: torch.Tensor,
+    g: torch.Generator,
+    beams: int = 64,
+    azimuth_steps: int = 2048,
+    max_range: float = 50.0,
+    sensor_x: float = 0.0,
+    tilt: tuple[float, float] = (0.0, 0.0),
+) -> torch.Tensor:
+    """One spinning-LiDAR scan of a :func:`street_scene` from (sensor_x, 0, 0), 1.73 m above a gently
+    rolling ground, the sensor pitched and rolled by ``tilt`` (radians); float32 [N, 4] (x, y, z in the
+    scene's frame, reflectance)."""
     lo, hi = box[:, :3], box[:, 3:]
+    if sensor_x:
+        shift = torch.tensor([sensor_x, 0.0, 0.0])
+        lo, hi = lo - shift, hi - shift
+    # boxes wholly beyond the range cannot give a kept hit: leaving them out changes no point
+    near = (torch.maximum(lo, torch.minimum(hi, torch.zeros(3))).norm(dim=1)) < max_range
+    lo, hi = lo[near], hi[near]
     elev = torch.linspace(math.radians(-24.8), math.radians(2.0), beams)
     azim = torch.linspace(0, 2 * math.pi, azimuth_steps + 1)[:-1] + 0.002 * torch.randn(
         azimuth_steps, generator=g
@@ -108,6 +129,11 @@ def kitti_like_scan(
     d = torch.stack([torch.cos(e) * torch.cos(a), torch.cos(e) * torch.sin(a), torch.sin(e)], -1).reshape(
         -1, 3
     )
+    if tilt != (0.0, 0.0):
+        (cp, sp), (cr, sr) = (math.cos(tilt[0]), math.sin(tilt[0])), (math.cos(tilt[1]), math.sin(tilt[1]))
+        pitch = torch.tensor([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+        roll = torch.tensor([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+        d = d @ (pitch @ roll).T
     inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
     t_hit = torch.full((d.shape[0],), float("inf"))
     for s in range(0, lo.shape[0], 32):  # slab test against 32 boxes at a time
@@ -122,9 +148,36 @@ def kitti_like_scan(
     )
     keep = t_hit < max_range
     xyz = d[keep] * (t_hit[keep] + 0.02 * torch.randn(int(keep.sum()), generator=g))[:, None]
+    if sensor_x:
+        xyz[:, 0] += sensor_x
     ground = xyz[:, 2] < -1.7
     xyz[:, 2] += torch.where(ground, 0.25 * torch.sin(0.3 * xyz[:, 0]) * torch.cos(0.23 * xyz[:, 1]), 0.0)
     return torch.cat([xyz, torch.rand(xyz.shape[0], 1, generator=g)], 1)
+
+
+def kitti_like_scan(
+    seed: int, beams: int = 64, azimuth_steps: int = 2048, max_range: float = 50.0
+) -> torch.Tensor:
+    """One ray-cast scan of a seeded :func:`street_scene` from its origin, float32 [N, 4] (x, y, z,
+    reflectance)."""
+    g = torch.Generator().manual_seed(seed)
+    return ray_cast(street_scene(g), g, beams, azimuth_steps, max_range)
+
+
+DRIVE_SCANS = 24
+DRIVE_STEP_M = 4.5
+DRIVE_STREET_M = 240.0
+
+
+def drive_scan(seed: int, scans: int = DRIVE_SCANS, step: float = DRIVE_STEP_M) -> torch.Tensor:
+    """A dense scan with the density of real data: ``scans`` KITTI-like scans (64 beams, 2048
+    azimuths, 50 m) of one street scene (``DRIVE_STREET_M`` long) taken every ``step`` metres along a
+    straight drive down its middle, accumulated in the scene's frame with the ground kept (a local map
+    as a multi-sweep or map-building pipeline accumulates it). float32 [N, 4]."""
+    g = torch.Generator().manual_seed(seed + 1000)
+    box = street_scene(g, DRIVE_STREET_M / 2)
+    x0 = -(scans - 1) * step / 2
+    return torch.cat([ray_cast(box, g, sensor_x=x0 + i * step) for i in range(scans)])
 
 
 SYNTH_VOXEL = 1.0
@@ -533,8 +586,11 @@ def bench_algorithms(x: SparseTensor, repeat: int, device: torch.device) -> list
     return out
 
 
-def bench_conv(x: SparseTensor, c: int, repeat: int, device: torch.device, dense: bool) -> dict:
-    """3x3x3 submanifold conv c->c: ours vs spconv (2 threads and 1 thread) vs dense conv3d."""
+def bench_conv(
+    x: SparseTensor, c: int, repeat: int, device: torch.device, dense: bool, data: str = ""
+) -> dict:
+    """3x3x3 submanifold conv c->c: ours vs spconv (2 threads and 1 thread) vs dense conv3d; with
+    ``dense`` every output (ours, spconv at both thread counts) is also compared with conv3d's."""
     gen = torch.Generator().manual_seed(c)
     b = x.batch_size
     coords = x.coords.to(device)
@@ -543,7 +599,7 @@ def bench_conv(x: SparseTensor, c: int, repeat: int, device: torch.device, dense
     xt = SparseTensor(coords, feats, batch_size=b)
     with torch.no_grad():
         ref_ours = conv(xt).feats
-    result: dict = {"batch": b, "voxels": len(x), "channels": c, "device": device.type}
+    result: dict = {"data": data, "batch": b, "voxels": len(x), "channels": c, "device": device.type}
     fns: dict[str, Callable[[], object]] = {}
 
     def ours_cold():
@@ -613,6 +669,7 @@ def bench_conv(x: SparseTensor, c: int, repeat: int, device: torch.device, dense
             {
                 "ours forward (maps cached), 1 thread": ours_warm,
                 "spconv forward (pairs cached), 1 thread": sp_warm,
+                "ours forward (maps built), 1 thread": ours_cold,
                 "spconv forward (pairs built), 1 thread": sp_cold,
             },
             repeat,
@@ -666,11 +723,18 @@ def bench_conv(x: SparseTensor, c: int, repeat: int, device: torch.device, dense
         )
         times.update(dense_times)
         out_dense = dense_fwd()[bi, :, local[:, 0], local[:, 1], local[:, 2]]
-        result.setdefault("agreement", {})["dense conv3d vs ours"] = diff_stats(out_dense, ref_ours)
+        agree = result.setdefault("agreement", {})
+        agree["ours vs dense conv3d"] = diff_stats(ref_ours, out_dense)
+        if sp is not None:
+            agree[f"spconv {threads} threads vs dense conv3d"] = diff_stats(out_mt, out_dense)
+            agree["spconv 1 thread vs dense conv3d"] = diff_stats(out_1t, out_dense)
         mem["dense forward"] = peak_memory_mib(dense_fwd, device)
         mem["dense forward+backward"] = peak_memory_mib(dense_train, device)
         del dense_in, dg
     result["times"] = times
+    result["per_voxel_us"] = {
+        k: v["median_ms"] * 1e3 / max(1, len(x)) for k, v in times.items() if "forward+backward" in k
+    }
     result["peak_memory_MiB"] = mem
     result["ratios"] = speedups(
         times,
@@ -685,6 +749,10 @@ def bench_conv(x: SparseTensor, c: int, repeat: int, device: torch.device, dense
                 "spconv forward (pairs cached), 1 thread",
                 "ours forward (maps cached), 1 thread",
             ),
+            "forward vs spconv, 1 thread (built)": (
+                "spconv forward (pairs built), 1 thread",
+                "ours forward (maps built), 1 thread",
+            ),
             "forward vs dense": ("dense conv3d forward", "ours forward (maps cached)"),
             "forward+backward vs dense": (
                 "dense conv3d forward+backward",
@@ -692,6 +760,66 @@ def bench_conv(x: SparseTensor, c: int, repeat: int, device: torch.device, dense
             ),
         },
     )
+    return result
+
+
+def bench_profile(x: SparseTensor, repeat: int, device: torch.device) -> dict:
+    """Where a 3x3x3 submanifold forward's time goes (the offset loop, maps cached): kernel-map build,
+    the gathers, the per-offset GEMMs, the centre GEMM and the index_add_ scatters timed apart on the
+    same map and buffers, at this thread count and at one thread; the GEMMs' share is the floor of any
+    exact gather/GEMM/scatter algorithm (spconv's included), their GFLOP/s says how close to the
+    CPU's peak they run."""
+    x = x.to(device)
+    coords = x.coords
+
+    def build() -> KernelMap:
+        t = SparseTensor(coords, coords.new_zeros(coords.shape[0], 1).float(), batch_size=x.batch_size)
+        return t.manager.kernel_map(t.coord_key, t.coord_key, 3, 1, 1)
+
+    kmap = build()
+    result: dict = {"voxels": len(x), "pairs": kmap.num_pairs, "fill": kmap.num_pairs / (27 * len(x))}
+    gen = torch.Generator().manual_seed(3)
+    threads = torch.get_num_threads()
+    for c in (32, 64):
+        f = torch.randn(len(x), c, generator=gen).to(device)
+        w = (torch.randn(27, c, c, generator=gen) * 0.1).to(device)
+        groups = kmap.groups(_group_rows(c, c))
+        rows = max(g.in_rows.numel() for g in groups)
+        gbuf, pbuf, out = f.new_empty(rows, c), f.new_empty(rows, c), f.new_zeros(len(x), c)
+
+        def gathers() -> None:
+            for g in groups:
+                torch.index_select(f, 0, g.in_rows, out=gbuf[: g.in_rows.numel()])
+
+        def gemms() -> None:
+            for g in groups:
+                b = g.bounds
+                for j, k in enumerate(g.offsets):
+                    torch.mm(gbuf[b[j] : b[j + 1]], w[k], out=pbuf[b[j] : b[j + 1]])
+
+        def scatters() -> None:
+            for g in groups:
+                out.index_add_(0, g.out_rows, pbuf[: g.in_rows.numel()])
+
+        fns = {
+            "kernel map build": build,
+            "gathers (index_select)": gathers,
+            "offset GEMMs": gemms,
+            "centre GEMM": lambda: torch.mm(f, w[kmap.identity]),
+            "scatters (index_add_)": scatters,
+            "whole forward": lambda: offset_loop_conv(f, w, kmap),
+        }
+        entry = {"times": timed(fns, repeat, device)}
+        torch.set_num_threads(1)
+        entry["times, 1 thread"] = timed(fns, repeat, device)
+        torch.set_num_threads(threads)
+        flops = 2 * kmap.num_pairs * c * c
+        for key in ("times", "times, 1 thread"):
+            t = entry[key]
+            gemm_ms = t["offset GEMMs"]["min_ms"] + t["centre GEMM"]["min_ms"]
+            entry[f"GEMM GFLOP/s ({key}, minima)"] = flops / gemm_ms / 1e6
+            entry[f"GEMM share of the whole forward ({key}, minima)"] = gemm_ms / t["whole forward"]["min_ms"]
+        result[f"{c}->{c}"] = entry
     return result
 
 
@@ -816,18 +944,56 @@ def environment() -> dict:
     }
 
 
+SECTIONS = (
+    "voxelize",
+    "scatter_ops",
+    "kernel_maps",
+    "conv_algorithms",
+    "conv_profile",
+    "conv3x3x3",
+    "backbone",
+)
+DENSE_CROP_M = 20.0  # the dense conv3d reference of a drive scan runs on its |x| <= 20 m part
+
+
+def crop(x: SparseTensor, half_x_m: float) -> SparseTensor:
+    """The voxels of a batch with |x| <= half_x_m (0.5 m voxels), as a new tensor."""
+    keep = (x.coords[:, 1].float() * VOXEL).abs() <= half_x_m
+    return SparseTensor(x.coords[keep], x.feats[keep], batch_size=x.batch_size)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scans", type=int, default=8, help="scans in the batch")
     parser.add_argument("--repeat", type=int, default=7, help="timed repeats per measurement")
-    parser.add_argument("--quick", action="store_true", help="2 scans, 3 repeats (smoke test)")
+    parser.add_argument("--quick", action="store_true", help="2 scans, 3 repeats, short drive (smoke test)")
+    parser.add_argument(
+        "--sections",
+        nargs="+",
+        choices=SECTIONS,
+        default=list(SECTIONS),
+        help="sections to run; the others are kept from the existing JSON",
+    )
+    parser.add_argument(
+        "--conv-only", action="store_true", help="only the conv_profile and conv3x3x3 sections"
+    )
     parser.add_argument(
         "--out", type=Path, default=Path(__file__).resolve().parent / "results" / "sparse_conv.json"
     )
     args = parser.parse_args()
+    if args.conv_only:
+        args.sections = ["conv_profile", "conv3x3x3"]
+    drive_scans = DRIVE_SCANS
     if args.quick:
-        args.scans, args.repeat = 2, 3
-    report: dict = {"environment": environment(), "voxel_size_m": VOXEL}
+        args.scans, args.repeat, drive_scans = 2, 3, 4
+    report: dict = {}
+    if set(args.sections) != set(SECTIONS) and args.out.exists():
+        report = json.loads(args.out.read_text())  # keep the sections not run now
+    env = environment()
+    env["sections"] = list(args.sections)
+    report["environment"] = env
+    report.setdefault("environment_by_section", {}).update({name: env for name in args.sections})
+    report["voxel_size_m"] = VOXEL
     t0 = time.perf_counter()
     clouds = [kitti_like_scan(seed) for seed in range(args.scans)]
     batches = {1: voxelize(clouds[:1], VOXEL), args.scans: voxelize(clouds, VOXEL)}
@@ -841,6 +1007,23 @@ def main() -> None:
     averaged = [pre_averaged(c) for c in synth]
     report["data"]["synthtown_like_points_per_scan"] = [int(c.shape[0]) for c in synth]
     report["data"]["synthtown_like_pre_averaged_points_per_scan"] = [int(c.shape[0]) for c in averaged]
+    drive = None
+    if {"conv3x3x3", "conv_profile"} & set(args.sections):
+        t_drive = time.perf_counter()
+        drive_cloud = drive_scan(0, drive_scans)
+        drive = voxelize([drive_cloud], VOXEL)
+        report["data"]["drive"] = {
+            "generator": f"{drive_scans} KITTI-like scans (as above) of one seeded {DRIVE_STREET_M:.0f} m "
+            f"street scene, taken every {DRIVE_STEP_M} m along a straight drive down its middle and "
+            "accumulated in the scene's frame, ground kept (a local map of a short drive): the density "
+            "of real data at 0.5 m, where a single scan of this generator has only ~5,500 voxels",
+            "points": int(drive_cloud.shape[0]),
+            "voxels": len(drive),
+            "dense_reference_crop": f"|x| <= {DENSE_CROP_M} m of the drive scan",
+            "generate_s": time.perf_counter() - t_drive,
+        }
+        del drive_cloud
+        print(f"[data] drive scan: {report['data']['drive']['points']} points, {len(drive)} voxels")
     print(
         f"[data] {args.scans} scans, {report['data']['points_per_scan'][0]} points and "
         f"{report['data']['voxels_per_scan'][0]} voxels in scan 0, "
@@ -855,39 +1038,67 @@ def main() -> None:
         ),
     }
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
+    synth_batch = voxelize(averaged, SYNTH_VOXEL)
     for device in devices:
-        sect: dict = {}
-        sect["voxelize"] = bench_voxelize(voxel_batches, args.repeat, device)
-        for r in sect["voxelize"]:
-            t = r["times"]
-            print(
-                f"[{device.type}] voxelize {r['batch']}, {'+'.join(r['features'])}: before "
-                f"{t['before issue 13']['median_ms']:.0f} ms, now {t['now']['median_ms']:.0f} ms "
-                f"(1 thread {t['before issue 13, 1 thread']['median_ms']:.0f} / "
-                f"{t['now, 1 thread']['median_ms']:.0f} ms), identical {r['identical_to_before']['all']}"
-            )
+        sect: dict = report.get(device.type, {})
         big = batches[args.scans]
-        pairs = big.manager.kernel_map(big.coord_key, big.coord_key, 3, 1, 1).in_rows[4].numel()
-        sect["scatter_ops"] = bench_scatter(len(big), pairs, args.repeat, device)
-        print(f"[{device.type}] scatter ops done")
-        sect["kernel_maps"] = bench_kernel_maps(batches, args.repeat, device)
-        print(f"[{device.type}] kernel maps done")
-        sect["conv_algorithms"] = bench_algorithms(big, args.repeat, device)
-        print(f"[{device.type}] conv algorithms done")
-        sect["conv3x3x3"] = []
-        for b, x in batches.items():
-            for c in (32, 64):
-                r = bench_conv(x, c, args.repeat, device, dense=(b == 1))
-                sect["conv3x3x3"].append(r)
+        if "voxelize" in args.sections:
+            sect["voxelize"] = bench_voxelize(voxel_batches, args.repeat, device)
+            for r in sect["voxelize"]:
+                t = r["times"]
                 print(
-                    f"[{device.type}] conv {c}->{c} batch {b}: "
-                    + ", ".join(f"{k} {v['median_ms']:.1f} ms" for k, v in r["times"].items())
+                    f"[{device.type}] voxelize {r['batch']}, {'+'.join(r['features'])}: before "
+                    f"{t['before issue 13']['median_ms']:.0f} ms, now {t['now']['median_ms']:.0f} ms "
+                    f"(1 thread {t['before issue 13, 1 thread']['median_ms']:.0f} / "
+                    f"{t['now, 1 thread']['median_ms']:.0f} ms), identical {r['identical_to_before']['all']}"
                 )
-        sect["backbone"] = bench_backbone(clouds, max(3, args.repeat // 2), device)
-        print(
-            f"[{device.type}] backbone: "
-            + ", ".join(f"{k} {v['median_ms']:.0f} ms" for k, v in sect["backbone"]["times"].items())
-        )
+        if "scatter_ops" in args.sections:
+            pairs = big.manager.kernel_map(big.coord_key, big.coord_key, 3, 1, 1).in_rows[4].numel()
+            sect["scatter_ops"] = bench_scatter(len(big), pairs, args.repeat, device)
+            print(f"[{device.type}] scatter ops done")
+        if "kernel_maps" in args.sections:
+            sect["kernel_maps"] = bench_kernel_maps(batches, args.repeat, device)
+            print(f"[{device.type}] kernel maps done")
+        if "conv_algorithms" in args.sections:
+            sect["conv_algorithms"] = bench_algorithms(big, args.repeat, device)
+            print(f"[{device.type}] conv algorithms done")
+        if "conv_profile" in args.sections:
+            assert drive is not None
+            sect["conv_profile"] = bench_profile(drive, args.repeat, device)
+            print(f"[{device.type}] profile: {json.dumps(sect['conv_profile'])[:1500]}", flush=True)
+        if "conv3x3x3" in args.sections:
+            assert drive is not None
+            cases = [
+                (f"drive scan ({report['data']['drive']['voxels']} voxels)", drive, False),
+                (f"drive scan, |x| <= {DENSE_CROP_M:.0f} m (dense ref.)", crop(drive, DENSE_CROP_M), True),
+                ("KITTI-like, 1 scan", batches[1], True),
+                (f"KITTI-like, {args.scans} scans", big, False),
+                (f"synthtown-like, {args.scans} scans pre-averaged, 1 m voxels", synth_batch, False),
+            ]
+            sect["conv3x3x3"] = []
+            for name, x, dense in cases:
+                for c in (32, 64):
+                    r = bench_conv(x, c, args.repeat, device, dense=dense, data=name)
+                    sect["conv3x3x3"].append(r)
+                    print(
+                        f"[{device.type}] conv {c}->{c} {name}: "
+                        + ", ".join(f"{k} {v['median_ms']:.1f} ms" for k, v in r["times"].items())
+                        + " | "
+                        + ", ".join(
+                            f"{k} {v['median']:.2f}/{v['min']:.2f}" for k, v in r["ratios"].items() if v
+                        )
+                        + " | "
+                        + ", ".join(
+                            f"{k} {v['max_abs_diff']:.2g}" for k, v in r.get("agreement", {}).items()
+                        ),
+                        flush=True,
+                    )
+        if "backbone" in args.sections:
+            sect["backbone"] = bench_backbone(clouds, max(3, args.repeat // 2), device)
+            print(
+                f"[{device.type}] backbone: "
+                + ", ".join(f"{k} {v['median_ms']:.0f} ms" for k, v in sect["backbone"]["times"].items())
+            )
         report[device.type] = sect
     report["environment"]["load_average_end"] = os.getloadavg()
     report["environment"]["wall_s"] = time.perf_counter() - t0
