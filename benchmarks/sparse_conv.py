@@ -660,27 +660,31 @@ def bench_conv(
 
     times = timed(fns, repeat, device)
     threads = torch.get_num_threads()
+    # spconv's multi-threaded CPU path is checked even in a 1-thread run (one untimed call)
+    mt = threads if threads > 1 else max(2, os.cpu_count() or 2)
     if sp is not None:
         perm = match_rows(x.coords, st0.indices, shift)
+        torch.set_num_threads(mt)
         with torch.no_grad():
             out_mt = sp(spconv.SparseConvTensor(feats, c_sp, shape, b)).features[perm]
         torch.set_num_threads(1)
-        one = timed(
-            {
-                "ours forward (maps cached), 1 thread": ours_warm,
-                "spconv forward (pairs cached), 1 thread": sp_warm,
-                "ours forward (maps built), 1 thread": ours_cold,
-                "spconv forward (pairs built), 1 thread": sp_cold,
-            },
-            repeat,
-            device,
-        )
+        if threads > 1:
+            one = timed(
+                {
+                    "ours forward (maps cached), 1 thread": ours_warm,
+                    "spconv forward (pairs cached), 1 thread": sp_warm,
+                    "ours forward (maps built), 1 thread": ours_cold,
+                    "spconv forward (pairs built), 1 thread": sp_cold,
+                },
+                repeat,
+                device,
+            )
+            times.update(one)
         with torch.no_grad():
             out_1t = sp(spconv.SparseConvTensor(feats, c_sp, shape, b)).features[perm]
         torch.set_num_threads(threads)
-        times.update(one)
         result["agreement"] = {
-            f"spconv {threads} threads vs ours": diff_stats(out_mt, ref_ours),
+            f"spconv {mt} threads vs ours": diff_stats(out_mt, ref_ours),
             "spconv 1 thread vs ours": diff_stats(out_1t, ref_ours),
         }
     mem = {
@@ -726,7 +730,7 @@ def bench_conv(
         agree = result.setdefault("agreement", {})
         agree["ours vs dense conv3d"] = diff_stats(ref_ours, out_dense)
         if sp is not None:
-            agree[f"spconv {threads} threads vs dense conv3d"] = diff_stats(out_mt, out_dense)
+            agree[f"spconv {mt} threads vs dense conv3d"] = diff_stats(out_mt, out_dense)
             agree["spconv 1 thread vs dense conv3d"] = diff_stats(out_1t, out_dense)
         mem["dense forward"] = peak_memory_mib(dense_fwd, device)
         mem["dense forward+backward"] = peak_memory_mib(dense_train, device)
@@ -809,12 +813,13 @@ def bench_profile(x: SparseTensor, repeat: int, device: torch.device) -> dict:
             "scatters (index_add_)": scatters,
             "whole forward": lambda: offset_loop_conv(f, w, kmap),
         }
-        entry = {"times": timed(fns, repeat, device)}
-        torch.set_num_threads(1)
-        entry["times, 1 thread"] = timed(fns, repeat, device)
-        torch.set_num_threads(threads)
+        entry = {"threads": threads, "times": timed(fns, repeat, device)}
+        if threads > 1:
+            torch.set_num_threads(1)
+            entry["times, 1 thread"] = timed(fns, repeat, device)
+            torch.set_num_threads(threads)
         flops = 2 * kmap.num_pairs * c * c
-        for key in ("times", "times, 1 thread"):
+        for key in [k for k in ("times", "times, 1 thread") if k in entry]:
             t = entry[key]
             gemm_ms = t["offset GEMMs"]["min_ms"] + t["centre GEMM"]["min_ms"]
             entry[f"GEMM GFLOP/s ({key}, minima)"] = flops / gemm_ms / 1e6
@@ -975,12 +980,17 @@ def main() -> None:
         help="sections to run; the others are kept from the existing JSON",
     )
     parser.add_argument(
+        "--threads", type=int, default=0, help="torch threads (0: torch's default, the CPU's cores)"
+    )
+    parser.add_argument(
         "--conv-only", action="store_true", help="only the conv_profile and conv3x3x3 sections"
     )
     parser.add_argument(
         "--out", type=Path, default=Path(__file__).resolve().parent / "results" / "sparse_conv.json"
     )
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.conv_only:
         args.sections = ["conv_profile", "conv3x3x3"]
     drive_scans = DRIVE_SCANS
