@@ -1,7 +1,10 @@
 """Speed and memory of agplace.sparse against spconv's CPU build and dense conv3d, on KITTI-like scans.
 
 Scans are ray-cast from a 64-beam spinning LiDAR (HDL-64E elevations, 2048 azimuth steps, 50 m range)
-in a seeded street scene, ~125 k points each, voxelised at 0.5 m. Every comparison runs in this process
+in a seeded street scene, ~125 k points each, voxelised at 0.5 m (only ~5,500 voxels a scan). The conv
+sections add a *drive scan* with the density of real data: 24 such scans of one 240 m street taken every
+4.5 m along a drive and accumulated, ground kept (~35 k voxels at 0.5 m); its |x| <= 20 m part carries
+the dense conv3d reference that ours and spconv's outputs (1 and 2 threads) are each compared with. Every comparison runs in this process
 on identical inputs and weights; times are medians of interleaved repeats and ratios are against the
 baseline measured in the same run (speedup = t_baseline / t_ours, > 1: ours faster; from medians and
 from minima, the latter being the least disturbed by other load on a shared machine).
@@ -18,6 +21,7 @@ call on CPU, after ``malloc_trim(0)`` has handed cached free memory back so earl
 
     .venv/bin/python benchmarks/sparse_conv.py                  # writes benchmarks/results/sparse_conv.json
     .venv/bin/python benchmarks/sparse_conv.py --quick          # fewer repeats, 2 scans, smoke test
+    .venv/bin/python benchmarks/sparse_conv.py --conv-only      # conv_profile + conv3x3x3, others kept
 
 spconv is optional (``pip install spconv``, the ``bench`` extra); without it those columns are null and
 the JSON says why. CUDA figures are added when a GPU is present (spconv's CPU build has no CUDA path).

@@ -59,7 +59,11 @@ TABLE_MAX_CHANNELS = 4
 """Use the neighbour table when the gathered side has at most this many channels. Measured on the
 2-core benchmark CPU (41 k voxels of 8 scans): the table was ~2x faster for 5x5x5 1->64 and ~1.2x for
 3x3x3 4->32, and slower from C_in = 8 on (1.3x at 8->32, 2.5x at 32->32); see
-benchmarks/results/sparse_conv.json, "conv_algorithms"."""
+benchmarks/results/sparse_conv.json, "conv_algorithms". At the density of real data (a 34.7 k-voxel
+accumulated drive scan, fill 0.34) the offset loop's GEMMs run near the core's fp32 peak and are half
+(32 channels) to ~3/4 (64) of its one-thread time; larger or smaller offset groups, ``scatter_add_``
+on an expanded index and a per-offset ``index_put_`` were equal or slower there, so the loop is kept
+as it is (benchmarks/README.md, sparse_conv.py)."""
 
 
 _GROUP_ELEMENTS = 1 << 19  # floats in one gathered block of the offset loop (2 MiB in float32)
