@@ -4,9 +4,9 @@ Scans are ray-cast from a 64-beam spinning LiDAR (HDL-64E elevations, 2048 azimu
 in a seeded street scene, ~125 k points each, voxelised at 0.5 m (only ~5,500 voxels a scan). The conv
 sections add a *drive scan* with the density of real data: 24 such scans of one 240 m street taken every
 4.5 m along a drive and accumulated, ground kept (~35 k voxels at 0.5 m); its |x| <= 20 m part carries
-the dense conv3d reference that ours and spconv's outputs (1 and 2 threads) are each compared with. Every comparison runs in this process
-on identical inputs and weights; times are medians of interleaved repeats and ratios are against the
-baseline measured in the same run (speedup = t_baseline / t_ours, > 1: ours faster; from medians and
+the dense conv3d reference that ours and spconv's outputs (1 and 2 threads) are each compared with.
+Every comparison runs in this process on identical inputs and weights; times are medians of interleaved
+repeats and ratios are against the baseline measured in the same run (speedup = t_baseline / t_ours, > 1: ours faster; from medians and
 from minima, the latter being the least disturbed by other load on a shared machine).
 Outputs are checked against each other (max |diff|, rows differing by more than 1e-4).
 
