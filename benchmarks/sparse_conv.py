@@ -6,8 +6,9 @@ sections add a *drive scan* with the density of real data: 24 such scans of one 
 4.5 m along a drive and accumulated, ground kept (~35 k voxels at 0.5 m); its |x| <= 20 m part carries
 the dense conv3d reference that ours and spconv's outputs (1 and 2 threads) are each compared with.
 Every comparison runs in this process on identical inputs and weights; times are medians of interleaved
-repeats and ratios are against the baseline measured in the same run (speedup = t_baseline / t_ours, > 1: ours faster; from medians and
-from minima, the latter being the least disturbed by other load on a shared machine).
+repeats and ratios are against the baseline measured in the same run (speedup = t_baseline / t_ours,
+> 1: ours faster; from medians and from minima, the latter being the least disturbed by other load on a
+shared machine).
 Outputs are checked against each other (max |diff|, rows differing by more than 1e-4).
 
 Voxelisation (issue 13): ``voxelize`` against its implementation before issue 13 (kept here as
