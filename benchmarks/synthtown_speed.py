@@ -9,7 +9,8 @@ Before: ``mesh.py``, ``shading.py``, ``sensors.py`` and ``aerial.py`` as of ``BE
 and executed as the package ``datasets_tools._synthtown_before`` (its other modules, unchanged since, are
 today's). Each side gets its own ``Scene`` over the same mesh arrays.
 
-Workload: the ``--preset`` town (default ``demo``: 704 x 188 camera, 64 x 1440 LiDAR) and seed, built as
+Workload: the ``--preset`` town (default ``demo-full``: 704 x 188 camera, 64 x 1440 LiDAR, the demo preset's
+sensors when this benchmark was written) and seed, built as
 ``generate`` builds it; ``--frames`` frames spread along the first drive(s) and ``--tiles`` z20 tiles per
 style spread over the pyramid. Per frame and per tile the two sides run back to back with the order
 alternating (before first on even items, now first on odd ones), each from a fresh generator with the
@@ -233,7 +234,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=12, help="timed frames (one more warms up)")
     ap.add_argument("--tiles", type=int, default=6, help="timed z20 tiles per style (one more warms up)")
-    ap.add_argument("--preset", default="demo", choices=sorted(PRESETS))
+    ap.add_argument("--preset", default="demo-full", choices=sorted(PRESETS))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--before", default=BEFORE, help="git revision of the code to compare against")
     ap.add_argument("--town", type=Path, help="a town generated with --preset/--seed: compare with its files")

@@ -283,3 +283,20 @@ def test_runs_of_an_earlier_report_are_carried_not_retrained(tmp_path):
     with pytest.raises(PlanError, match=r"elsewhere\.json: made on another dataset \(counts"):
         TablesRunner(job("z", (0,), earlier), Scripted({}), progress=False).run()
     assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
+    # the same streets rendered at another sensor resolution (a synthtown source) are another dataset
+    town = tmp_path / "town"
+    town.mkdir()
+    preset = {"name": "demo", "extent_m": 700.0, "image_size": [352, 94], "lidar_beams": 64, "lidar_columns": 720}
+    (town / "synthtown.json").write_text(json.dumps({"params": {"seed": 0, "lat": 1.0, "lon": 2.0,
+                                                                "gnss_noise_m": 0.0}, "preset": preset}))
+    (tmp_path / "ag/meta.json").write_text(json.dumps({"dataset": "synthtown", "maptypes": ["satellite"],
+                                                       "counts": {"train": 10, "test": 4},
+                                                       "source_root": str(town)}))
+    with pytest.raises(PlanError, match=r"made on another dataset \(town None there, .*'image_size': \[352, 94\]"):
+        TablesRunner(job("w", (0,), earlier), Scripted({}), progress=False).run()
+    TablesRunner(job("v", (0,), None), Scripted({"agplace": 40.0, "no_mvmm": 30.0}), progress=False,
+                 log=lambda line: None).run()
+    assert json.loads((tmp_path / "v.json").read_text())["dataset"]["town"] == {
+        "seed": 0, "lat": 1.0, "lon": 2.0, "gnss_noise_m": 0.0, "extent_m": 700.0, "image_size": [352, 94],
+        "lidar_beams": 64, "lidar_columns": 720}
+    assert "built from a synthtown of seed 0 (700 m, camera 352 x 94, LiDAR 64 x 720)" in (tmp_path / "v.md").read_text()

@@ -202,6 +202,35 @@ def test_rerun_reuses_and_refuses_other_parameters(synthtown_tiny: Path, synthto
         generate(synthtown_tiny, SynthtownConfig(preset="tiny", seed=5), progress=False)
 
 
+def test_refuses_a_town_whose_preset_changed_under_its_name(synthtown_tiny: Path, synthtown_tiny_config,
+                                                            tmp_path: Path):
+    """A preset's sensors can change under its name (the demo preset's did): a finished town, or an
+    interrupted one, made with the old parameters is refused, naming what differs, not reused."""
+    done = tmp_path / "done"
+    done.mkdir()
+    summary = _summary(synthtown_tiny)
+    summary["preset"]["image_size"] = [704, 188]
+    (done / "synthtown.json").write_text(json.dumps(summary))
+    with pytest.raises(SynthtownError, match=r"image_size \[704, 188\] there, \[352, 96\] here"):
+        generate(done, synthtown_tiny_config, progress=False)
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    preset = dict(summary["preset"], image_size=[352, 96], lidar_columns=1440)
+    (partial / ".synthtown-params.json").write_text(json.dumps({"params": summary["params"], "preset": preset}))
+    with pytest.raises(SynthtownError, match="lidar_columns 1440 there, 720 here"):
+        generate(partial, synthtown_tiny_config, progress=False)
+
+
+def test_demo_and_demo_full_differ_only_in_sensor_resolution():
+    """The paper tables were run on demo-full's town: the same world, drives and tiles as demo's."""
+    demo, full = PRESETS["demo"].to_dict(), PRESETS["demo-full"].to_dict()
+    sensors = {"name", "image_size", "lidar_columns"}
+    assert {k for k in demo if demo[k] != full[k]} == sensors
+    assert full["image_size"] == (704, 188) and full["lidar_columns"] == 1440
+    # the demo's camera stays above the 64 px its perspective consumers resize to
+    assert min(demo["image_size"]) >= 64 and demo["lidar_beams"] == full["lidar_beams"] == 64
+
+
 def test_other_seed_other_town():
     frame_ll = lambda x, y: (x, y)  # noqa: E731  (plain local coordinates suffice to compare)
     a = world_geojson(generate_world(PRESETS["tiny"], 0), frame_ll)

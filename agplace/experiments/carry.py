@@ -4,7 +4,9 @@ results root) are taken from that report's JSON instead of being trained again.
 The report holds every finished run's recall cells in its tables (each cell's per-seed values), and its
 ``runs`` list holds what was trained (checkpoint, seconds, the evals' reports). A carried run stands in for
 a run of the current plan only when the report was made with the same budget (epochs, steps, test-time
-symmetries, threshold, extra arguments) on the same dataset (name, map types and split counts); runs
+symmetries, threshold, extra arguments) on the same dataset (name, map types, split counts and, for a
+synthtown, the town's seed and preset parameters: the same streets rendered at another sensor resolution
+are another dataset); runs
 recorded with their spec hash must also have the current run's hash (the same config files, byte for
 byte, and overrides). A run finished in the results root always wins over a carried one.
 """
@@ -19,7 +21,7 @@ from .runs import Budget, EvalResult, RunStatus
 
 BUDGET_KEYS = ("dataset_config", "epochs", "max_steps", "tta", "threshold", "config_args", "train_args",
                "eval_args")
-DATASET_KEYS = ("name", "maptypes", "counts")
+DATASET_KEYS = ("name", "maptypes", "counts", "town")
 
 
 class CarryError(ValueError):

@@ -197,6 +197,14 @@ def _runs_md(report: dict) -> list[str]:
     return lines + [""]
 
 
+def _town_md(town: dict | None) -> str:
+    if not town:
+        return ""
+    w, h = town.get("image_size", ("?", "?"))
+    return (f", built from a synthtown of seed {town.get('seed')} ({town.get('extent_m', 0):.0f} m, camera "
+            f"{w} x {h}, LiDAR {town.get('lidar_beams')} x {town.get('lidar_columns')})")
+
+
 def render_markdown(report: dict) -> str:
     """The Markdown report, from the JSON report alone."""
     b, d = report["budget"], report.get("dataset", {})
@@ -209,7 +217,7 @@ def render_markdown(report: dict) -> str:
         "",
         f"- **Dataset**: `{d.get('root')}` ({d.get('name')}; {counts.get('train', '?')} training frames, of which "
         f"a validation fraction selects the checkpoint, {counts.get('test', '?')} test queries; map types "
-        f"{', '.join(d.get('maptypes', []))}).",
+        f"{', '.join(d.get('maptypes', []))})" + _town_md(d.get("town")) + ".",
         f"- **Budget** (the same for every row): dataset config `{b['dataset_config']}`, {epochs} epoch(s)"
         + (f", at most {b['max_steps']} steps" if b.get("max_steps") else "")
         + f", seeds {' '.join(map(str, report['seeds']))}"

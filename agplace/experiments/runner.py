@@ -69,6 +69,20 @@ def _git(repo: Path) -> str:
         return "?"
 
 
+def town_identity(meta: dict) -> dict | None:
+    """What makes the synthtown a dataset was built from (its ``source_root``'s ``synthtown.json``): seed,
+    anchor and the preset's parameters, sensors included, without the preset's name (the demo preset's
+    sensors changed under its name); None for a dataset of another source or an unreadable town."""
+    try:
+        town = json.loads((Path(meta["source_root"]) / "synthtown.json").read_text())
+        params, preset = town["params"], dict(town["preset"])
+    except (KeyError, TypeError, OSError, ValueError):
+        return None
+    preset.pop("name", None)
+    return {"seed": params.get("seed"), "lat": params.get("lat"), "lon": params.get("lon"),
+            "gnss_noise_m": params.get("gnss_noise_m"), **preset}
+
+
 def header(job: TablesJob) -> dict:
     """Budget, dataset (from its meta.json), the dataset config's epochs, the machine, the git state."""
     b = job.budget
@@ -87,7 +101,8 @@ def header(job: TablesJob) -> dict:
             "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine()},
             "budget": b.as_dict(), "config_epochs": config_epochs,
             "dataset": {"root": str(Path(b.data_root).resolve()), "name": meta.get("dataset"),
-                        "maptypes": meta.get("maptypes", []), "counts": meta.get("counts", {})},
+                        "maptypes": meta.get("maptypes", []), "counts": meta.get("counts", {}),
+                        "town": town_identity(meta)},
             "estimate": {"minutes_per_run": MINUTES_PER_RUN}}
 
 

@@ -205,21 +205,32 @@ def _run_all(fn, tasks: list, workers: int, desc: str, progress: bool) -> None:
     bar.close()
 
 
-def _check_out(out: Path, params: dict, force: bool) -> bool:
-    """True when ``out`` already holds this exact town; raise if it holds another one (unless force)."""
+def _preset_differences(found: dict | None, preset: dict) -> str:
+    """What differs between the preset a town was made with and this one ('' when equal): a preset's
+    sensors may change under its name (the demo preset's did on 2026-12-22), so the name is not enough."""
+    if found is None:
+        return "its preset's parameters are not recorded"
+    return ", ".join(f"{k} {found.get(k)!r} there, {v!r} here" for k, v in preset.items() if found.get(k) != v)
+
+
+def _check_out(out: Path, params: dict, preset: dict, force: bool) -> bool:
+    """True when ``out`` already holds this exact town (``params`` and the ``preset``'s parameters, as
+    JSON); raise if it holds another one (unless force)."""
     for name in (_MARK, _PARAMS):
         f = out / name
         if not f.is_file():
             continue
         try:
             found = json.loads(f.read_text())
+            found_preset = found.get("preset")
             found = found.get("params", found)
-        except (json.JSONDecodeError, OSError) as e:
+        except (json.JSONDecodeError, OSError, AttributeError) as e:
             raise SynthtownError(f"{f}: unreadable ({e}); remove it or use --force") from e
-        if found != params:
+        differs = f"{found}" if found != params else _preset_differences(found_preset, preset)
+        if differs:
             if not force:
                 raise SynthtownError(
-                    f"{out} holds a synthtown made with other parameters ({found}); choose another --out "
+                    f"{out} holds a synthtown made with other parameters ({differs}); choose another --out "
                     "or pass --force to replace it")
             for item in _OUTPUTS + (_PARAMS,):
                 p = out / item
@@ -257,13 +268,14 @@ def generate(out: Path | str, cfg: SynthtownConfig, progress: bool = True, force
 
 def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, workers: int) -> dict:
     params = cfg.params()
-    if _check_out(out, params, force):
+    preset: Preset = PRESETS[cfg.preset]
+    preset_json = json.loads(json.dumps(preset.to_dict()))
+    if _check_out(out, params, preset_json, force):
         summary = json.loads((out / _MARK).read_text())
         summary["reused"] = True
         return summary
-    atomic_write_text(out / _PARAMS, json.dumps(params, indent=2) + "\n")
+    atomic_write_text(out / _PARAMS, json.dumps({"params": params, "preset": preset_json}, indent=2) + "\n")
 
-    preset: Preset = PRESETS[cfg.preset]
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     world = generate_world(preset, cfg.seed)

@@ -36,9 +36,22 @@ PRESETS: dict[str, Preset] = {
         name="small", extent_m=400.0, block_m=70.0, n_sequences=3, route_m=500.0, frame_spacing_m=1.5,
         image_size=(704, 188), lidar_beams=64, lidar_columns=1440, lidar_range_m=100.0,
     ),
-    # several kilometres of driving in four overlapping sequences.
+    # several kilometres of driving in four overlapping sequences, each sensor rendered at the resolution
+    # the demo's consumers use (make demo: configs/synthtown.yaml and configs/baselines/): the camera at
+    # 352 x 94, above the 64 px perspective image and resampled onto the 64 px, 0.4 m road-plane raster
+    # (an image row spans 0.4 m of road 9.5 m ahead, where the raster's visible part is); the LiDAR keeps
+    # the 64 beams, which set the spacing of the ground rings in the 1 m voxels, and turns in 720 steps,
+    # 0.5 degree (11 cm at the tile's 12.8 m half-width; the 256-column range images take 2-3 returns per
+    # column). A quarter of the camera rays and half of the LiDAR rays of demo-full.
     "demo": Preset(
         name="demo", extent_m=700.0, block_m=80.0, n_sequences=4, route_m=800.0, frame_spacing_m=2.0,
+        image_size=(352, 94), lidar_beams=64, lidar_columns=720, lidar_range_m=100.0,
+    ),
+    # the same town, drives and tiles as demo with KITTI-360-like sensors (the camera at half KITTI-360's
+    # 1408 x 376, the HDL-64E's 64 beams at 0.25 degree): the demo preset before 2026-12-22, on which the
+    # paper tables in benchmarks/results/ were run.
+    "demo-full": Preset(
+        name="demo-full", extent_m=700.0, block_m=80.0, n_sequences=4, route_m=800.0, frame_spacing_m=2.0,
         image_size=(704, 188), lidar_beams=64, lidar_columns=1440, lidar_range_m=100.0,
     ),
 }
