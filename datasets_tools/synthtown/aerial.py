@@ -109,22 +109,31 @@ def render_roadmap(scene: Scene, tile: mercantile.Tile, frame: MercatorFrame, ce
     return img[_PAD:-_PAD, _PAD:-_PAD].copy()
 
 
+def build_parent_tile(root: Path, tile: mercantile.Tile) -> None:
+    """Write ``tile`` as the 2x2 area-average of its four children, read from ``root`` (already on disk)."""
+    mosaic = np.empty((2 * TILE_SIZE, 2 * TILE_SIZE, 3), np.uint8)
+    for c in mercantile.children(tile):
+        img = cv2.imread(str(local_tile_path(root, c)), cv2.IMREAD_COLOR)
+        if img is None:
+            raise FileNotFoundError(f"{local_tile_path(root, c)}: child tile missing or unreadable")
+        r, col = (c.y - 2 * tile.y), (c.x - 2 * tile.x)
+        mosaic[r * TILE_SIZE:(r + 1) * TILE_SIZE, col * TILE_SIZE:(col + 1) * TILE_SIZE] = img
+    small = cv2.resize(mosaic, (TILE_SIZE, TILE_SIZE), interpolation=cv2.INTER_AREA)
+    path = local_tile_path(root, tile)
+    ok, buf = cv2.imencode(".png", small)
+    if not ok:
+        raise RuntimeError(f"{path}: PNG encoding failed")
+    atomic_write_bytes(path, buf.tobytes())
+
+
+def lower_zoom_levels(tiles: dict[int, list[mercantile.Tile]]) -> list[int]:
+    """The zooms below the deepest, deepest first: each is built from the one above it."""
+    return sorted(tiles, reverse=True)[1:]
+
+
 def build_lower_zooms(root: Path, tiles: dict[int, list[mercantile.Tile]], progress: bool = True) -> None:
     """Every zoom below the deepest, each tile the 2x2 area-average of its four children (on disk)."""
-    for z in sorted(tiles, reverse=True)[1:]:
+    for z in lower_zoom_levels(tiles):
         for t in tqdm(tiles[z], desc=f"{root.name} z{z}", disable=not progress, leave=False):
-            path = local_tile_path(root, t)
-            if path.is_file():
-                continue
-            mosaic = np.empty((2 * TILE_SIZE, 2 * TILE_SIZE, 3), np.uint8)
-            for c in mercantile.children(t):
-                img = cv2.imread(str(local_tile_path(root, c)), cv2.IMREAD_COLOR)
-                if img is None:
-                    raise FileNotFoundError(f"{local_tile_path(root, c)}: child tile missing or unreadable")
-                r, col = (c.y - 2 * t.y), (c.x - 2 * t.x)
-                mosaic[r * TILE_SIZE:(r + 1) * TILE_SIZE, col * TILE_SIZE:(col + 1) * TILE_SIZE] = img
-            small = cv2.resize(mosaic, (TILE_SIZE, TILE_SIZE), interpolation=cv2.INTER_AREA)
-            ok, buf = cv2.imencode(".png", small)
-            if not ok:
-                raise RuntimeError(f"{path}: PNG encoding failed")
-            atomic_write_bytes(path, buf.tobytes())
+            if not local_tile_path(root, t).is_file():
+                build_parent_tile(root, t)

@@ -34,6 +34,7 @@ from tqdm import tqdm
 from .. import __version__
 from agplace.common.files import FolderLocked, OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
 from ..geodesy import KITTI360_FRAME, pose_to_oxts
+from ..tiles import local_tile_path
 from ..kitti360_format import (
     format_matrix_line,
     format_oxts,
@@ -44,7 +45,7 @@ from ..kitti360_format import (
     poses_path,
     velodyne_path,
 )
-from .aerial import STYLES, build_lower_zooms, render_roadmap, render_satellite, tile_set
+from .aerial import STYLES, build_parent_tile, lower_zoom_levels, render_roadmap, render_satellite, tile_set
 from .drive import AERIAL_LIGHTING, Drive, plan_drives
 from .geojson import world_geojson
 from .mesh import MeshArrays, Scene, cars_mesh, map_mesh, static_mesh
@@ -191,6 +192,10 @@ def _render_tile(task: tuple) -> None:
     atomic_write_bytes(path, _png_bytes(img))
 
 
+def _build_parent(task: tuple) -> None:
+    build_parent_tile(*task)
+
+
 def _run_all(fn, tasks: list, workers: int, desc: str, progress: bool) -> None:
     """Run ``fn`` over ``tasks`` in this process or a fork pool, with a progress bar."""
     bar = tqdm(total=len(tasks), desc=desc, disable=not progress, leave=False)
@@ -331,8 +336,10 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
                   for style in STYLES for t in tiles[zmax]]
     tile_tasks = [t for t in tile_tasks if not t[2].is_file()]
     _run_all(_render_tile, tile_tasks, workers, f"tiles z{zmax}", progress)
-    for style in STYLES:
-        build_lower_zooms(out / "tiles" / style, tiles, progress)
+    for z in lower_zoom_levels(tiles):  # each zoom from the one above, both styles in the same pool
+        parents = [(out / "tiles" / style, t) for style in STYLES for t in tiles[z]]
+        parents = [(root, t) for root, t in parents if not local_tile_path(root, t).is_file()]
+        _run_all(_build_parent, parents, workers, f"tiles z{z}", progress)
     timings["tiles_s"] = time.perf_counter() - t0
     _SCENES.clear()
 
