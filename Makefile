@@ -16,11 +16,12 @@ QUIET_PIP := 2>&1 | { grep -v 'is ignored: it is neither a file nor a directory'
 DEPS_HASH := $(shell cat pyproject.toml constraints.txt Makefile 2>/dev/null | sha1sum | cut -c1-12)
 STAMP  := $(VENV)/.agplace-deps-$(DEPS_HASH)
 
-DEMO_DIR    ?= data/synthtown-demo
-DEMO_AG     ?= data/synthtown-demo-ag
-DEMO_RUN    ?= runs/synthtown-demo
-DEMO_REPORT ?= reports/synthtown-demo
+# DEMO_PRESET=demo-full: the same town with KITTI-360-like sensors (the paper tables' town), in its own folders
 DEMO_PRESET ?= demo
+DEMO_DIR    ?= data/synthtown-$(DEMO_PRESET)
+DEMO_AG     ?= data/synthtown-$(DEMO_PRESET)-ag
+DEMO_RUN    ?= runs/synthtown-$(DEMO_PRESET)
+DEMO_REPORT ?= reports/synthtown-$(DEMO_PRESET)
 DEMO_SEED   ?= 0
 # each stage's wall time is appended here and the list printed at the end of make demo
 DEMO_TIMES  := $(DEMO_RUN).stage_times
