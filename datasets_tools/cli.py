@@ -189,6 +189,9 @@ def _add_verify(sub) -> None:
     p.add_argument("out", type=Path, help="dataset folder (holding manifest.csv and meta.json)")
     p.add_argument("--no-raw", action="store_true", help="do not open the raw camera and LiDAR files")
     p.add_argument("--max-problems", type=int, default=50, help="how many problems to print")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="threads reading and decoding the tiles ahead of the checks (default: the CPU's cores, "
+                        "at most 4; the report does not depend on it)")
     a = p.add_argument_group(
         "alignment", "--alignment also matches each frame's LiDAR scan (a raster of the points 1-6 m above the "
                      "ground, north-up with the manifest's yaw) against its own tile with the geometric "
@@ -218,7 +221,10 @@ def _run_verify(args) -> int:
     from .verify import alignment, verify
 
     progress = sys.stderr.isatty()
-    rep = verify(args.out, check_raw=not args.no_raw, progress=progress)
+    if args.threads is not None and args.threads < 1:
+        print(f"error: --threads {args.threads}: must be at least 1", file=sys.stderr)
+        return 2
+    rep = verify(args.out, check_raw=not args.no_raw, progress=progress, threads=args.threads)
     if args.alignment:
         try:
             offset = args.lidar_offset

@@ -18,6 +18,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,16 +51,31 @@ class VerifyReport:
         self.checked.append(path)
 
 
-def _check_image(path: Path, size: int | None, report: VerifyReport, what: str, expected: dict | None = None,
-                 height: int | None = None) -> None:
-    """A present, decodable image of ``size``; with ``expected`` (a :func:`provenance.record`), also a tile
-    whose recorded provenance is that one; with ``height``, an image that many pixels high."""
-    report.saw(path)
+def _read_and_decode(path: Path) -> tuple[bytes, object] | None:
+    """A file's bytes and their decoded image (None when undecodable), or None when there is no such file."""
     if not path.is_file():
+        return None
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    return data, decode_image(data)
+
+
+_NOT_LOADED = object()
+
+
+def _check_image(path: Path, size: int | None, report: VerifyReport, what: str, expected: dict | None = None,
+                 height: int | None = None, loaded=_NOT_LOADED) -> None:
+    """A present, decodable image of ``size``; with ``expected`` (a :func:`provenance.record`), also a tile
+    whose recorded provenance is that one; with ``height``, an image that many pixels high. ``loaded``: the
+    file already read and decoded (:func:`_read_and_decode`), else it is read here."""
+    report.saw(path)
+    got = _read_and_decode(path) if loaded is _NOT_LOADED else loaded
+    if got is None:
         report.add(f"{path}: {what} missing")
         return
-    data = path.read_bytes()
-    img = decode_image(data)
+    data, img = got
     if img is None:
         report.add(f"{path}: {what} not decodable (truncated or corrupt)")
     elif height is not None and img.shape[0] != height:
@@ -126,13 +143,37 @@ def _check_camera(path: Path, image_format: str, report: VerifyReport) -> None:
         report.add(str(e))
 
 
+PREFETCH_ROWS = 64  # rows whose tiles are read and decoded ahead of the checks, per block
+
+
+def _prefetched(rows: list[dict], paths_of, pool: ThreadPoolExecutor):
+    """(row, {path: what _read_and_decode gives}) for each row in order, its tiles read and decoded on ``pool`` while the
+    previous block of rows is checked (OpenCV releases the GIL while decoding)."""
+    def submit(start: int) -> list[tuple[dict, list[tuple[Path, Future]]]]:
+        return [(r, [(q, pool.submit(_read_and_decode, q)) for q in paths_of(r)])
+                for r in rows[start:start + PREFETCH_ROWS]]
+
+    pending = submit(0)
+    for start in range(0, len(rows), PREFETCH_ROWS):
+        block, pending = pending, submit(start + PREFETCH_ROWS)
+        for r, futures in block:
+            yield r, {q: f.result() for q, f in futures}
+
+
 def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
-           require_provenance: bool = True, source_root: Path | str | None = None) -> VerifyReport:
+           require_provenance: bool = True, source_root: Path | str | None = None,
+           threads: int | None = None) -> VerifyReport:
     """Check the dataset in ``out`` (see the module docstring). ``check_raw``: open the camera and LiDAR
     files too (under ``source_root`` when the raw data has moved from meta.json's). ``require_provenance=False``:
     a dataset built before tiles recorded their provenance is a warning (its tiles are checked for size
-    only), not a problem."""
-    out = Path(out)
+    only), not a problem. ``threads``: how many read and decode the tiles ahead of the checks (default: the
+    CPU's cores, at most 4); the report is the same with any number."""
+    with ThreadPoolExecutor(max(1, threads or min(4, os.cpu_count() or 1))) as pool:
+        return _verify(Path(out), check_raw, progress, require_provenance, source_root, pool)
+
+
+def _verify(out: Path, check_raw: bool, progress: bool, require_provenance: bool,
+            source_root: Path | str | None, pool: ThreadPoolExecutor) -> VerifyReport:
     report = VerifyReport()
     meta_path = out / "meta.json"
     try:
@@ -182,7 +223,12 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
     report.rows = len(rows)
     zones = set()
     zone_points: list[tuple[str, float, float]] = []
-    for i, r in enumerate(tqdm(rows, desc="verify", disable=not progress, leave=False), start=2):
+    def tile_path(r: dict, m: str) -> Path:  # an empty cell names the folder itself: "missing"
+        return out / (r.get(aerial_column(m)) or "")
+
+    tiles_of = lambda r: [tile_path(r, m) for m in maptypes]  # noqa: E731
+    for i, (r, loaded) in enumerate(tqdm(_prefetched(rows, tiles_of, pool), total=len(rows), desc="verify",
+                                         disable=not progress, leave=False), start=2):
         where = f"{man_path}:{i} ({r['seq']}/{r['frame']})"
         try:
             lat, lon = float(r["lat"]), float(r["lon"])
@@ -208,8 +254,9 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
         if r["split"] not in ("train", "test"):
             report.add(f"{where}: split {r['split']!r} is neither train nor test")
         for m in maptypes:
-            _check_image(out / r[aerial_column(m)], size, report, f"{m} tile",
-                         provenance.record(expect[m], lat, lon) if expect else None)
+            tile = tile_path(r, m)
+            _check_image(tile, size, report, f"{m} tile", provenance.record(expect[m], lat, lon) if expect else None,
+                         loaded=loaded[tile])
         image_format, lidar_format = (r.get("image_format") or "").strip(), (r.get("lidar_format") or "").strip()
         try:
             check_image_format(image_format)
@@ -243,16 +290,20 @@ def verify(out: Path | str, check_raw: bool = True, progress: bool = True,
             report.add(f"{gpath}: listed in meta.json but missing")
         else:
             with gpath.open(newline="") as f:
-                for i, r in enumerate(csv.DictReader(f), start=2):
-                    try:
-                        centre = float(r["lat"]), float(r["lon"])
-                    except (KeyError, TypeError, ValueError) as ex:
-                        report.add(f"{gpath}:{i}: bad lat/lon ({ex})")
-                        continue
-                    for m in maptypes:
-                        if r.get(aerial_column(m)):
-                            _check_image(out / r[aerial_column(m)], size, report, f"grid {m} tile",
-                                         provenance.record(expect[m], *centre) if expect else None)
+                grid_rows = list(csv.DictReader(f))
+            grid_tiles = lambda r: [tile_path(r, m) for m in maptypes if r.get(aerial_column(m))]  # noqa: E731
+            for i, (r, loaded) in enumerate(_prefetched(grid_rows, grid_tiles, pool), start=2):
+                try:
+                    centre = float(r["lat"]), float(r["lon"])
+                except (KeyError, TypeError, ValueError) as ex:
+                    report.add(f"{gpath}:{i}: bad lat/lon ({ex})")
+                    continue
+                for m in maptypes:
+                    if r.get(aerial_column(m)):
+                        tile = tile_path(r, m)
+                        _check_image(tile, size, report, f"grid {m} tile",
+                                     provenance.record(expect[m], *centre) if expect else None,
+                                     loaded=loaded[tile])
     return report
 
 

@@ -344,6 +344,22 @@ def test_missing_tiles_exit_code_and_verify(synthtown_tiny, server, tmp_path):
     rep = verify(tmp_path / "d", progress=False)
     assert any(str(tile) in p and "not decodable" in p for p in rep.problems)
     assert cli_main(["verify", str(tmp_path / "d")]) == 1
+    # a gridded dataset damaged in the manifest and the grid: the tiles read ahead on threads give the same
+    # report (problems and files opened, in order) as reading each where it is checked
+    server.always = {}
+    g = tmp_path / "g"
+    assert cli_main(args[:6] + [str(g)] + args[7:] + ["--grid", "50"]) == 0
+    rows = list(csv.DictReader((g / "manifest.csv").open()))
+    (g / rows[3]["aerial_roadmap"]).unlink()
+    (g / rows[0]["aerial_satellite"]).write_bytes(b"")
+    grid = list(csv.DictReader((g / "aerial_grid.csv").open()))
+    (g / grid[1]["aerial_satellite"]).write_bytes(b"\x89PNG not a png")
+    reports = [verify(g, progress=False, threads=n) for n in (1, 3)]
+    assert reports[0].problems == reports[1].problems and reports[0].checked == reports[1].checked
+    assert len(reports[0].checked) > 4 * len(rows) > 0 and len(reports[0].problems) == 3
+    assert any(rows[3]["aerial_roadmap"] in p and "missing" in p for p in reports[1].problems)
+    assert any(rows[0]["aerial_satellite"] in p and "not decodable" in p for p in reports[1].problems)
+    assert any(grid[1]["aerial_satellite"] in p and "not decodable" in p for p in reports[1].problems)
 
 
 def test_cli_input_errors(synthtown_tiny, tmp_path, capsys):
