@@ -12,6 +12,8 @@ whole command's wall time, the demo's test table, the CPU and the load average b
 machine is shared: a busy one slows the two-thread training several times over). ``--compare-preset P``
 then generates the same town with preset P in the same clone and process tree, for a ratio from one run
 (e.g. ``demo-full``, the KITTI-360-like sensors the demo rendered before it was sized to its consumers).
+``--verify-rounds N`` then times ``verify`` of the demo dataset with one thread against the default
+read-ahead threads, alternating, and checks that the reports are the same.
 The targets (the town at most 90 s, the dataset build and verification at most 45 s, the whole at most
 10 minutes) are checked and reported, not asserted.
 """
@@ -81,12 +83,36 @@ def run_logged(cmd: list[str], cwd: Path, log: Path) -> tuple[int, float, str]:
     return rc, time.perf_counter() - t0, log.read_text()
 
 
+def verify_threads(dataset: Path, rounds: int) -> dict:
+    """``datasets_tools verify`` of the demo dataset with its tiles read on one thread (each where it is
+    checked, as before the read-ahead) and with the default read-ahead threads, alternating in this process
+    (the OS file cache warm after the first pass); the two reports compared."""
+    sys.path.insert(0, str(ROOT))
+    from datasets_tools.verify import verify
+
+    verify(dataset, progress=False, threads=1)  # warm the file cache
+    times: dict[str, list[float]] = {"1": [], "default": []}
+    reports = {}
+    for r in range(rounds):
+        for key in (("1", "default") if r % 2 == 0 else ("default", "1")):
+            t0 = time.perf_counter()
+            rep = verify(dataset, progress=False, threads=1 if key == "1" else None)
+            times[key].append(round(time.perf_counter() - t0, 2))
+            reports[key] = (rep.problems, rep.checked)
+    med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+    return {"rounds": rounds, "seconds": times, "median_s": med, "speedup": round(med["1"] / med["default"], 2),
+            "same_report": reports["1"] == reports["default"], "files_checked": len(reports["1"][1])}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--compare-preset", metavar="PRESET",
                     help="also generate the demo town with this preset (e.g. demo-full) and report the ratio")
     ap.add_argument("--keep", type=Path, metavar="DIR",
                     help="clone into DIR (must not exist) and keep it: the town, dataset, run and report")
+    ap.add_argument("--verify-rounds", type=int, default=3, metavar="N",
+                    help="then time verify of the demo dataset N times with one thread and N with the default "
+                         "read-ahead threads, alternating (0: skip)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/demo_time.json")
     args = ap.parse_args()
 
@@ -122,6 +148,8 @@ def main() -> int:
         result["targets_met"] = {k: v is not None and v <= TARGETS_S[k] for k, v in checks.items()}
         table = clone / "reports/synthtown-demo/table.txt"
         result["demo_table"] = table.read_text().splitlines() if table.is_file() else None
+        if args.verify_rounds:
+            result["verify_threads"] = verify_threads(clone / "data/synthtown-demo-ag", args.verify_rounds)
         if args.compare_preset:
             out = clone / f"data/synthtown-{args.compare_preset}"
             rc2, wall2, text2 = run_logged([str(venv / "bin/python"), "-m", "datasets_tools", "synthtown", "--out",

@@ -47,7 +47,9 @@ class Failure:
 
 
 def decode_image(data: bytes) -> np.ndarray | None:
-    """RGB uint8 [H, W, 3] of PNG/JPEG bytes, or None when truncated or undecodable."""
+    """RGB uint8 [H, W, 3] of PNG/JPEG bytes, or None when empty, truncated or undecodable."""
+    if not data:
+        return None  # cv2.imdecode raises on an empty buffer
     if data.startswith(b"\x89PNG") and not data.rstrip(b"\0").endswith(b"IEND\xaeB`\x82"):
         return None
     if data.startswith(b"\xff\xd8") and not data.rstrip(b"\0").endswith(b"\xff\xd9"):

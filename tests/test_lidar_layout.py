@@ -129,3 +129,37 @@ def test_unknown_and_undecodable_formats(tmp_path):
     assert legacy_layout("a/b.pcd.bin").name == "nuscenes_pcd_bin_f32x5"
     assert legacy_layout("x.bin").name == "kitti_bin_f32x4"
     assert format_spec("submap_f64x3") == "submap_f64x3"
+
+
+def _xyzi_reference(layout, values: np.ndarray, scale: float) -> np.ndarray:
+    """The loader's column mapping and finite filter as first written (a column loop and .all(axis=1))."""
+    out = np.zeros((len(values), 4), values.dtype)
+    for j, col in enumerate(("x", "y", "z", "intensity")):
+        if col in layout.columns:
+            out[:, j] = values[:, layout.columns.index(col)]
+    if scale != 1.0:
+        out[:, :3] *= scale
+    return np.ascontiguousarray(out[np.isfinite(out).all(axis=1)], dtype=np.float32)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.5])
+@pytest.mark.parametrize("name", ["kitti_bin_f32x4", "nuscenes_pcd_bin_f32x5", "robotcar_velodyne_f32_4xN",
+                                  "robotcar_lms_f64x3", "robotcar_ldmrs_f64x3", "submap_f64x3"])
+def test_point_columns_and_finite_filter_equal_the_reference(name, scale):
+    """The fast path (a KITTI .bin taken as it is, the finite test as one uint32 per point) gives the
+    reference's array bit for bit, NaN / inf in any column dropped, on every loadable layout."""
+    from agplace.common.lidar import LAYOUTS
+    from agplace.data.io import _xyzi
+
+    lay = LAYOUTS[name]
+    rng = np.random.default_rng(3)
+    raw = rng.normal(0, 20, 4000 * lay.values).astype(lay.dtype)
+    bad = rng.choice(len(raw), 60, replace=False)
+    raw[bad[:20]], raw[bad[20:40]], raw[bad[40:]] = np.nan, np.inf, -np.inf
+    values = raw.reshape(lay.values, -1).T if lay.channel_major else raw.reshape(-1, lay.values)
+    ref = _xyzi_reference(lay, values.copy(), scale)
+    got = _xyzi("scan", lay, values, scale)
+    assert got.dtype == np.float32 and got.flags.c_contiguous and got.shape == ref.shape and len(got) < len(values)
+    assert np.array_equal(got.view(np.uint32), ref.view(np.uint32))
+    clean = np.abs(rng.normal(0, 20, (100, lay.values))).astype(lay.dtype)  # all finite: nothing dropped
+    assert np.array_equal(_xyzi("scan", lay, clean, scale), _xyzi_reference(lay, clean, scale))

@@ -120,16 +120,26 @@ def _read_values(path: Path, layout: LidarLayout) -> np.ndarray:
     return values
 
 
+_XYZI = ("x", "y", "z", "intensity")
+
+
 def _xyzi(path: Path, layout: LidarLayout, values: np.ndarray, scale: float = 1.0) -> np.ndarray:
     """[N, values] in the layout's columns -> [N, 4] float32 (x, y, z, intensity; 0 where not stored),
     coordinates times ``scale``, non-finite points dropped (an error when none is left)."""
-    out = np.zeros((len(values), 4), values.dtype)  # float32 files stay float32 (no copy through float64)
-    for j, col in enumerate(("x", "y", "z", "intensity")):
-        if col in layout.columns:
-            out[:, j] = values[:, layout.columns.index(col)]
+    if layout.columns == _XYZI and values.flags.c_contiguous:
+        out = values.copy() if scale != 1.0 else values  # already the output's columns (KITTI .bin)
+    else:
+        out = np.zeros((len(values), 4), values.dtype)  # float32 files stay float32 (no copy through float64)
+        for j, col in enumerate(_XYZI):
+            if col in layout.columns:
+                out[:, j] = values[:, layout.columns.index(col)]
     if scale != 1.0:
         out[:, :3] *= scale
-    out = out[np.isfinite(out).all(axis=1)]
+    # a point is kept when its 4 values are finite: the [N, 4] bools read as one uint32 per point (all four
+    # bytes 1), which numpy compares far faster than it reduces .all(axis=1)
+    finite = np.isfinite(out).view(np.uint32)[:, 0] == 0x01010101
+    if not finite.all():
+        out = out[finite]
     if len(out) == 0:
         raise SampleError(f"{path}: no finite point (all NaN/inf)")
     return np.ascontiguousarray(out, dtype=np.float32)
