@@ -12,7 +12,6 @@ from pathlib import Path
 import cv2
 import mercantile
 import numpy as np
-from tqdm import tqdm
 
 from ..geodesy import MercatorFrame
 from agplace.common.files import atomic_write_bytes
@@ -129,11 +128,3 @@ def build_parent_tile(root: Path, tile: mercantile.Tile) -> None:
 def lower_zoom_levels(tiles: dict[int, list[mercantile.Tile]]) -> list[int]:
     """The zooms below the deepest, deepest first: each is built from the one above it."""
     return sorted(tiles, reverse=True)[1:]
-
-
-def build_lower_zooms(root: Path, tiles: dict[int, list[mercantile.Tile]], progress: bool = True) -> None:
-    """Every zoom below the deepest, each tile the 2x2 area-average of its four children (on disk)."""
-    for z in lower_zoom_levels(tiles):
-        for t in tqdm(tiles[z], desc=f"{root.name} z{z}", disable=not progress, leave=False):
-            if not local_tile_path(root, t).is_file():
-                build_parent_tile(root, t)
