@@ -25,6 +25,7 @@ import json
 import os
 import re
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -99,7 +100,7 @@ def verify_threads(dataset: Path, rounds: int) -> dict:
             rep = verify(dataset, progress=False, threads=1 if key == "1" else None)
             times[key].append(round(time.perf_counter() - t0, 2))
             reports[key] = (rep.problems, rep.checked)
-    med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+    med = {k: statistics.median(v) for k, v in times.items()}
     return {"rounds": rounds, "seconds": times, "median_s": med, "speedup": round(med["1"] / med["default"], 2),
             "same_report": reports["1"] == reports["default"], "files_checked": len(reports["1"][1])}
 
@@ -121,8 +122,9 @@ def main() -> int:
         ap.error(f"{venv}: no virtual environment; run `make setup` first (the benchmark times the demo after it)")
     if args.keep is not None and args.keep.exists():
         ap.error(f"--keep {args.keep}: already exists")
-    tmp = None if args.keep else tempfile.mkdtemp(prefix="agplace-demo-time-")
-    clone = args.keep if args.keep else Path(tmp) / "agplace"
+    keep = args.keep is not None  # a failed demo keeps its clone too, for its log
+    tmp = None if keep else Path(tempfile.mkdtemp(prefix="agplace-demo-time-"))
+    clone = args.keep if keep else tmp / "agplace"
     try:
         _git("clone", "--quiet", "--no-hardlinks", str(ROOT), str(clone))
         (clone / ".venv").symlink_to(venv)
@@ -136,7 +138,7 @@ def main() -> int:
         result["make_demo"] = {"exit_status": rc, "wall_s": round(wall, 1)}
         if rc != 0:
             print(f"make demo failed (exit {rc}); its log: {log}", file=sys.stderr)
-            args.keep = args.keep or Path(tmp)  # keep the evidence
+            keep = True
             return 1
         stages = read_stage_times(clone / "runs/synthtown-demo.stage_times")
         result["stages_s"] = stages
@@ -167,7 +169,7 @@ def main() -> int:
         print(json.dumps(result, indent=2))
         return 0
     finally:
-        if tmp is not None and args.keep is None:
+        if not keep:
             shutil.rmtree(tmp, ignore_errors=True)
 
 

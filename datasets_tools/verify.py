@@ -52,9 +52,8 @@ class VerifyReport:
 
 
 def _read_and_decode(path: Path) -> tuple[bytes, object] | None:
-    """A file's bytes and their decoded image (None when undecodable), or None when there is no such file."""
-    if not path.is_file():
-        return None
+    """A file's bytes and their decoded image (None when undecodable), or None when there is no such file
+    (a folder in its place included: reading it fails like reading a missing file)."""
     try:
         data = path.read_bytes()
     except OSError:
@@ -147,8 +146,8 @@ PREFETCH_ROWS = 64  # rows whose tiles are read and decoded ahead of the checks,
 
 
 def _prefetched(rows: list[dict], paths_of, pool: ThreadPoolExecutor):
-    """(row, {path: what _read_and_decode gives}) for each row in order, its tiles read and decoded on ``pool`` while the
-    previous block of rows is checked (OpenCV releases the GIL while decoding)."""
+    """(row, {path: what _read_and_decode gives}) for each row in order, its tiles read and decoded on
+    ``pool`` while the previous block of rows is checked (OpenCV releases the GIL while decoding)."""
     def submit(start: int) -> list[tuple[dict, list[tuple[Path, Future]]]]:
         return [(r, [(q, pool.submit(_read_and_decode, q)) for q in paths_of(r)])
                 for r in rows[start:start + PREFETCH_ROWS]]

@@ -299,4 +299,5 @@ def test_runs_of_an_earlier_report_are_carried_not_retrained(tmp_path):
     assert json.loads((tmp_path / "v.json").read_text())["dataset"]["town"] == {
         "seed": 0, "lat": 1.0, "lon": 2.0, "gnss_noise_m": 0.0, "extent_m": 700.0, "image_size": [352, 94],
         "lidar_beams": 64, "lidar_columns": 720}
-    assert "built from a synthtown of seed 0 (700 m, camera 352 x 94, LiDAR 64 x 720)" in (tmp_path / "v.md").read_text()
+    md = (tmp_path / "v.md").read_text()
+    assert "built from a synthtown of seed 0 (700 m, camera 352 x 94, LiDAR 64 x 720)" in md

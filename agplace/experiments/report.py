@@ -174,7 +174,8 @@ def _cpus_line(runs: list[dict]) -> str:
     cpus: dict[str, int] = {}
     for r in runs:
         if r["state"] in ("evaluated", "carried"):
-            cpus[r.get("cpu") or "not recorded"] = cpus.get(r.get("cpu") or "not recorded", 0) + 1
+            cpu = r.get("cpu") or "not recorded"
+            cpus[cpu] = cpus.get(cpu, 0) + 1
     return "CPUs of the finished runs: " + (", ".join(f"{c} ({n})" for c, n in sorted(cpus.items())) or "none") + "."
 
 
