@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import platform
 import shutil
 import subprocess
 import sys
@@ -28,6 +29,7 @@ from datasets_tools.kitti360_format import (
     read_velodyne,
 )
 from datasets_tools.synthtown import PRESETS, SynthtownConfig, SynthtownError, generate
+from datasets_tools.synthtown.aerial import build_parent_tile
 from datasets_tools.synthtown.geojson import world_geojson
 from datasets_tools.synthtown.materials import ROADMAP_COLOURS
 from datasets_tools.synthtown.world import generate_world
@@ -190,8 +192,12 @@ def test_same_seed_same_bytes_and_resume(synthtown_tiny: Path, synthtown_tiny_co
     for rel in (f"data_2d_raw/{seq}/image_00/data_rect/0000000003.png",
                 f"data_3d_raw/{seq}/velodyne_points/data/0000000004.bin"):
         (again / rel).unlink()
-    shutil.rmtree(next((again / "tiles/satellite/20").iterdir()))
-    shutil.rmtree(again / "tiles/roadmap/19")
+    column = next((again / "tiles/satellite/20").iterdir())  # one x of zoom 20, its z19 parents kept
+    shutil.rmtree(column)
+    shutil.rmtree(again / "tiles/roadmap/19")  # every road-map parent, its children kept
+    other = sorted((again / "tiles/satellite/20").iterdir())[-1]  # another x, and its parents' column:
+    shutil.rmtree(other)  # those parents are built from two children rendered again and two read back
+    shutil.rmtree(again / f"tiles/satellite/19/{int(other.name) // 2}")
     generate(again, synthtown_tiny_config, progress=False, workers=1)
     assert _digest(again) == ref
 
@@ -253,6 +259,33 @@ def test_pyramid_matches_mercantile(synthtown_tiny: Path):
     t = next(iter(z20))
     img = cv2.imread(str(synthtown_tiny / f"tiles/satellite/20/{t.x}/{t.y}.png"))
     assert img.shape == (TILE_SIZE, TILE_SIZE, 3)
+
+
+def test_parent_tile_from_children_in_memory_or_on_disk(synthtown_tiny: Path, tmp_path: Path):
+    """A parent built from its children handed over as arrays (as the renderer has them) has the bytes of
+    one built from the files, and of the one in the pyramid."""
+    root = synthtown_tiny / "tiles/satellite"
+    parent = next(mercantile.Tile(int(p.parent.name), int(p.stem), 19) for p in (root / "19").glob("*/*.png"))
+    children = {c: cv2.imread(str(root / f"20/{c.x}/{c.y}.png")) for c in mercantile.children(parent)}
+    for handed in (children, dict(list(children.items())[:2]), {}):
+        out = tmp_path / f"from-{len(handed)}"
+        for c in mercantile.children(parent):  # the children not handed over are read from out
+            if c not in handed:
+                (out / f"20/{c.x}").mkdir(parents=True, exist_ok=True)
+                shutil.copy(root / f"20/{c.x}/{c.y}.png", out / f"20/{c.x}/{c.y}.png")
+        build_parent_tile(out, parent, handed)
+        assert (out / f"19/{parent.x}/{parent.y}.png").read_bytes() == (root / f"19/{parent.x}/{parent.y}.png").read_bytes()
+    with pytest.raises(FileNotFoundError, match="child tile missing"):
+        build_parent_tile(tmp_path / "empty", parent, dict(list(children.items())[:3]))
+
+
+def test_hold_freed_memory_takes_on_glibc():
+    """The renderers' allocator settings take on glibc (twice, as each pool worker calls it again) and are
+    skipped elsewhere; in a child process, so the test run's own allocator is left alone."""
+    code = "from agplace.common.memory import hold_freed_memory as h; print(h(), h())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    glibc = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
+    assert out == [str(glibc)] * 2
 
 
 def test_previews_written(synthtown_tiny: Path):

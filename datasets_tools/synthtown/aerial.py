@@ -108,11 +108,15 @@ def render_roadmap(scene: Scene, tile: mercantile.Tile, frame: MercatorFrame, ce
     return img[_PAD:-_PAD, _PAD:-_PAD].copy()
 
 
-def build_parent_tile(root: Path, tile: mercantile.Tile) -> None:
-    """Write ``tile`` as the 2x2 area-average of its four children, read from ``root`` (already on disk)."""
+def build_parent_tile(root: Path, tile: mercantile.Tile,
+                      children: dict[mercantile.Tile, np.ndarray] | None = None) -> None:
+    """Write ``tile`` as the 2x2 area-average of its four children: those in ``children`` (BGR uint8
+    [256, 256, 3], as a PNG of them decodes) as given, the others read from ``root``."""
     mosaic = np.empty((2 * TILE_SIZE, 2 * TILE_SIZE, 3), np.uint8)
     for c in mercantile.children(tile):
-        img = cv2.imread(str(local_tile_path(root, c)), cv2.IMREAD_COLOR)
+        img = (children or {}).get(c)
+        if img is None:
+            img = cv2.imread(str(local_tile_path(root, c)), cv2.IMREAD_COLOR)
         if img is None:
             raise FileNotFoundError(f"{local_tile_path(root, c)}: child tile missing or unreadable")
         r, col = (c.y - 2 * tile.y), (c.x - 2 * tile.x)

@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+from agplace.common.memory import hold_freed_memory
+
 from .generate import DEFAULT_LAT, DEFAULT_LON, SynthtownConfig, SynthtownError, generate
 from .presets import PRESETS
 
@@ -62,6 +64,7 @@ def print_summary(out: Path, s: dict) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = SynthtownConfig(preset=args.preset, seed=args.seed, lat=args.lat, lon=args.lon,
                           gnss_noise_m=args.gnss_noise)
+    hold_freed_memory()  # this process renders too when --workers is 1 (the pool's workers hold theirs)
     try:
         summary = generate(args.out, cfg, progress=not args.quiet and sys.stderr.isatty(), force=args.force,
                            workers=args.workers)

@@ -28,12 +28,14 @@ from datetime import datetime, timedelta
 from pathlib import Path
 
 import cv2
+import mercantile
 import numpy as np
 from tqdm import tqdm
 
 from .. import __version__
 from agplace.common.files import FolderLocked, OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
-from ..geodesy import KITTI360_FRAME, pose_to_oxts
+from agplace.common.memory import hold_freed_memory
+from ..geodesy import KITTI360_FRAME, MercatorFrame, pose_to_oxts
 from ..tiles import local_tile_path
 from ..kitti360_format import (
     format_matrix_line,
@@ -140,7 +142,11 @@ def _oxts_packets(drive: Drive, world_poses: np.ndarray, times: np.ndarray, nois
 
 
 def _png_bytes(rgb: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    return _png_bytes_bgr(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+
+def _png_bytes_bgr(bgr: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", bgr)
     if not ok:
         raise SynthtownError("PNG encoding failed")
     return buf.tobytes()
@@ -150,6 +156,7 @@ def _png_bytes(rgb: np.ndarray) -> bytes:
 # workers inherit them without pickling; tasks name a scene by key.
 _MESHES: dict[str, MeshArrays] = {}
 _SCENES: dict[str, Scene] = {}
+_FRAMES_PER_TASK = 4
 
 
 def _scene(key: str) -> Scene:
@@ -159,55 +166,99 @@ def _scene(key: str) -> Scene:
 
 
 @dataclass(frozen=True)
-class _FrameTask:
-    scene: str
+class _Frame:
     cam_pose: np.ndarray
     velo_pose: np.ndarray
-    rig: Rig
-    lighting: Lighting
-    preset: Preset
-    seed: int
     rng_key: tuple[int, ...]
     oxts: str
     files: tuple[Path, Path, Path]
 
 
-def _render_frame(task: _FrameTask) -> None:
-    scene = _scene(task.scene)
-    rng = np.random.default_rng(list(task.rng_key))
-    img = render_camera(scene, task.cam_pose, task.rig, task.lighting, task.seed, rng)
-    p = task.preset
-    pts = scan_lidar(scene, task.velo_pose, task.rig, p.lidar_beams, p.lidar_columns, p.lidar_range_m, rng)
-    atomic_write_bytes(task.files[0], _png_bytes(img))
-    atomic_write_bytes(task.files[1], pts.tobytes())
-    atomic_write_text(task.files[2], task.oxts)
+@dataclass(frozen=True)
+class _FrameTask:
+    """A few consecutive frames of one drive: the camera image, LiDAR scan and OXTS packet of each."""
+
+    scene: str
+    rig: Rig
+    lighting: Lighting
+    preset: Preset
+    seed: int
+    frames: tuple[_Frame, ...]
+
+    def __call__(self) -> None:
+        scene = _scene(self.scene)
+        p = self.preset
+        for f in self.frames:
+            rng = np.random.default_rng(list(f.rng_key))
+            img = render_camera(scene, f.cam_pose, self.rig, self.lighting, self.seed, rng)
+            pts = scan_lidar(scene, f.velo_pose, self.rig, p.lidar_beams, p.lidar_columns, p.lidar_range_m, rng)
+            atomic_write_bytes(f.files[0], _png_bytes(img))
+            atomic_write_bytes(f.files[1], pts.tobytes())
+            atomic_write_text(f.files[2], f.oxts)
 
 
-def _render_tile(task: tuple) -> None:
-    style, tile, path, frame, centre, seed = task
-    if style == "satellite":
-        img = render_satellite(_scene("satellite"), tile, frame, centre, AERIAL_LIGHTING, seed)
-    else:
-        img = render_roadmap(_scene("roadmap"), tile, frame, centre)
-    atomic_write_bytes(path, _png_bytes(img))
+@dataclass(frozen=True)
+class _TileTask:
+    """The deepest zoom's tiles of one style under one tile of the zoom above (``parent``; None when the
+    pyramid has one zoom): each missing child rendered and written, then the parent, if missing, built
+    from its four children, the ones just rendered taken from memory (no PNG decode), the others read
+    back."""
+
+    style: str
+    root: Path  # tiles/<style>
+    children: tuple[mercantile.Tile, ...]
+    parent: mercantile.Tile | None
+    frame: MercatorFrame
+    centre: tuple[float, float]
+    seed: int
+
+    def missing(self) -> bool:
+        tiles = self.children + ((self.parent,) if self.parent is not None else ())
+        return not all(local_tile_path(self.root, t).is_file() for t in tiles)
+
+    def __call__(self) -> None:
+        rendered = {}
+        for tile in self.children:
+            path = local_tile_path(self.root, tile)
+            if path.is_file():
+                continue
+            if self.style == "satellite":
+                rgb = render_satellite(_scene("satellite"), tile, self.frame, self.centre, AERIAL_LIGHTING,
+                                       self.seed)
+            else:
+                rgb = render_roadmap(_scene("roadmap"), tile, self.frame, self.centre)
+            rendered[tile] = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+            atomic_write_bytes(path, _png_bytes_bgr(rendered[tile]))
+        if self.parent is not None and not local_tile_path(self.root, self.parent).is_file():
+            build_parent_tile(self.root, self.parent, rendered)
 
 
-def _build_parent(task: tuple) -> None:
-    build_parent_tile(*task)
+@dataclass(frozen=True)
+class _ParentTask:
+    """A tile of a lower zoom, built from its four children on disk."""
+
+    root: Path
+    tile: mercantile.Tile
+
+    def __call__(self) -> None:
+        build_parent_tile(self.root, self.tile)
 
 
-def _run_all(fn, tasks: list, workers: int, desc: str, progress: bool) -> None:
-    """Run ``fn`` over ``tasks`` in this process or a fork pool, with a progress bar."""
-    bar = tqdm(total=len(tasks), desc=desc, disable=not progress, leave=False)
+def _call(task) -> None:
+    task()
+
+
+def _run_all(tasks: list, workers: int):
+    """Run each task (a callable) here or in a fork pool of ``workers`` processes, one task at a time per
+    worker; yields each task once it is done, in order."""
     if workers <= 1 or len(tasks) < 2:
         for t in tasks:
-            fn(t)
-            bar.update()
-    else:
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
-            for _ in pool.map(fn, tasks, chunksize=4):
-                bar.update()
-    bar.close()
+            t()
+            yield t
+        return
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
+                             initializer=hold_freed_memory) as pool:
+        yield from (t for t, _ in zip(tasks, pool.map(_call, tasks)))
 
 
 def _preset_differences(found: dict | None, preset: dict) -> str:
@@ -304,7 +355,7 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
 
     t0 = time.perf_counter()
     sequences = []
-    tasks: list[_FrameTask] = []
+    frame_tasks: list[_FrameTask] = []
     for drive in drives:
         seq = sequence_name(drive.index)
         _MESHES[seq] = MeshArrays.concat([static, cars_mesh(parked_cars(world, drive.cars_seed))])
@@ -314,12 +365,14 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
         start = datetime(2013, 5, 28, 8) + timedelta(hours=2 * drive.index)
         stamps = "".join(format_timestamp(start + timedelta(seconds=float(t - times[0]))) + "\n" for t in times)
         packets = _oxts_packets(drive, world_poses, times, cfg.gnss_noise_m, cfg.seed)
+        todo = []
         for k in range(len(local)):
             files = (out / image_path(seq, k), out / velodyne_path(seq, k), out / oxts_path(seq, k))
             if not all(f.is_file() for f in files):
-                tasks.append(_FrameTask(seq, local[k] @ rig.cam_to_pose, local[k] @ rig.velo_to_pose, rig,
-                                        drive.lighting, preset, cfg.seed, (cfg.seed, 7, drive.index, k),
-                                        format_oxts(packets[k]), files))
+                todo.append(_Frame(local[k] @ rig.cam_to_pose, local[k] @ rig.velo_to_pose,
+                                   (cfg.seed, 7, drive.index, k), format_oxts(packets[k]), files))
+        frame_tasks += [_FrameTask(seq, rig, drive.lighting, preset, cfg.seed, tuple(todo[i:i + _FRAMES_PER_TASK]))
+                        for i in range(0, len(todo), _FRAMES_PER_TASK)]
         atomic_write_text(out / poses_path(seq), format_poses(np.arange(len(local)), world_poses))
         for rel in (f"data_2d_raw/{seq}/image_00/timestamps.txt", f"data_3d_raw/{seq}/velodyne_points/timestamps.txt",
                     f"data_poses/{seq}/oxts/timestamps.txt"):
@@ -327,20 +380,42 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
         sequences.append({"name": seq, "frames": len(local), "length_m": round(drive.length_m, 2),
                           "lighting": drive.lighting.to_dict(), "parked_cars_seed": drive.cars_seed,
                           "edges": [e for e, _ in drive.edges]})
-    _run_all(_render_frame, tasks, workers, f"frames ({sum(s['frames'] for s in sequences)})", progress)
-    timings["drives_s"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
+    # The frames, then the deepest zoom's tiles in groups under their parents (built in the same task),
+    # all in one pool, so no stage waits for another's last task; satellite tiles, the slow ones, first.
     zmax = max(tiles)
-    tile_tasks = [(style, t, out / "tiles" / style / str(t.z) / str(t.x) / f"{t.y}.png", frame, (cx, cy), cfg.seed)
-                  for style in STYLES for t in tiles[zmax]]
-    tile_tasks = [t for t in tile_tasks if not t[2].is_file()]
-    _run_all(_render_tile, tile_tasks, workers, f"tiles z{zmax}", progress)
-    for z in lower_zoom_levels(tiles):  # each zoom from the one above, both styles in the same pool
-        parents = [(out / "tiles" / style, t) for style in STYLES for t in tiles[z]]
-        parents = [(root, t) for root, t in parents if not local_tile_path(root, t).is_file()]
-        _run_all(_build_parent, parents, workers, f"tiles z{z}", progress)
-    timings["tiles_s"] = time.perf_counter() - t0
+    zparent = zmax - 1 if zmax - 1 in tiles else None
+    groups: dict[mercantile.Tile, list[mercantile.Tile]] = {}
+    for t in tiles[zmax]:
+        groups.setdefault(mercantile.parent(t) if zparent is not None else t, []).append(t)
+    tile_tasks = [_TileTask(style, out / "tiles" / style, tuple(children), key if zparent is not None else None,
+                            frame, (cx, cy), cfg.seed)
+                  for style in STYLES for key, children in groups.items()]
+    tile_tasks = [t for t in tile_tasks if t.missing()]
+    bar_frames = tqdm(total=sum(len(t.frames) for t in frame_tasks),
+                      desc=f"frames ({sum(s['frames'] for s in sequences)})", disable=not progress, leave=False)
+    bar_tiles = tqdm(total=len(tile_tasks), desc=f"tiles z{zmax}" + (f" and z{zparent}" if zparent else ""),
+                     disable=not progress, leave=False)
+    t1 = time.perf_counter()
+    frames_left = len(frame_tasks)
+    for task in _run_all(frame_tasks + tile_tasks, workers):
+        if isinstance(task, _FrameTask):
+            bar_frames.update(len(task.frames))
+            frames_left -= 1
+            if not frames_left:
+                t1 = time.perf_counter()
+        else:
+            bar_tiles.update()
+    bar_frames.close()
+    bar_tiles.close()
+    timings["drives_s"] = t1 - t0  # until the last frame was written (tiles may have begun before)
+    for z in lower_zoom_levels(tiles)[1 if zparent is not None else 0:]:  # each zoom from the one above
+        parents = [_ParentTask(out / "tiles" / style, t) for style in STYLES for t in tiles[z]]
+        parents = [p for p in parents if not local_tile_path(p.root, p.tile).is_file()]
+        for _ in tqdm(_run_all(parents, workers), total=len(parents), desc=f"tiles z{z}", disable=not progress,
+                      leave=False):
+            pass
+    timings["tiles_s"] = time.perf_counter() - t1
     _SCENES.clear()
 
     atomic_write_text(out / "world.geojson",

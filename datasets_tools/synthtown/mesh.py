@@ -42,26 +42,33 @@ class MeshArrays:
 
 
 class MeshBuilder:
-    """Accumulates triangles with their attributes."""
+    """Accumulates triangles with their attributes.
+
+    Each :meth:`add` keeps its arrays and one material, colour and tangent per call; :meth:`build` expands
+    those to one per triangle in one go (a per-call ``np.tile`` cost more than the geometry: 60k calls make
+    the demo town's static mesh).
+    """
 
     def __init__(self) -> None:
         self._v: list[np.ndarray] = []
         self._t: list[np.ndarray] = []
-        self._m: list[np.ndarray] = []
-        self._c: list[np.ndarray] = []
-        self._g: list[np.ndarray] = []
+        self._n: list[int] = []  # triangles per call
+        self._m: list[int] = []  # material id per call
+        self._c: list = []  # colour per call (3 values)
+        self._g: list[np.ndarray] = []  # tangent per call: [2], or [n, 2] for one per triangle
         self._nv = 0
 
     def add(self, vertices: np.ndarray, triangles: np.ndarray, material: str, colour=None, tangent=(0.0, 0.0)):
+        """Triangles [n, 3] over their own vertices [V, 3]; ``tangent`` [2] for all or [n, 2] one each."""
         vertices = np.asarray(vertices, dtype=np.float64)
         triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-        n = len(triangles)
         mid = MATERIAL_ID[material]
         self._v.append(vertices)
         self._t.append(triangles + self._nv)
-        self._m.append(np.full(n, mid, dtype=np.int32))
-        self._c.append(np.tile(np.asarray(colour or MATERIALS[mid].colour, dtype=np.float32), (n, 1)))
-        self._g.append(np.tile(np.asarray(tangent, dtype=np.float32), (n, 1)))
+        self._n.append(len(triangles))
+        self._m.append(mid)
+        self._c.append(colour or MATERIALS[mid].colour)
+        self._g.append(np.asarray(tangent, dtype=np.float32))
         self._nv += len(vertices)
 
     def add_polygon(self, poly: Polygon, z: float, material: str, colour=None) -> None:
@@ -78,14 +85,26 @@ class MeshBuilder:
             self.add(np.column_stack([verts2, np.full(len(verts2), z)]), tri, material, colour)
 
     def add_walls(self, ring: np.ndarray, z0: float, z1: float, material: str, colour=None) -> None:
-        """Vertical quads along a closed ring [K, 2] (last point = first), each with its own tangent."""
-        for p, q in zip(ring[:-1], ring[1:]):
-            d = q - p
-            length = np.hypot(*d)
-            if length < 1e-6:
-                continue
-            v = np.array([[*p, z0], [*q, z0], [*q, z1], [*p, z1]])
-            self.add(v, [[0, 1, 2], [0, 2, 3]], material, colour, tangent=d / length)
+        """Vertical quads along a closed ring [K, 2] (last point = first), each with its own tangent; a
+        segment shorter than 1 um is skipped. One :meth:`add` for the ring, the quads in ring order."""
+        ring = np.asarray(ring, dtype=np.float64)
+        p, q = ring[:-1, :2], ring[1:, :2]
+        d = q - p
+        length = np.hypot(d[:, 0], d[:, 1])
+        keep = ~(length < 1e-6)
+        if not keep.all():
+            p, q, d, length = p[keep], q[keep], d[keep], length[keep]
+        k = len(p)
+        if k == 0:
+            return
+        v = np.empty((k, 4, 3))
+        v[:, 0, :2] = v[:, 3, :2] = p
+        v[:, 1, :2] = v[:, 2, :2] = q
+        v[:, :2, 2] = z0
+        v[:, 2:, 2] = z1
+        tri = (_QUAD + 4 * np.arange(k)[:, None, None]).reshape(-1, 3)
+        tangent = np.repeat((d / length[:, None]).astype(np.float32), 2, axis=0)
+        self.add(v.reshape(-1, 3), tri, material, colour, tangent=tangent)
 
     def add_extrusion(self, poly: Polygon, z0: float, z1: float, wall: str, top: str,
                       wall_colour=None, top_colour=None) -> None:
@@ -95,20 +114,41 @@ class MeshBuilder:
 
     def add_box(self, cx: float, cy: float, yaw: float, length: float, width: float, z0: float, z1: float,
                 material: str, colour=None) -> None:
+        """A box of ``length`` x ``width`` turned by ``yaw`` about (cx, cy), from z0 to z1: four walls, the
+        top and the underside (what :meth:`add_extrusion` and :meth:`add_polygon` give for its rectangle,
+        whose corners run counter-clockwise, so no polygon object is built)."""
         c, s = np.cos(yaw), np.sin(yaw)
         corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * [length / 2, width / 2]
         xy = corners @ np.array([[c, s], [-s, c]]) + [cx, cy]
-        self.add_extrusion(Polygon(xy), z0, z1, material, material, colour, colour)
-        self.add_polygon(Polygon(xy), z0, material, colour)  # underside
+        if not (length > 0 and width > 0):  # not counter-clockwise: the general path orients it
+            self.add_extrusion(Polygon(xy), z0, z1, material, material, colour, colour)
+            self.add_polygon(Polygon(xy), z0, material, colour)
+            return
+        self.add_walls(np.concatenate([xy, xy[:1]]), z0, z1, material, colour)
+        tri = np.asarray(mapbox_earcut.triangulate_float64(xy, _FOUR), dtype=np.int64).reshape(-1, 3)
+        if len(tri):
+            for z in (z1, z0):  # top, then underside
+                self.add(np.column_stack([xy, np.full(4, z)]), tri, material, colour)
 
     def build(self) -> MeshArrays:
         if not self._v:
             z = np.zeros((0, 3))
             return MeshArrays(z, z.astype(np.int64), np.zeros(0, np.int32), z.astype(np.float32),
                               np.zeros((0, 2), np.float32))
-        return MeshArrays(np.concatenate(self._v), np.concatenate(self._t), np.concatenate(self._m),
-                          np.concatenate(self._c), np.concatenate(self._g))
+        n = np.asarray(self._n)
+        tangent = np.repeat(np.stack([g if g.ndim == 1 else _NO_TANGENT for g in self._g]), n, axis=0)
+        start = np.cumsum(n) - n
+        for g, s, k in zip(self._g, start, n):
+            if g.ndim == 2:
+                tangent[s:s + k] = g
+        return MeshArrays(np.concatenate(self._v), np.concatenate(self._t),
+                          np.repeat(np.asarray(self._m, np.int32), n),
+                          np.repeat(np.asarray(self._c, np.float32), n, axis=0), tangent)
 
+
+_QUAD = np.array([[0, 1, 2], [0, 2, 3]])  # a wall quad's two triangles over its corners (p z0, q z0, q z1, p z1)
+_FOUR = np.array([4], np.uint32)  # earcut's ring ends for one 4-corner ring
+_NO_TANGENT = np.zeros(2, np.float32)
 
 _SPHERE = o3d.geometry.TriangleMesh.create_icosahedron(radius=1.0).subdivide_loop(1)
 _SPHERE_V = np.asarray(_SPHERE.vertices) / np.linalg.norm(np.asarray(_SPHERE.vertices), axis=1, keepdims=True)

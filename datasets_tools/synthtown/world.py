@@ -186,13 +186,39 @@ def _lot(origin, t, nrm, u0, u1, v0, v1) -> Polygon:
     return Polygon(corners)
 
 
-def _near_any(fp: Polygon, taken: list[Polygon]) -> bool:
-    """Whether a footprint comes within 0.5 m of any placed one (its 0.5 m buffer, built once, meets it)."""
-    grown = shapely.prepared.prep(fp.buffer(0.5))
-    return any(grown.intersects(o) for o in taken)
+class _Footprints:
+    """The footprints placed so far and their bounding boxes [n, 4] (minx, miny, maxx, maxy)."""
+
+    def __init__(self) -> None:
+        self.polygons: list[Polygon] = []
+        self._bounds = np.empty((64, 4))
+
+    def append(self, fp: Polygon) -> None:
+        if len(self.polygons) == len(self._bounds):
+            self._bounds = np.concatenate([self._bounds, np.empty_like(self._bounds)])
+        self._bounds[len(self.polygons)] = fp.bounds
+        self.polygons.append(fp)
+
+    def near(self, fp: Polygon) -> bool:
+        """Whether ``fp`` comes within 0.5 m of a placed footprint: whether its 0.5 m buffer meets one.
+
+        Only the footprints whose boxes come within 0.5 m of ``fp``'s box can meet the buffer (which lies
+        in that grown box; 1 um more allows for its rounding), so the buffer is built, and tested, only
+        when there are some: the answer of testing every footprint, at a fraction of the cost.
+        """
+        if not self.polygons:
+            return False
+        x0, y0, x1, y1 = fp.bounds
+        m = 0.5 + 1e-6
+        b = self._bounds[:len(self.polygons)]
+        near = np.flatnonzero((b[:, 0] <= x1 + m) & (b[:, 2] >= x0 - m) & (b[:, 1] <= y1 + m) & (b[:, 3] >= y0 - m))
+        if not len(near):
+            return False
+        grown = shapely.prepared.prep(fp.buffer(0.5))
+        return any(grown.intersects(self.polygons[k]) for k in near)
 
 
-def _place_buildings(block: Polygon, rng: np.random.Generator, taken: list[Polygon]) -> list[Building]:
+def _place_buildings(block: Polygon, rng: np.random.Generator, taken: _Footprints) -> list[Building]:
     """Perimeter-block placement: lots along each side of the block, facing the street."""
     out: list[Building] = []
     setback = rng.uniform(0.0, 2.5)
@@ -227,7 +253,7 @@ def _place_buildings(block: Polygon, rng: np.random.Generator, taken: list[Polyg
                         fp = _lot(p0, t, nrm, u, u + w, 0.0, max(d, 14.0)).difference(
                             _lot(p0, t, nrm, u + 5.0, u + w - 5.0, 5.0, max(d, 14.0) - 5.0))
                     fp = shapely.set_precision(fp, 0.001)
-                    if isinstance(fp, Polygon) and prepared.contains(fp) and not _near_any(fp, taken):
+                    if isinstance(fp, Polygon) and prepared.contains(fp) and not taken.near(fp):
                         placed = (fp, kind)
                         break
                 if placed is None:
@@ -248,18 +274,30 @@ def _tree(rng: np.random.Generator, x: float, y: float) -> Tree:
     return Tree(float(x), float(y), float(rng.uniform(2.2, 3.4)), float(rng.uniform(1.8, 3.0)), green)
 
 
-def _distances(p: np.ndarray, points: list[np.ndarray]) -> np.ndarray:
-    """Distances [K] from a point [2] to each of ``points`` (K of them, [2] each; K may be 0)."""
-    if not points:
-        return np.zeros(0)
-    d = p - np.asarray(points)
-    return np.hypot(d[:, 0], d[:, 1])
+class _Points:
+    """A growing set of 2-D points kept as one array, so a distance test does not rebuild it from a list."""
+
+    def __init__(self) -> None:
+        self._xy = np.empty((64, 2))
+        self._n = 0
+
+    def append(self, p: np.ndarray) -> None:
+        if self._n == len(self._xy):
+            self._xy = np.concatenate([self._xy, np.empty_like(self._xy)])
+        self._xy[self._n] = p
+        self._n += 1
+
+    def distances(self, p: np.ndarray) -> np.ndarray:
+        """Distances [K] from a point [2] to each of the K points (K may be 0)."""
+        d = p - self._xy[:self._n]
+        return np.hypot(d[:, 0], d[:, 1])
 
 
 def _poisson_points(area: Polygon, rng: np.random.Generator, density: float, min_dist: float,
-                    avoid: list[np.ndarray]) -> list[np.ndarray]:
+                    avoid: _Points) -> list[np.ndarray]:
     """Random points in ``area`` (``density`` per m^2), at least ``min_dist`` from each other and ``avoid``."""
     pts: list[np.ndarray] = []
+    placed = _Points()
     minx, miny, maxx, maxy = area.bounds
     target = int(area.area * density)
     prepared = shapely.prepared.prep(area)
@@ -269,9 +307,10 @@ def _poisson_points(area: Polygon, rng: np.random.Generator, density: float, min
         p = rng.uniform([minx, miny], [maxx, maxy])
         if not prepared.contains(Point(p)):
             continue
-        if (_distances(p, pts + avoid) < min_dist).any():
+        if (placed.distances(p) < min_dist).any() or (avoid.distances(p) < min_dist).any():
             continue
         pts.append(p)
+        placed.append(p)
     return pts
 
 
@@ -315,14 +354,14 @@ def generate_world(preset: Preset, seed: int) -> World:
     sidewalk = town.difference(road).difference(block_union)
 
     buildings: list[Building] = []
-    taken: list[Polygon] = []
+    taken = _Footprints()
     for poly, use in blocks:
         if use == "buildings":
             buildings.extend(_place_buildings(poly, rng, taken))
 
     # Street trees along the sidewalks, park trees, a few yard trees.
     trees: list[Tree] = []
-    tree_xy: list[np.ndarray] = []
+    tree_xy = _Points()
     sidewalk_prep = shapely.prepared.prep(sidewalk.buffer(-0.6))
     for e in edges:
         xy, tan = _resample(e.points, 0.5)
@@ -333,18 +372,19 @@ def generate_world(preset: Preset, seed: int) -> World:
                 p = xy[k] + side * np.array([-tan[k, 1], tan[k, 0]]) * (ROAD_WIDTH / 2 + 0.55 * SIDEWALK_WIDTH)
                 near_node = np.min(np.hypot(*(nodes - p).T)) < ROAD_WIDTH / 2 + SIDEWALK_WIDTH + 5.0
                 if not near_node and sidewalk_prep.contains(Point(p)) and \
-                        (_distances(p, tree_xy) > 6.0).all():
+                        (tree_xy.distances(p) > 6.0).all():
                     trees.append(_tree(rng, *p))
                     tree_xy.append(p)
                 s += rng.uniform(9.0, 15.0)
     footprints = unary_union([b.footprint for b in buildings]) if buildings else Polygon()
+    clearance = footprints.buffer(4.0)  # yard trees keep 4 m from buildings (built once, not per block)
     for poly, use in blocks:
         if use == "park":
             for p in _poisson_points(poly.buffer(-2.0), rng, 1 / 140.0, 6.0, tree_xy):
                 trees.append(_tree(rng, *p))
                 tree_xy.append(p)
         elif use == "buildings":
-            free = poly.buffer(-2.5).difference(footprints.buffer(4.0))
+            free = poly.buffer(-2.5).difference(clearance)
             for part in _polygons(free):
                 for p in _poisson_points(part, rng, 1 / 500.0, 7.0, tree_xy):
                     trees.append(_tree(rng, *p))

@@ -1,0 +1,138 @@
+"""Whole synthtown generation: the code at ``--before`` against the working tree, alternating, each run in a
+fresh interpreter, every file of the towns compared. Writes JSON.
+
+    .venv/bin/python benchmarks/town_time.py                     # demo preset, 2 workers, 2 rounds per side
+    .venv/bin/python benchmarks/town_time.py --preset tiny --rounds 3 --workers 1
+
+Before: ``datasets_tools`` and ``agplace`` as of ``--before`` (``git archive``) in a temporary folder, run
+from there with this checkout's interpreter; now: this checkout, uncommitted changes included (the JSON
+records ``dirty``). Rounds alternate the order (before first on even rounds). Recorded per run: the
+command's wall time (start-up and imports included), the CLI's own split (``time:`` line: world, drives,
+tiles) and the CPU seconds of the run and its workers (user and system, from ``getrusage`` of the children):
+the machine is shared, and the CPU seconds show what a change saved even when a neighbour slows the wall
+clock. Ratios are now / before of the medians. The first before-town is kept until the end as the reference
+every other town's files (names and SHA-256 of the bytes) are compared with; the rest are removed as they
+are checked (a demo town is about 1.3 GB).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import os
+import platform
+import re
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BEFORE = "2b114b7424ac8c622cf493bfbfbfb935d2df4f2e"  # main before the town's serial work and pools were cut
+TOWN_LINE = re.compile(r"time: ([\d.]+) s \(world ([\d.]+) s, drives ([\d.]+) s, tiles ([\d.]+) s\)")
+
+
+def _git(*args: str) -> str:
+    return subprocess.run(["git", "-C", str(ROOT), *args], check=True, capture_output=True, text=True).stdout.strip()
+
+
+def _digest(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _unpack(rev: str, dest: Path) -> None:
+    tar = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "datasets_tools", "agplace"], check=True,
+                         capture_output=True).stdout
+    tarfile.open(fileobj=io.BytesIO(tar)).extractall(dest, filter="data")
+
+
+def _run_town(cwd: Path, out: Path, preset: str, workers: int) -> dict:
+    """One generation in a fresh interpreter: wall and CPU seconds, the CLI's stage split."""
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    run = subprocess.run([sys.executable, "-m", "datasets_tools", "synthtown", "--out", str(out), "--preset", preset,
+                          "--seed", "0", "--workers", str(workers), "--quiet"], cwd=cwd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if run.returncode:
+        sys.exit(f"synthtown in {cwd} exited with {run.returncode}:\n{run.stderr[-3000:]}")
+    m = TOWN_LINE.search(run.stdout)
+    split = dict(zip(("total_s", "world_s", "drives_s", "tiles_s"), map(float, m.groups()))) if m else {}
+    return {"wall_s": round(wall, 2), "user_s": round(cpu1.ru_utime - cpu0.ru_utime, 2),
+            "system_s": round(cpu1.ru_stime - cpu0.ru_stime, 2), **split}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="demo", help="synthtown preset (both sides must know it)")
+    ap.add_argument("--workers", type=int, default=2, help="synthtown --workers")
+    ap.add_argument("--rounds", type=int, default=2, help="runs per side")
+    ap.add_argument("--before", default=BEFORE, help="git revision of the code to compare against")
+    ap.add_argument("--tmp", type=Path, default=None, help="folder for the towns (default: the system's)")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/town_time.json")
+    args = ap.parse_args()
+    if args.rounds < 1:
+        ap.error("--rounds must be at least 1")
+    rev = _git("rev-parse", args.before)
+    results: dict = {"before_commit": rev, "now_commit": _git("rev-parse", "HEAD"),
+                     "dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+                     "preset": args.preset, "workers": args.workers, "rounds": args.rounds,
+                     "python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
+                     "cpus": os.cpu_count(), "load_avg_at_start": os.getloadavg()}
+    try:
+        results["cpu"] = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    runs: dict[str, list[dict]] = {"before": [], "now": []}
+    with tempfile.TemporaryDirectory(prefix="town-time-", dir=args.tmp) as tmp:
+        tmp = Path(tmp)
+        src = tmp / "before-src"
+        src.mkdir()
+        _unpack(rev, src)
+        ref, identical, compared = None, True, 0
+        for r in range(args.rounds):
+            for side in (("before", "now") if r % 2 == 0 else ("now", "before")):
+                out = tmp / f"{side}-{r}"
+                res = _run_town(src if side == "before" else ROOT, out, args.preset, args.workers)
+                runs[side].append(res)
+                print(f"{side} round {r}: {res}", flush=True)
+                digest = _digest(out)
+                if ref is None:
+                    ref = digest
+                    keep = out
+                else:
+                    identical &= digest == ref
+                    compared += 1
+                    shutil.rmtree(out)
+        shutil.rmtree(keep)
+    results["runs"] = runs
+
+    def med(side: str, key: str) -> float:
+        return statistics.median(x[key] for x in runs[side] if key in x)
+
+    keys = [k for k in ("wall_s", "user_s", "system_s", "total_s", "world_s", "drives_s", "tiles_s")
+            if all(k in x for side in runs.values() for x in side)]
+    results["median"] = {side: {k: round(med(side, k), 2) for k in keys} for side in runs}
+    results["ratio_now_before_median"] = {k: round(med("now", k) / med("before", k), 3) for k in keys
+                                          if med("before", k) > 0}
+    results["cpu_s_median"] = {side: round(statistics.median(x["user_s"] + x["system_s"] for x in runs[side]), 1)
+                               for side in runs}
+    results["towns_compared"] = compared
+    results["identical"] = bool(identical)
+    results["load_avg_at_end"] = os.getloadavg()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2) + "\n")
+    print(json.dumps({k: results[k] for k in ("median", "ratio_now_before_median", "cpu_s_median", "identical")},
+                     indent=2))
+
+
+if __name__ == "__main__":
+    main()
