@@ -13,7 +13,7 @@ import numpy as np
 
 from .materials import MATERIAL_ID
 from .mesh import Scene
-from .shading import Lighting, lidar_reflectance, rows_matmul, shade, sky
+from .shading import Lighting, lidar_reflectance, row_dot, rows_matmul, shade, sky
 
 # camera axes (right, down, forward) expressed in the pose frame (forward, left, up)
 _CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -111,21 +111,23 @@ def scan_lidar(scene: Scene, velo_to_world: np.ndarray, rig: Rig, beams: int, co
     """A 360-degree scan [N, 4] float32 (x, y, z, reflectance) in the Velodyne frame.
 
     Range noise 2 cm; dropouts that grow at grazing incidence and on glass; no return past ``max_range``.
-    The beam directions are cached per rig and the kept returns gathered once by index; the float64
-    columns are cast into the float32 output as ``astype`` would.
+    The beam directions are cached per rig and the kept returns gathered once by index; the dropout test
+    is computed for the valid returns only (the others are never kept); the float64 columns are cast into
+    the float32 output as ``astype`` would.
     """
     d_sensor = _lidar_rays(tuple(rig.velo_fov_deg), beams, columns)
     dirs = rows_matmul(d_sensor, velo_to_world[:3, :3].T)
     hit = scene.cast(np.broadcast_to(velo_to_world[:3, 3], dirs.shape), dirs)
     t = hit["t"]
-    ok = (hit["prim"] >= 0) & (t < max_range) & (t > 1.0)
-    mat = scene.mesh.material[np.where(ok, hit["prim"], 0)]
-    cos = np.abs((hit["normal"] * dirs).sum(1))
+    valid = np.flatnonzero((hit["prim"] >= 0) & (t < max_range) & (t > 1.0))
+    mat = scene.mesh.material[hit["prim"][valid]]
+    cos = np.abs(row_dot(np.take(hit["normal"], valid, axis=0), np.take(dirs, valid, axis=0)))
     p_drop = 0.03 + 0.25 * (1 - cos) ** 3 + 0.6 * (mat == MATERIAL_ID["car_glass"])
-    ok &= rng.random(len(t)) >= p_drop
-    keep = np.flatnonzero(ok)
+    kept = rng.random(len(t))[valid] >= p_drop  # one draw per beam, returned or not, as always
+    keep = valid[kept]
+    mat, cos = mat[kept], cos[kept]
     rng_noisy = t[keep] + rng.normal(0.0, 0.02, len(keep))
-    refl = lidar_reflectance(mat[keep]) * (0.55 + 0.45 * cos[keep]) * (1 + rng.normal(0.0, 0.05, len(keep)))
+    refl = lidar_reflectance(mat) * (0.55 + 0.45 * cos) * (1 + rng.normal(0.0, 0.05, len(keep)))
     out = np.empty((len(keep), 4), np.float32)
     out[:, :3] = np.take(d_sensor, keep, axis=0) * rng_noisy[:, None]
     out[:, 3] = np.clip(refl, 0.0, 1.0)

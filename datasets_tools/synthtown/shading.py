@@ -57,6 +57,19 @@ def rows_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+def row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products [N] of ``a`` [N, 3] and ``b`` [N, 3], in float64.
+
+    ``(a * b).sum(1)`` without its [N, 3] product array and short-row reduction: the same three products
+    added in the same order, so the same values (a sum of zeros may carry the other sign of zero, which
+    neither the comparisons nor the ``abs`` that use it can see).
+    """
+    out = np.multiply(a[:, 0], b[:, 0], dtype=np.float64)
+    out += np.multiply(a[:, 1], b[:, 1], dtype=np.float64)
+    out += np.multiply(a[:, 2], b[:, 2], dtype=np.float64)
+    return out
+
+
 def _lattice(seed: int) -> np.ndarray:
     """Random values on a periodic 128^3 lattice (flattened float32), one per seed."""
     return np.random.default_rng([seed, 99]).random(_LATTICE**3, dtype=np.float32)
@@ -153,7 +166,7 @@ def albedo(scene: Scene, points: np.ndarray, prim: np.ndarray, seed: int) -> np.
 def shade(scene: Scene, points: np.ndarray, normals: np.ndarray, dirs: np.ndarray, prim: np.ndarray,
           light: Lighting, seed: int) -> np.ndarray:
     """Lit colour [N, 3] in [0, 1] of hits: albedo * (ambient + sun * cos * not-in-shadow)."""
-    n = normals * np.where((normals * dirs).sum(1) > 0, -1.0, 1.0)[:, None]  # face the viewer
+    n = normals * np.where(row_dot(normals, dirs) > 0, -1.0, 1.0)[:, None]  # face the viewer
     sun = light.sun_dir
     cos = np.clip(rows_matmul(n, sun), 0.0, None)
     lit = np.flatnonzero(cos > 0)
