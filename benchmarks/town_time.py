@@ -40,7 +40,8 @@ TOWN_LINE = re.compile(r"time: ([\d.]+) s \(world ([\d.]+) s, drives ([\d.]+) s,
 
 
 def _git(*args: str) -> str:
-    return subprocess.run(["git", "-C", str(ROOT), *args], check=True, capture_output=True, text=True).stdout.strip()
+    run = subprocess.run(["git", "-C", str(ROOT), *args], check=True, capture_output=True, text=True)
+    return run.stdout.strip()
 
 
 def _digest(root: Path) -> dict[str, str]:
@@ -58,8 +59,9 @@ def _run_town(cwd: Path, out: Path, preset: str, workers: int) -> dict:
     """One generation in a fresh interpreter: wall and CPU seconds, the CLI's stage split."""
     cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    run = subprocess.run([sys.executable, "-m", "datasets_tools", "synthtown", "--out", str(out), "--preset", preset,
-                          "--seed", "0", "--workers", str(workers), "--quiet"], cwd=cwd, capture_output=True, text=True)
+    cmd = [sys.executable, "-m", "datasets_tools", "synthtown", "--out", str(out), "--preset", preset,
+           "--seed", "0", "--workers", str(workers), "--quiet"]
+    run = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if run.returncode:
@@ -88,7 +90,8 @@ def main() -> None:
                      "python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
                      "cpus": os.cpu_count(), "load_avg_at_start": os.getloadavg()}
     try:
-        results["cpu"] = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
+        with open("/proc/cpuinfo") as f:
+            results["cpu"] = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
     except (OSError, StopIteration):
         pass
     runs: dict[str, list[dict]] = {"before": [], "now": []}
@@ -123,15 +126,15 @@ def main() -> None:
     results["median"] = {side: {k: round(med(side, k), 2) for k in keys} for side in runs}
     results["ratio_now_before_median"] = {k: round(med("now", k) / med("before", k), 3) for k in keys
                                           if med("before", k) > 0}
-    results["cpu_s_median"] = {side: round(statistics.median(x["user_s"] + x["system_s"] for x in runs[side]), 1)
-                               for side in runs}
+    results["cpu_s_median"] = {side: round(statistics.median(x["user_s"] + x["system_s"] for x in r), 1)
+                               for side, r in runs.items()}
     results["towns_compared"] = compared
     results["identical"] = bool(identical)
     results["load_avg_at_end"] = os.getloadavg()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")
-    print(json.dumps({k: results[k] for k in ("median", "ratio_now_before_median", "cpu_s_median", "identical")},
-                     indent=2))
+    shown = ("median", "ratio_now_before_median", "cpu_s_median", "identical")
+    print(json.dumps({k: results[k] for k in shown}, indent=2))
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import platform
 import shutil
@@ -274,7 +275,8 @@ def test_parent_tile_from_children_in_memory_or_on_disk(synthtown_tiny: Path, tm
                 (out / f"20/{c.x}").mkdir(parents=True, exist_ok=True)
                 shutil.copy(root / f"20/{c.x}/{c.y}.png", out / f"20/{c.x}/{c.y}.png")
         build_parent_tile(out, parent, handed)
-        assert (out / f"19/{parent.x}/{parent.y}.png").read_bytes() == (root / f"19/{parent.x}/{parent.y}.png").read_bytes()
+        rel = f"19/{parent.x}/{parent.y}.png"
+        assert (out / rel).read_bytes() == (root / rel).read_bytes()
     with pytest.raises(FileNotFoundError, match="child tile missing"):
         build_parent_tile(tmp_path / "empty", parent, dict(list(children.items())[:3]))
 
@@ -283,7 +285,8 @@ def test_hold_freed_memory_takes_on_glibc():
     """The renderers' allocator settings take on glibc (twice, as each pool worker calls it again) and are
     skipped elsewhere; in a child process, so the test run's own allocator is left alone."""
     code = "from agplace.common.memory import hold_freed_memory as h; print(h(), h())"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = run.stdout.split()
     glibc = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
     assert out == [str(glibc)] * 2
 
@@ -300,3 +303,28 @@ def test_cli_help_and_errors(tmp_path: Path, synthtown_tiny: Path):
     assert "--preset" in out and "tiny" in out and "KITTI-360" in out
     res = subprocess.run(env_cmd + ["--out", str(synthtown_tiny), "--seed", "3"], capture_output=True, text=True)
     assert res.returncode == 2 and str(synthtown_tiny) in res.stderr and "--force" in res.stderr
+
+
+class _Touch:
+    """A pool task writing its file; ``fail`` raises instead (module level, so a forked worker finds it)."""
+
+    def __init__(self, path: Path, fail: bool = False) -> None:
+        self.path, self.fail = path, fail
+
+    def __call__(self) -> None:
+        if self.fail:
+            raise OSError(f"{self.path}: no space left on device")
+        self.path.write_text("done")
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failing_task_stops_the_run_with_its_error(tmp_path: Path, workers: int):
+    """The task's own error reaches the caller, with or without a pool, and the tasks queued after it are
+    dropped rather than run to the end first."""
+    run_all = importlib.import_module("datasets_tools.synthtown.generate")._run_all
+    tasks = [_Touch(tmp_path / f"{k}.txt", fail=k == 3) for k in range(400)]
+    with pytest.raises(OSError, match="3.txt: no space left"):
+        for _ in run_all(tasks, workers):
+            pass
+    done = len(list(tmp_path.glob("*.txt")))
+    assert 3 <= done < 200

@@ -156,7 +156,7 @@ def _png_bytes_bgr(bgr: np.ndarray) -> bytes:
 # workers inherit them without pickling; tasks name a scene by key.
 _MESHES: dict[str, MeshArrays] = {}
 _SCENES: dict[str, Scene] = {}
-_FRAMES_PER_TASK = 4
+_FRAMES_PER_TASK = 4  # a pool task of ~0.2 s: few round trips, and the last tasks end close together
 
 
 def _scene(key: str) -> Scene:
@@ -191,7 +191,8 @@ class _FrameTask:
         for f in self.frames:
             rng = np.random.default_rng(list(f.rng_key))
             img = render_camera(scene, f.cam_pose, self.rig, self.lighting, self.seed, rng)
-            pts = scan_lidar(scene, f.velo_pose, self.rig, p.lidar_beams, p.lidar_columns, p.lidar_range_m, rng)
+            pts = scan_lidar(scene, f.velo_pose, self.rig, p.lidar_beams, p.lidar_columns, p.lidar_range_m,
+                             rng)
             atomic_write_bytes(f.files[0], _png_bytes(img))
             atomic_write_bytes(f.files[1], pts.tobytes())
             atomic_write_text(f.files[2], f.oxts)
@@ -250,7 +251,8 @@ def _call(task) -> None:
 
 def _run_all(tasks: list, workers: int):
     """Run each task (a callable) here or in a fork pool of ``workers`` processes, one task at a time per
-    worker; yields each task once it is done, in order."""
+    worker; yields each task once it is done, in order. A task's exception is raised here, and the tasks
+    not yet started are then dropped (what was written stays: a rerun resumes)."""
     if workers <= 1 or len(tasks) < 2:
         for t in tasks:
             t()
@@ -258,6 +260,7 @@ def _run_all(tasks: list, workers: int):
         return
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
                              initializer=hold_freed_memory) as pool:
+        # map's results cancel the tasks not yet started when a task fails or the caller stops
         yield from (t for t, _ in zip(tasks, pool.map(_call, tasks)))
 
 
@@ -371,8 +374,9 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
             if not all(f.is_file() for f in files):
                 todo.append(_Frame(local[k] @ rig.cam_to_pose, local[k] @ rig.velo_to_pose,
                                    (cfg.seed, 7, drive.index, k), format_oxts(packets[k]), files))
-        frame_tasks += [_FrameTask(seq, rig, drive.lighting, preset, cfg.seed, tuple(todo[i:i + _FRAMES_PER_TASK]))
-                        for i in range(0, len(todo), _FRAMES_PER_TASK)]
+        n = _FRAMES_PER_TASK
+        frame_tasks += [_FrameTask(seq, rig, drive.lighting, preset, cfg.seed, tuple(todo[i:i + n]))
+                        for i in range(0, len(todo), n)]
         atomic_write_text(out / poses_path(seq), format_poses(np.arange(len(local)), world_poses))
         for rel in (f"data_2d_raw/{seq}/image_00/timestamps.txt", f"data_3d_raw/{seq}/velodyne_points/timestamps.txt",
                     f"data_poses/{seq}/oxts/timestamps.txt"):
@@ -388,12 +392,13 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
     groups: dict[mercantile.Tile, list[mercantile.Tile]] = {}
     for t in tiles[zmax]:
         groups.setdefault(mercantile.parent(t) if zparent is not None else t, []).append(t)
-    tile_tasks = [_TileTask(style, out / "tiles" / style, tuple(children), key if zparent is not None else None,
-                            frame, (cx, cy), cfg.seed)
+    tile_tasks = [_TileTask(style, out / "tiles" / style, tuple(children),
+                            key if zparent is not None else None, frame, (cx, cy), cfg.seed)
                   for style in STYLES for key, children in groups.items()]
     tile_tasks = [t for t in tile_tasks if t.missing()]
-    bar_frames = tqdm(total=sum(len(t.frames) for t in frame_tasks),
-                      desc=f"frames ({sum(s['frames'] for s in sequences)})", disable=not progress, leave=False)
+    n_frames = sum(s["frames"] for s in sequences)
+    bar_frames = tqdm(total=sum(len(t.frames) for t in frame_tasks), desc=f"frames ({n_frames})",
+                      disable=not progress, leave=False)
     bar_tiles = tqdm(total=len(tile_tasks), desc=f"tiles z{zmax}" + (f" and z{zparent}" if zparent else ""),
                      disable=not progress, leave=False)
     t1 = time.perf_counter()
@@ -412,8 +417,8 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
     for z in lower_zoom_levels(tiles)[1 if zparent is not None else 0:]:  # each zoom from the one above
         parents = [_ParentTask(out / "tiles" / style, t) for style in STYLES for t in tiles[z]]
         parents = [p for p in parents if not local_tile_path(p.root, p.tile).is_file()]
-        for _ in tqdm(_run_all(parents, workers), total=len(parents), desc=f"tiles z{z}", disable=not progress,
-                      leave=False):
+        for _ in tqdm(_run_all(parents, workers), total=len(parents), desc=f"tiles z{z}",
+                      disable=not progress, leave=False):
             pass
     timings["tiles_s"] = time.perf_counter() - t1
     _SCENES.clear()

@@ -146,7 +146,7 @@ class MeshBuilder:
                           np.repeat(np.asarray(self._c, np.float32), n, axis=0), tangent)
 
 
-_QUAD = np.array([[0, 1, 2], [0, 2, 3]])  # a wall quad's two triangles over its corners (p z0, q z0, q z1, p z1)
+_QUAD = np.array([[0, 1, 2], [0, 2, 3]])  # a wall quad's two triangles over (p z0, q z0, q z1, p z1)
 _FOUR = np.array([4], np.uint32)  # earcut's ring ends for one 4-corner ring
 _NO_TANGENT = np.zeros(2, np.float32)
 

@@ -211,7 +211,8 @@ class _Footprints:
         x0, y0, x1, y1 = fp.bounds
         m = 0.5 + 1e-6
         b = self._bounds[:len(self.polygons)]
-        near = np.flatnonzero((b[:, 0] <= x1 + m) & (b[:, 2] >= x0 - m) & (b[:, 1] <= y1 + m) & (b[:, 3] >= y0 - m))
+        near = np.flatnonzero((b[:, 0] <= x1 + m) & (b[:, 2] >= x0 - m)
+                              & (b[:, 1] <= y1 + m) & (b[:, 3] >= y0 - m))
         if not len(near):
             return False
         grown = shapely.prepared.prep(fp.buffer(0.5))
