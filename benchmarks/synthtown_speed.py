@@ -30,7 +30,6 @@ Timings are wall clock on whatever machine runs it; ratios come from the same pr
 from __future__ import annotations
 
 import argparse
-import hashlib
 import importlib
 import json
 import os
@@ -38,8 +37,6 @@ import platform
 import statistics
 import subprocess
 import sys
-import tarfile
-import io
 import tempfile
 import time
 import types
@@ -64,6 +61,7 @@ now_aerial = importlib.import_module("datasets_tools.synthtown.aerial")
 from datasets_tools.synthtown.drive import AERIAL_LIGHTING, plan_drives  # noqa: E402
 from datasets_tools.synthtown.presets import PRESETS  # noqa: E402
 from datasets_tools.synthtown.world import generate_world, parked_cars  # noqa: E402
+from town_time import digest, unpack  # noqa: E402  (benchmarks/, this script's folder, is first on the path)
 
 BEFORE = "2f6deb45c365b2a2874f5b3a268b479500a94324"
 _CHANGED = ("mesh", "shading", "sensors", "aerial")  # in import order
@@ -196,11 +194,6 @@ def bench_tiles(before: dict, preset, seed: int, n_tiles: int, town: Path | None
     return res
 
 
-def _digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
-
-
 def bench_tiny_town(rev: str, rounds: int) -> dict:
     """Whole ``--preset tiny`` towns, before and now, each in a fresh interpreter (wall time of the
     command, imports included; the CLI's own stage times kept); every file of the towns compared."""
@@ -208,9 +201,7 @@ def bench_tiny_town(rev: str, rounds: int) -> dict:
         tmp = Path(tmp)
         src = tmp / "before-src"
         src.mkdir()
-        tar = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "datasets_tools", "agplace"], check=True,
-                             capture_output=True).stdout
-        tarfile.open(fileobj=io.BytesIO(tar)).extractall(src, filter="data")
+        unpack(rev, src)
         walls: dict[str, list[float]] = {"before": [], "now": []}
         stages: dict[str, list[str]] = {"before": [], "now": []}
         for r in range(rounds):
@@ -222,8 +213,8 @@ def bench_tiny_town(rev: str, rounds: int) -> dict:
                                      cwd=src if side == "before" else ROOT, capture_output=True, text=True)
                 walls[side].append(time.perf_counter() - t0)
                 stages[side] += [ln.strip() for ln in run.stdout.splitlines() if ln.strip().startswith("time:")]
-        ref = _digest(tmp / "before-0")
-        same = all(_digest(tmp / f"{s}-{r}") == ref for s in ("before", "now") for r in range(rounds))
+        ref = digest(tmp / "before-0")
+        same = all(digest(tmp / f"{s}-{r}") == ref for s in ("before", "now") for r in range(rounds))
         return {"rounds": rounds, "before_s": [round(w, 2) for w in walls["before"]],
                 "now_s": [round(w, 2) for w in walls["now"]], "cli_time_lines": stages,
                 "ratio_now_before_median": round(statistics.median(walls["now"]) / statistics.median(walls["before"]), 3),

@@ -23,7 +23,6 @@ import io
 import json
 import os
 import platform
-import re
 import resource
 import shutil
 import statistics
@@ -34,22 +33,20 @@ import tempfile
 import time
 from pathlib import Path
 
+from demo_time import _git, cpu_model, town_split  # benchmarks/ is this script's folder, first on the path
+
 ROOT = Path(__file__).resolve().parents[1]
 BEFORE = "2b114b7424ac8c622cf493bfbfbfb935d2df4f2e"  # main before the town's serial work and pools were cut
-TOWN_LINE = re.compile(r"time: ([\d.]+) s \(world ([\d.]+) s, drives ([\d.]+) s, tiles ([\d.]+) s\)")
 
 
-def _git(*args: str) -> str:
-    run = subprocess.run(["git", "-C", str(ROOT), *args], check=True, capture_output=True, text=True)
-    return run.stdout.strip()
-
-
-def _digest(root: Path) -> dict[str, str]:
+def digest(root: Path) -> dict[str, str]:
+    """Every file under ``root``: its relative path -> SHA-256 of its bytes."""
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def _unpack(rev: str, dest: Path) -> None:
+def unpack(rev: str, dest: Path) -> None:
+    """``datasets_tools`` and ``agplace`` as of ``rev`` into ``dest`` (``git archive``)."""
     tar = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "datasets_tools", "agplace"], check=True,
                          capture_output=True).stdout
     tarfile.open(fileobj=io.BytesIO(tar)).extractall(dest, filter="data")
@@ -66,8 +63,7 @@ def _run_town(cwd: Path, out: Path, preset: str, workers: int) -> dict:
     cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if run.returncode:
         sys.exit(f"synthtown in {cwd} exited with {run.returncode}:\n{run.stderr[-3000:]}")
-    m = TOWN_LINE.search(run.stdout)
-    split = dict(zip(("total_s", "world_s", "drives_s", "tiles_s"), map(float, m.groups()))) if m else {}
+    split = town_split(run.stdout) or {}
     return {"wall_s": round(wall, 2), "user_s": round(cpu1.ru_utime - cpu0.ru_utime, 2),
             "system_s": round(cpu1.ru_stime - cpu0.ru_stime, 2), **split}
 
@@ -87,19 +83,14 @@ def main() -> None:
     results: dict = {"before_commit": rev, "now_commit": _git("rev-parse", "HEAD"),
                      "dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
                      "preset": args.preset, "workers": args.workers, "rounds": args.rounds,
-                     "python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
-                     "cpus": os.cpu_count(), "load_avg_at_start": os.getloadavg()}
-    try:
-        with open("/proc/cpuinfo") as f:
-            results["cpu"] = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
+                     "python": platform.python_version(), "cpu": cpu_model(), "cpus": os.cpu_count(),
+                     "load_avg_at_start": os.getloadavg()}
     runs: dict[str, list[dict]] = {"before": [], "now": []}
     with tempfile.TemporaryDirectory(prefix="town-time-", dir=args.tmp) as tmp:
         tmp = Path(tmp)
         src = tmp / "before-src"
         src.mkdir()
-        _unpack(rev, src)
+        unpack(rev, src)
         ref, identical, compared = None, True, 0
         for r in range(args.rounds):
             for side in (("before", "now") if r % 2 == 0 else ("now", "before")):
@@ -107,12 +98,12 @@ def main() -> None:
                 res = _run_town(src if side == "before" else ROOT, out, args.preset, args.workers)
                 runs[side].append(res)
                 print(f"{side} round {r}: {res}", flush=True)
-                digest = _digest(out)
+                digest_now = digest(out)
                 if ref is None:
-                    ref = digest
+                    ref = digest_now
                     keep = out
                 else:
-                    identical &= digest == ref
+                    identical &= digest_now == ref
                     compared += 1
                     shutil.rmtree(out)
         shutil.rmtree(keep)

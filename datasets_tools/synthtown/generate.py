@@ -399,8 +399,8 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
     n_frames = sum(s["frames"] for s in sequences)
     bar_frames = tqdm(total=sum(len(t.frames) for t in frame_tasks), desc=f"frames ({n_frames})",
                       disable=not progress, leave=False)
-    bar_tiles = tqdm(total=len(tile_tasks), desc=f"tiles z{zmax}" + (f" and z{zparent}" if zparent else ""),
-                     disable=not progress, leave=False)
+    tiles_desc = f"tiles z{zmax}" + (f" and z{zparent}" if zparent is not None else "")
+    bar_tiles = tqdm(total=len(tile_tasks), desc=tiles_desc, disable=not progress, leave=False)
     t1 = time.perf_counter()
     frames_left = len(frame_tasks)
     for task in _run_all(frame_tasks + tile_tasks, workers):

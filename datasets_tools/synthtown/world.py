@@ -186,17 +186,35 @@ def _lot(origin, t, nrm, u0, u1, v0, v1) -> Polygon:
     return Polygon(corners)
 
 
+class _Rows:
+    """Rows of ``width`` floats appended one at a time into one array (its capacity doubled when full), so
+    a test against all of them does not rebuild an array from a list."""
+
+    def __init__(self, width: int) -> None:
+        self._a = np.empty((64, width))
+        self._n = 0
+
+    def append(self, row) -> None:
+        if self._n == len(self._a):
+            self._a = np.concatenate([self._a, np.empty_like(self._a)])
+        self._a[self._n] = row
+        self._n += 1
+
+    @property
+    def array(self) -> np.ndarray:
+        """The rows so far [n, width] (a view)."""
+        return self._a[:self._n]
+
+
 class _Footprints:
-    """The footprints placed so far and their bounding boxes [n, 4] (minx, miny, maxx, maxy)."""
+    """The footprints placed so far and their bounding boxes (minx, miny, maxx, maxy)."""
 
     def __init__(self) -> None:
         self.polygons: list[Polygon] = []
-        self._bounds = np.empty((64, 4))
+        self._bounds = _Rows(4)
 
     def append(self, fp: Polygon) -> None:
-        if len(self.polygons) == len(self._bounds):
-            self._bounds = np.concatenate([self._bounds, np.empty_like(self._bounds)])
-        self._bounds[len(self.polygons)] = fp.bounds
+        self._bounds.append(fp.bounds)
         self.polygons.append(fp)
 
     def near(self, fp: Polygon) -> bool:
@@ -210,7 +228,7 @@ class _Footprints:
             return False
         x0, y0, x1, y1 = fp.bounds
         m = 0.5 + 1e-6
-        b = self._bounds[:len(self.polygons)]
+        b = self._bounds.array
         near = np.flatnonzero((b[:, 0] <= x1 + m) & (b[:, 2] >= x0 - m)
                               & (b[:, 1] <= y1 + m) & (b[:, 3] >= y0 - m))
         if not len(near):
@@ -275,22 +293,15 @@ def _tree(rng: np.random.Generator, x: float, y: float) -> Tree:
     return Tree(float(x), float(y), float(rng.uniform(2.2, 3.4)), float(rng.uniform(1.8, 3.0)), green)
 
 
-class _Points:
-    """A growing set of 2-D points kept as one array, so a distance test does not rebuild it from a list."""
+class _Points(_Rows):
+    """A growing set of 2-D points."""
 
     def __init__(self) -> None:
-        self._xy = np.empty((64, 2))
-        self._n = 0
-
-    def append(self, p: np.ndarray) -> None:
-        if self._n == len(self._xy):
-            self._xy = np.concatenate([self._xy, np.empty_like(self._xy)])
-        self._xy[self._n] = p
-        self._n += 1
+        super().__init__(2)
 
     def distances(self, p: np.ndarray) -> np.ndarray:
         """Distances [K] from a point [2] to each of the K points (K may be 0)."""
-        d = p - self._xy[:self._n]
+        d = p - self.array
         return np.hypot(d[:, 0], d[:, 1])
 
 
