@@ -2,7 +2,8 @@
 
     python eval.py --config configs/synthtown.yaml --ckpt runs/synthtown/.../best.ckpt \
         [--split test] [--maptype satellite roadmap both] [--drop none image lidar] \
-        [--thresholds 5 10 25] [--database frames|grid] [--whiten [--whiten-dims D]] [--out DIR]
+        [--thresholds 5 10 25] [--database frames|grid [--grid-stride M]] [--rerank geometric [--rerank-k K]]
+        [--offset-curve 0 2.5 5 10] [--whiten [--whiten-dims D]] [--out DIR]
     python eval.py --baseline geometric --config configs/synthtown.yaml --data.root DIR [--split test] ...
     python eval.py --config CFG --ckpt CKPT --data.root DIR --protocol ground-ground \
         [--query-drives A,B] [--db-drives C,D]
@@ -16,6 +17,18 @@ of the database: the tiles at the split's own frames (``frames``, as in the pape
 the dataset was built with (``grid``, deployment style). Several map types and drops in one call share
 the descriptor extraction. A query is found at K when one of its top-K tiles lies within the threshold
 (25 m in the paper); queries without any database entry that close are left out and counted.
+
+Places off the tile's centre. ``--grid-stride M`` keeps the grid points of a lattice M metres apart (a whole
+multiple of the stride the grid was built with: a 12.5 m build gives the 12.5 m and the 25 m databases).
+``--rerank geometric`` re-ranks each model row's top ``--rerank-k`` tiles (default 10) by the geometric
+baseline's LiDAR-to-tile check with a shift search of half the grid stride (``--rerank-search``), which
+also says where in the tile the vehicle is: re-ranked rows (sensors ``+rr``) join the table, and every row
+reports its position error in metres (median and 90th percentile; a plain row takes its top-1 tile's
+centre as the position, a re-ranked one that centre plus the best shift; agplace.evaluation.rerank).
+``--offset-curve D ...`` (frames database) adds R@1 with each query's own tile cut D metres off the query's
+position, in a seeded random direction per query: how translation-tolerant the model is
+(offset_curve.png, metrics.json ``offset_curve``; offsets the stored tiles cannot hold are skipped and
+named; agplace.evaluation.offsets).
 
 ``--protocol ground-ground`` is the paper's Table 3 (the Oxford RobotCar benchmark): no aerial tile; each
 query drive's frames of the split are searched among each other database drive's frames, both described
@@ -75,6 +88,7 @@ from agplace.evaluation.request import (
     DATABASES,
     EMBEDDINGS,
     PROTOCOLS,
+    RERANKERS,
     SPLITS,
     EvalError,
     EvalRequest,
@@ -132,6 +146,20 @@ def parse_args(argv=None) -> EvalRequest:
     p.add_argument("--ks", nargs="+", type=int, default=[1, 5, 10], help="K of recall@K (default: 1 5 10)")
     p.add_argument("--database", default="frames", choices=DATABASES,
                    help="frames: tiles at the split's frames (paper); grid: the dataset's regular grid")
+    p.add_argument("--grid-stride", type=float, default=None, metavar="M",
+                   help="with --database grid: keep the grid points of a lattice M metres apart (a whole multiple of "
+                        "the built stride; default: the grid as built)")
+    p.add_argument("--rerank", choices=RERANKERS, default=None,
+                   help="geometric: re-rank the model's top --rerank-k tiles by the LiDAR-to-tile check, which also "
+                        "estimates the position (tile centre + best shift); adds re-ranked rows and the position "
+                        "error of every row (default: none)")
+    p.add_argument("--rerank-k", type=int, default=10, metavar="K", help="tiles re-ranked (default: %(default)s)")
+    p.add_argument("--rerank-search", type=float, default=None, metavar="M",
+                   help="re-ranking shift search, +- metres (default: half the grid stride on a grid, else "
+                        "--geo-search)")
+    p.add_argument("--offset-curve", nargs="+", type=float, default=[], metavar="M",
+                   help="recall against offset: R@1 with each query's own tile cut M metres off its position "
+                        "(frames database; e.g. 0 2.5 5 10; needs tiles larger than the crop)")
     p.add_argument("--protocol", default="aerial-ground", choices=PROTOCOLS,
                    help="aerial-ground: ground queries against aerial tiles (default); ground-ground: query drives "
                         "against database drives described by the ground model, AR@1 / AR@1%% over the pairs of "
@@ -194,7 +222,9 @@ def parse_args(argv=None) -> EvalRequest:
             embedding=args.embedding, embedding_seq=args.embedding_seq, progress=not args.quiet,
             geometric=geometric, geo_lidar_offset=args.geo_lidar_offset, protocol=args.protocol,
             query_drives=args.query_drives, db_drives=args.db_drives, whiten=args.whiten,
-            whiten_dims=args.whiten_dims, whiten_shrinkage=args.whiten_shrinkage)
+            whiten_dims=args.whiten_dims, whiten_shrinkage=args.whiten_shrinkage, grid_stride=args.grid_stride,
+            rerank=args.rerank, rerank_k=args.rerank_k, rerank_search=args.rerank_search,
+            offset_curve=args.offset_curve)
     except EvalError as e:
         p.error(str(e))
 

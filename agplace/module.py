@@ -370,8 +370,10 @@ class AGPlaceModule(pl.LightningModule):
         pool_xy = self._train_xy[uniq].to(xy.device)
         # the loss in float32 with autocast off (agplace.precision): the identity in a float32 run
         with autocast_off(self.device.type):
+            # a positive cut off its query's centre (data.train_offset) sits at the query's position + offset
+            pos_xy = xy + batch["offset"].to(xy) if "offset" in batch else None
             out = self.loss(float32_fields(LossBatch(g, xy, positive, negatives, neg_xy, pool=aerial[b:],
-                                                     pool_xy=pool_xy)))
+                                                     pool_xy=pool_xy, positive_xy=pos_xy)))
             if not isinstance(out, dict) or "loss" not in out:
                 raise TypeError(f"loss {type(self.loss).__name__} returned {type(out).__name__}; a loss returns "
                                 "{'loss': total, <term>: value, ...} (agplace.contract)")

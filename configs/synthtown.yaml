@@ -28,6 +28,9 @@
 #   - the learning rates decay to zero along a cosine over the run (model.cosine_schedule; the paper keeps
 #     them constant): the last steps settle instead of leaving the checkpoint to the noise of the last
 #     batches (seed 2: test R@1 76.7 -> 89.6);
+#   - the validation split holds the test split's kinds of places: each drive's training frames within 25 m of
+#     its validation stretch are left out (data.val_gap), so no validation place was just driven the same way
+#     (docs/training.md, "What the validation split holds");
 #   - random initialisation (weights: null in the model files): the paper configs start the image
 #     backbone and the aerial encoders from ImageNet (configs/base/paper.yaml), the demo needs no download.
 # The model itself is the paper's (configs/model/*.yaml), with 4 voxel input channels.
@@ -51,6 +54,7 @@ data:
   root: data/synthtown-demo-ag
   maptypes: [satellite, roadmap]
   val_ratio: 0.1
+  val_gap: 25.0
   image_short_side: 64
   camera_view: bev
   camera_height: 1.65

@@ -28,6 +28,9 @@ class AGDataModule(pl.LightningDataModule):
         root: the AG dataset folder (manifest.csv, meta.json).
         maptypes: map types to load (default: all of the dataset's).
         val_ratio: last fraction of each sequence's training frames used for validation.
+        val_gap: metres: the sequence's training frames within this distance of its validation frames are left
+            out of training, so that validation, like the test split, holds no place driven just before in the
+            same direction (:func:`agplace.data.manifest.carve_validation`; 0: none).
         image_short_side: query images are resized to this short side (AGPlace: 256).
         camera_view: what the image backbone is given of the camera: ``perspective`` (the image itself, the
             paper's) or ``bev``, the image projected onto the road plane into a raster with the tile's
@@ -49,6 +52,13 @@ class AGDataModule(pl.LightningDataModule):
         augment_symmetry: turn each training cloud and its tiles by a random symmetry of the square (the
             camera image mirrored left-right with the mirrors), and each mined negative tile by another
             (needs ``north_up``: the cloud must be in the tile's frame).
+        train_offset: the largest offset in metres, east and north, between a training query and the centre of
+            its positive tile (0: the tile centred on the query, the paper's pairs). Each positive is the
+            window of the tile whose centre lies a random offset from the query, uniform over the square of
+            +- train_offset (in whole output pixels, ``tile_crop / tile_resize`` tile pixels each): a database
+            tile is seldom centred on the vehicle (a grid point is up to half its stride away on each axis).
+            The tiles must hold the wider window: ``size_px`` >= tile_crop + 2 x the offset in tile pixels
+            (build with ``--size``; 512 px at zoom 20 hold +-12.5 m around a 256 px crop).
         cache_tiles: keep the transformed training tiles in memory (positives and mined negatives are read
             many times; about 2 x 3 x tile_resize^2 x 4 bytes per frame per process).
         batch_size: training queries per batch (AGPlace: 16); eval_batch_size for extraction.
@@ -58,12 +68,12 @@ class AGDataModule(pl.LightningDataModule):
             run before its first step, in one line.
     """
 
-    def __init__(self, root: str, maptypes: list[str] | None = None, val_ratio: float = 0.1,
+    def __init__(self, root: str, maptypes: list[str] | None = None, val_ratio: float = 0.1, val_gap: float = 0.0,
                  image_short_side: int = 256, camera_view: str = "perspective", camera_height: float | None = None,
                  camera_bev_range: float | None = None, tile_crop: int = 256, tile_resize: int | None = None,
                  max_range: float = 100.0, remove_ground: bool = False, north_up: bool = False,
                  crop_to_tile: bool = False, crop_margin: float = 0.0, grid_downsample: float | None = None,
-                 cache_tiles: bool = False, augment_symmetry: bool = False,
+                 cache_tiles: bool = False, augment_symmetry: bool = False, train_offset: float = 0.0,
                  batch_size: int = 16,
                  eval_batch_size: int = 32, num_workers: int = 2, source_root: str | None = None,
                  check_files: bool = True) -> None:
@@ -82,6 +92,8 @@ class AGDataModule(pl.LightningDataModule):
                              f"metres (synthtown: 1.65), got {camera_height}")
         if camera_bev_range is not None and not camera_bev_range > 0:
             raise ValueError(f"data.camera_bev_range must be positive (or null), got {camera_bev_range}")
+        if not train_offset >= 0:
+            raise ValueError(f"data.train_offset must be >= 0 metres, got {train_offset}")
         if tile_resize is not None and tile_resize < 1:
             raise ValueError(f"data.tile_resize must be >= 1 (or null), got {tile_resize}")
         self.save_hyperparameters()
@@ -96,7 +108,7 @@ class AGDataModule(pl.LightningDataModule):
         if self.dataset is not None:
             return
         hp = self.hparams
-        self.dataset = load_ag_dataset(self.root, hp.maptypes, hp.val_ratio, hp.source_root)
+        self.dataset = load_ag_dataset(self.root, hp.maptypes, hp.val_ratio, hp.source_root, hp.val_gap)
         if hp.check_files:
             check_dataset(self.root, hp.source_root, progress=sys.stderr.isatty())
         self.maptypes = self.dataset.maptypes
@@ -109,7 +121,7 @@ class AGDataModule(pl.LightningDataModule):
                                                  north_up=hp.north_up)
         self.frames = {s: self.dataset.split(s) for s in ("train", "val", "test")}
         self.train_tiles = TileDataset(self.frames["train"], self.maptypes, self.tile_tf, cache=hp.cache_tiles,
-                                       augment=hp.augment_symmetry)
+                                       augment=hp.augment_symmetry, margin=self.offset_margin())
         self.train_xy = AGDataset.xy(self.frames["train"])
 
     def footprint_half_width(self) -> float:
@@ -119,6 +131,30 @@ class AGDataModule(pl.LightningDataModule):
             raise DatasetError(f"{self.root / 'meta.json'}: no positive metres_per_pixel, which crop_to_tile and "
                                "camera_view bev need")
         return 0.5 * self.hparams.tile_crop * float(mpp)
+
+    def output_pixel_metres(self) -> float:
+        """Metres per pixel of a transformed tile (tile pixels x ``tile_crop / tile_resize``)."""
+        self.footprint_half_width()  # the same check of metres_per_pixel
+        out = self.hparams.tile_resize or self.hparams.tile_crop
+        return float(self.dataset.meta["metres_per_pixel"]) * self.hparams.tile_crop / out
+
+    def offset_margin(self) -> int:
+        """``train_offset`` in whole output pixels (0 without offsets); a DatasetError naming meta.json when
+        its tiles are too small to hold the widened window."""
+        hp = self.hparams
+        if not hp.train_offset:
+            return 0
+        margin = int(hp.train_offset / self.output_pixel_metres() + 1e-9)
+        need = hp.tile_crop + 2 * margin * self.tile_tf.scale
+        size = int(self.dataset.meta.get("size_px") or 0)
+        if self.tile_tf.scale * (hp.tile_resize or hp.tile_crop) != hp.tile_crop:
+            raise ValueError(f"data.train_offset needs data.tile_crop ({hp.tile_crop}) to be a whole multiple of "
+                             f"data.tile_resize ({hp.tile_resize})")
+        if size < need:
+            raise DatasetError(f"{self.root / 'meta.json'}: tiles of {size} px cannot hold data.train_offset "
+                               f"{hp.train_offset:g} m around a {hp.tile_crop} px crop (need {need} px: rebuild with "
+                               f"`datasets_tools build ... --size {need}` or lower the offset)")
+        return margin
 
     def ground(self, split: str) -> GroundDataset:
         return GroundDataset(self.frames[split], self.image_tf, self.point_tf)
@@ -137,7 +173,8 @@ class AGDataModule(pl.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         self._require("train")
-        ds = TrainPairDataset(self.ground("train"), self.train_tiles, augment=self.hparams.augment_symmetry)
+        ds = TrainPairDataset(self.ground("train"), self.train_tiles, augment=self.hparams.augment_symmetry,
+                              metres_per_output_pixel=self.output_pixel_metres() if self.train_tiles.margin else 0.0)
         return self._loader(ds, self.hparams.batch_size, shuffle=True, drop_last=len(ds) > self.hparams.batch_size)
 
     def _eval_loaders(self, split: str) -> list[DataLoader]:

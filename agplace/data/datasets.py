@@ -14,7 +14,7 @@ from torch.utils.data import Dataset
 from .ground_plane import GroundPlaneTransform
 from .io import SampleError, load_points, load_rgb
 from .manifest import Frame, GridTile
-from .transforms import ImageTransform, PointTransform, TileTransform
+from .transforms import ImageTransform, PointTransform, TileTransform, window
 
 
 def where(item: Frame | GridTile) -> str:
@@ -100,29 +100,55 @@ class TileDataset(Dataset):
 
     With ``cache``, each transformed tile is kept in memory after its first load (per process: every
     DataLoader worker holds its own copy): mined negatives are read again and again during training, and
-    a decoded 64 px tile is 48 KB where decoding the 320 px PNG costs milliseconds."""
+    a decoded 64 px tile is 48 KB where decoding the 320 px PNG costs milliseconds.
+
+    ``margin`` (output pixels, training): each tile is transformed ``margin`` pixels wider on every side
+    (:meth:`TileTransform.widened`, cached so) and :meth:`tiles` cuts the window at a given offset from it,
+    so a positive need not be centred on its query; offset 0 is the centre crop, pixel for pixel.
+    ``shifts`` (evaluation): one fixed (right, down) tile-pixel shift of the crop per item, the database of a
+    place that far off each tile's centre (:func:`agplace.evaluation.offsets`)."""
 
     def __init__(self, frames: list[Frame] | list[GridTile], maptypes: list[str], tile_tf: TileTransform,
-                 cache: bool = False, augment: bool = False) -> None:
+                 cache: bool = False, augment: bool = False, margin: int = 0,
+                 shifts: list[tuple[int, int]] | None = None) -> None:
+        if margin < 0:
+            raise ValueError(f"margin must be >= 0 output pixels, got {margin}")
+        if margin and tile_tf.scale * (tile_tf.resize or tile_tf.crop) != tile_tf.crop:
+            raise ValueError(f"offset windows need the tile crop ({tile_tf.crop}) to be a whole multiple of its "
+                             f"resize ({tile_tf.resize})")
+        if shifts is not None and len(shifts) != len(frames):
+            raise ValueError(f"{len(shifts)} shifts for {len(frames)} tiles")
         self.frames = frames
         self.maptypes = list(maptypes)
         self.tile_tf = tile_tf
         self.augment = augment
+        self.margin = int(margin)
+        self.shifts = shifts
+        self._load_tf = tile_tf.widened(self.margin) if self.margin else tile_tf
         self._cache: dict[int, dict[str, torch.Tensor]] | None = {} if cache else None
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def tiles(self, i: int, symmetry: int | None = None) -> dict[str, torch.Tensor]:
-        """The tiles of item ``i`` {maptype: [3, h, w]}; with ``augment`` (training), under a random square
-        symmetry (the same for every map type) unless ``symmetry`` names one (0: as they are)."""
+    def _transformed(self, i: int) -> dict[str, torch.Tensor]:
         if self._cache is not None and i in self._cache:
-            out = self._cache[i]
-        else:
-            item = self.frames[i]
-            out = _loading(item, lambda: {m: self.tile_tf(load_rgb(item.tiles[m])) for m in self.maptypes})
-            if self._cache is not None:
-                self._cache[i] = out
+            return self._cache[i]
+        item = self.frames[i]
+        shift = self.shifts[i] if self.shifts is not None else (0, 0)
+        out = _loading(item, lambda: {m: self._load_tf(load_rgb(item.tiles[m]), shift) for m in self.maptypes})
+        if self._cache is not None:
+            self._cache[i] = out
+        return out
+
+    def tiles(self, i: int, symmetry: int | None = None, offset: tuple[int, int] = (0, 0)) -> dict[str, torch.Tensor]:
+        """The tiles of item ``i`` {maptype: [3, h, w]}; with ``augment`` (training), under a random square
+        symmetry (the same for every map type) unless ``symmetry`` names one (0: as they are). ``offset``:
+        the window's centre (right, down) output pixels off the tile's centre, within ``margin``."""
+        out = self._transformed(i)
+        if self.margin:
+            out = {m: window(t, self.margin, *offset) for m, t in out.items()}
+        elif offset != (0, 0):
+            raise ValueError(f"tile offset {offset} without a margin (TileDataset(margin=...))")
         return self.turn(out, symmetry)
 
     def turn(self, tiles: dict[str, torch.Tensor], symmetry: int | None = None) -> dict[str, torch.Tensor]:
@@ -137,21 +163,32 @@ class TileDataset(Dataset):
 
 
 class TrainPairDataset(Dataset):
-    """A training query with its positive: the tiles centred on the query's own GNSS position.
+    """A training query with its positive: the tiles around the query's own GNSS position.
 
     With ``augment`` (north-up clouds only), the cloud and its tiles are turned by one random symmetry of
     the square (a quarter turn and/or a mirror): the same street layout seen in another orientation is a
     new place with the same correspondence, so the model must learn to match geometry rather than to
     remember the training streets. The camera image goes with them (:func:`dihedral_image`): mirrored for
     the mirrors, as it is for the quarter turns, so that it is still the image of the world the cloud and
-    the tile show."""
+    the tile show.
 
-    def __init__(self, ground: GroundDataset, tiles: TileDataset, augment: bool = False) -> None:
+    When the tiles have a margin (:class:`TileDataset`, ``data.train_offset``), the positive is the window
+    whose centre lies a random offset from the query, uniform over the square of +-margin output pixels
+    (east and south; drawn before the symmetry, which then turns tile and offset alike): a database tile is
+    seldom centred on the place a deployed vehicle is at (a grid point is up to half the stride away on
+    each axis), and a model trained on centred pairs only does not recognise the others. ``offset`` of the
+    item holds the draw in metres (east, north) for the loss's and the tests' use."""
+
+    def __init__(self, ground: GroundDataset, tiles: TileDataset, augment: bool = False,
+                 metres_per_output_pixel: float = 0.0) -> None:
         if ground.frames is not tiles.frames and ground.frames != tiles.frames:
             raise ValueError("ground and tile datasets must cover the same frames")
+        if tiles.margin and not metres_per_output_pixel > 0:
+            raise ValueError("offset positives need metres_per_output_pixel > 0")
         self.ground = ground
         self.tiles = tiles
         self.augment = augment
+        self.metres_per_output_pixel = metres_per_output_pixel
 
     def __len__(self) -> int:
         return len(self.ground)
@@ -159,7 +196,14 @@ class TrainPairDataset(Dataset):
     def __getitem__(self, i: int) -> dict:
         item = self.ground[i]
         k = int(torch.randint(N_DIHEDRAL, ())) if self.augment else 0
-        item["tiles"] = self.tiles.tiles(i, symmetry=k)
+        m = self.tiles.margin
+        if m:
+            dx, dy = (int(v) for v in torch.randint(-m, m + 1, (2,)))
+            item["tiles"] = self.tiles.tiles(i, symmetry=k, offset=(dx, dy))
+            east, north = dx * self.metres_per_output_pixel, -dy * self.metres_per_output_pixel
+            item["offset"] = dihedral_points(torch.tensor([[east, north]], dtype=torch.float64), k)[0]
+        else:
+            item["tiles"] = self.tiles.tiles(i, symmetry=k)
         if k:
             item["points"] = dihedral_points(item["points"], k)
             item["image"] = dihedral_image(item["image"], k, self.ground.image_tf.bird_eye)
@@ -175,6 +219,8 @@ def collate(batch: list[dict]) -> dict:
             raise ValueError(f"images of different sizes in one batch {sorted(shapes)}: resize them to one size")
         out["image"] = torch.stack([b["image"] for b in batch])
         out["points"] = [b["points"] for b in batch]
+    if "offset" in batch[0]:
+        out["offset"] = torch.stack([b["offset"] for b in batch])
     if "tiles" in batch[0]:
         out["tiles"] = {m: torch.stack([b["tiles"][m] for b in batch]) for m in batch[0]["tiles"]}
     return out

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from agplace.common.camera import check_image_format
 from agplace.common.lidar import parse_format
@@ -76,26 +77,44 @@ class AGDataset:
         return np.array([f.xy for f in frames], dtype=np.float64).reshape(-1, 2)
 
 
-def carve_validation(frames: list[Frame], val_ratio: float) -> list[Frame]:
-    """Relabel, per sequence, the last ``val_ratio`` of the training frames (in frame order) as ``val``."""
+GAP = "gap"
+"""The split of training frames left out beside the validation stretch (:func:`carve_validation` ``gap``)."""
+
+
+def carve_validation(frames: list[Frame], val_ratio: float, gap: float = 0.0) -> list[Frame]:
+    """Relabel, per sequence, the last ``val_ratio`` of the training frames (in frame order) as ``val``.
+
+    ``gap`` (metres): the sequence's other training frames within that distance of one of its validation
+    frames are left out (split ``gap``, in no loader), so that no validation place was driven just before in
+    the same direction. The test split (the end of each drive) borders validation frames, not training ones:
+    without the gap the first ~25 m of each validation stretch are places the training frames next to them
+    saw from the same direction, a kind of place the test split does not hold (docs/training.md, "What the
+    validation split holds"). Other sequences' frames stay: their revisits are in the test split too."""
     if not 0.0 <= val_ratio < 1.0:
         raise ValueError(f"val_ratio must lie in [0, 1), got {val_ratio}")
+    if not gap >= 0.0:
+        raise ValueError(f"the validation gap must be >= 0 metres, got {gap}")
     by_seq: dict[str, list[Frame]] = {}
     for f in frames:
         if f.split == "train":
             by_seq.setdefault(f.seq, []).append(f)
-    to_val = set()
+    to_val, to_gap = set(), set()
     for fs in by_seq.values():
         fs.sort(key=lambda f: f.frame)
         n_val = int(math.ceil(len(fs) * val_ratio)) if val_ratio > 0 else 0
-        to_val.update((f.seq, f.frame) for f in fs[len(fs) - n_val:])
-    return [dataclasses.replace(f, split="val") if (f.seq, f.frame) in to_val else f for f in frames]
+        val, train = fs[len(fs) - n_val:], fs[:len(fs) - n_val]
+        to_val.update((f.seq, f.frame) for f in val)
+        if gap > 0 and val and train:
+            dist = cKDTree(np.array([f.xy for f in val])).query(np.array([f.xy for f in train]))[0]
+            to_gap.update((f.seq, f.frame) for f, d in zip(train, dist) if d <= gap)
+    return [dataclasses.replace(f, split="val") if (f.seq, f.frame) in to_val
+            else dataclasses.replace(f, split=GAP) if (f.seq, f.frame) in to_gap else f for f in frames]
 
 
 def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_ratio: float = 0.1,
-                    source_root: Path | str | None = None) -> AGDataset:
+                    source_root: Path | str | None = None, val_gap: float = 0.0) -> AGDataset:
     """Read ``root``'s meta.json and manifest.csv; raw paths resolve against meta's source root (or
-    ``source_root`` when the raw data has moved)."""
+    ``source_root`` when the raw data has moved); the validation split as :func:`carve_validation` makes it."""
     root = Path(root)
     meta_path, man_path = root / "meta.json", root / "manifest.csv"
     try:
@@ -159,7 +178,7 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
         offsets = zone_offsets(frame_zones, lat, lon, man_path)
         frames = [dataclasses.replace(f, xy=(f.xy[0] + offsets[z], f.xy[1])) for f, z in zip(frames, frame_zones)]
     meta = dict(meta, maptypes=maptypes)
-    return AGDataset(root, meta, carve_validation(frames, val_ratio), src)
+    return AGDataset(root, meta, carve_validation(frames, val_ratio, val_gap), src)
 
 
 def zone_offsets(zones: list[str], lat: list[float], lon: list[float], where: Path | str) -> dict[str, float]:
@@ -205,7 +224,9 @@ class GridTile:
 
 
 def load_grid(dataset: AGDataset) -> list[GridTile]:
-    """The grid database of ``dataset`` (meta.json ``grid``), for its selected map types.
+    """The grid database of ``dataset`` (meta.json ``grid``), for its selected map types: the points that have
+    a tile of each (a point whose tile the build could not fetch, e.g. past the edge of a local pyramid, has an
+    empty tile column and is left out).
 
     Raises :class:`DatasetError` naming the file when the dataset was built without ``--grid`` or the grid
     file lacks a map type's column."""
@@ -230,8 +251,10 @@ def load_grid(dataset: AGDataset) -> list[GridTile]:
                 xy = (float(r["utm_e"]), float(r["utm_n"]))
             except ValueError as e:
                 raise DatasetError(f"{path}:{line}: bad number ({e})") from None
+            if any(not (r[aerial_column(m)] or "").strip() for m in dataset.maptypes):
+                continue  # the build could not fetch this point's tile (its report lists it): not in the database
             tiles = {m: dataset.root / r[aerial_column(m)] for m in dataset.maptypes}
             out.append(GridTile(r["id"], xy, tiles, line))
     if not out:
-        raise DatasetError(f"{path}: no grid points")
+        raise DatasetError(f"{path}: no grid points with tiles of every map type {dataset.maptypes}")
     return out

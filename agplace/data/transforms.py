@@ -41,20 +41,50 @@ class ImageTransform:
 
 @dataclass(frozen=True)
 class TileTransform:
-    """Centre crop ``crop`` pixels (AGPlace: 256 of 320), optionally resize to ``resize``."""
+    """Crop ``crop`` pixels around the tile's centre (AGPlace: 256 of 320), optionally resize to ``resize``.
+
+    ``shift`` moves the crop's centre by (right, down) tile pixels: the tile as a database would hold it
+    for a place that far from the tile's centre (a grid tile off the query's position), for training
+    positives that are not centred on the query and for the recall-against-offset curve."""
 
     crop: int = 256
     resize: int | None = None
 
-    def __call__(self, img: np.ndarray) -> torch.Tensor:
+    @property
+    def scale(self) -> int:
+        """Tile pixels per output pixel when it is a whole number (256 -> 64: 4), else 1 (no wide windows)."""
+        out = self.resize or self.crop
+        return self.crop // out if self.crop % out == 0 else 1
+
+    def __call__(self, img: np.ndarray, shift: tuple[int, int] = (0, 0)) -> torch.Tensor:
+        """img [H, W, 3] uint8 -> [3, out, out]; ``shift`` (right, down) tile pixels off the centre."""
         h, w = img.shape[:2]
         if self.crop > min(h, w):
             raise ValueError(f"tile {w}x{h} is smaller than the crop {self.crop}")
-        y0, x0 = (h - self.crop) // 2, (w - self.crop) // 2
+        y0, x0 = (h - self.crop) // 2 + int(shift[1]), (w - self.crop) // 2 + int(shift[0])
+        if not (0 <= y0 <= h - self.crop and 0 <= x0 <= w - self.crop):
+            raise ValueError(f"tile {w}x{h}: a {self.crop} px crop shifted by {tuple(shift)} px leaves the tile")
         img = img[y0:y0 + self.crop, x0:x0 + self.crop]
         if self.resize and self.resize != self.crop:
             img = cv2.resize(img, (self.resize, self.resize), interpolation=cv2.INTER_AREA)
         return to_tensor(img)
+
+    def widened(self, margin: int) -> TileTransform:
+        """The transform of a window ``margin`` output pixels wider on every side, at the same scale: its
+        output [3, out + 2 margin, out + 2 margin] holds, at every whole-pixel offset within the margin, the
+        output this transform gives for a tile shifted by ``scale`` x that offset (the same pixels: the
+        resize is a box average over ``scale`` x ``scale`` blocks that line up, see :func:`window`)."""
+        f = self.scale
+        return TileTransform(self.crop + 2 * f * margin, (self.resize or self.crop) + 2 * margin)
+
+
+def window(wide: torch.Tensor, margin: int, dx: int, dy: int) -> torch.Tensor:
+    """The [C, out, out] window of a widened tile [C, out + 2 margin, ...] whose centre is (dx right, dy
+    down) output pixels off the middle; |dx|, |dy| <= margin."""
+    if max(abs(dx), abs(dy)) > margin:
+        raise ValueError(f"window offset ({dx}, {dy}) exceeds the margin {margin}")
+    out = wide.shape[-1] - 2 * margin
+    return wide[..., margin + dy:margin + dy + out, margin + dx:margin + dx + out]
 
 
 _DENSE_CELLS = 1 << 21

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from agplace.data import AGDataModule, load_grid
@@ -87,13 +88,35 @@ def load_data(req: EvalRequest) -> AGDataModule:
 
 
 def database_items(req: EvalRequest, dm: AGDataModule, queries: list) -> list:
-    """The database: the split's own frames (``frames``) or the dataset's grid (``grid``)."""
+    """The database: the split's own frames (``frames``) or the dataset's grid (``grid``), subsampled to
+    ``req.grid_stride`` when given."""
     if req.database != "grid":
         return queries
     try:
-        return load_grid(dm.dataset)
+        grid = load_grid(dm.dataset)
     except ValueError as e:
         raise EvalError(str(e)) from None
+    if req.grid_stride is None:
+        return grid
+    try:
+        return subsample_grid(grid, float(dm.dataset.meta["grid"]["stride_m"]), req.grid_stride)
+    except ValueError as e:
+        raise EvalError(f"{dm.dataset.root / 'meta.json'}: {e}") from None
+
+
+def subsample_grid(points: list, built: float, stride: float) -> list:
+    """The grid points of a lattice ``stride`` metres apart among ``points`` built ``built`` metres apart
+    (row-major from the north-west corner, :func:`datasets_tools.build.make_grid`): every k-th row and
+    column counted from that corner, k = stride / built, which must be a whole number."""
+    k = stride / built
+    if abs(k - round(k)) > 1e-6 or round(k) < 1:
+        raise ValueError(f"--grid-stride {stride:g} m is not a whole multiple of the grid's stride {built:g} m")
+    k = int(round(k))
+    xy = np.array([p.xy for p in points], np.float64)
+    col = np.rint((xy[:, 0] - xy[:, 0].min()) / built).astype(np.int64)
+    row = np.rint((xy[:, 1].max() - xy[:, 1]) / built).astype(np.int64)
+    keep = (col % k == 0) & (row % k == 0)
+    return [p for p, ok in zip(points, keep) if ok]
 
 
 def split_queries(req: EvalRequest, dm: AGDataModule) -> list:

@@ -153,7 +153,7 @@ def recall_table(query_desc, db_desc, query_xy, db_xy, ks=(1, 5, 10), thresholds
         raise ValueError(f"descriptors must be [Nq, C] and [Nd, C], got {q.shape} and {d.shape}")
     if len(d) == 0:
         q_xy, d_xy = as_xy(query_xy, "query_xy"), as_xy(db_xy, "db_xy")
-        return _table_from_ranking(np.zeros((len(q), 0), np.int64), q_xy, d_xy, ks, thresholds, backend, index)
+        return recall_table_from_ranking(np.zeros((len(q), 0), np.int64), q_xy, d_xy, ks, thresholds, backend, index)
     return recall_table_from_index(q, DescriptorIndex(d, index, backend), query_xy, db_xy, ks, thresholds)
 
 
@@ -170,7 +170,7 @@ def recall_table_from_index(query_desc, db_index: DescriptorIndex, query_xy, db_
     _check_counts(query_desc, range(len(db_index)), query_xy, db_xy)
     q_xy, d_xy = as_xy(query_xy, "query_xy"), as_xy(db_xy, "db_xy")
     _, idx = db_index.search(query_desc, max(max(ks), _one_percent_k(len(d_xy))))
-    return _table_from_ranking(idx, q_xy, d_xy, ks, thresholds, db_index.backend, db_index.requested)
+    return recall_table_from_ranking(idx, q_xy, d_xy, ks, thresholds, db_index.backend, db_index.requested)
 
 
 def recall_table_from_scores(scores, query_xy, db_xy, ks=(1, 5, 10), thresholds=(25.0,)) -> RecallTable:
@@ -189,7 +189,7 @@ def recall_table_from_scores(scores, query_xy, db_xy, ks=(1, 5, 10), thresholds=
     depth = min(max(max(ks), _one_percent_k(len(d_xy))), len(d_xy))
     key = np.where(np.isnan(s), np.inf, -s)  # ascending key: best first, NaN last
     idx = np.argsort(key, axis=1, kind="stable")[:, :depth].astype(np.int64)
-    return _table_from_ranking(idx, q_xy, d_xy, ks, thresholds, "scores", "precomputed")
+    return recall_table_from_ranking(idx, q_xy, d_xy, ks, thresholds, "scores", "precomputed")
 
 
 def _check_thresholds(thresholds) -> tuple[float, ...]:
@@ -199,7 +199,7 @@ def _check_thresholds(thresholds) -> tuple[float, ...]:
     return thresholds
 
 
-def _table_from_ranking(idx: np.ndarray, q_xy: np.ndarray, d_xy: np.ndarray, ks: tuple[int, ...],
+def recall_table_from_ranking(idx: np.ndarray, q_xy: np.ndarray, d_xy: np.ndarray, ks: tuple[int, ...],
                         thresholds: tuple[float, ...], backend: str, index: str) -> RecallTable:
     """The :class:`RecallTable` of a ranking: idx [Nq, depth] database indices, best first (-1 = missing)."""
     n_q, n_db = len(q_xy), len(d_xy)

@@ -47,6 +47,19 @@ def recall_curve(path: Path, curves: dict[str, np.ndarray], threshold: float, ti
     _save(fig, path)
 
 
+def offset_curve_plot(path: Path, curve: dict, title: str) -> None:
+    """R@1 against the query-to-tile offset (:mod:`agplace.evaluation.offsets`): how translation-tolerant a
+    model is."""
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    ax.plot(curve["offsets_m"], curve["R@1"], marker="o", lw=1.5)
+    ax.set_xlabel("offset of the tile's centre from the query (m)")
+    ax.set_ylabel(f"R@1 (%), positives within {curve['threshold_m']:g} m")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    _save(fig, path)
+
+
 def _bev(ax, cloud: Path | None, extent: float = 40.0, lidar_format: str = "") -> None:
     """LiDAR bird's-eye view in the sensor frame (x forward = up), coloured by height."""
     ax.set_facecolor("black")

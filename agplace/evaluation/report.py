@@ -15,6 +15,10 @@ import numpy as np
 from agplace.common.files import atomic_write_text
 from agplace.contract import reads_sensors
 
+RERANKED = "rerank-geometric"
+"""The ``method`` of a row re-ranked by the geometric check (:mod:`agplace.evaluation.rerank`)."""
+RERANK_SUFFIX = "+rr"
+"""What the text table's sensors column adds for a re-ranked row."""
 SENSORS = {"none": "camera+LiDAR", "image": "camera failing", "lidar": "LiDAR failing"}  # --drop -> label
 
 
@@ -90,7 +94,8 @@ def recall_table_text(rows: Sequence[dict], ks: Sequence[int], threshold: float,
     lines = [f"{title} (positives within {threshold:g} m)", head, "-" * len(head)]
     for r in rows:
         t = r["thresholds"][key]
-        lines.append(f"{r['maptype']:<10} {SENSORS.get(r['drop'], r['drop']):<14}"
+        sensors = SENSORS.get(r["drop"], r["drop"]) + (RERANK_SUFFIX if r.get("method") == RERANKED else "")
+        lines.append(f"{r['maptype']:<10} {sensors:<14}"
                      + "".join(f" {_fmt(t['recall'][int(k)])}" for k in ks) + f" {_fmt(t['R@1%'])} {t['queries']:>5}")
     return "\n".join(lines)
 

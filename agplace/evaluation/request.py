@@ -22,6 +22,7 @@ SPLITS = ("test", "val", "train")
 DATABASES = ("frames", "grid")
 PROTOCOLS = ("aerial-ground", "ground-ground")
 BASELINES = ("geometric",)
+RERANKERS = ("geometric",)
 EMBEDDINGS = ("tsne", "pca")
 BACKENDS = ("auto", "faiss", "torch")
 OVERRIDE_PREFIXES = ("--data.", "--model.", "--seed_everything")
@@ -80,6 +81,18 @@ class EvalRequest:
             matching pairs, one per map-type label, applied to the queries and the database.
         whiten_dims: keep this many whitened dimensions (None: all).
         whiten_shrinkage: the whitening's shrinkage (a fraction of the mean within-place eigenvalue).
+        grid_stride: with ``database="grid"``, keep every grid point of a lattice this many metres apart (a
+            whole multiple of the stride the grid was built with, anchored at its north-west corner; None:
+            the grid as built), so one build at 12.5 m gives the 12.5 m and 25 m databases.
+        rerank: ``"geometric"`` re-ranks each model row's top ``rerank_k`` tiles by the geometric check and
+            estimates the position (:mod:`agplace.evaluation.rerank`): extra rows, and the position error of
+            every row.
+        rerank_k: how many of the model's top tiles are re-ranked.
+        rerank_search: the re-ranking's shift search, +- metres (None: half the grid stride for a grid
+            database, else the geometric parameters' ``search_m``).
+        offset_curve: query-to-tile offsets in metres for the recall-against-offset curve (frames database:
+            each query's own tile cut that far off its position, in a seeded random direction;
+            :mod:`agplace.evaluation.offsets`); empty: no curve.
     """
 
     config: list[str]
@@ -112,6 +125,11 @@ class EvalRequest:
     whiten: bool = False
     whiten_dims: int | None = None
     whiten_shrinkage: float = DEFAULT_SHRINKAGE
+    grid_stride: float | None = None
+    rerank: str | None = None
+    rerank_k: int = 10
+    rerank_search: float | None = None
+    offset_curve: list[float] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.config = [str(c) for c in ([self.config] if isinstance(self.config, (str, Path)) else self.config)]
@@ -161,6 +179,7 @@ class EvalRequest:
         elif self.query_drives is not None or self.db_drives is not None:
             raise EvalError("--query-drives / --db-drives belong to --protocol ground-ground")
         self._check_whitening()
+        self._check_localisation()
         bad = [a for a in self.overrides if a.startswith("-") and not a.startswith(OVERRIDE_PREFIXES)
                and not _number(a)]
         if bad:
@@ -181,6 +200,28 @@ class EvalRequest:
         if self.protocol != "aerial-ground":
             raise EvalError(f"--whiten: the learned whitening is fitted on ground-aerial pairs, not for --protocol "
                             f"{self.protocol}")
+
+    def _check_localisation(self) -> None:
+        if self.grid_stride is not None:
+            if self.database != "grid":
+                raise EvalError("--grid-stride subsamples the grid database: it needs --database grid")
+            if not self.grid_stride > 0:
+                raise EvalError(f"--grid-stride must be a positive number of metres, got {self.grid_stride}")
+        if self.rerank is not None:
+            _choice("--rerank", self.rerank, RERANKERS)
+            if self.ckpt is None or self.protocol != "aerial-ground":
+                raise EvalError("--rerank re-ranks a model's aerial retrieval: it needs --ckpt (aerial-ground)")
+        if self.rerank_k < 1:
+            raise EvalError(f"--rerank-k must be >= 1, got {self.rerank_k}")
+        if self.rerank_search is not None and not self.rerank_search >= 0:
+            raise EvalError(f"--rerank-search must be >= 0 metres, got {self.rerank_search}")
+        self.offset_curve = sorted({float(d) for d in self.offset_curve})
+        if self.offset_curve:
+            if any(not d >= 0 for d in self.offset_curve):
+                raise EvalError(f"--offset-curve takes offsets >= 0 metres, got {self.offset_curve}")
+            if self.ckpt is None or self.protocol != "aerial-ground" or self.database != "frames" or self.whiten:
+                raise EvalError("--offset-curve cuts each query's own tile off its position: it needs --ckpt and "
+                                "--database frames (without --whiten)")
 
     @property
     def symmetries(self) -> tuple[int, ...]:

@@ -13,6 +13,7 @@ and ground_descriptors.npz. Every file is written atomically. ``eval.py`` is the
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import time
 from collections.abc import Callable
@@ -22,21 +23,23 @@ from pathlib import Path
 import numpy as np
 from torch.utils.data import DataLoader
 
-from agplace.baselines.geometric import maptype_sets
+from agplace.baselines.geometric import grid_for, maptype_sets
 from agplace.data import GroundDataset, TileDataset, collate
 from agplace.common.files import atomic_write_bytes, atomic_write_text
 from agplace.contract import ground_inputs
 
-from .baseline import check_baseline_drops, geometric_rows, table_rows
+from .baseline import check_baseline_drops, geometric_rows, lidar_offset, table_rows
 from . import ground_ground as gg
 from . import whiten_eval
 from .extract import aerial_descriptors, fuse_aerial, ground_descriptors_by_drop
 from .loading import database_items, load_data, load_model, model_maptype_sets, split_queries
 from .metrics import average_recall_over_pairs, recall_table_from_index
-from .plots import embed_2d, embedding_plot, recall_curve, retrieval_examples
+from .offsets import curve_line, offset_curve
+from .plots import embed_2d, embedding_plot, offset_curve_plot, recall_curve, retrieval_examples
 from .report import (SENSORS, environment, git_state, recall_table_text, sensors_note, write_json,
                      write_per_query_csv)
 from .request import EvalError, EvalRequest
+from .rerank import centre_position_error, position_lines, rerank_search_m, reranked_rows
 from .retrieval import DescriptorIndex
 from .rows import Protocol
 
@@ -83,10 +86,11 @@ def default_out(req: EvalRequest, dataset_root: Path) -> Path:
     return req.reports_root / f"{run}-{req.ckpt.stem}" / leaf
 
 
-def _model_selection(ckpt_info: dict, val_ratio: float) -> dict:
+def _model_selection(ckpt_info: dict, val_ratio: float, val_gap: float = 0.0) -> dict:
     """How the checkpoint was chosen (ModelCheckpoint's monitor and best score): agplace selects on a
     validation split carved from the training frames, never on the test split."""
-    out = {"val_ratio": val_ratio, "split_used": "val (last fraction of each drive's training frames)"}
+    out = {"val_ratio": val_ratio, "val_gap_m": val_gap,
+           "split_used": "val (last fraction of each drive's training frames)"}
     for state in (ckpt_info.get("callbacks") or {}).values():
         if isinstance(state, dict) and state.get("monitor"):
             score = state.get("best_model_score")
@@ -155,9 +159,20 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
     ground = _describe_ground(module, dm, req, queries, tuple(req.drop),
                               f"ground ({', '.join(SENSORS[d] for d in req.drop)})")
     rows, csv_rows, tables = _score(req, module, proto, aerial, ground, sets, whitenings)
+    for row, tab in zip(rows, tables.values()):  # the position a plain retrieval gives: its top-1 tile's centre
+        row["position_error_m"] = centre_position_error(tab, proto)
     first_label, first_drop = next(iter(sets)), req.drop[0]  # the figures show the first asked for
     first = tables[(first_label, first_drop)]
     chance, chance_row = proto.chance(first)
+    if req.rerank:
+        rr_rows, rr_csv, _ = _rerank(req, proto, tables, sets, dm, log)
+        rows, csv_rows = rows + rr_rows, csv_rows + rr_csv
+    curve = None
+    if req.offset_curve:
+        curve = offset_curve(module, dm, queries, ground[first_drop], sets[first_label], req.offset_curve,
+                             proto.thresholds, symmetries, {"kind": "flat", "backend": req.backend}, req.progress,
+                             log)
+        curve.update(maptype=first_label, drop=first_drop)
     geo = None
     if req.baseline == "geometric":  # the non-learned floor on the same queries and database
         geo = geometric_rows(req, proto, list(sets), list(dm.maptypes), int(dm.hparams.tile_crop), ds.meta,
@@ -172,6 +187,10 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
         title += whiten_eval.title_note(whitenings, len(dm.frames["train"]))
     text = "\n\n".join(recall_table_text([*rows, *table_rows(geo.rows if geo else []), chance_row], proto.ks, t, title)
                        for t in proto.thresholds)
+    if any("position_error_m" in r for r in rows):
+        text += "\n\n" + position_lines(rows)
+    if curve:
+        text += "\n\n" + curve_line(curve)
     inputs = ground_inputs(module.ground)
     note = sensors_note(inputs, req.drop)
     if note:
@@ -201,7 +220,7 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
         "dataset": ds.meta.get("dataset"), "dataset_root": str(ds.root), "split": req.split,
         "database": req.database, "checkpoint": str(req.ckpt.resolve()),
         "checkpoint_epoch": ckpt_info.get("epoch"), "checkpoint_step": ckpt_info.get("global_step"),
-        "model_selection": _model_selection(ckpt_info, dm.hparams.val_ratio),
+        "model_selection": _model_selection(ckpt_info, dm.hparams.val_ratio, dm.hparams.val_gap),
         "config": [str(Path(c).resolve()) for c in req.config], "git": git_state(CODE_ROOT),
         "environment": environment(),
         "thresholds_m": proto.thresholds, "ks": proto.ks, "device": str(module.device),
@@ -217,12 +236,36 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
     if geo:
         metrics.update(baseline=geo.info, baseline_results=geo.rows)
         metrics["files"].append("per_query_geometric.csv")
+    if curve:
+        metrics["offset_curve"] = curve
+        offset_curve_plot(out / "offset_curve.png", curve, f"{title}: {curve['maptype']}, {SENSORS[curve['drop']]}")
+        metrics["files"].append("offset_curve.png")
+    if req.database == "grid":
+        metrics["grid"] = {"built_stride_m": ds.meta["grid"].get("stride_m"), "stride_m": req.grid_stride
+                           or ds.meta["grid"].get("stride_m")}
     if whitenings:
         metrics["whitening"] = whiten_eval.describe(whitenings, len(dm.frames["train"]), req.tta, req.whiten_dims)
         metrics["files"] += whiten_eval.save_all(out, whitenings)
     write_json(out / "metrics.json", metrics)
     atomic_write_text(out / "table.txt", text + "\n")
     return EvalResult(metrics, text, out)
+
+
+def _rerank(req: EvalRequest, proto: Protocol, tables: dict, sets: dict, dm, log: Callable[[str], None]):
+    """The model's tables re-ranked by the geometric check (:func:`agplace.evaluation.rerank.reranked_rows`),
+    its shift search widened to half the grid stride on a grid database."""
+    meta = dm.dataset.meta
+    built = (meta.get("grid") or {}).get("stride_m")
+    search = rerank_search_m(req.database, req.grid_stride, built, req.rerank_search, req.geometric.search_m)
+    params = dataclasses.replace(req.geometric, search_m=search)
+    to_pose, placed = lidar_offset(req.geo_lidar_offset, dm.dataset.source_root)
+    try:
+        grid = grid_for(meta, int(dm.hparams.tile_crop), params)
+    except ValueError as e:
+        raise EvalError(f"--rerank: {e}") from None
+    log(f"re-ranking the top {req.rerank_k} tiles geometrically (shift search +-{grid.search_m:.2f} m, LiDAR offset "
+        f"{placed})")
+    return reranked_rows(proto, tables, sets, req.drop, grid, params, req.rerank_k, to_pose, req.progress, log)
 
 
 def _describe_ground(module, dm, req: EvalRequest, frames: list, drops: tuple[str, ...], desc: str) -> dict:
@@ -381,7 +424,7 @@ def _evaluate_ground_ground(req: EvalRequest, log: Callable[[str], None]) -> Eva
         "query_drives": q_drives, "db_drives": d_drives, "pairs": [list(p) for p in pairs],
         "checkpoint": str(req.ckpt.resolve()),
         "checkpoint_epoch": ckpt_info.get("epoch"), "checkpoint_step": ckpt_info.get("global_step"),
-        "model_selection": _model_selection(ckpt_info, dm.hparams.val_ratio),
+        "model_selection": _model_selection(ckpt_info, dm.hparams.val_ratio, dm.hparams.val_gap),
         "config": [str(Path(c).resolve()) for c in req.config], "git": git_state(CODE_ROOT),
         "environment": environment(),
         "thresholds_m": thresholds, "ks": ks, "device": str(module.device),
