@@ -17,13 +17,13 @@ from .runs import Budget
 REPO = Path(__file__).resolve().parents[2]
 
 
-class _OneLineParser(argparse.ArgumentParser):
+class OneLineParser(argparse.ArgumentParser):
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (`{self.prog} --help` lists the options)\n")
 
 
 def parser(description: str = "", epilog: str = "") -> argparse.ArgumentParser:
-    p = _OneLineParser(prog="paper_tables.py", description=description, epilog=epilog,
+    p = OneLineParser(prog="paper_tables.py", description=description, epilog=epilog,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tables", nargs="+", choices=TABLE_IDS, default=None,
                    help=f"tables to run (default: all: {' '.join(TABLE_IDS)})")

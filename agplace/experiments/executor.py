@@ -30,7 +30,7 @@ def log_tail(log: Path, lines: int = TAIL_LINES) -> str:
     return " | ".join([ln.strip() for ln in text.splitlines() if ln.strip()][-lines:])
 
 
-def _failure(script: str, status, log: Path) -> StepFailed:
+def step_failure(script: str, status, log: Path) -> StepFailed:
     tail = log_tail(log)
     return StepFailed(f"{script} exited with status {status} (log: {log}){': ' + tail if tail else ''}")
 
@@ -62,7 +62,7 @@ class SubprocessExecutor:
             status = subprocess.run([self.python, str(self.repo / script), *args], cwd=self.repo, stdout=f,
                                     stderr=subprocess.STDOUT, env=env).returncode
         if status != 0:
-            raise _failure(script, status, log)
+            raise step_failure(script, status, log)
 
     def help_text(self, script: str) -> str:
         done = subprocess.run([self.python, str(self.repo / script), "--help"], cwd=self.repo, capture_output=True,
@@ -98,11 +98,11 @@ class InProcessExecutor:
                 if e.code not in (0, None):
                     f.write(f"{e.code}\n")
                     f.flush()
-                    raise _failure(script, e.code if isinstance(e.code, int) else 1, log) from None
+                    raise step_failure(script, e.code if isinstance(e.code, int) else 1, log) from None
             except Exception as e:  # noqa: BLE001 - a run's crash is that run's failure, not the runner's
                 f.write(f"{type(e).__name__}: {e}\n")
                 f.flush()
-                raise _failure(script, f"1 ({type(e).__name__})", log) from None
+                raise step_failure(script, f"1 ({type(e).__name__})", log) from None
 
     def help_text(self, script: str) -> str:
         out = io.StringIO()

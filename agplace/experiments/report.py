@@ -97,7 +97,7 @@ def load_report(json_path: Path) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------- Markdown
-def _fmt(stat: dict | None) -> str:
+def format_stat(stat: dict | None) -> str:
     if not stat or stat.get("mean") is None:
         return "-"
     return f"{stat['mean']:.1f}" if stat.get("sd") is None else f"{stat['mean']:.1f} ± {stat['sd']:.1f}"
@@ -106,7 +106,7 @@ def _fmt(stat: dict | None) -> str:
 def _fmt_cell(rec: dict) -> str:
     if "R@1" not in rec:
         return "-"
-    return " / ".join(_fmt(rec.get(k)) for k in KS)
+    return " / ".join(format_stat(rec.get(k)) for k in KS)
 
 
 def _fmt_paper(p: dict | None) -> str:

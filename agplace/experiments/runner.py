@@ -60,7 +60,7 @@ def check_configs(rows: list[Row], budget: Budget, repo: Path) -> None:
                                                                  "with --rows / --tables)")
 
 
-def _git(repo: Path) -> str:
+def git_describe(repo: Path) -> str:
     try:
         out = subprocess.run(["git", "-C", str(repo), "describe", "--always", "--dirty"], capture_output=True,
                              text=True, timeout=10)
@@ -97,7 +97,7 @@ def header(job: TablesJob) -> dict:
         config_epochs = (cfg.get("trainer") or {}).get("max_epochs")
     except (OSError, yaml.YAMLError):
         config_epochs = None
-    return {"generated": time.strftime("%Y-%m-%d %H:%M:%S %z"), "git": _git(job.repo),
+    return {"generated": time.strftime("%Y-%m-%d %H:%M:%S %z"), "git": git_describe(job.repo),
             "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine()},
             "budget": b.as_dict(), "config_epochs": config_epochs,
             "dataset": {"root": str(Path(b.data_root).resolve()), "name": meta.get("dataset"),
@@ -110,7 +110,7 @@ def dataset_block(job: TablesJob) -> dict:
     return header(job)["dataset"]
 
 
-def _cpu_of(status: RunStatus) -> str | None:
+def cpu_of(status: RunStatus) -> str | None:
     """The CPU an eval of the run ran on (its metrics.json's ``environment``): seeded training repeats only
     on the same CPU and releases, so the report says where each run was made."""
     for ev in status.evals.values():
@@ -190,7 +190,7 @@ class TablesRunner:
                              "train_seconds": (st.trained or {}).get("seconds"),
                              "checkpoint": (st.trained or {}).get("checkpoint"),
                              "checkpoint_kind": (st.trained or {}).get("checkpoint_kind"),
-                             "cpu": carried.entry.get("cpu") if carried else _cpu_of(st),
+                             "cpu": carried.entry.get("cpu") if carried else cpu_of(st),
                              "evals": {v: {"seconds": e.seconds, "report": e.report} for v, e in st.evals.items()}})
         return statuses, runs
 

@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from agplace.common.files import atomic_write_text
+from agplace.evaluation.report import RERANK_SUFFIX, RERANKED
 
 from .executor import Executor
 from .plan import EVAL_VARIANTS, PlanError, Training
@@ -55,7 +56,7 @@ class Budget:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
 
-def _sha(obj) -> str:
+def spec_hash(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -63,14 +64,14 @@ def _file_sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _read_json(path: Path) -> dict | None:
+def read_json(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
 
 
-def _write_json(path: Path, obj: dict) -> None:
+def write_json(path: Path, obj: dict) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
@@ -108,9 +109,10 @@ class RunStatus:
 class Run:
     """One (training, seed) in its folder (module docstring)."""
 
-    def __init__(self, training: Training, seed: int, budget: Budget, repo: Path, root: Path) -> None:
+    def __init__(self, training: Training, seed: int, budget: Budget, repo: Path, root: Path,
+                 folder: Path | None = None) -> None:
         self.training, self.seed, self.budget, self.repo = training, seed, budget, Path(repo)
-        self.dir = Path(root) / training.id / f"seed{seed}"
+        self.dir = Path(folder) if folder is not None else Path(root) / training.id / f"seed{seed}"
         self.train_dir = self.dir / "train"
         self.data_root = str(Path(budget.data_root).resolve())
 
@@ -128,10 +130,10 @@ class Run:
                 "train_args": list(b.train_args)}
 
     def hash(self) -> str:
-        return _sha(self.spec())
+        return spec_hash(self.spec())
 
     def _stale_aside(self, why: str, log) -> None:
-        old = _read_json(self.dir / "spec.json") or {}
+        old = read_json(self.dir / "spec.json") or {}
         dest = self.dir.with_name(f"{self.dir.name}.stale-{old.get('hash', 'unknown')}")
         n = 1
         while dest.exists():
@@ -142,7 +144,7 @@ class Run:
     # ------------------------------------------------------------------ training
     def trained(self) -> dict | None:
         """The trained.json marker when it matches this run's spec and its checkpoint exists."""
-        marker = _read_json(self.dir / "trained.json")
+        marker = read_json(self.dir / "trained.json")
         if marker and marker.get("hash") == self.hash() and Path(marker.get("checkpoint", "")).is_file():
             return marker
         return None
@@ -152,7 +154,7 @@ class Run:
         found = [p for p in self.train_dir.rglob("last*.ckpt") if p.exists()] if self.train_dir.is_dir() else []
         return max(found, key=lambda p: p.stat().st_mtime_ns).resolve() if found else None
 
-    def _config_args(self) -> list[str]:
+    def config_file_args(self) -> list[str]:
         """--config files and the training's overrides, with the repository's files as absolute paths."""
         over = self.training.overrides()
         over = [str(self.repo / a) if i and over[i - 1] == "--model.aerial" else a for i, a in enumerate(over)]
@@ -161,7 +163,7 @@ class Run:
 
     def train_args(self, resume: Path | None) -> list[str]:
         b, d = self.budget, str(self.train_dir)
-        args = ["fit", *self._config_args(), "--data.root", self.data_root, "--seed_everything", str(self.seed),
+        args = ["fit", *self.config_file_args(), "--data.root", self.data_root, "--seed_everything", str(self.seed),
                 "--trainer.default_root_dir", d, "--trainer.logger.init_args.save_dir", d,
                 "--trainer.enable_progress_bar", "false"]
         if b.epochs is not None:
@@ -177,12 +179,12 @@ class Run:
         if done:
             return done
         h = self.hash()
-        spec = _read_json(self.dir / "spec.json")
+        spec = read_json(self.dir / "spec.json")
         if self.dir.exists() and (spec is None or spec.get("hash") != h) and any(self.dir.iterdir()):
             self._stale_aside("its spec changed (config files, overrides or budget)" if spec else
                               "its folder has no spec.json", log)
         self.dir.mkdir(parents=True, exist_ok=True)
-        _write_json(self.dir / "spec.json", {"hash": h, **self.spec()})
+        write_json(self.dir / "spec.json", {"hash": h, **self.spec()})
         resume = self.last_checkpoint()
         log(f"{self.training.id} seed {self.seed}: " + (f"resuming training from {resume}" if resume else
                                                           "training"))
@@ -192,7 +194,7 @@ class Run:
         marker = {"hash": h, "checkpoint": str(ckpt), "checkpoint_kind": kind, "val_score": score,
                   "seconds": round(time.time() - t0, 1), "resumed_from": str(resume) if resume else None,
                   "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
-        _write_json(self.dir / "trained.json", marker)
+        write_json(self.dir / "trained.json", marker)
         return marker
 
     def choose_checkpoint(self) -> tuple[Path, str, float | None]:
@@ -218,14 +220,14 @@ class Run:
     # ------------------------------------------------------------------ evaluation
     def eval_hash(self, variant: str, trained: dict) -> str:
         b = self.budget
-        return _sha({"run": trained["hash"], "checkpoint": trained["checkpoint"], "variant": variant,
+        return spec_hash({"run": trained["hash"], "checkpoint": trained["checkpoint"], "variant": variant,
                      "variant_args": list(EVAL_VARIANTS[variant]), "tta": b.tta, "threshold": b.threshold,
                      "config_args": list(b.config_args), "eval_args": list(b.eval_args)})
 
     def eval_marker(self, variant: str) -> dict | None:
         """The eval-<variant>.json marker when it matches the current checkpoint and eval options."""
         trained = self.trained()
-        marker = _read_json(self.dir / f"eval-{variant}.json")
+        marker = read_json(self.dir / f"eval-{variant}.json")
         if not trained or not marker or marker.get("hash") != self.eval_hash(variant, trained):
             return None
         return marker
@@ -240,7 +242,7 @@ class Run:
 
     def eval_args(self, variant: str, ckpt: str, maptypes: list[str], drops: list[str]) -> list[str]:
         b = self.budget
-        return [*self._config_args(), "--ckpt", ckpt, "--data.root", self.data_root, "--split", "test",
+        return [*self.config_file_args(), "--ckpt", ckpt, "--data.root", self.data_root, "--split", "test",
                 "--maptype", *maptypes,
                 "--drop", *drops, "--thresholds", f"{b.threshold:g}", "--tta", b.tta,
                 "--out", str(self.dir / f"eval-{variant}"), "--quiet", *EVAL_VARIANTS[variant],
@@ -256,7 +258,7 @@ class Run:
         if trained is None:
             raise PlanError(f"{self.dir}: not trained")
         h = self.eval_hash(variant, trained)
-        old = _read_json(self.dir / f"eval-{variant}.json")
+        old = read_json(self.dir / f"eval-{variant}.json")
         if old and old.get("hash") == h:  # the same checkpoint and options: keep what it covered
             maptypes, drops = maptypes | set(old.get("maptypes", [])), drops | set(old.get("drops", []))
         maps, drop_list = sorted(maptypes), sorted(drops, key=["none", "image", "lidar"].index)
@@ -269,7 +271,7 @@ class Run:
         report = self.dir / f"eval-{variant}" / "metrics.json"
         cells = read_cells(report, self.budget.threshold)
         result = EvalResult(cells, round(time.time() - t0, 1), str(report))
-        _write_json(self.dir / f"eval-{variant}.json", {"hash": h, "maptypes": maps, "drops": drop_list,
+        write_json(self.dir / f"eval-{variant}.json", {"hash": h, "maptypes": maps, "drops": drop_list,
                                                         "cells": cells, "seconds": result.seconds,
                                                         "report": result.report, "checkpoint": trained["checkpoint"]})
         return result
@@ -289,9 +291,14 @@ class Run:
         return st
 
 
+def cell_key(row: dict) -> str:
+    """``<maptype>|<drop>`` of a metrics.json row, ``+rr`` appended for a re-ranked row (eval.py --rerank)."""
+    return f"{row['maptype']}|{row['drop']}" + (RERANK_SUFFIX if row.get("method") == RERANKED else "")
+
+
 def read_cells(metrics_json: Path, threshold: float) -> dict[str, dict[str, float]]:
     """``{"<maptype>|<drop>": {"R@1": %, ...}}`` at ``threshold`` from an eval.py metrics.json."""
-    metrics = _read_json(metrics_json)
+    metrics = read_json(metrics_json)
     if metrics is None:
         raise PlanError(f"{metrics_json}: eval.py finished but this report is missing or not JSON")
     cells = {}
@@ -299,7 +306,7 @@ def read_cells(metrics_json: Path, threshold: float) -> dict[str, dict[str, floa
         block = (row.get("thresholds") or {}).get(f"{threshold:g}")
         if block is None:
             raise PlanError(f"{metrics_json}: no results at {threshold:g} m")
-        cells[f"{row['maptype']}|{row['drop']}"] = {f"R@{k}": v for k, v in block["recall"].items()}
+        cells[cell_key(row)] = {f"R@{k}": v for k, v in block["recall"].items()}
     if not cells:
         raise PlanError(f"{metrics_json}: no result rows")
     return cells
