@@ -67,6 +67,18 @@ def test_shifted_crop_and_wide_window_equal_the_crop_of_a_moved_tile():
         window(wide, 31, 32, 0)
 
 
+def test_the_crop_is_the_same_pixels_at_any_tile_size(ag_tiny, ag_wide):
+    """The 256 px crop of a 512 px tile is the 256 px crop of the 320 px tile of the same frame: a larger
+    build changes no model input, only the margin around it."""
+    for m in ("satellite", "roadmap"):
+        frames = [f for f in sorted((ag_tiny / "aerial" / m).rglob("*.png")) if f.parent.name != "_grid"]
+        for name in frames[::40]:
+            rel = name.relative_to(ag_tiny)
+            small, wide = (cv2.imread(str(root / rel)) for root in (ag_tiny, ag_wide))
+            assert small.shape == (320, 320, 3) and wide.shape == (512, 512, 3)
+            assert np.array_equal(small[32:288, 32:288], wide[128:384, 128:384]), rel
+
+
 def test_train_offsets_need_tiles_that_hold_them(ag_tiny, ag_wide):
     dm = AGDataModule(str(ag_tiny), tile_resize=64, train_offset=6.0, check_files=False)
     with pytest.raises(DatasetError,
@@ -235,10 +247,11 @@ def test_eval_grid_stride_rerank_and_offset_curve(ag_wide, tmp_path):
                             "--out", str(tmp_path / "fr")])
     curve = frames["offset_curve"]
     assert curve["offsets_m"] == [0.0, 2.5, 5.0, 10.0] and curve["skipped_m"] == [20.0]
-    # offset 0 is the frames database itself: the curve's first point is that row's R@1
-    row = next(r for r in frames["results"] if r["maptype"] == "roadmap" and r["drop"] == "none")
-    assert (curve["maptype"] == "roadmap"
-            and curve["R@1"][0] == pytest.approx(row["thresholds"]["25"]["recall"][1]))
+    # offset 0 is the frames database itself: each label's first point is that row's R@1
+    assert set(curve["R@1"]) == {"roadmap", "both"} and curve["drop"] == "none"
+    for label in ("roadmap", "both"):
+        row = next(r for r in frames["results"] if r["maptype"] == label and r["drop"] == "none")
+        assert curve["R@1"][label][0] == pytest.approx(row["thresholds"]["25"]["recall"][1])
     assert "R@1 against the query-to-tile offset" in (tmp_path / "fr/table.txt").read_text()
     assert (tmp_path / "fr/offset_curve.png").stat().st_size > 0 and "offset_curve.png" in frames["files"]
 

@@ -73,13 +73,18 @@ def test_two_tiny_towns_are_cut_off_and_resumed(tmp_path, capsys):
     assert set(by_name) == {"frames", "grid"}
     # 3 map types x 3 sensor sets; the grid's re-ranked rows (no LiDAR-failing one: nothing to check);
     # the floor
-    assert len(by_name["frames"]["rows"]) == 9 and len(by_name["grid"]["rows"]) == 9 + 6
+    assert len(by_name["frames"]["rows"]) == 9 + 6 and len(by_name["grid"]["rows"]) == 9 + 6
     assert all(r.get("position_m") for r in by_name["grid"]["rows"])  # every grid row: its position error
     # 320 px tiles hold 3.1 m off the crop's centre
-    assert by_name["frames"]["curve"]["offsets_m"] == [0.0, 2.5]
+    curve = by_name["frames"]["curve"]
+    assert curve["offsets_m"] == [0.0, 2.5] and set(curve["R@1"]) == {"satellite", "roadmap", "both"}
+    curves = [json.loads((root / f"runs/tiny-{t}/seed0/eval-frames/metrics.json").read_text())["offset_curve"]
+              for t in (1, 2)]
+    both0 = [c["R@1"]["both"][0] for c in curves]
+    assert curve["R@1"]["both"][0]["mean"] == pytest.approx(statistics.mean(both0))
     assert "R@1 against the query-to-tile offset" in out_md.read_text()
     for name, v in by_name.items():
-        assert len(v["floor"]) == 3
+        assert len(v["floor"]) == (3 if v["baseline"] else 0)
         for row in v["rows"]:  # each town's value is its metrics.json's; mean and sd over the two towns
             per = [_r1(root / f"runs/tiny-{t}/seed0/eval-{name}/metrics.json", row["maptype"], row["drop"],
                        row.get("reranked", False)) for t in (1, 2)]

@@ -36,6 +36,11 @@ def test_gap_leaves_out_the_same_drives_frames_next_to_validation():
     assert sum(f.split == "train" for f in gapped) == 200 - 20 - 24
     with pytest.raises(ValueError, match="gap must be >= 0"):
         carve_validation(east, 0.1, gap=-1.0)
+    # a drive too short for the gap keeps its training frames (with a warning) instead of losing them all
+    short = _drive("c", 10, 2.0, 50.0, 0.0)
+    with pytest.warns(UserWarning, match="drive c: every training frame lies within the validation gap"):
+        kept = carve_validation(short, 0.2, gap=25.0)
+    assert [f.split for f in kept] == ["train"] * 8 + ["val"] * 2
 
 
 def test_place_kinds_on_hand_made_drives():

@@ -147,9 +147,6 @@ class AGDataModule(pl.LightningDataModule):
         margin = int(hp.train_offset / self.output_pixel_metres() + 1e-9)
         need = hp.tile_crop + 2 * margin * self.tile_tf.scale
         size = int(self.dataset.meta.get("size_px") or 0)
-        if self.tile_tf.scale * (hp.tile_resize or hp.tile_crop) != hp.tile_crop:
-            raise ValueError(f"data.train_offset needs data.tile_crop ({hp.tile_crop}) to be a whole multiple of "
-                             f"data.tile_resize ({hp.tile_resize})")
         if size < need:
             raise DatasetError(f"{self.root / 'meta.json'}: tiles of {size} px cannot hold data.train_offset "
                                f"{hp.train_offset:g} m around a {hp.tile_crop} px crop (need {need} px: rebuild with "

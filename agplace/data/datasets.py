@@ -106,7 +106,7 @@ class TileDataset(Dataset):
     (:meth:`TileTransform.widened`, cached so) and :meth:`tiles` cuts the window at a given offset from it,
     so a positive need not be centred on its query; offset 0 is the centre crop, pixel for pixel.
     ``shifts`` (evaluation): one fixed (right, down) tile-pixel shift of the crop per item, the database of a
-    place that far off each tile's centre (:func:`agplace.evaluation.offsets`)."""
+    place that far off each tile's centre (:mod:`agplace.evaluation.offsets`)."""
 
     def __init__(self, frames: list[Frame] | list[GridTile], maptypes: list[str], tile_tf: TileTransform,
                  cache: bool = False, augment: bool = False, margin: int = 0,

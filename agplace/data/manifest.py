@@ -14,6 +14,7 @@ import csv
 import dataclasses
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -89,7 +90,8 @@ def carve_validation(frames: list[Frame], val_ratio: float, gap: float = 0.0) ->
     the same direction. The test split (the end of each drive) borders validation frames, not training ones:
     without the gap the first ~25 m of each validation stretch are places the training frames next to them
     saw from the same direction, a kind of place the test split does not hold (docs/training.md, "What the
-    validation split holds"). Other sequences' frames stay: their revisits are in the test split too."""
+    validation split holds"). Other sequences' frames stay: their revisits are in the test split too. A
+    drive whose every training frame lies that near its validation frames keeps them (with a warning)."""
     if not 0.0 <= val_ratio < 1.0:
         raise ValueError(f"val_ratio must lie in [0, 1), got {val_ratio}")
     if not gap >= 0.0:
@@ -106,7 +108,12 @@ def carve_validation(frames: list[Frame], val_ratio: float, gap: float = 0.0) ->
         to_val.update((f.seq, f.frame) for f in val)
         if gap > 0 and val and train:
             dist = cKDTree(np.array([f.xy for f in val])).query(np.array([f.xy for f in train]))[0]
-            to_gap.update((f.seq, f.frame) for f, d in zip(train, dist) if d <= gap)
+            near = [(f.seq, f.frame) for f, d in zip(train, dist) if d <= gap]
+            if len(near) < len(train):
+                to_gap.update(near)
+            else:  # a drive too short for the gap keeps its training frames rather than lose them all
+                warnings.warn(f"drive {train[0].seq}: every training frame lies within the validation gap of "
+                              f"{gap:g} m; the gap is not applied to it", stacklevel=2)
     return [dataclasses.replace(f, split="val") if (f.seq, f.frame) in to_val
             else dataclasses.replace(f, split=GAP) if (f.seq, f.frame) in to_gap else f for f in frames]
 

@@ -46,14 +46,12 @@ def offset_database(queries: list, offset_m: float, mpp: float,
     return items, shifts
 
 
-def offset_curve(module, dm, queries: list, ground: np.ndarray, types: tuple[str, ...],
-                 offsets_m: list[float],
-                 thresholds: list[float], symmetries: tuple[int, ...], index_args: dict, progress: bool,
-                 log) -> dict:
-    """{"offsets_m", "R@1", "skipped_m", ...}: R@1 at the largest threshold of ``ground`` [Nq, C]
-    (the queries' descriptors) against their own tiles cut each offset off their positions, fused over
-    ``types``. Offsets the
-    stored tiles cannot hold are skipped and listed."""
+def offset_curve(module, dm, queries: list, ground: np.ndarray, sets: dict[str, tuple[str, ...]],
+                 offsets_m: list[float], thresholds: list[float], symmetries: tuple[int, ...],
+                 index_args: dict, progress: bool, log) -> dict:
+    """{"offsets_m", "R@1": {label: [...]}, "skipped_m", ...}: per label of ``sets`` (label -> map types
+    fused), R@1 at the largest threshold of ``ground`` [Nq, C] (the queries' descriptors) against their own
+    tiles cut each offset off their positions. Offsets the stored tiles cannot hold are skipped and listed."""
     from torch.utils.data import DataLoader
 
     from agplace.data import TileDataset, collate
@@ -65,32 +63,38 @@ def offset_curve(module, dm, queries: list, ground: np.ndarray, types: tuple[str
     meta = dm.dataset.meta
     mpp, size, crop = float(meta["metres_per_pixel"]), int(meta["size_px"]), int(dm.tile_tf.crop)
     limit = max_offset_m(size, crop, mpp)
-    done, recall, skipped = [], [], [d for d in offsets_m if d > limit + 1e-9]
+    skipped = [d for d in offsets_m if d > limit + 1e-9]
     if skipped:
-        log(f"offset curve: {', '.join(f'{d:g}' for d in skipped)} m skipped: "
-            f"{size} px tiles hold a {crop} px crop "
-            f"at most {limit:.2f} m off their centre (build with a larger --size)")
+        listed = ", ".join(f"{d:g}" for d in skipped)
+        log(f"offset curve: {listed} m skipped: {size} px tiles hold a {crop} px crop at most {limit:.2f} m "
+            "off their centre (build with a larger --size)")
+    needed = sorted({m for types in sets.values() for m in types})
     q_xy = np.array([q.xy for q in queries], np.float64)
+    done, recall = [], {label: [] for label in sets}
     for d in (d for d in offsets_m if d <= limit + 1e-9):
         items, shifts = offset_database(queries, d, mpp)
-        tiles = TileDataset(items, list(types), dm.tile_tf, shifts=shifts)
-        loader = DataLoader(tiles, batch_size=dm.hparams.eval_batch_size, shuffle=False, collate_fn=collate,
+        loader = DataLoader(TileDataset(items, needed, dm.tile_tf, shifts=shifts),
+                            batch_size=dm.hparams.eval_batch_size, shuffle=False, collate_fn=collate,
                             num_workers=dm.hparams.num_workers)
-        aerial = aerial_descriptors(module, loader, list(types), progress, desc=f"aerial (offset {d:g} m)",
+        aerial = aerial_descriptors(module, loader, needed, progress, desc=f"aerial (offset {d:g} m)",
                                     symmetries=symmetries)
-        db = DescriptorIndex(fuse_aerial(module, aerial, types), **index_args)
-        tab = recall_table_from_index(ground, db, q_xy, np.array([it.xy for it in items]), ks=(1,),
-                                      thresholds=thresholds)
+        d_xy = np.array([it.xy for it in items])
+        for label, types in sets.items():
+            db = DescriptorIndex(fuse_aerial(module, aerial, types), **index_args)
+            tab = recall_table_from_index(ground, db, q_xy, d_xy, ks=(1,), thresholds=thresholds)
+            recall[label].append(tab.results[max(thresholds)].recall[1])
         done.append(d)
-        recall.append(tab.results[max(thresholds)].recall[1])
     return {"offsets_m": done, "R@1": recall, "threshold_m": max(thresholds), "skipped_m": skipped,
             "direction_seed": DIRECTION_SEED, "max_offset_m": round(limit, 3)}
 
 
 def curve_line(curve: dict) -> str:
-    """The curve as one line of the text report."""
-    pts = ", ".join(f"{d:g} m: {r:.1f}" for d, r in zip(curve["offsets_m"], curve["R@1"]))
-    skipped = f" (skipped, tiles too small: {', '.join(f'{d:g}' for d in curve['skipped_m'])} m)" \
-        if curve["skipped_m"] else ""
-    return (f"R@1 against the query-to-tile offset ({curve['maptype']}, {curve['drop']}, positives within "
-            f"{curve['threshold_m']:g} m): {pts}{skipped}")
+    """The curve as text lines of the report: one per label."""
+    listed = ", ".join(f"{d:g}" for d in curve["skipped_m"])
+    skipped = f"; skipped, tiles too small: {listed} m" if listed else ""
+    lines = [(f"R@1 against the query-to-tile offset ({curve['drop']}, positives within "
+              f"{curve['threshold_m']:g} m; each query's own tile cut that far off its position{skipped})")]
+    for label, rec in curve["R@1"].items():
+        points = ", ".join(f"{d:g} m: {r:.1f}" for d, r in zip(curve["offsets_m"], rec))
+        lines.append(f"  {label:<10} {points}")
+    return "\n".join(lines)

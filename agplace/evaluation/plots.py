@@ -51,7 +51,9 @@ def offset_curve_plot(path: Path, curve: dict, title: str) -> None:
     """R@1 against the query-to-tile offset (:mod:`agplace.evaluation.offsets`): how translation-tolerant a
     model is."""
     fig, ax = plt.subplots(figsize=(5.2, 3.6))
-    ax.plot(curve["offsets_m"], curve["R@1"], marker="o", lw=1.5)
+    for label, rec in curve["R@1"].items():
+        ax.plot(curve["offsets_m"], rec, marker="o", lw=1.5, label=label)
+    ax.legend(fontsize=8)
     ax.set_xlabel("offset of the tile's centre from the query (m)")
     ax.set_ylabel(f"R@1 (%), positives within {curve['threshold_m']:g} m")
     ax.set_ylim(0, 100)

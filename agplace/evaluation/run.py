@@ -169,10 +169,9 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
         rows, csv_rows = rows + rr_rows, csv_rows + rr_csv
     curve = None
     if req.offset_curve:
-        curve = offset_curve(module, dm, queries, ground[first_drop], sets[first_label], req.offset_curve,
-                             proto.thresholds, symmetries, {"kind": "flat", "backend": req.backend}, req.progress,
-                             log)
-        curve.update(maptype=first_label, drop=first_drop)
+        curve = offset_curve(module, dm, queries, ground[first_drop], sets, req.offset_curve, proto.thresholds,
+                             symmetries, {"kind": "flat", "backend": req.backend}, req.progress, log)
+        curve["drop"] = first_drop
     geo = None
     if req.baseline == "geometric":  # the non-learned floor on the same queries and database
         geo = geometric_rows(req, proto, list(sets), list(dm.maptypes), int(dm.hparams.tile_crop), ds.meta,
@@ -238,7 +237,7 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
         metrics["files"].append("per_query_geometric.csv")
     if curve:
         metrics["offset_curve"] = curve
-        offset_curve_plot(out / "offset_curve.png", curve, f"{title}: {curve['maptype']}, {SENSORS[curve['drop']]}")
+        offset_curve_plot(out / "offset_curve.png", curve, f"{title}: {SENSORS[curve['drop']]}")
         metrics["files"].append("offset_curve.png")
     if req.database == "grid":
         metrics["grid"] = {"built_stride_m": ds.meta["grid"].get("stride_m"), "stride_m": req.grid_stride

@@ -78,10 +78,12 @@ class Variant:
 OFFSETS = ("--offset-curve", "0", "2.5", "5", "10")
 RERANK = ("--rerank", "geometric")
 VARIANTS: tuple[Variant, ...] = (
-    Variant("frames", ("--database", "frames", *OFFSETS), baseline=True,
+    Variant("frames", ("--database", "frames", *OFFSETS, *RERANK), baseline=True,
             needs=("--offset-curve", "--baseline")),
     Variant("frames-tta", ("--database", "frames", "--tta", "dihedral"), needs=("--database", "--tta")),
-    Variant("grid", RERANK, baseline=True, needs=("--grid-stride", "--rerank"), grid_multiple=1),
+    # the floor is left out on the grid as built (12.5 m: ~10x the frames database's pairs, each with a wider
+    # shift search; minutes per town on two cores) and kept on the 2x grid
+    Variant("grid", RERANK, needs=("--grid-stride", "--rerank"), grid_multiple=1),
     Variant("grid-tta", ("--tta", "dihedral"), needs=("--grid-stride", "--tta"), grid_multiple=1),
     Variant("grid2x", RERANK, baseline=True, needs=("--grid-stride", "--rerank"), grid_multiple=2),
     Variant("grid2x-tta", ("--tta", "dihedral"), needs=("--grid-stride", "--tta"), grid_multiple=2),

@@ -115,18 +115,20 @@ def _row(own: Mapping[tuple[int, int], dict], mt: str, d: str, suffix: str = "")
 
 
 def _curve(own: Mapping[tuple[int, int], dict]) -> dict | None:
-    """The recall-against-offset curve over towns: per offset, R@1 mean ± sd."""
+    """The recall-against-offset curve over towns: per map-type label and offset, R@1 mean ± sd."""
     curves = [m["offset_curve"] for m in own.values() if m.get("offset_curve")]
     if not curves:
         return None
     offsets = sorted({d for c in curves for d in c["offsets_m"]})
+    labels = list(dict.fromkeys(label for c in curves for label in c["R@1"]))
 
-    def at(m, d):
+    def at(m, label, d):
         c = m.get("offset_curve") or {}
-        return dict(zip(c.get("offsets_m", []), c.get("R@1", []))).get(d)
+        return dict(zip(c.get("offsets_m", []), (c.get("R@1") or {}).get(label, []))).get(d)
 
-    return {"maptype": curves[0]["maptype"], "drop": curves[0]["drop"], "offsets_m": offsets,
-            "R@1": [_over_towns(own, lambda m, d=d: at(m, d)) for d in offsets]}
+    return {"drop": curves[0]["drop"], "offsets_m": offsets,
+            "R@1": {label: [_over_towns(own, lambda m, lab=label, d=d: at(m, lab, d)) for d in offsets]
+                    for label in labels}}
 
 
 def _variant_block(variant: dict, evals: Mapping[tuple[str, int, int], dict],
@@ -198,10 +200,14 @@ def _row_md(maptype: str, sensors: str, cell: dict, towns: Sequence[int], severa
 def _curve_md(curve: dict | None) -> list[str]:
     if not curve:
         return []
-    pts = ", ".join(f"{d:g} m: {format_stat(r)}" for d, r in zip(curve["offsets_m"], curve["R@1"]))
-    return ["", ("R@1 against the query-to-tile offset "
-                 f"({curve['maptype']}, {DROP_LABELS[curve['drop']]}; each "
-                 f"query's own tile cut that far off its position, mean ± sd over towns): {pts}.")]
+    sensors = DROP_LABELS[curve["drop"]]
+    lines = ["", (f"R@1 against the query-to-tile offset ({sensors}; each query's own tile cut that far off "
+                  "its position; mean ± sd over towns):"), "",
+             "| map type | " + " | ".join(f"{d:g} m" for d in curve["offsets_m"]) + " |",
+             "|---|" + "---|" * len(curve["offsets_m"])]
+    lines += [f"| {label} | " + " | ".join(format_stat(r) for r in rec) + " |"
+              for label, rec in curve["R@1"].items()]
+    return lines
 
 
 def _r(rec: Recall | None, k: str = "R@1") -> str:
