@@ -77,10 +77,15 @@ def _configs_of(row: Row) -> dict[str, list[str]]:
     return {c.training.id: [*c.training.method.configs, *c.training.overrides()] for c in row.cells.values()}
 
 
-def write_report(report: dict, json_path: Path, md_path: Path) -> None:
-    """Both files, atomically: the JSON, then the Markdown rendered from it."""
+def write_json_and_markdown(report: dict, json_path: Path, md_path: Path, render) -> None:
+    """Both files of a benchmark report, atomically: the JSON, then the Markdown ``render(report)`` makes."""
     atomic_write_text(json_path, json.dumps(report, indent=2, allow_nan=False) + "\n")
-    atomic_write_text(md_path, render_markdown(report))
+    atomic_write_text(md_path, render(report))
+
+
+def write_report(report: dict, json_path: Path, md_path: Path) -> None:
+    """The paper-tables report: :func:`write_json_and_markdown` with this module's Markdown."""
+    write_json_and_markdown(report, json_path, md_path, render_markdown)
 
 
 def load_report(json_path: Path) -> dict:

@@ -10,12 +10,11 @@ import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from agplace.common.files import atomic_write_text
 from agplace.evaluation.report import RERANK_SUFFIX
 
 from .claims import mean_sd
 from .plan import DROP_LABELS
-from .report import KS, format_stat
+from .report import KS, format_stat, write_json_and_markdown
 
 SCHEMA = 1
 MAPTYPES = ("satellite", "roadmap", "both")
@@ -161,9 +160,8 @@ def build_report(header: dict, variants: Sequence[dict], evals: Mapping[tuple[st
 
 
 def write_report(report: dict, json_path: Path, md_path: Path) -> None:
-    """Both files, atomically: the JSON, then the Markdown rendered from it."""
-    atomic_write_text(json_path, json.dumps(report, indent=2, allow_nan=False) + "\n")
-    atomic_write_text(md_path, render_markdown(report))
+    """The towns report: the JSON, then the Markdown rendered from it, both atomically."""
+    write_json_and_markdown(report, json_path, md_path, render_markdown)
 
 
 def load_report(json_path: Path) -> dict:
