@@ -29,7 +29,7 @@ from agplace.baselines.geometric import (  # noqa: E402
     GeometricParams,
     frame_rasters,
     grid_for,
-    resolve_lidar_to_pose,
+    resolve_lidar_to_vehicle,
     score_matrix,
     tile_edges,
 )
@@ -52,11 +52,11 @@ def main() -> None:
     ds = load_ag_dataset(args.data, val_ratio=0.1)
     frames = ds.split(args.split)
     grid = grid_for(ds.meta, args.crop, params)
-    to_pose, placed = resolve_lidar_to_pose("auto", ds.meta.get("source_root"))
+    to_pose, placed = resolve_lidar_to_vehicle("auto", ds.meta.get("source_root"))
     xy = np.array([f.xy for f in frames])
     times, recall = {}, {}
     t0 = time.perf_counter()
-    rasters = frame_rasters(frames, grid, params, lidar_to_pose=to_pose)
+    rasters = frame_rasters(frames, grid, params, lidar_to_vehicle=to_pose)
     times["lidar_load_and_raster_s"] = time.perf_counter() - t0
     scores = {}
     for t in ds.maptypes:

@@ -124,8 +124,8 @@ def bench_frames(before: dict, preset, seed: int, n_frames: int, town: Path | No
         if d.index not in scenes:
             arrays = now_mesh.MeshArrays.concat([static, now_mesh.cars_mesh(parked_cars(world, d.cars_seed))])
             scenes[d.index] = (before["mesh"].Scene(arrays), now_mesh.Scene(arrays))
-        local = gen._imu_poses_local(d, rig)
-        cam_pose, velo_pose = local[k] @ rig.cam_to_pose, local[k] @ rig.velo_to_pose
+        local = gen._vehicle_poses_local(d, rig)
+        cam_pose, velo_pose = local[k] @ rig.cam_to_vehicle, local[k] @ rig.velo_to_vehicle
         out = {}
         for side in ((0, 1) if i % 2 == 0 else (1, 0)):
             sensors = before["sensors"] if side == 0 else now_sensors

@@ -234,7 +234,7 @@ def _run_verify(args) -> int:
                     raise ValueError(f"--lidar-offset {args.lidar_offset}: expected auto, none or FWD,LEFT")
             al = alignment(args.out, search_m=args.search, max_median_m=args.max_offset, maptype=args.maptype,
                            downsample=args.downsample, every=args.every, min_structure_m=args.min_structure,
-                           lidar_to_pose=offset, progress=progress)
+                           lidar_to_vehicle=offset, progress=progress)
         except (ValueError, OSError) as e:  # agplace's DatasetError names the file
             rep.add(f"alignment: {e}")
         else:

@@ -6,7 +6,13 @@ Layout (docs/architecture.md section 2), relative to a dataset root::
     data_3d_raw/<seq>/velodyne_points/data/<frame:010>.bin   + velodyne_points/timestamps.txt
     data_poses/<seq>/poses.txt                               frame index + 3x4 row-major IMU-to-world
     data_poses/<seq>/oxts/data/<frame:010>.txt               30 OXTS values; oxts/timestamps.txt
+    data_poses/<seq>/cam0_to_world.txt                       frame index + 4x4 row-major rectified image_00
     calibration/calib_cam_to_pose.txt, calib_cam_to_velo.txt, perspective.txt
+
+Frames (KITTI-360's documentation and its devkit; docs/architecture.md, "Frames"): ``poses.txt`` maps the
+IMU/GNSS frame (x forward, y right, z down) to the world (scaled Mercator, z = altitude, up); the cameras
+are x right, y down, z forward; the Velodyne is x forward, y left, z up. Code does not assume these: it
+reads them from the calibration (:func:`read_vehicle_from_pose`, :func:`read_lidar_to_vehicle`).
 """
 
 from __future__ import annotations
@@ -18,11 +24,15 @@ from pathlib import Path
 import numpy as np
 
 from agplace.common.lidar import KITTI_BIN_VALUES
+from agplace.common.vehicle_frame import vehicle_from_pose
 
-OXTS_FIELDS = (
-    "lat lon alt roll pitch yaw vn ve vf vl vu ax ay az af al au wx wy wz wf wl wu "
-    "pos_accuracy vel_accuracy navstat numsats posmode velmode orimode"
-).split()
+CAM_TO_POSE_FILE = "calibration/calib_cam_to_pose.txt"
+CAM_TO_VELO_FILE = "calibration/calib_cam_to_velo.txt"
+PERSPECTIVE_FILE = "calibration/perspective.txt"
+FORWARD_CAMERA = "image_00"
+"""The forward-looking perspective camera whose mounting says which pose axis is up."""
+
+OXTS_FIELDS = ["lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay", "az", "af", "al", "au", "wx", "wy", "wz", "wf", "wl", "wu", "pos_accuracy", "vel_accuracy", "navstat", "numsats", "posmode", "velmode", "orimode"]
 assert len(OXTS_FIELDS) == 30
 
 
@@ -40,6 +50,10 @@ def oxts_path(seq: str, frame: int) -> str:
 
 def poses_path(seq: str) -> str:
     return f"data_poses/{seq}/poses.txt"
+
+
+def cam0_to_world_path(seq: str) -> str:
+    return f"data_poses/{seq}/cam0_to_world.txt"
 
 
 def format_timestamp(t: datetime) -> str:
@@ -86,6 +100,25 @@ def format_poses(frames: np.ndarray, poses: np.ndarray) -> str:
         vals = " ".join(f"{v:.9f}" for v in np.asarray(p)[:3, :4].reshape(-1))
         lines.append(f"{int(f)} {vals}")
     return "\n".join(lines) + "\n"
+
+
+def format_cam0_to_world(frames: np.ndarray, cam0_to_world: np.ndarray) -> str:
+    """``cam0_to_world.txt`` text: one line per frame, its index and the 4x4 row-major transform from the
+    rectified image_00 to the world (KITTI-360's layout)."""
+    return "".join(f"{int(f)} " + " ".join(f"{v:.9f}" for v in np.asarray(m)[:4, :4].reshape(-1)) + "\n"
+                   for f, m in zip(frames, cam0_to_world))
+
+
+def read_cam0_to_world(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
+    """``cam0_to_world.txt`` -> (frame indices [N] int64, transforms [N, 4, 4] float64)."""
+    path = Path(path)
+    try:
+        data = np.loadtxt(path, ndmin=2)
+    except ValueError as e:
+        raise ValueError(f"{path}: not a KITTI-360 cam0_to_world file ({e})") from e
+    if data.shape[1] != 17:
+        raise ValueError(f"{path}: expected 17 columns (frame + 4x4 transform), found {data.shape[1]}")
+    return data[:, 0].astype(np.int64), data[:, 1:].reshape(-1, 4, 4)
 
 
 def read_poses(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
@@ -170,6 +203,29 @@ def read_cam_to_velo(path: Path | str) -> np.ndarray:
     m = np.eye(4)
     m[:3, :4] = np.array([float(v) for v in vals]).reshape(3, 4)
     return m
+
+
+def read_vehicle_from_pose(root: Path | str) -> np.ndarray:
+    """[4, 4] pose frame -> vehicle frame (x forward, y left, z up) of a KITTI-360 layout under ``root``,
+    read from image_00's mounting in ``calibration/calib_cam_to_pose.txt``
+    (:func:`agplace.common.vehicle_frame.vehicle_from_pose`); ValueError naming the file otherwise."""
+    path = Path(root) / CAM_TO_POSE_FILE
+    mounting = read_cam_to_pose(path, FORWARD_CAMERA)  # its errors name the file
+    try:
+        return vehicle_from_pose(mounting)
+    except ValueError as e:
+        raise ValueError(f"{path}: {FORWARD_CAMERA}: {e}") from None
+
+
+def read_lidar_to_vehicle(root: Path | str) -> np.ndarray | None:
+    """[4, 4] Velodyne -> vehicle frame (x forward, y left, z up, origin at the pose origin) of a KITTI-360
+    layout under ``root``: ``vehicle_from_pose @ calib_cam_to_pose @ inv(calib_cam_to_velo)``; None when
+    either calibration file is absent."""
+    root = Path(root)
+    to_pose, to_velo = root / CAM_TO_POSE_FILE, root / CAM_TO_VELO_FILE
+    if not (to_pose.is_file() and to_velo.is_file()):
+        return None
+    return read_vehicle_from_pose(root) @ read_cam_to_pose(to_pose) @ np.linalg.inv(read_cam_to_velo(to_velo))
 
 
 def read_velodyne(path: Path | str) -> np.ndarray:

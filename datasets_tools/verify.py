@@ -342,7 +342,7 @@ class AlignmentReport:
     footprint_m: float
     max_median_m: float
     min_structure_m: float
-    lidar_to_pose: str  # how the LiDAR was placed relative to the GNSS position
+    lidar_to_vehicle: str  # how the LiDAR was placed relative to the GNSS position
     sequences: list[SequenceAlignment] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)  # frames that could not be aligned, with the reason
 
@@ -355,7 +355,7 @@ class AlignmentReport:
                 f"{'along m':>7} {'across m':>8} {'consensus E,N m':>15} {'NCC':>5} {'at limit':>8}")
         lines = [f"alignment: LiDAR raster (points 1-6 m above the ground, north-up with the manifest's yaw) vs "
                  f"each frame's own {self.maptype} tile; shift search +-{self.search_m:.2f} m in {self.cell_m:.2f} m "
-                 f"cells over a {self.footprint_m:.1f} m footprint; LiDAR offset: {self.lidar_to_pose}",
+                 f"cells over a {self.footprint_m:.1f} m footprint; LiDAR offset: {self.lidar_to_vehicle}",
                  f"frames with under {self.min_structure_m:g} m of occupied cells are 'low' structure and left out; "
                  f"a drive is flagged when its median exceeds {self.max_median_m:g} m", head, "-" * len(head)]
         for s in self.sequences:
@@ -370,7 +370,7 @@ class AlignmentReport:
 
 def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0, maptype: str | None = None,
               downsample: int = 2, every: int = 1, min_structure_m: float = 30.0, footprint_px: int | None = None,
-              lidar_to_pose="auto", batch: int = 64, progress: bool = True) -> AlignmentReport:
+              lidar_to_vehicle="auto", batch: int = 64, progress: bool = True) -> AlignmentReport:
     """Per drive, how far each frame's LiDAR raster lies from its own tile: the best shift of
     :mod:`agplace.baselines.geometric`'s NCC search (up to ``search_m`` metres east and north), on the
     road map when the dataset has one (else satellite, or ``maptype``). A drive whose median offset exceeds
@@ -379,9 +379,9 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
     Frames whose raster has under ``min_structure_m`` metres of occupied cells (an open field, a park) have
     nothing to place and are counted as low-structure, not aligned. footprint_px: the raster's side in tile
     pixels (default: meta.json's recommended crop, else the whole tile); where the search reaches past the
-    tile the edge image is zero. lidar_to_pose: where the LiDAR sits relative to the GNSS position
+    tile the edge image is zero. lidar_to_vehicle: where the LiDAR sits relative to the GNSS position
     (default: from a KITTI-360-layout source root's calibration; see
-    ``agplace.baselines.geometric.resolve_lidar_to_pose``). every: only every N-th frame of each drive.
+    ``agplace.baselines.geometric.resolve_lidar_to_vehicle``). every: only every N-th frame of each drive.
     """
     import numpy as np
 
@@ -392,7 +392,7 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
         edge_image,
         ncc_surfaces,
         rasterise,
-        resolve_lidar_to_pose,
+        resolve_lidar_to_vehicle,
     )
     from agplace.data.io import load_points, load_rgb
     from agplace.data.manifest import load_ag_dataset
@@ -410,7 +410,7 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
     params = GeometricParams(downsample=downsample, search_m=search_m)
     crop = min(size, int(footprint_px or ds.meta.get("recommended_crop_px") or size))
     grid = Grid.make(mpp, crop, size, params)
-    to_pose, placed = resolve_lidar_to_pose(lidar_to_pose, ds.meta.get("source_root"))
+    to_pose, placed = resolve_lidar_to_vehicle(lidar_to_vehicle, ds.meta.get("source_root"))
     rep = AlignmentReport(maptype, grid.search_m, grid.cell, grid.footprint_m, max_median_m, min_structure_m, placed)
     by_seq: dict[str, list] = {}
     for f in ds.frames:
@@ -429,7 +429,7 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
                 rep.skipped.append(f"{where}: {'no LiDAR' if f.lidar is None else 'no heading (yaw)'}")
                 continue
             try:
-                r = rasterise(load_points(f.lidar, f.lidar_format), f.yaw, grid, params, lidar_to_pose=to_pose, blur=False)
+                r = rasterise(load_points(f.lidar, f.lidar_format), f.yaw, grid, params, lidar_to_vehicle=to_pose, blur=False)
                 if (r > 0).sum() * grid.cell < min_structure_m:
                     low[f.seq] += 1
                     continue

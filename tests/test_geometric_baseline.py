@@ -25,7 +25,7 @@ from agplace.baselines.geometric import (
     ncc_search,
     ncc_surfaces,
     rasterise,
-    resolve_lidar_to_pose,
+    resolve_lidar_to_vehicle,
     score_matrix,
 )
 from agplace.evaluation import chance_recall, recall_table, recall_table_from_scores
@@ -324,12 +324,12 @@ def test_verify_alignment_on_tiny(ag_tiny, capsys):
     applied; without it the offset shows up along the track; a threshold no drive meets fails verify."""
     rep = alignment(ag_tiny, progress=False)
     assert rep.maptype == "roadmap" and not rep.skipped and len(rep.sequences) >= 2
-    assert "+0.77 m forward" in rep.lidar_to_pose
+    assert "+0.77 m forward" in rep.lidar_to_vehicle
     for s in rep.sequences:
         print(s)
         assert s.frames >= 5 and s.median_m < 0.5 and s.p90_m < 3.0 and not s.flagged and s.mean_score > 0.2
         assert abs(s.along_m) < 1.0 and max(map(abs, s.consensus_en)) < 0.5
-    raw = alignment(ag_tiny, progress=False, lidar_to_pose="none", every=2)
+    raw = alignment(ag_tiny, progress=False, lidar_to_vehicle="none", every=2)
     for s in raw.sequences:
         assert 0.4 < s.along_m < 1.5 and abs(s.across_m) < 0.5  # the lever arm, forward
     assert dt_main(["verify", str(ag_tiny), "--alignment", "--every", "4", "--no-raw"]) == 0
@@ -364,9 +364,9 @@ def test_verify_alignment_measures_a_displaced_tile(ag_tiny, tmp_path):
 
 
 def test_lidar_offset_from_calibration(synthtown_tiny):
-    t, text = resolve_lidar_to_pose("auto", synthtown_tiny)
+    t, text = resolve_lidar_to_vehicle("auto", synthtown_tiny)
     assert t is not None and t[:3, 3] == pytest.approx([0.77, 0.0, 0.85], abs=0.02) and "calibration" in text
-    assert resolve_lidar_to_pose("auto", synthtown_tiny / "nowhere")[0] is None
-    assert resolve_lidar_to_pose((1.0, -0.5), None)[0][:2, 3].tolist() == [1.0, -0.5]
+    assert resolve_lidar_to_vehicle("auto", synthtown_tiny / "nowhere")[0] is None
+    assert resolve_lidar_to_vehicle((1.0, -0.5), None)[0][:2, 3].tolist() == [1.0, -0.5]
     with pytest.raises(ValueError):
-        resolve_lidar_to_pose("sideways", None)
+        resolve_lidar_to_vehicle("sideways", None)

@@ -13,20 +13,20 @@ from agplace.data.transforms import IMAGENET_MEAN
 from datasets_tools.synthtown.sensors import Rig
 
 RIG = Rig(image_size=(704, 188))
-HEIGHT = RIG.imu_height + RIG.cam_in_pose[2]  # the camera above the road
+HEIGHT = RIG.imu_height + RIG.cam_in_vehicle[2]  # the camera above the road
 
 
 def _camera() -> CameraCalibration:
-    return CameraCalibration.make(RIG.K, RIG.image_size, RIG.cam_to_pose, HEIGHT)
+    return CameraCalibration.make(RIG.K, RIG.image_size, RIG.cam_to_vehicle, HEIGHT)
 
 
 def _road_under_pixels(width: int = 704, height: int = 188) -> np.ndarray:
-    """[h, w, 2] (forward, left) pose-frame road point that each image pixel sees (NaN above the horizon):
+    """[h, w, 2] (forward, left) vehicle-frame road point that each image pixel sees (NaN above the horizon):
     rays cast through the pixel centres and cut with the road plane, independently of any homography."""
     u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
     d_cam = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(RIG.K).T
-    d = d_cam @ RIG.cam_to_pose[:3, :3].T
-    o = RIG.cam_to_pose[:3, 3]
+    d = d_cam @ RIG.cam_to_vehicle[:3, :3].T
+    o = RIG.cam_to_vehicle[:3, 3]
     t = (-RIG.imu_height - o[2]) / d[..., 2]
     xy = o[:2] + t[..., None] * d[..., :2]
     xy[t <= 0] = np.nan
@@ -97,7 +97,7 @@ def test_kitti360_calibration_of_synthtown(synthtown_tiny):
     cam = kitti360_camera(synthtown_tiny, HEIGHT)
     tiny_rig = Rig(image_size=cam.image_size)
     np.testing.assert_allclose(np.array(cam.K), tiny_rig.K, atol=1e-3)
-    np.testing.assert_allclose(np.array(cam.cam_to_pose), tiny_rig.cam_to_pose, atol=1e-6)
+    np.testing.assert_allclose(np.array(cam.cam_to_vehicle), tiny_rig.cam_to_vehicle, atol=1e-6)
     with pytest.raises(DatasetError, match="perspective.txt"):
         kitti360_camera(synthtown_tiny / "nowhere", HEIGHT)
 

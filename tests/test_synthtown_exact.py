@@ -236,9 +236,9 @@ def test_frames_match_reference(tiny):
     for d in plan_drives(world, p.n_sequences, p.route_m, p.frame_spacing_m, 0):
         arrays = MeshArrays.concat([static, cars_mesh(parked_cars(world, d.cars_seed))])
         new, ref = Scene(arrays), RefScene(arrays)
-        local = generate_mod._imu_poses_local(d, rig)
+        local = generate_mod._vehicle_poses_local(d, rig)
         for k in (0, len(local) // 2):
-            cam, velo = local[k] @ rig.cam_to_pose, local[k] @ rig.velo_to_pose
+            cam, velo = local[k] @ rig.cam_to_vehicle, local[k] @ rig.velo_to_vehicle
             out = []
             for scene, cam_fn, lidar_fn in ((new, render_camera, scan_lidar),
                                            (ref, ref_render_camera, ref_scan_lidar)):

@@ -24,9 +24,9 @@ Nothing is trained. For a query (one LiDAR scan and the vehicle's heading) and a
    that maximises NCC - ``shift_penalty`` x |shift| (metres): a prior for small offsets, because the
    maximum of many placements' NCC also rises for a wrong tile. The result is that score and the best
    shift, the position of the vehicle relative to the tile's centre that the match implies, in metres
-   east and north. The LiDAR's mounting offset from the GNSS position (``lidar_to_pose``, read from a
-   KITTI-360-layout calibration; 0.77 m forward in synthtown) is applied first, else it shows up as a
-   constant along-track shift;
+   east and north. The LiDAR's mounting (``lidar_to_vehicle``: its offset from the GNSS position and its
+   axes in the vehicle frame, read from a KITTI-360-layout calibration; 0.77 m forward in synthtown) is
+   applied first, else the offset shows up as a constant along-track shift;
 4. **retrieval**: an [Nq, Nd] similarity matrix for Nq queries and Nd tiles, computed for all pairs and
    shifts at once with FFTs (torch), chunked over queries. Satellite and road map are fused ("both") by
    averaging their per-type scores.
@@ -160,12 +160,13 @@ def ground_height(points: np.ndarray, radius: float = 10.0, percentile: float = 
 
 
 def rasterise(points: np.ndarray, yaw: float, grid: Grid, params: GeometricParams,
-              ground: float | None = None, lidar_to_pose: np.ndarray | None = None, blur: bool = True) -> np.ndarray:
+              ground: float | None = None, lidar_to_vehicle: np.ndarray | None = None, blur: bool = True) -> np.ndarray:
     """[n, n] float32 north-up raster of the points between z_min and z_max above the ground.
 
-    points [N, >=3] in the sensor frame (x forward, y left, z up); yaw: heading, ENU radians;
-    lidar_to_pose: 4x4 transform from the LiDAR to the vehicle frame whose origin the GNSS position (the
-    tile's centre) refers to (None: the LiDAR sits at that origin); ground: the ground height in that frame
+    points [N, >=3] in the sensor frame; yaw: heading, ENU radians; lidar_to_vehicle: 4x4 transform from
+    the LiDAR to the vehicle frame (x forward, y left, z up; :mod:`agplace.common.vehicle_frame`) whose
+    origin the GNSS position (the tile's centre) refers to (None: the LiDAR's own axes are the vehicle's
+    and it sits at that origin); ground: the ground height in that frame
     (default: :func:`ground_height`). Row 0 is the northern edge, column 0 the western one; the vehicle
     frame's origin is at the raster's centre. blur=False skips ``raster_blur`` (see :func:`blur_raster`).
     """
@@ -175,8 +176,8 @@ def rasterise(points: np.ndarray, yaw: float, grid: Grid, params: GeometricParam
     n = grid.n
     if len(pts) == 0:
         return np.zeros((n, n), np.float32)
-    if lidar_to_pose is not None:  # column by column: a [N, 3] x [3, 3] matmul is far slower here
-        t = np.asarray(lidar_to_pose, np.float64)
+    if lidar_to_vehicle is not None:  # column by column: a [N, 3] x [3, 3] matmul is far slower here
+        t = np.asarray(lidar_to_vehicle, np.float64)
         x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
         pts = np.stack([t[i, 0] * x + t[i, 1] * y + t[i, 2] * z + t[i, 3] for i in range(3)], axis=1)
     z0 = ground_height(pts, params.ground_radius, params.ground_percentile) if ground is None else ground
@@ -393,30 +394,30 @@ def grid_for(meta: dict, crop: int | None, params: GeometricParams) -> Grid:
     return Grid.make(mpp, size if crop is None else int(crop), size, params)
 
 
-def kitti360_lidar_to_pose(source_root: Path | str | None) -> np.ndarray | None:
-    """The Velodyne-to-pose (IMU/GNSS) 4x4 transform of a raw log in the KITTI-360 layout (synthtown's too):
-    ``calib_cam_to_pose @ inv(calib_cam_to_velo)``; None when its calibration files are absent."""
+def kitti360_lidar_to_vehicle(source_root: Path | str | None) -> np.ndarray | None:
+    """The Velodyne-to-vehicle 4x4 transform (vehicle frame: x forward, y left, z up, origin at the pose
+    origin) of a raw log in the KITTI-360 layout (synthtown's too), read from its calibration: the
+    mounting ``calib_cam_to_pose @ inv(calib_cam_to_velo)`` turned from the pose frame's axes (KITTI-360's:
+    x forward, y right, z down) into the vehicle's
+    (:func:`datasets_tools.kitti360_format.read_lidar_to_vehicle`); None when its calibration files are
+    absent."""
     if not source_root:
         return None
-    cal = Path(source_root) / "calibration"
-    to_pose, to_velo = cal / "calib_cam_to_pose.txt", cal / "calib_cam_to_velo.txt"
-    if not (to_pose.is_file() and to_velo.is_file()):
-        return None
-    from datasets_tools.kitti360_format import read_cam_to_pose, read_cam_to_velo
+    from datasets_tools.kitti360_format import read_lidar_to_vehicle
 
-    return read_cam_to_pose(to_pose) @ np.linalg.inv(read_cam_to_velo(to_velo))
+    return read_lidar_to_vehicle(source_root)
 
 
-def resolve_lidar_to_pose(spec, source_root: Path | str | None) -> tuple[np.ndarray | None, str]:
+def resolve_lidar_to_vehicle(spec, source_root: Path | str | None) -> tuple[np.ndarray | None, str]:
     """(4x4 transform or None, description) for ``spec``: ``"auto"`` (the KITTI-360 calibration of the
     source root when it has one, else none), ``None`` / ``"none"``, (forward, left) metres of the LiDAR from
-    the pose origin, or a 4x4 matrix."""
+    the pose origin, or a 4x4 matrix (LiDAR -> vehicle frame: x forward, y left, z up)."""
     if spec is None or (isinstance(spec, str) and spec == "none"):
         return None, "none (LiDAR at the GNSS position)"
     if isinstance(spec, str):
         if spec != "auto":
-            raise ValueError(f"lidar_to_pose must be 'auto', 'none', (forward, left) or a 4x4 matrix, got {spec!r}")
-        t = kitti360_lidar_to_pose(source_root)
+            raise ValueError(f"lidar_to_vehicle must be 'auto', 'none', (forward, left) or a 4x4 matrix, got {spec!r}")
+        t = kitti360_lidar_to_vehicle(source_root)
         if t is None:
             return None, "none (no KITTI-360 calibration in the source root: LiDAR taken at the GNSS position)"
         return t, (f"KITTI-360 calibration of {source_root}: LiDAR {t[0, 3]:+.2f} m forward, {t[1, 3]:+.2f} m "
@@ -427,12 +428,12 @@ def resolve_lidar_to_pose(spec, source_root: Path | str | None) -> tuple[np.ndar
         t[:2, 3] = a
         return t, f"LiDAR {a[0]:+.2f} m forward, {a[1]:+.2f} m left of the pose origin (given)"
     if a.shape != (4, 4):
-        raise ValueError(f"lidar_to_pose must be (forward, left) or 4x4, got shape {a.shape}")
+        raise ValueError(f"lidar_to_vehicle must be (forward, left) or 4x4, got shape {a.shape}")
     return a, f"LiDAR {a[0, 3]:+.2f} m forward, {a[1, 3]:+.2f} m left of the pose origin (given)"
 
 
 def frame_rasters(frames: Sequence, grid: Grid, params: GeometricParams, progress: bool = False,
-                  desc: str = "LiDAR rasters", lidar_to_pose: np.ndarray | None = None) -> np.ndarray:
+                  desc: str = "LiDAR rasters", lidar_to_vehicle: np.ndarray | None = None) -> np.ndarray:
     """[N, n, n] rasters of frames with ``lidar`` and ``yaw`` (agplace.data.Frame); errors name the frame."""
     out = np.zeros((len(frames), grid.n, grid.n), np.float32)
     for i, f in enumerate(tqdm(frames, desc=desc, disable=not progress, leave=False)):
@@ -440,7 +441,7 @@ def frame_rasters(frames: Sequence, grid: Grid, params: GeometricParams, progres
             raise ValueError(f"{f.seq}/{f.frame}: no LiDAR scan, which the geometric baseline needs")
         try:
             out[i] = rasterise(load_points(Path(f.lidar), getattr(f, "lidar_format", "")), float(f.yaw), grid, params,
-                               lidar_to_pose=lidar_to_pose)
+                               lidar_to_vehicle=lidar_to_vehicle)
         except ValueError as e:
             raise ValueError(f"{f.lidar} ({f.seq}/{f.frame}): {e}") from None
     return out
@@ -487,12 +488,12 @@ def maptype_sets(labels: Sequence[str], available: Sequence[str]) -> dict[str, t
 def geometric_scores(queries: Sequence, database: Sequence, labels: Sequence[str], available: Sequence[str],
                      grid: Grid, params: GeometricParams = GeometricParams(), progress: bool = False,
                      log: Callable[[str], None] | None = None,
-                     lidar_to_pose: np.ndarray | None = None) -> GeometricScores:
+                     lidar_to_vehicle: np.ndarray | None = None) -> GeometricScores:
     """Similarity matrices of queries (frames with LiDAR and yaw) against database items (frames or grid
-    tiles) for every label; ``both`` averages the per-type NCC scores. lidar_to_pose: see :func:`rasterise`."""
+    tiles) for every label; ``both`` averages the per-type NCC scores. lidar_to_vehicle: see :func:`rasterise`."""
     sets = maptype_sets(labels, available)
     needed = [t for t in available if any(t in s for s in sets.values())]
-    rasters = frame_rasters(queries, grid, params, progress, lidar_to_pose=lidar_to_pose)
+    rasters = frame_rasters(queries, grid, params, progress, lidar_to_vehicle=lidar_to_vehicle)
     empty = int((rasters.reshape(len(rasters), -1).max(axis=1) <= 0).sum()) if len(rasters) else 0
     if empty and log:
         log(f"geometric baseline: {empty} of {len(rasters)} query rasters are empty (no point between "
@@ -510,18 +511,18 @@ def geometric_scores(queries: Sequence, database: Sequence, labels: Sequence[str
 def geometric_recall_frames(queries: Sequence, database: Sequence, meta: dict, maptypes: Sequence[str] = ("roadmap",),
                             thresholds: Sequence[float] = (25.0,), ks: Sequence[int] = (1, 5, 10),
                             params: GeometricParams = GeometricParams(), crop: int | None = 256,
-                            lidar_to_pose="auto", progress: bool = False) -> dict:
+                            lidar_to_vehicle="auto", progress: bool = False) -> dict:
     """{label: RecallTable} of the baseline for given query frames (agplace.data.Frame: LiDAR, yaw, xy)
     against database items (frames or grid tiles: tiles, xy) of a dataset with ``meta`` (its meta.json:
     metres_per_pixel, size_px, maptypes, source_root). ``maptypes``: map types or ``both``; ``crop``: the
-    footprint in tile pixels (the model's ``data.tile_crop``; None = the whole tile); ``lidar_to_pose``: see
-    :func:`resolve_lidar_to_pose` (default: the source root's KITTI-360 calibration when present)."""
+    footprint in tile pixels (the model's ``data.tile_crop``; None = the whole tile); ``lidar_to_vehicle``: see
+    :func:`resolve_lidar_to_vehicle` (default: the source root's KITTI-360 calibration when present)."""
     from agplace.evaluation.metrics import recall_table_from_scores
 
     grid = grid_for(meta, crop, params)
-    to_pose, _ = resolve_lidar_to_pose(lidar_to_pose, meta.get("source_root"))
+    to_pose, _ = resolve_lidar_to_vehicle(lidar_to_vehicle, meta.get("source_root"))
     res = geometric_scores(queries, database, list(maptypes), list(meta["maptypes"]), grid, params, progress,
-                           lidar_to_pose=to_pose)
+                           lidar_to_vehicle=to_pose)
     q_xy = np.array([f.xy for f in queries], np.float64).reshape(-1, 2)
     d_xy = np.array([f.xy for f in database], np.float64).reshape(-1, 2)
     return {lab: recall_table_from_scores(s, q_xy, d_xy, ks=ks, thresholds=thresholds)
@@ -532,7 +533,7 @@ def geometric_recall(dataset_root: Path | str, split: str = "test", maptypes: Se
                      thresholds: Sequence[float] = (25.0,), ks: Sequence[int] = (1, 5, 10),
                      params: GeometricParams = GeometricParams(), crop: int | None = 256, val_ratio: float = 0.1,
                      source_root: Path | str | None = None, database: str = "frames",
-                     lidar_to_pose="auto", progress: bool = False) -> dict:
+                     lidar_to_vehicle="auto", progress: bool = False) -> dict:
     """The baseline's recall on a split of an AG dataset: {label: RecallTable} for each of ``maptypes``
     (map types or ``both``), the database being the split's own frames' tiles (``frames``, the paper's
     protocol) or the dataset's grid (``grid``). ``val_ratio`` carves the validation split as training
@@ -546,7 +547,7 @@ def geometric_recall(dataset_root: Path | str, split: str = "test", maptypes: Se
         raise ValueError(f"{ds.root}: the {split} split has no frames")
     db = load_grid(ds) if database == "grid" else queries
     meta = dict(ds.meta, source_root=source_root or ds.meta.get("source_root"))
-    return geometric_recall_frames(queries, db, meta, maptypes, thresholds, ks, params, crop, lidar_to_pose,
+    return geometric_recall_frames(queries, db, meta, maptypes, thresholds, ks, params, crop, lidar_to_vehicle,
                                    progress)
 
 

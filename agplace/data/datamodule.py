@@ -17,6 +17,7 @@ from torch.utils.data import DataLoader
 from .check import check_dataset
 from .datasets import GroundDataset, TileDataset, TrainPairDataset, collate
 from .manifest import AGDataset, DatasetError, load_ag_dataset
+from .calibration import lidar_axes
 from .ground_plane import GroundPlaneTransform, kitti360_camera
 from .transforms import ImageTransform, PointTransform, TileTransform
 
@@ -112,6 +113,7 @@ class AGDataModule(pl.LightningDataModule):
         if hp.check_files:
             check_dataset(self.root, hp.source_root, progress=sys.stderr.isatty())
         self.maptypes = self.dataset.maptypes
+        self.point_tf = dataclasses.replace(self.point_tf, to_vehicle=lidar_axes(self.dataset.source_root))
         if hp.crop_to_tile:
             self.point_tf = dataclasses.replace(self.point_tf, square=self.footprint_half_width() + hp.crop_margin)
         if hp.camera_view == "bev":

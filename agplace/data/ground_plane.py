@@ -38,26 +38,29 @@ class CameraCalibration:
     Args:
         K: [3, 3] intrinsics for an image of ``image_size``.
         image_size: (width, height) in pixels of the images ``K`` is for; other sizes are scaled.
-        cam_to_pose: [4, 4] camera (x right, y down, z forward) to pose frame (x forward, y left, z up).
+        cam_to_vehicle: [4, 4] camera (x right, y down, z forward) to the vehicle frame (x forward, y left,
+            z up, origin at the pose origin; :mod:`agplace.common.vehicle_frame`), as the calibration gives
+            it (:func:`kitti360_camera` reads it).
         height: the camera's height above the road, metres.
     """
 
     K: tuple
     image_size: tuple[int, int]
-    cam_to_pose: tuple
+    cam_to_vehicle: tuple
     height: float
 
     def __post_init__(self) -> None:
-        if np.asarray(self.K).shape != (3, 3) or np.asarray(self.cam_to_pose).shape != (4, 4):
-            raise ValueError("CameraCalibration needs K [3, 3] and cam_to_pose [4, 4]")
+        if np.asarray(self.K).shape != (3, 3) or np.asarray(self.cam_to_vehicle).shape != (4, 4):
+            raise ValueError("CameraCalibration needs K [3, 3] and cam_to_vehicle [4, 4]")
         if not self.height > 0:
             raise ValueError(f"the camera's height above the road must be positive, got {self.height}")
 
     @staticmethod
-    def make(K: np.ndarray, image_size: tuple[int, int], cam_to_pose: np.ndarray, height: float) -> CameraCalibration:
+    def make(K: np.ndarray, image_size: tuple[int, int], cam_to_vehicle: np.ndarray,
+             height: float) -> CameraCalibration:
         """From arrays (stored as nested tuples, so the transform stays hashable and picklable)."""
         return CameraCalibration(tuple(map(tuple, np.asarray(K, float))), (int(image_size[0]), int(image_size[1])),
-                                 tuple(map(tuple, np.asarray(cam_to_pose, float))), float(height))
+                                 tuple(map(tuple, np.asarray(cam_to_vehicle, float))), float(height))
 
     def intrinsics(self, width: int, height: int) -> np.ndarray:
         """K [3, 3] for an image of ``width`` x ``height`` (the calibration's K scaled per axis)."""
@@ -74,8 +77,10 @@ class CameraCalibration:
 def kitti360_camera(source_root: Path | str, height: float, camera: str = "00") -> CameraCalibration:
     """The perspective camera ``image_<camera>`` of a raw log in the KITTI-360 layout (synthtown's too):
     ``calibration/perspective.txt`` (P_rect, S_rect: the rectified images' intrinsics and size) and
-    ``calibration/calib_cam_to_pose.txt``. The rectifying rotation R_rect is applied to the mounting."""
-    from datasets_tools.kitti360_format import read_cam_to_pose, read_calib_file
+    ``calibration/calib_cam_to_pose.txt``. The rectifying rotation R_rect is applied to the mounting, and the
+    pose frame's axes are read from image_00's mounting (KITTI-360's pose frame is x forward, y right, z
+    down; :func:`datasets_tools.kitti360_format.read_vehicle_from_pose`)."""
+    from datasets_tools.kitti360_format import read_calib_file, read_cam_to_pose, read_vehicle_from_pose
 
     cal = Path(source_root) / "calibration"
     persp, to_pose = cal / "perspective.txt", cal / "calib_cam_to_pose.txt"
@@ -94,8 +99,11 @@ def kitti360_camera(source_root: Path | str, height: float, camera: str = "00") 
     r_rect = entries.get(f"R_rect_{camera}", np.eye(3).reshape(-1)).reshape(3, 3)
     rect_to_cam = np.eye(4)
     rect_to_cam[:3, :3] = r_rect.T  # R_rect turns the unrectified camera frame into the rectified one
-    cam_to_pose = read_cam_to_pose(to_pose, f"image_{camera}") @ rect_to_cam
-    return CameraCalibration.make(P[:, :3], (int(size[0]), int(size[1])), cam_to_pose, height)
+    try:
+        cam_to_vehicle = read_vehicle_from_pose(source_root) @ read_cam_to_pose(to_pose, f"image_{camera}") @ rect_to_cam
+    except ValueError as e:
+        raise DatasetError(str(e)) from None
+    return CameraCalibration.make(P[:, :3], (int(size[0]), int(size[1])), cam_to_vehicle, height)
 
 
 @dataclass(frozen=True)
@@ -126,9 +134,9 @@ class GroundPlaneTransform:
             raise ValueError(f"ground-plane raster needs size >= 1 and half_width > 0, got {self.size}, "
                              f"{self.half_width}")
 
-    def raster_to_pose(self, yaw: float | None) -> np.ndarray:
-        """[4, 3]: raster pixel (col, row, 1) -> homogeneous pose-frame point (forward, left, z, 1) on the road
-        under it (pixel centres at col + 0.5, row + 0.5)."""
+    def raster_to_vehicle(self, yaw: float | None) -> np.ndarray:
+        """[4, 3]: raster pixel (col, row, 1) -> homogeneous vehicle-frame point (forward, left, up, 1) on the
+        road under it (pixel centres at col + 0.5, row + 0.5)."""
         m = 2.0 * self.half_width / self.size
         to_en = np.array([[m, 0.0, 0.5 * m - self.half_width],  # column -> east
                           [0.0, -m, self.half_width - 0.5 * m]])  # row -> south
@@ -139,7 +147,7 @@ class GroundPlaneTransform:
             rot = np.array([[co, si], [-si, co]])  # (east, north) -> (forward, left)
         else:
             rot = np.array([[0.0, 1.0], [-1.0, 0.0]])  # forward up, left to the left
-        z = np.array(self.camera.cam_to_pose)[2, 3] - self.camera.height
+        z = np.array(self.camera.cam_to_vehicle)[2, 3] - self.camera.height
         return np.vstack([rot @ to_en, [0.0, 0.0, z], [0.0, 0.0, 1.0]])
 
     def _pixels(self) -> np.ndarray:
@@ -148,14 +156,14 @@ class GroundPlaneTransform:
         return np.stack([c.ravel(), r.ravel(), np.ones(c.size)], 1)
 
     def ground_points(self, yaw: float | None) -> np.ndarray:
-        """[size * size, 3] pose-frame points on the road under each raster pixel's centre (row-major)."""
-        return (self._pixels() @ self.raster_to_pose(yaw).T)[:, :3]
+        """[size * size, 3] vehicle-frame points on the road under each raster pixel's centre (row-major)."""
+        return (self._pixels() @ self.raster_to_vehicle(yaw).T)[:, :3]
 
     def homography(self, width: int, height: int, yaw: float | None) -> tuple[np.ndarray, np.ndarray]:
         """(H [3, 3]: raster pixel (col, row, 1) -> homogeneous image pixel, seen [size, size] bool: the
         ground point lies at least MIN_DEPTH_M in front of the camera) for an image of ``width`` x ``height``."""
-        pose_to_cam = np.linalg.inv(np.array(self.camera.cam_to_pose))
-        to_cam = pose_to_cam[:3] @ self.raster_to_pose(yaw)  # [3, 3]: (col, row, 1) -> camera point
+        vehicle_to_cam = np.linalg.inv(np.array(self.camera.cam_to_vehicle))
+        to_cam = vehicle_to_cam[:3] @ self.raster_to_vehicle(yaw)  # [3, 3]: (col, row, 1) -> camera point
         depth = (self._pixels() @ to_cam[2]).reshape(self.size, self.size)
         return self.camera.intrinsics(width, height) @ to_cam, depth > MIN_DEPTH_M
 

@@ -129,6 +129,11 @@ class PointTransform:
     ``min_range``; optionally remove the ground plane (open3d ``segment_plane``, RANSAC, inlier distance
     ``ground_threshold`` metres); optionally rotate the cloud north-up and crop it to a square.
 
+    ``to_vehicle`` (a [3, 3] rotation as nested tuples, or None) first turns the sensor's axes into the
+    vehicle frame's (x forward, y left, z up; :mod:`agplace.common.vehicle_frame`), as the log's calibration
+    gives them (:func:`agplace.data.datamodule.AGDataModule` reads it from a KITTI-360 calibration); None
+    keeps the sensor's axes, which must then be the vehicle's. The cloud stays centred on the sensor.
+
     ``north_up`` rotates x, y by the frame's heading (ENU yaw: 0 = east, counter-clockwise), so x points
     east and y north, the axes of a north-up aerial tile: the rotation between the scan and the tile is
     then given, not learned. ``square`` (metres) keeps the points with |x|, |y| <= square, in the north-up
@@ -145,9 +150,13 @@ class PointTransform:
     north_up: bool = False
     square: float | None = None
     grid: float | None = None
+    to_vehicle: tuple | None = None
 
     def __call__(self, pts: np.ndarray, yaw: float | None = None) -> torch.Tensor:
-        """pts [N, >=3] (x forward, y left, z up, ...) -> float32 [M, same columns]."""
+        """pts [N, >=3] (x, y, z in the sensor frame, then features) -> float32 [M, same columns]."""
+        if self.to_vehicle is not None:
+            pts = np.array(pts, dtype=np.float32, copy=True)
+            pts[:, :3] = pts[:, :3].astype(np.float64) @ np.asarray(self.to_vehicle, np.float64).T
         r = np.hypot(pts[:, 0], pts[:, 1])
         pts = pts[(r <= self.max_range) & (r >= self.min_range)]
         if self.remove_ground and len(pts) >= 3:

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agplace.baselines.geometric import geometric_scores, grid_for, maptype_sets, resolve_lidar_to_pose, shift_summary
+from agplace.baselines.geometric import geometric_scores, grid_for, maptype_sets, resolve_lidar_to_vehicle, shift_summary
 
 from .metrics import RecallTable, recall_table_from_scores
 from .request import EvalError, EvalRequest
@@ -30,7 +30,7 @@ class BaselineResult:
 
 
 def lidar_offset(spec, source_root):
-    """``geo_lidar_offset`` (auto, none, or (forward, left) metres) -> (4x4 LiDAR-to-pose or None, description)."""
+    """``geo_lidar_offset`` (auto, none, or (forward, left) metres) -> (4x4 LiDAR-to-vehicle or None, description)."""
     if isinstance(spec, str) and spec not in ("auto", "none"):
         try:
             spec = [float(v) for v in spec.split(",")]
@@ -39,7 +39,7 @@ def lidar_offset(spec, source_root):
         if spec is None or len(spec) != 2:
             raise EvalError("--geo-lidar-offset takes auto, none or FWD,LEFT (metres)")
     try:
-        return resolve_lidar_to_pose(spec if isinstance(spec, str) else list(spec), source_root)
+        return resolve_lidar_to_vehicle(spec if isinstance(spec, str) else list(spec), source_root)
     except (OSError, ValueError) as e:  # an unreadable calibration file
         raise EvalError(f"--geo-lidar-offset: {e}") from None
 
@@ -73,7 +73,7 @@ def geometric_rows(req: EvalRequest, proto: Protocol, labels: list[str], availab
         grid = grid_for(meta, crop, params)
         t0 = time.time()
         res = geometric_scores(proto.queries, proto.db_items, labels, available, grid, params, req.progress,
-                               log=log, lidar_to_pose=to_pose)
+                               log=log, lidar_to_vehicle=to_pose)
     except ValueError as e:
         raise EvalError(f"geometric baseline: {e}") from None
     seconds = time.time() - t0
@@ -91,7 +91,7 @@ def geometric_rows(req: EvalRequest, proto: Protocol, labels: list[str], availab
                      "best_shift_m": {"top1": {t: shift_summary(res.shifts[t][np.arange(n), top1]) for t in types}}})
         csv_rows += proto.csv_rows(tab, label, "none")
     info = {"name": "geometric", "uses": GEO_USES, "params": params.to_dict(), "lidar_offset": placed,
-            "lidar_to_pose": None if to_pose is None else np.asarray(to_pose).round(6).tolist(),
+            "lidar_to_vehicle": None if to_pose is None else np.asarray(to_pose).round(6).tolist(),
             "grid": {"cell_m": grid.cell, "raster_cells": grid.n, "footprint_m": grid.footprint_m,
                      "footprint_px": grid.crop, "search_m_used": grid.search_m, "search_cells": grid.search_cells,
                      "metres_per_pixel": grid.mpp},

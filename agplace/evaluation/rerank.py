@@ -50,7 +50,7 @@ def position_errors(estimate: np.ndarray, truth: np.ndarray) -> dict:
 
 
 def rerank_geometric(queries: Sequence, db_items: Sequence, ranking: np.ndarray, maptypes: Sequence[str],
-                     grid: Grid, params: GeometricParams, k: int, lidar_to_pose: np.ndarray | None = None,
+                     grid: Grid, params: GeometricParams, k: int, lidar_to_vehicle: np.ndarray | None = None,
                      rasters: np.ndarray | None = None, progress: bool = False) -> Reranked:
     """Re-rank the first ``k`` entries of ``ranking`` [Nq, depth] (database indices, best first, -1 =
     missing) by the geometric score averaged over ``maptypes``; queries are frames with LiDAR and yaw, the
@@ -64,7 +64,7 @@ def rerank_geometric(queries: Sequence, db_items: Sequence, ranking: np.ndarray,
     top = ranking[:, :k]
     if rasters is None:
         rasters = frame_rasters(queries, grid, params, progress, desc="LiDAR rasters (re-rank)",
-                                lidar_to_pose=lidar_to_pose)
+                                lidar_to_vehicle=lidar_to_vehicle)
     uniq = np.unique(top[top >= 0])
     slot = np.searchsorted(uniq, np.clip(top, 0, None))  # [Nq, k] rows of the unique tiles' edge images
     edges = {t: tile_edges([db_items[j] for j in uniq], t, grid, params, progress,
@@ -107,7 +107,7 @@ def rerank_search_m(database: str, grid_stride: float | None, built_stride: floa
 
 
 def reranked_rows(proto, tables: dict, sets: dict, drops: Sequence[str], grid: Grid, params: GeometricParams,
-                  k: int, lidar_to_pose: np.ndarray | None, progress: bool, log) -> tuple[list, list, dict]:
+                  k: int, lidar_to_vehicle: np.ndarray | None, progress: bool, log) -> tuple[list, list, dict]:
     """(metrics rows, per-query CSV rows, {(label, drop): RecallTable}) of every model table ``tables``
     {(label, drop): RecallTable} re-ranked by the geometric check; the LiDAR-failing rows have nothing to
     check and are left out (said in ``log``)."""
@@ -116,14 +116,14 @@ def reranked_rows(proto, tables: dict, sets: dict, drops: Sequence[str], grid: G
     if "lidar" in drops:
         log("note: re-ranking skips the LiDAR-failing rows: the geometric check matches the LiDAR scan")
     rasters = frame_rasters(proto.queries, grid, params, progress, desc="LiDAR rasters (re-rank)",
-                            lidar_to_pose=lidar_to_pose)
+                            lidar_to_vehicle=lidar_to_vehicle)
     rows, csv_rows, out = [], [], {}
     info = {"k": int(k), "search_m": round(grid.search_m, 3), "penalty_per_m": params.shift_penalty}
     for (label, drop), tab in tables.items():
         if drop == "lidar":
             continue
         rr = rerank_geometric(proto.queries, proto.db_items, tab.topk, sets[label], grid, params, k,
-                              lidar_to_pose, rasters, progress)
+                              lidar_to_vehicle, rasters, progress)
         new = recall_table_from_ranking(rr.order, proto.q_xy, proto.d_xy, tab.ks, tab.thresholds, tab.backend,
                                         tab.index)
         out[(label, drop)] = new

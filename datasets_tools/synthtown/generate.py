@@ -4,7 +4,7 @@ Output under ``out``::
 
     data_2d_raw/<seq>/image_00/{data_rect/<frame:010>.png, timestamps.txt}
     data_3d_raw/<seq>/velodyne_points/{data/<frame:010>.bin, timestamps.txt}
-    data_poses/<seq>/{poses.txt, oxts/data/<frame:010>.txt, oxts/timestamps.txt}
+    data_poses/<seq>/{poses.txt, cam0_to_world.txt, oxts/data/<frame:010>.txt, oxts/timestamps.txt}
     calibration/{calib_cam_to_pose.txt, calib_cam_to_velo.txt, perspective.txt}
     tiles/{satellite,roadmap}/{z}/{x}/{y}.png     Web Mercator XYZ pyramids, 256 px
     world.geojson                                 ground truth in lon/lat
@@ -32,12 +32,20 @@ import mercantile
 import numpy as np
 from tqdm import tqdm
 
-from .. import __version__
-from agplace.common.files import FolderLocked, OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
+from agplace.common.files import (
+    FolderLocked,
+    OutputLock,
+    atomic_write_bytes,
+    atomic_write_text,
+    clean_stale_temporaries,
+)
 from agplace.common.memory import hold_freed_memory
+
+from .. import __version__
 from ..geodesy import KITTI360_FRAME, MercatorFrame, pose_to_oxts
-from ..tiles import local_tile_path
 from ..kitti360_format import (
+    cam0_to_world_path,
+    format_cam0_to_world,
     format_matrix_line,
     format_oxts,
     format_poses,
@@ -47,17 +55,18 @@ from ..kitti360_format import (
     poses_path,
     velodyne_path,
 )
+from ..tiles import local_tile_path
 from .aerial import STYLES, build_parent_tile, lower_zoom_levels, render_roadmap, render_satellite, tile_set
 from .drive import AERIAL_LIGHTING, Drive, plan_drives
 from .geojson import world_geojson
 from .mesh import MeshArrays, Scene, cars_mesh, map_mesh, static_mesh
 from .presets import PRESETS, Preset
 from .preview import make_preview
-from .sensors import Rig, render_camera, scan_lidar
+from .sensors import POSE_FROM_VEHICLE, Rig, render_camera, scan_lidar
 from .shading import Lighting
 from .world import generate_world, parked_cars
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: KITTI-360's pose frame (x forward, y right, z down), complete calibration
 DEFAULT_LAT = 48.9950  # a few hundred metres from KITTI-360's origin, Karlsruhe
 DEFAULT_LON = 8.4200
 BASE_ALTITUDE = 115.0  # road surface above the ellipsoid, metres
@@ -90,28 +99,36 @@ def sequence_name(index: int) -> str:
 
 
 def _write_calibration(out: Path, rig: Rig) -> None:
-    atomic_write_text(out / "calibration/calib_cam_to_pose.txt",
-                      format_matrix_line("image_00", rig.cam_to_pose[:3]) + "\n")
+    """KITTI-360's calibration files, every entry its devkit reads: the four cameras' mountings in the pose
+    frame, the image_00-to-Velodyne transform, and the stereo pair's raw and rectified intrinsics
+    (synthtown's cameras are ideal: no distortion, rectification the identity, image_01 displaced by the
+    baseline only)."""
+    mounts = "".join(format_matrix_line(name, (POSE_FROM_VEHICLE @ m)[:3]) + "\n"
+                     for name, m in rig.cameras_to_vehicle().items())
+    atomic_write_text(out / "calibration/calib_cam_to_pose.txt", mounts)
     atomic_write_text(out / "calibration/calib_cam_to_velo.txt", format_matrix_line(None, rig.cam_to_velo[:3]) + "\n")
     w, h = rig.image_size
     k = rig.K
-    p = np.concatenate([k, np.zeros((3, 1))], 1)
-    lines = [
-        "calib_time: synthtown",
-        format_matrix_line("S_00", np.array([w, h])),
-        format_matrix_line("K_00", k),
-        format_matrix_line("D_00", np.zeros(5)),
-        format_matrix_line("R_00", np.eye(3)),
-        format_matrix_line("T_00", np.zeros(3)),
-        format_matrix_line("S_rect_00", np.array([w, h])),
-        format_matrix_line("R_rect_00", np.eye(3)),
-        format_matrix_line("P_rect_00", p),
-    ]
+    lines = ["calib_time: synthtown"]
+    for cam, offset in (("00", 0.0), ("01", rig.stereo_baseline)):
+        p = np.concatenate([k, np.array([[-k[0, 0] * offset], [0.0], [0.0]])], 1)
+        lines += [
+            format_matrix_line(f"S_{cam}", np.array([w, h])),
+            format_matrix_line(f"K_{cam}", k),
+            format_matrix_line(f"D_{cam}", np.zeros(5)),
+            format_matrix_line(f"R_{cam}", np.eye(3)),
+            format_matrix_line(f"T_{cam}", np.array([-offset, 0.0, 0.0])),
+            format_matrix_line(f"S_rect_{cam}", np.array([w, h])),
+            format_matrix_line(f"R_rect_{cam}", np.eye(3)),
+            format_matrix_line(f"P_rect_{cam}", p),
+        ]
     atomic_write_text(out / "calibration/perspective.txt", "\n".join(lines) + "\n")
 
 
-def _imu_poses_local(drive: Drive, rig: Rig) -> np.ndarray:
-    """[F, 4, 4] IMU-to-local poses (flat ground: roll = pitch = 0)."""
+def _vehicle_poses_local(drive: Drive, rig: Rig) -> np.ndarray:
+    """[F, 4, 4] vehicle-to-local poses (x forward, y left, z up; flat ground: roll = pitch = 0). The
+    pose frame of ``poses.txt`` is this times :data:`POSE_FROM_VEHICLE` (KITTI-360's x forward, y right,
+    z down)."""
     poses = np.tile(np.eye(4), (len(drive.xy), 1, 1))
     c, s = np.cos(drive.yaw), np.sin(drive.yaw)
     poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c
@@ -362,22 +379,27 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
     for drive in drives:
         seq = sequence_name(drive.index)
         _MESHES[seq] = MeshArrays.concat([static, cars_mesh(parked_cars(world, drive.cars_seed))])
-        local = _imu_poses_local(drive, rig)
-        world_poses = to_world @ local
+        local = _vehicle_poses_local(drive, rig)
+        world_vehicle = to_world @ local
         times = drive.distance / NOMINAL_SPEED
         start = datetime(2013, 5, 28, 8) + timedelta(hours=2 * drive.index)
         stamps = "".join(format_timestamp(start + timedelta(seconds=float(t - times[0]))) + "\n" for t in times)
-        packets = _oxts_packets(drive, world_poses, times, cfg.gnss_noise_m, cfg.seed)
+        # OXTS: the attitude of the vehicle frame (roll = pitch = 0 on flat ground), which the devkit's
+        # convertOxtsToPose turns into a pose and its postprocessPoses (a half turn about x) into poses.txt's
+        packets = _oxts_packets(drive, world_vehicle, times, cfg.gnss_noise_m, cfg.seed)
         todo = []
         for k in range(len(local)):
             files = (out / image_path(seq, k), out / velodyne_path(seq, k), out / oxts_path(seq, k))
             if not all(f.is_file() for f in files):
-                todo.append(_Frame(local[k] @ rig.cam_to_pose, local[k] @ rig.velo_to_pose,
+                todo.append(_Frame(local[k] @ rig.cam_to_vehicle, local[k] @ rig.velo_to_vehicle,
                                    (cfg.seed, 7, drive.index, k), format_oxts(packets[k]), files))
         n = _FRAMES_PER_TASK
         frame_tasks += [_FrameTask(seq, rig, drive.lighting, preset, cfg.seed, tuple(todo[i:i + n]))
                         for i in range(0, len(todo), n)]
-        atomic_write_text(out / poses_path(seq), format_poses(np.arange(len(local)), world_poses))
+        frames = np.arange(len(local))
+        world_poses = world_vehicle @ POSE_FROM_VEHICLE
+        atomic_write_text(out / poses_path(seq), format_poses(frames, world_poses))
+        atomic_write_text(out / cam0_to_world_path(seq), format_cam0_to_world(frames, world_poses @ rig.cam_to_pose))
         for rel in (f"data_2d_raw/{seq}/image_00/timestamps.txt", f"data_3d_raw/{seq}/velodyne_points/timestamps.txt",
                     f"data_poses/{seq}/oxts/timestamps.txt"):
             atomic_write_text(out / rel, stamps)
@@ -463,8 +485,8 @@ def write_previews(out: Path, drives: list[Drive], rig: Rig, to_world: np.ndarra
         k = len(drive.xy) // 2
         cam = cv2.cvtColor(cv2.imread(str(out / image_path(seq, k))), cv2.COLOR_BGR2RGB)
         pts = read_velodyne(out / velodyne_path(seq, k))
-        pose = to_world @ _imu_poses_local(drive, rig)[k]
-        velo_world = pose @ rig.velo_to_pose
+        pose = to_world @ _vehicle_poses_local(drive, rig)[k]
+        velo_world = pose @ rig.velo_to_vehicle
         xyz = pts[:, :3] @ velo_world[:3, :3].T + velo_world[:3, 3]
         rel = xyz - [pose[0, 3], pose[1, 3], BASE_ALTITUDE]
         lat, lon, *_ = pose_to_oxts(pose, KITTI360_FRAME)

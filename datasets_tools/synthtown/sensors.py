@@ -1,7 +1,10 @@
-"""The vehicle's sensor rig (KITTI-360-like) and the camera and LiDAR renderers.
+"""The vehicle's sensor rig (KITTI-360's) and the camera and LiDAR renderers.
 
-Frames: the pose/IMU frame is x forward, y left, z up (what ``poses.txt`` maps to the world); the camera
-frame is x right, y down, z forward; the Velodyne frame has the pose frame's axes.
+Frames, as KITTI-360 has them (docs/architecture.md, "Frames"): the pose/IMU frame that ``poses.txt``
+maps to the world is x forward, y right, z down; the cameras are x right, y down, z forward; the
+Velodyne is x forward, y left, z up. The renderers work in the vehicle frame (x forward, y left, z up,
+origin at the pose origin; :mod:`agplace.common.vehicle_frame`), the files get the pose frame through
+:data:`POSE_FROM_VEHICLE`.
 """
 
 from __future__ import annotations
@@ -15,8 +18,14 @@ from .materials import MATERIAL_ID
 from .mesh import Scene
 from .shading import Lighting, lidar_reflectance, row_dot, rows_matmul, shade, sky
 
-# camera axes (right, down, forward) expressed in the pose frame (forward, left, up)
-_CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+POSE_FROM_VEHICLE = np.diag([1.0, -1.0, -1.0, 1.0])
+"""Vehicle frame (forward, left, up) -> KITTI-360's pose frame (forward, right, down): a half turn about x,
+its own inverse."""
+
+# camera axes (right, down, forward) expressed in the vehicle frame (forward, left, up), per camera
+_FORWARD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+_LEFT = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # looks left, right axis backwards
+_RIGHT = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0, 0.0]])  # looks right, right axis forwards
 
 
 def _rigid(r: np.ndarray, t) -> np.ndarray:
@@ -28,26 +37,51 @@ def _rigid(r: np.ndarray, t) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Rig:
-    """Mounting of the sensors, and the camera intrinsics for an image of ``image_size`` (w, h)."""
+    """Mounting of the sensors (vehicle frame: forward, left, up, metres from the pose origin), and the
+    camera intrinsics for an image of ``image_size`` (w, h).
+
+    KITTI-360's rig: the perspective stereo pair image_00 / image_01 (image_01 ``stereo_baseline`` to the
+    right; synthtown renders image_00 only), the side-looking fisheyes image_02 (left) and image_03 (right),
+    mounted higher and further back (their mountings are written to the calibration; they are not
+    rendered), and the Velodyne between them."""
 
     image_size: tuple[int, int]
     imu_height: float = 0.95  # pose origin above the road
-    cam_in_pose: tuple[float, float, float] = (1.57, 0.0, 0.70)
-    velo_in_pose: tuple[float, float, float] = (0.77, 0.0, 0.85)
+    cam_in_vehicle: tuple[float, float, float] = (1.57, 0.0, 0.70)
+    velo_in_vehicle: tuple[float, float, float] = (0.77, 0.0, 0.85)
+    stereo_baseline: float = 0.594  # KITTI-360's: P_rect_01's -fx * b over fx
+    fisheye_in_vehicle: tuple[float, float, float] = (0.72, 0.45, 1.07)  # image_02; image_03 at -y
     focal_ratio: float = 552.554 / 1408.0  # KITTI-360's rectified fx over its image width
     velo_fov_deg: tuple[float, float] = field(default=(2.0, -24.9))  # HDL-64E: +2 to -24.9 degrees
 
     @property
+    def cam_to_vehicle(self) -> np.ndarray:
+        """image_00 -> vehicle frame [4, 4]."""
+        return _rigid(_FORWARD, self.cam_in_vehicle)
+
+    @property
+    def velo_to_vehicle(self) -> np.ndarray:
+        return _rigid(np.eye(3), self.velo_in_vehicle)
+
+    def cameras_to_vehicle(self) -> dict[str, np.ndarray]:
+        """image_00 ... image_03 -> vehicle frame [4, 4] each (KITTI-360's four cameras)."""
+        f, l, u = self.cam_in_vehicle
+        ff, fl, fu = self.fisheye_in_vehicle
+        return {"image_00": self.cam_to_vehicle, "image_01": _rigid(_FORWARD, (f, l - self.stereo_baseline, u)),
+                "image_02": _rigid(_LEFT, (ff, fl, fu)), "image_03": _rigid(_RIGHT, (ff, -fl, fu))}
+
+    @property
     def cam_to_pose(self) -> np.ndarray:
-        return _rigid(_CAM_AXES, self.cam_in_pose)
+        """image_00 -> pose frame [4, 4] (what ``calib_cam_to_pose.txt`` holds)."""
+        return POSE_FROM_VEHICLE @ self.cam_to_vehicle
 
     @property
     def velo_to_pose(self) -> np.ndarray:
-        return _rigid(np.eye(3), self.velo_in_pose)
+        return POSE_FROM_VEHICLE @ self.velo_to_vehicle
 
     @property
     def cam_to_velo(self) -> np.ndarray:
-        return np.linalg.inv(self.velo_to_pose) @ self.cam_to_pose
+        return np.linalg.inv(self.velo_to_vehicle) @ self.cam_to_vehicle
 
     @property
     def K(self) -> np.ndarray:
