@@ -63,8 +63,11 @@ $(STAMP):
 	  set -o pipefail; $(PIP) install -q --no-build-isolation --no-cache-dir --force-reinstall --no-deps \
 	    torch-scatter==2.1.2 $(QUIET_PIP); }
 	@echo "[setup] agplace (editable) and its dependencies"
-	@set -o pipefail; $(PIP) install -q -c constraints.txt -e '.[test]' $(QUIET_PIP)
-	@$(PY) -c 'import torch, torch_scatter, open3d, torchvision' || { echo "[setup] import check failed"; exit 1; }
+	@set -o pipefail; $(PIP) install -q -c constraints.txt -e '.[test,devkits]' $(QUIET_PIP)
+	@# the nuScenes devkit's numpy < 2 pin is not a need (it runs on numpy 2): without its dependencies
+	@set -o pipefail; $(PIP) install -q --no-deps -c constraints.txt nuscenes-devkit $(QUIET_PIP)
+	@$(PY) -c 'import torch, torch_scatter, open3d, torchvision, kitti360scripts, nuscenes' \
+	  || { echo "[setup] import check failed"; exit 1; }
 	@rm -f $(VENV)/.agplace-deps-*
 	@touch $@
 	@echo "[setup] done"

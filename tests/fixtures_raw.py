@@ -8,6 +8,7 @@ locate them), nuScenes' are small JPEGs (its panorama is made from them).
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 from datetime import datetime, timedelta
@@ -119,6 +120,27 @@ NUSC_KEY_POINTS = np.array([[5.0, 0.0, 0.0, 10.0, 1.0], [0.5, -0.5, 0.0, 20.0, 2
                            np.float32)
 NUSC_SWEEP_POINTS = np.array([[5.0, 0.0, 0.0, 40.0, 4.0], [0.2, 0.3, 0.0, 50.0, 5.0], [2.0, -7.0, 0.5, 60.0, 6.0]],
                              np.float32)
+# the thirteen tables of a release, in the devkit's NuScenes.table_names order
+NUSC_TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
+               "scene", "sample", "sample_data", "sample_annotation", "map")
+NUSC_CATEGORIES = {  # name -> (description, lidarseg index), as the release's category.json
+    "human.pedestrian.adult": ("Adult subcategory.", 2),
+    "vehicle.car": ("Vehicle designed primarily for personal use, e.g. sedans, hatch-backs, wagons, vans.", 17),
+}
+NUSC_ATTRIBUTES = {
+    "vehicle.parked": "Vehicle is stationary (usually for longer duration) with no immediate intent to move.",
+    "pedestrian.moving": "The human is moving.",
+}
+NUSC_VISIBILITY = {  # token -> (level, description), as the release's visibility.json
+    "1": ("v0-40", "visibility of whole object is between 0 and 40%"),
+    "2": ("v40-60", "visibility of whole object is between 40 and 60%"),
+    "3": ("v60-80", "visibility of whole object is between 60 and 80%"),
+    "4": ("v80-100", "visibility of whole object is between 80 and 100%"),
+}
+# scene k's instance is the (k mod 2)-th: (category, attribute, visibility token)
+NUSC_INSTANCES = {"parked car": ("vehicle.car", "vehicle.parked", "4"),
+                  "pedestrian": ("human.pedestrian.adult", "pedestrian.moving", "2")}
+NUSC_MAP_MASK_SIZE = (48, 32)  # width, height (px) of every map's mask
 
 
 def nusc_camera_image(ch: str) -> np.ndarray:
@@ -131,13 +153,27 @@ def nusc_camera_image(ch: str) -> np.ndarray:
 
 
 def write_nuscenes(root: Path, version: str = "v1.0-mini") -> dict:
-    """A schema-true ``<version>/`` (scene, log, sample, sample_data, ego_pose, calibrated_sensor, sensor)
-    with :data:`NUSC_SCENES`: per sample seven keyframes (six camera JPEGs of :func:`nusc_camera_image`, a
-    LIDAR_TOP scan of :data:`NUSC_KEY_POINTS`) and one LIDAR_TOP sweep (not a keyframe; a scan of
-    :data:`NUSC_SWEEP_POINTS` in ``sweeps/LIDAR_TOP``) between samples, taken 2 m south of the next keyframe
-    with its heading; sample records are written out of order. Returns the sample timestamps."""
-    tables = {name: [] for name in ("scene", "log", "sample", "sample_data", "ego_pose",
-                                    "calibrated_sensor", "sensor", "map")}
+    """A schema-true ``<version>/`` with all thirteen tables the devkit's ``NuScenes(version, root)`` loads
+    (category, attribute, visibility, instance, sensor, calibrated_sensor, ego_pose, log, scene, sample,
+    sample_data, sample_annotation, map) for :data:`NUSC_SCENES`: per sample seven keyframes (six camera
+    JPEGs of :func:`nusc_camera_image`, a LIDAR_TOP scan of :data:`NUSC_KEY_POINTS`) and one LIDAR_TOP sweep
+    (not a keyframe; a scan of :data:`NUSC_SWEEP_POINTS` in ``sweeps/LIDAR_TOP``) between samples, taken 2 m
+    south of the next keyframe with its heading; every ego_pose token is its sample_data's (as in the release,
+    which export_poses.py relies on); sample records are written out of order. Annotations: per scene one
+    instance (of :data:`NUSC_INSTANCES`: category, attribute) with one sample_annotation per sample 10 m ahead of
+    the ego, chained by prev / next; the category, attribute and visibility tables hold the records these
+    refer to (the release's names, lidarseg indices and visibility levels). Maps: one ``map`` record per location
+    (token the md5 of its name, ``log_tokens`` its logs, ``filename`` ``maps/<token>.png``: a small 8-bit
+    semantic-prior mask, :data:`NUSC_MAP_MASK_SIZE`, written there). Returns the sample timestamps
+    (``stamps``) and the map files by location (``maps``)."""
+    tables = {name: [] for name in NUSC_TABLES}
+    tables["category"] = [{"token": _md5(name), "name": name, "description": text, "index": index}
+                          for name, (text, index) in NUSC_CATEGORIES.items()]
+    tables["attribute"] = [{"token": _md5(name), "name": name, "description": text}
+                           for name, text in NUSC_ATTRIBUTES.items()]
+    tables["visibility"] = [{"token": token, "level": level, "description": text}
+                            for token, (level, text) in NUSC_VISIBILITY.items()]
+    maps: dict[str, dict] = {}
     for ch in NUSC_CHANNELS:
         lidar = ch.startswith("LIDAR")
         tables["sensor"].append({"token": f"sensor-{ch}", "channel": ch, "modality": "lidar" if lidar else "camera"})
@@ -158,6 +194,13 @@ def write_nuscenes(root: Path, version: str = "v1.0-mini") -> dict:
                                 "log_token": log_token, "nbr_samples": len(poses),
                                 "first_sample_token": sample_tokens[0],
                                 "last_sample_token": sample_tokens[-1]})
+        if location not in maps:  # one map per location, listing its logs
+            maps[location] = {"token": _md5(location), "category": "semantic_prior",
+                              "filename": f"maps/{_md5(location)}.png", "log_tokens": []}
+            tables["map"].append(maps[location])
+            _touch(root / maps[location]["filename"], _map_mask_png(len(maps)))
+        maps[location]["log_tokens"].append(log_token)
+        _add_instance(tables, si, poses, sample_tokens)
         last_sd.clear()
         for k, (x, y, z, q) in enumerate(poses):
             t = 1532402927647951 + 10_000_000 * si + 500_000 * k
@@ -189,7 +232,39 @@ def write_nuscenes(root: Path, version: str = "v1.0-mini") -> dict:
     (root / version).mkdir(parents=True, exist_ok=True)
     for name, rows in tables.items():
         (root / version / f"{name}.json").write_text(json.dumps(rows, indent=0))
-    return {"stamps": stamps}
+    return {"stamps": stamps, "maps": {location: m["filename"] for location, m in maps.items()}}
+
+
+def _md5(text: str) -> str:
+    """A 32-hex token, as the release's."""
+    return hashlib.md5(text.encode()).hexdigest()
+
+
+def _map_mask_png(k: int) -> bytes:
+    """A map's semantic-prior mask: 8-bit grey, 0 background, a 255 band of drivable surface (k rows down)."""
+    w, h = NUSC_MAP_MASK_SIZE
+    mask = np.zeros((h, w), np.uint8)
+    mask[h // 2 - 2 + k: h // 2 + 2 + k] = 255
+    return cv2.imencode(".png", mask)[1].tobytes()
+
+
+def _add_instance(tables: dict, si: int, poses, sample_tokens: list[str]) -> None:
+    """Scene si's instance: one sample_annotation per sample, 10 m ahead of the ego pose, chained."""
+    category, attribute, visibility = list(NUSC_INSTANCES.values())[si % len(NUSC_INSTANCES)]
+    instance = f"instance-{si}"
+    tokens = [f"ann-{si}-{k}" for k in range(len(poses))]
+    tables["instance"].append({"token": instance, "category_token": _md5(category), "nbr_annotations": len(tokens),
+                               "first_annotation_token": tokens[0], "last_annotation_token": tokens[-1]})
+    for k, (x, y, z, q) in enumerate(poses):
+        w, _, _, qz = q
+        yaw = 2 * math.atan2(qz, w)
+        tables["sample_annotation"].append({
+            "token": tokens[k], "sample_token": sample_tokens[k], "instance_token": instance,
+            "visibility_token": visibility, "attribute_tokens": [_md5(attribute)],
+            "translation": [x + 10.0 * math.cos(yaw), y + 10.0 * math.sin(yaw), z + 0.9],
+            "size": [1.9, 4.6, 1.7] if category.startswith("vehicle") else [0.7, 0.6, 1.8], "rotation": q,
+            "prev": tokens[k - 1] if k else "", "next": tokens[k + 1] if k + 1 < len(tokens) else "",
+            "num_lidar_pts": 40 - 5 * k, "num_radar_pts": 2})
 
 
 def _add_sd(tables, last_sd, ch, token, sample_token, t, pose, filename, key):
