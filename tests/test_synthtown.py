@@ -209,6 +209,17 @@ def test_rerun_reuses_and_refuses_other_parameters(synthtown_tiny: Path, synthto
         generate(synthtown_tiny, SynthtownConfig(preset="tiny", seed=5), progress=False)
 
 
+def test_refuses_a_town_of_an_older_schema(synthtown_tiny: Path, synthtown_tiny_config, tmp_path: Path):
+    """A town written before the pose frame became KITTI-360's (schema 1) is refused, saying why, not reused."""
+    old = tmp_path / "old"
+    old.mkdir()
+    mark = json.loads((synthtown_tiny / "synthtown.json").read_text())
+    mark["params"]["schema_version"] = 1
+    (old / "synthtown.json").write_text(json.dumps(mark))
+    with pytest.raises(SynthtownError, match=r"synthtown of schema 1, this tool writes schema 2: KITTI-360's pose frame"):
+        generate(old, synthtown_tiny_config, progress=False)
+
+
 def test_refuses_a_town_whose_preset_changed_under_its_name(synthtown_tiny: Path, synthtown_tiny_config,
                                                             tmp_path: Path):
     """A preset's sensors can change under its name (the demo preset's did): a finished town, or an

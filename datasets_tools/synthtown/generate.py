@@ -66,7 +66,8 @@ from .sensors import POSE_FROM_VEHICLE, Rig, render_camera, scan_lidar
 from .shading import Lighting
 from .world import generate_world, parked_cars
 
-SCHEMA_VERSION = 2  # 2: KITTI-360's pose frame (x forward, y right, z down), complete calibration
+SCHEMA_VERSION = 2
+SCHEMA_CHANGE = "2: KITTI-360's pose frame, x forward, y right, z down, and its complete calibration"
 DEFAULT_LAT = 48.9950  # a few hundred metres from KITTI-360's origin, Karlsruhe
 DEFAULT_LON = 8.4200
 BASE_ALTITUDE = 115.0  # road surface above the ellipsoid, metres
@@ -305,7 +306,10 @@ def _check_out(out: Path, params: dict, preset: dict, force: bool) -> bool:
         differs = f"{found}" if found != params else _preset_differences(found_preset, preset)
         if differs:
             if not force:
+                old = isinstance(found, dict) and found.get("schema_version") != SCHEMA_VERSION
                 raise SynthtownError(
+                    f"{out} holds a synthtown of schema {found.get('schema_version')}, this tool writes schema "
+                    f"{SCHEMA_CHANGE}; remove it or pass --force to regenerate it" if old else
                     f"{out} holds a synthtown made with other parameters ({differs}); choose another --out "
                     "or pass --force to replace it")
             for item in _OUTPUTS + (_PARAMS,):
