@@ -174,6 +174,8 @@ class AGPlaceModule(pl.LightningModule):
         self.mining = miner
         self.miner: Miner | None = None  # built in on_fit_start, on the training frames
         self._candidates: CandidateTiles | None = None  # the miner's candidates' tiles, during fit
+        # grid-database tiles drawn as extra contrastive negatives (data.grid_negatives), during fit
+        self._grid_tiles, self._grid_xy, self._grid_count = None, None, 0
         self._val: dict[int, list] = {0: [], 1: []}
         self.last_eval: dict | None = None  # the last validation's descriptors and recall, for diagnostics
 
@@ -243,6 +245,16 @@ class AGPlaceModule(pl.LightningModule):
         items = [ds.tiles(int(i)) for i in indices.tolist()]
         return {m: torch.stack([it[m] for it in items]).to(self.device) for m in ds.maptypes}
 
+    def _grid_negatives(self) -> tuple[dict[str, torch.Tensor] | None, torch.Tensor | None]:
+        """({maptype: [G, 3, h, w]} on the model's device, positions [G, 2] float64 CPU) of G grid tiles drawn
+        uniformly (the global torch generator, which a checkpoint restores), or (None, None) without them."""
+        if self._grid_tiles is None:
+            return None, None
+        idx = torch.randint(len(self._grid_tiles), (self._grid_count,))
+        items = [self._grid_tiles.tiles(int(i)) for i in idx.tolist()]
+        tiles = {m: torch.stack([it[m] for it in items]).to(self.device) for m in self._grid_tiles.maptypes}
+        return tiles, self._grid_xy[idx]
+
     @torch.no_grad()
     def _embed_train_tiles(self, indices: torch.Tensor, chunk: int = 64) -> torch.Tensor:
         """Aerial descriptors [N, C] of training tiles (eval mode, no gradient), for the miner's cache. The
@@ -268,6 +280,10 @@ class AGPlaceModule(pl.LightningModule):
             self._candidates = CandidateTiles(tiles, num_workers=workers)
         # CPU, float64: indexed on the CPU with the mined indices (training_step), never with device tensors
         self._train_xy = torch.as_tensor(dm.train_xy, dtype=torch.float64)
+        grid = getattr(dm, "grid_tiles", None)
+        if grid is not None:
+            self._grid_tiles, self._grid_count = grid, int(dm.hparams.grid_negatives)
+            self._grid_xy = torch.as_tensor(dm.grid_xy, dtype=torch.float64)
         self.miner = self._build_miner(dm.train_xy)
         if not isinstance(self.miner, Miner):
             raise TypeError(f"{type(self.mining).__name__}.build returned {type(self.miner).__name__}, which lacks "
@@ -361,13 +377,16 @@ class AGPlaceModule(pl.LightningModule):
         neg_idx = self.miner.mine(g.descriptor.detach(), xy.cpu())  # [B, K] training-frame indices
         uniq, inverse = torch.unique(neg_idx.cpu(), return_inverse=True)
         neg_tiles = self._train_tiles(uniq)
-        # positives and negatives in ONE aerial forward: separate passes would give BatchNorm different
-        # batch statistics for each, a shortcut that tells them apart without looking at the place
-        b = len(xy)
-        aerial = self.aerial({m: torch.cat([batch["tiles"][m], neg_tiles[m]]) for m in batch["tiles"]})
-        positive, negatives = aerial[:b], aerial[b:][inverse.to(self.device)]  # [B, C], [B, K, C]
+        grid_tiles, grid_xy = self._grid_negatives()  # extra contrastive negatives (data.grid_negatives)
+        # positives, negatives (and grid tiles) in ONE aerial forward: separate passes would give BatchNorm
+        # different batch statistics for each, a shortcut that tells them apart without looking at the place
+        b, u = len(xy), len(uniq)
+        parts = [batch["tiles"], neg_tiles] + ([grid_tiles] if grid_tiles is not None else [])
+        aerial = self.aerial({m: torch.cat([p[m] for p in parts]) for m in batch["tiles"]})
+        positive, negatives = aerial[:b], aerial[b:b + u][inverse.to(self.device)]  # [B, C], [B, K, C]
         neg_xy = self._train_xy[neg_idx.cpu()].to(xy.device)
-        pool_xy = self._train_xy[uniq].to(xy.device)
+        pool_xy = self._train_xy[uniq] if grid_xy is None else torch.cat([self._train_xy[uniq], grid_xy])
+        pool_xy = pool_xy.to(xy.device)
         # the loss in float32 with autocast off (agplace.precision): the identity in a float32 run
         with autocast_off(self.device.type):
             # a positive cut off its query's centre (data.train_offset) sits at the query's position + offset

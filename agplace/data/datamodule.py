@@ -11,12 +11,13 @@ import dataclasses
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytorch_lightning as pl
 from torch.utils.data import DataLoader
 
 from .check import check_dataset
 from .datasets import GroundDataset, TileDataset, TrainPairDataset, collate
-from .manifest import AGDataset, DatasetError, load_ag_dataset
+from .manifest import AGDataset, DatasetError, grid_negative_points, load_ag_dataset, load_grid
 from .calibration import lidar_axes
 from .ground_plane import GroundPlaneTransform, kitti360_camera
 from .transforms import ImageTransform, PointTransform, TileTransform
@@ -60,6 +61,13 @@ class AGDataModule(pl.LightningDataModule):
             tile is seldom centred on the vehicle (a grid point is up to half its stride away on each axis).
             The tiles must hold the wider window: ``size_px`` >= tile_crop + 2 x the offset in tile pixels
             (build with ``--size``; 512 px at zoom 20 hold +-12.5 m around a 256 px crop).
+        grid_negatives: grid-database tiles (``aerial_grid.csv``) drawn at random per training step as extra
+            negatives of the contrastive term (0: none). The deployed database is mostly tiles over blocks, yards
+            and fields that no training query's positive shows; without them in training the model has never
+            been asked to rank such a tile below the road a query sees. Grid points within
+            ``grid_negative_margin`` metres of any validation or test frame are left out, so no tile of the
+            places the model is judged on is seen in training; InfoNCE masks those near each query.
+        grid_negative_margin: metres (25, the positives' threshold).
         cache_tiles: keep the transformed training tiles in memory (positives and mined negatives are read
             many times; about 2 x 3 x tile_resize^2 x 4 bytes per frame per process).
         batch_size: training queries per batch (AGPlace: 16); eval_batch_size for extraction.
@@ -75,7 +83,7 @@ class AGDataModule(pl.LightningDataModule):
                  max_range: float = 100.0, remove_ground: bool = False, north_up: bool = False,
                  crop_to_tile: bool = False, crop_margin: float = 0.0, grid_downsample: float | None = None,
                  cache_tiles: bool = False, augment_symmetry: bool = False, train_offset: float = 0.0,
-                 batch_size: int = 16,
+                 grid_negatives: int = 0, grid_negative_margin: float = 25.0, batch_size: int = 16,
                  eval_batch_size: int = 32, num_workers: int = 2, source_root: str | None = None,
                  check_files: bool = True) -> None:
         super().__init__()
@@ -95,6 +103,9 @@ class AGDataModule(pl.LightningDataModule):
             raise ValueError(f"data.camera_bev_range must be positive (or null), got {camera_bev_range}")
         if not train_offset >= 0:
             raise ValueError(f"data.train_offset must be >= 0 metres, got {train_offset}")
+        if grid_negatives < 0 or not grid_negative_margin >= 0:
+            raise ValueError(f"data.grid_negatives must be >= 0 and data.grid_negative_margin >= 0 metres, got "
+                             f"{grid_negatives}, {grid_negative_margin}")
         if tile_resize is not None and tile_resize < 1:
             raise ValueError(f"data.tile_resize must be >= 1 (or null), got {tile_resize}")
         self.save_hyperparameters()
@@ -125,6 +136,17 @@ class AGDataModule(pl.LightningDataModule):
         self.train_tiles = TileDataset(self.frames["train"], self.maptypes, self.tile_tf, cache=hp.cache_tiles,
                                        augment=hp.augment_symmetry, margin=self.offset_margin())
         self.train_xy = AGDataset.xy(self.frames["train"])
+        self.grid_tiles, self.grid_xy = None, None
+        if hp.grid_negatives:
+            grid = grid_negative_points(load_grid(self.dataset), self.frames["val"] + self.frames["test"],
+                                        hp.grid_negative_margin)
+            if len(grid) < hp.grid_negatives:
+                raise DatasetError(f"{self.root / 'meta.json'}: {len(grid)} grid points lie farther than "
+                                   f"{hp.grid_negative_margin:g} m from every validation and test frame, fewer "
+                                   f"than data.grid_negatives ({hp.grid_negatives})")
+            self.grid_tiles = TileDataset(grid, self.maptypes, self.tile_tf, cache=hp.cache_tiles,
+                                          augment=hp.augment_symmetry)
+            self.grid_xy = np.array([g.xy for g in grid], np.float64)
 
     def footprint_half_width(self) -> float:
         """Half the side, in metres, of the ground area a (centre-cropped) tile covers."""
