@@ -281,6 +281,7 @@ class AGPlaceModule(pl.LightningModule):
         # CPU, float64: indexed on the CPU with the mined indices (training_step), never with device tensors
         self._train_xy = torch.as_tensor(dm.train_xy, dtype=torch.float64)
         grid = getattr(dm, "grid_tiles", None)
+        self._grid_tiles, self._grid_xy, self._grid_count = None, None, 0  # a fit without them draws none
         if grid is not None:
             self._grid_tiles, self._grid_count = grid, int(dm.hparams.grid_negatives)
             self._grid_xy = torch.as_tensor(dm.grid_xy, dtype=torch.float64)
