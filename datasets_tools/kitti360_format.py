@@ -93,46 +93,45 @@ class TimestampSeconds:
         return (whole + int(m[2][:6].ljust(6, "0"))) / 10**6
 
 
+def _format_indexed(frames: np.ndarray, matrices: np.ndarray, rows: int) -> str:
+    """One line per frame: its index and the first ``rows`` rows of its 4x4 matrix, row-major."""
+    return "".join(f"{int(f)} " + " ".join(f"{v:.9f}" for v in np.asarray(m)[:rows, :4].reshape(-1)) + "\n"
+                   for f, m in zip(frames, matrices))
+
+
+def _read_indexed(path: Path | str, rows: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """A file of :func:`_format_indexed` lines -> (frame indices [N] int64, matrices [N, 4, 4] float64)."""
+    path = Path(path)
+    try:
+        data = np.loadtxt(path, ndmin=2)
+    except ValueError as e:
+        raise ValueError(f"{path}: not a KITTI-360 {what} file ({e})") from e
+    if data.shape[1] != 1 + 4 * rows:
+        raise ValueError(f"{path}: expected {1 + 4 * rows} columns (frame + {rows}x4 matrix), found {data.shape[1]}")
+    out = np.tile(np.eye(4), (len(data), 1, 1))
+    out[:, :rows, :4] = data[:, 1:].reshape(-1, rows, 4)
+    return data[:, 0].astype(np.int64), out
+
+
 def format_poses(frames: np.ndarray, poses: np.ndarray) -> str:
     """``poses.txt`` text: one line per frame, its index and the 3x4 row-major pose."""
-    lines = []
-    for f, p in zip(frames, poses):
-        vals = " ".join(f"{v:.9f}" for v in np.asarray(p)[:3, :4].reshape(-1))
-        lines.append(f"{int(f)} {vals}")
-    return "\n".join(lines) + "\n"
+    return _format_indexed(frames, poses, 3)
 
 
 def format_cam0_to_world(frames: np.ndarray, cam0_to_world: np.ndarray) -> str:
     """``cam0_to_world.txt`` text: one line per frame, its index and the 4x4 row-major transform from the
     rectified image_00 to the world (KITTI-360's layout)."""
-    return "".join(f"{int(f)} " + " ".join(f"{v:.9f}" for v in np.asarray(m)[:4, :4].reshape(-1)) + "\n"
-                   for f, m in zip(frames, cam0_to_world))
+    return _format_indexed(frames, cam0_to_world, 4)
 
 
 def read_cam0_to_world(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
     """``cam0_to_world.txt`` -> (frame indices [N] int64, transforms [N, 4, 4] float64)."""
-    path = Path(path)
-    try:
-        data = np.loadtxt(path, ndmin=2)
-    except ValueError as e:
-        raise ValueError(f"{path}: not a KITTI-360 cam0_to_world file ({e})") from e
-    if data.shape[1] != 17:
-        raise ValueError(f"{path}: expected 17 columns (frame + 4x4 transform), found {data.shape[1]}")
-    return data[:, 0].astype(np.int64), data[:, 1:].reshape(-1, 4, 4)
+    return _read_indexed(path, 4, "cam0_to_world")
 
 
 def read_poses(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
     """``poses.txt`` -> (frame indices [N] int64, poses [N, 4, 4] float64)."""
-    path = Path(path)
-    try:
-        data = np.loadtxt(path, ndmin=2)
-    except ValueError as e:
-        raise ValueError(f"{path}: not a KITTI-360 poses file ({e})") from e
-    if data.shape[1] != 13:
-        raise ValueError(f"{path}: expected 13 columns (frame + 3x4 pose), found {data.shape[1]}")
-    poses = np.tile(np.eye(4), (len(data), 1, 1))
-    poses[:, :3, :4] = data[:, 1:].reshape(-1, 3, 4)
-    return data[:, 0].astype(np.int64), poses
+    return _read_indexed(path, 3, "poses")
 
 
 def format_oxts(values: np.ndarray | list[float]) -> str:
@@ -210,7 +209,10 @@ def read_vehicle_from_pose(root: Path | str) -> np.ndarray:
     read from image_00's mounting in ``calibration/calib_cam_to_pose.txt``
     (:func:`agplace.common.vehicle_frame.vehicle_from_pose`); ValueError naming the file otherwise."""
     path = Path(root) / CAM_TO_POSE_FILE
-    mounting = read_cam_to_pose(path, FORWARD_CAMERA)  # its errors name the file
+    return _vehicle_from_mounting(path, read_cam_to_pose(path, FORWARD_CAMERA))  # its errors name the file
+
+
+def _vehicle_from_mounting(path: Path, mounting: np.ndarray) -> np.ndarray:
     try:
         return vehicle_from_pose(mounting)
     except ValueError as e:
@@ -225,7 +227,8 @@ def read_lidar_to_vehicle(root: Path | str) -> np.ndarray | None:
     to_pose, to_velo = root / CAM_TO_POSE_FILE, root / CAM_TO_VELO_FILE
     if not (to_pose.is_file() and to_velo.is_file()):
         return None
-    return read_vehicle_from_pose(root) @ read_cam_to_pose(to_pose) @ np.linalg.inv(read_cam_to_velo(to_velo))
+    mounting = read_cam_to_pose(to_pose, FORWARD_CAMERA)
+    return _vehicle_from_mounting(to_pose, mounting) @ mounting @ np.linalg.inv(read_cam_to_velo(to_velo))
 
 
 def read_velodyne(path: Path | str) -> np.ndarray:

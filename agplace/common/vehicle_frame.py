@@ -52,8 +52,6 @@ def vehicle_from_pose(cam_to_pose: np.ndarray) -> np.ndarray:
         k = int(np.argmax(np.abs(ahead)))
         raise ValueError(f"the camera looks along the pose's {AXIS_NAMES[k + 3 * (ahead[k] < 0)]} axis, not +x "
                          "(forward, whose heading is the frame's yaw); give a forward-looking camera")
-    if abs(up @ forward) > 0:
-        raise ValueError("the camera's up axis is the pose's forward axis; the calibration is not a camera's")
     left = np.cross(up, forward)
     out = np.eye(4)
     out[:3, :3] = np.stack([forward, left, up])  # rows: the vehicle axes in pose coordinates

@@ -271,15 +271,7 @@ def grid_negative_points(grid: list[GridTile], held_out: list, margin: float) ->
     """The grid points farther than ``margin`` metres from every frame of ``held_out`` (the validation and
     test frames): grid tiles a training run may use as negatives without seeing a tile of the places it is
     judged on. Keeps the grid's order."""
-    if not grid:
-        return []
-    g = np.array([t.xy for t in grid], np.float64)
-    if not held_out:
+    if not grid or not held_out:
         return list(grid)
-    h = np.array([f.xy for f in held_out], np.float64)
-    near = np.zeros(len(g), bool)
-    for i in range(0, len(g), 1024):  # [1024, H] distances at a time
-        d2 = ((g[i:i + 1024, None, :] - h[None, :, :]) ** 2).sum(-1)
-        near[i:i + 1024] = (d2 <= margin * margin).any(1)
-    return [t for t, n in zip(grid, near) if not n]
-
+    dist = cKDTree(np.array([f.xy for f in held_out], np.float64)).query(np.array([t.xy for t in grid]))[0]
+    return [t for t, d in zip(grid, dist) if d > margin]
