@@ -52,7 +52,7 @@ def main() -> None:
     ds = load_ag_dataset(args.data, val_ratio=0.1)
     frames = ds.split(args.split)
     grid = grid_for(ds.meta, args.crop, params)
-    to_pose, placed = resolve_lidar_to_vehicle("auto", ds.meta.get("source_root"))
+    to_pose, placed = resolve_lidar_to_vehicle("auto", ds.meta.get("source_root"), frames)
     xy = np.array([f.xy for f in frames])
     times, recall = {}, {}
     t0 = time.perf_counter()

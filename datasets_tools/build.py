@@ -36,12 +36,20 @@ import utm
 from tqdm import tqdm
 
 from agplace.common.files import OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
-from agplace.common.schema import (DERIVED_DIR, DERIVED_KEY, GRID_COLUMNS, GRID_DIR, GRID_FILE, MANIFEST_COLUMNS,
-                                   SCHEMA_VERSION, aerial_column)
+from agplace.common.schema import (
+    DERIVED_DIR,
+    DERIVED_KEY,
+    GRID_COLUMNS,
+    GRID_DIR,
+    GRID_FILE,
+    LIDAR_TO_VEHICLE_KEY,
+    MANIFEST_COLUMNS,
+    SCHEMA_VERSION,
+    aerial_column,
+)
 
-from . import __version__
+from . import __version__, provenance
 from . import derived as derived_files
-from . import provenance
 from .fetch import Failure, Fetcher, FetchPolicy, decode_image
 from .frames import FrameRecord, ReadResult, SkippedFrame
 from .sources.base import TileSource
@@ -552,6 +560,8 @@ def _build_locked(cfg: BuildConfig, result: ReadResult, frames: list[FrameRecord
         "grid": {"stride_m": cfg.grid_stride, "margin_m": cfg.grid_margin, "file": GRID_FILE}
         if cfg.grid_stride else None,
         **({DERIVED_KEY: {c: d.describe() for c, d in sorted(result.derived.items())}} if result.derived else {}),
+        **({LIDAR_TO_VEHICLE_KEY: {seq: result.lidar_to_vehicle[seq] for seq in sorted({r["seq"] for r in rows})}}
+           if result.lidar_to_vehicle else {}),
         "created": _created(),
         "tool_version": __version__,
         "attribution": source.attribution,

@@ -90,12 +90,17 @@ class ReadResult:
     ``derived``: per manifest column whose files the build makes (``image``, ``lidar``), how
     (:class:`datasets_tools.derived.DerivedFiles`); those frames' paths in that column are relative to the
     dataset root. ``splits``: the named sequence splits the log's release defines, which ``build --split
-    NAME`` can use instead of the per-sequence ratio."""
+    NAME`` can use instead of the per-sequence ratio. ``lidar_to_vehicle``: per sequence, the LiDAR's 4 x 4
+    mounting in the vehicle frame (x forward, y left, z up, origin at the point the frame's lat/lon gives;
+    :mod:`agplace.common.vehicle_frame`), for a log whose calibration is per sequence (nuScenes' per-log
+    ``calibrated_sensor``); the build records it in meta.json. Empty for a log whose consumers read it from
+    the source root's calibration files (KITTI-360, synthtown)."""
 
     frames: list[FrameRecord] = field(default_factory=list)
     skipped: list[SkippedFrame] = field(default_factory=list)
     derived: dict[str, DerivedFiles] = field(default_factory=dict)
     splits: dict[str, SequenceSplit] = field(default_factory=dict)
+    lidar_to_vehicle: dict[str, list[list[float]]] = field(default_factory=dict)
 
     def summary(self) -> str:
         seqs = sorted({f.seq for f in self.frames})

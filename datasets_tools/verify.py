@@ -28,8 +28,18 @@ from tqdm import tqdm
 
 from agplace.common.camera import check_image_format
 from agplace.common.lidar import parse_format
-from agplace.common.schema import (DERIVED_KEY, FORMAT_COLUMNS, GRID_FILE, MANIFEST_COLUMNS, META_KEYS, SCHEMA_VERSION,
-                                   aerial_column, column_root)
+from agplace.common.schema import (
+    DERIVED_KEY,
+    FORMAT_COLUMNS,
+    GRID_FILE,
+    LIDAR_TO_VEHICLE_KEY,
+    MANIFEST_COLUMNS,
+    META_KEYS,
+    SCHEMA_VERSION,
+    aerial_column,
+    column_root,
+    lidar_mountings,
+)
 
 from . import provenance
 from .fetch import decode_image
@@ -220,6 +230,16 @@ def _verify(out: Path, check_raw: bool, progress: bool, require_provenance: bool
     if not rows:
         report.add(f"{man_path}: no rows")
     report.rows = len(rows)
+    try:
+        mountings = lidar_mountings(meta)
+    except ValueError as e:
+        report.add(f"{meta_path}: {e}")
+        mountings = {}
+    if mountings:
+        unmounted = sorted({r["seq"] for r in rows} - set(mountings))
+        if unmounted:
+            report.add(f"{meta_path}: no LiDAR mounting in {LIDAR_TO_VEHICLE_KEY!r} for sequence(s) "
+                       f"{', '.join(unmounted)} of the manifest")
     zones = set()
     zone_points: list[tuple[str, float, float]] = []
     def tile_path(r: dict, m: str) -> Path:  # an empty cell names the folder itself: "missing"
@@ -380,7 +400,7 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
     nothing to place and are counted as low-structure, not aligned. footprint_px: the raster's side in tile
     pixels (default: meta.json's recommended crop, else the whole tile); where the search reaches past the
     tile the edge image is zero. lidar_to_vehicle: where the LiDAR sits relative to the GNSS position
-    (default: from a KITTI-360-layout source root's calibration; see
+    (default: each sequence's calibration in meta.json, else a KITTI-360-layout source root's; see
     ``agplace.baselines.geometric.resolve_lidar_to_vehicle``). every: only every N-th frame of each drive.
     """
     import numpy as np
@@ -410,12 +430,12 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
     params = GeometricParams(downsample=downsample, search_m=search_m)
     crop = min(size, int(footprint_px or ds.meta.get("recommended_crop_px") or size))
     grid = Grid.make(mpp, crop, size, params)
-    to_pose, placed = resolve_lidar_to_vehicle(lidar_to_vehicle, ds.meta.get("source_root"))
-    rep = AlignmentReport(maptype, grid.search_m, grid.cell, grid.footprint_m, max_median_m, min_structure_m, placed)
     by_seq: dict[str, list] = {}
     for f in ds.frames:
         by_seq.setdefault(f.seq, []).append(f)
     todo = [f for fs in by_seq.values() for f in sorted(fs, key=lambda f: f.frame)[::max(1, every)]]
+    to_pose, placed = resolve_lidar_to_vehicle(lidar_to_vehicle, ds.meta.get("source_root"), todo)
+    rep = AlignmentReport(maptype, grid.search_m, grid.cell, grid.footprint_m, max_median_m, min_structure_m, placed)
     k = 2 * grid.search_cells + 1
     found: dict[str, list] = {s: [] for s in by_seq}  # seq -> [(east, north, yaw, score)]
     total = {s: np.zeros((k, k)) for s in by_seq}  # summed NCC surfaces
@@ -423,13 +443,15 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
     bar = tqdm(total=len(todo), desc=f"alignment ({maptype})", disable=not progress, leave=False)
     for a in range(0, len(todo), batch):
         chunk, rasters, edges = [], [], []
-        for f in todo[a:a + batch]:
+        for i, f in enumerate(todo[a:a + batch], start=a):
             where = f"{f.seq}/{f.frame}"
             if f.lidar is None or not math.isfinite(f.yaw):
                 rep.skipped.append(f"{where}: {'no LiDAR' if f.lidar is None else 'no heading (yaw)'}")
                 continue
+            mounting = to_pose[i] if isinstance(to_pose, list) else to_pose
             try:
-                r = rasterise(load_points(f.lidar, f.lidar_format), f.yaw, grid, params, lidar_to_vehicle=to_pose, blur=False)
+                r = rasterise(load_points(f.lidar, f.lidar_format), f.yaw, grid, params, lidar_to_vehicle=mounting,
+                              blur=False)
                 if (r > 0).sum() * grid.cell < min_structure_m:
                     low[f.seq] += 1
                     continue

@@ -188,6 +188,33 @@ def test_the_readers_frames_are_the_devkits_rows(raw, nusc):
                      for key, (_, _, sample) in rows.items()}
 
 
+def test_lidar_mounting_is_the_devkits_calibrated_sensor(raw, nusc):
+    """Each scene's ``lidar_to_vehicle`` is the devkit's ``transform_matrix`` of its LIDAR_TOP keyframes'
+    calibrated_sensor, and the loader's turn of a keyframe scan into the vehicle's axes is the devkit's
+    ``LidarPointCloud.rotate`` by that calibration (the fixture's LiDAR is a quarter turn from the ego frame,
+    as on nuScenes' car)."""
+    from nuscenes.utils.geometry_utils import transform_matrix
+
+    from agplace.common.vehicle_frame import rotation_or_none
+    from agplace.data.transforms import PointTransform
+
+    root, _ = raw
+    res = read_frames("nuscenes", root, **MINI)
+    assert set(res.lidar_to_vehicle) == {f.seq for f in res.frames}
+    for f in res.frames:
+        sample = nusc.get("sample", next(s["token"] for s in nusc.sample if s["timestamp"] / 1e6 == f.timestamp))
+        lidar_sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        cs = nusc.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"])
+        devkit = transform_matrix(cs["translation"], Quaternion(cs["rotation"]))
+        np.testing.assert_allclose(res.lidar_to_vehicle[f.seq], devkit, rtol=0, atol=1e-12)
+    assert not np.allclose(np.asarray(res.lidar_to_vehicle[f.seq])[:3, :3], np.eye(3))  # a real turn
+    cloud = LidarPointCloud.from_file(nusc.get_sample_data_path(lidar_sd["token"]))
+    raw_points = cloud.points.T.copy()  # [N, 4]: x, y, z, intensity
+    cloud.rotate(Quaternion(cs["rotation"]).rotation_matrix)
+    ours = PointTransform(max_range=1e9)(raw_points, to_vehicle=rotation_or_none(res.lidar_to_vehicle[f.seq]))
+    np.testing.assert_allclose(ours.numpy(), cloud.points.T, rtol=0, atol=1e-5)
+
+
 # ----------------------------------------------------------------------------------------------- positions
 @pytest.mark.parametrize("boston", [False, True], ids=["singapore", "scene-0103-in-boston"])
 def test_latlon_is_export_poses_and_yaw_the_ego_poses(raw, tmp_path, boston):

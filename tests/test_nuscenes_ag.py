@@ -380,7 +380,7 @@ def _tiles(folder, frames, size):
 def test_build_nuscenes_ag_end_to_end(nusc, tmp_path):
     """camera=panorama + lidar_sweeps=2 + --split train-val, scene-0103 moved to Boston (two UTM zones):
     the build writes the panoramas and clouds into ground/, verify passes, agplace loads it (images from the
-    dataset, points in the keyframe's frame, the two regions apart); a rerun keeps every ground file; other
+    dataset, points in the keyframe's frame turned to the vehicle's axes, the two regions apart); a rerun keeps every ground file; other
     parameters are refused without --force; a frame whose camera file is corrupt is left out."""
     from agplace.data.datasets import GroundDataset
     from agplace.data.manifest import ZONE_OFFSET_M, load_ag_dataset
@@ -419,7 +419,10 @@ def test_build_nuscenes_ag_end_to_end(nusc, tmp_path):
     sample = GroundDataset(ds.frames, ImageTransform(24), PointTransform(max_range=100.0))[1]
     assert tuple(sample["image"].shape) == (3, 24, 258)
     pts = sample["points"].numpy()
-    assert np.allclose(np.sort(pts[:, 0]), np.sort([5, -3, 5, 2]), atol=1e-5)  # keyframe + sweep, close ones out
+    # keyframe + sweep in the keyframe's LiDAR frame (close ones out; LiDAR x {5, -3, 5, 2}, y {0, 4, 2, -5}),
+    # then in the vehicle's axes by LIDAR_TOP's calibration: a quarter turn, the LiDAR's x is the car's left
+    assert np.allclose(np.sort(pts[:, 1]), np.sort([5, -3, 5, 2]), atol=1e-5)
+    assert np.allclose(np.sort(pts[:, 0]), np.sort([0, -4, -2, 5]), atol=1e-5)
     # two UTM zones, 19T (Boston) and 48N (Singapore): each keeps its metres, Singapore moved 1e8 m east
     assert ds.frames[-1].seq == "scene-0103" and ds.frames[-1].xy[0] == float(rows[-1]["utm_e"])
     assert ds.frames[0].xy[0] == pytest.approx(float(rows[0]["utm_e"]) + ZONE_OFFSET_M)

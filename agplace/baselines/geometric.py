@@ -408,15 +408,27 @@ def kitti360_lidar_to_vehicle(source_root: Path | str | None) -> np.ndarray | No
     return read_lidar_to_vehicle(source_root)
 
 
-def resolve_lidar_to_vehicle(spec, source_root: Path | str | None) -> tuple[np.ndarray | None, str]:
-    """(4x4 transform or None, description) for ``spec``: ``"auto"`` (the KITTI-360 calibration of the
-    source root when it has one, else none), ``None`` / ``"none"``, (forward, left) metres of the LiDAR from
-    the pose origin, or a 4x4 matrix (LiDAR -> vehicle frame: x forward, y left, z up)."""
+def resolve_lidar_to_vehicle(spec, source_root: Path | str | None, frames: Sequence = ()
+                             ) -> tuple[np.ndarray | list[np.ndarray] | None, str]:
+    """(4x4 transform, a list of them (one per frame of ``frames``), or None; description) for ``spec``:
+    ``"auto"`` (the frames' own per-sequence calibration from meta.json when they carry one, nuScenes';
+    else the KITTI-360 calibration of the source root when it has one; else none), ``None`` / ``"none"``,
+    (forward, left) metres of the LiDAR from the pose origin, or a 4x4 matrix (LiDAR -> vehicle frame: x
+    forward, y left, z up)."""
     if spec is None or (isinstance(spec, str) and spec == "none"):
         return None, "none (LiDAR at the GNSS position)"
     if isinstance(spec, str):
         if spec != "auto":
             raise ValueError(f"lidar_to_vehicle must be 'auto', 'none', (forward, left) or a 4x4 matrix, got {spec!r}")
+        own = [getattr(f, "lidar_to_vehicle", None) for f in frames]
+        if own and all(t is not None for t in own):
+            per_seq = {f.seq: t for f, t in zip(frames, own)}
+            t0 = np.asarray(next(iter(per_seq.values())))
+            return [np.asarray(t, np.float64) for t in own], (
+                f"each sequence's calibration in meta.json ({len(per_seq)} sequences; the first: LiDAR "
+                f"{t0[0, 3]:+.2f} m forward, {t0[1, 3]:+.2f} m left of the pose origin)")
+        if any(t is not None for t in own):
+            raise ValueError("some frames carry their sequence's LiDAR calibration and some do not")
         t = kitti360_lidar_to_vehicle(source_root)
         if t is None:
             return None, "none (no KITTI-360 calibration in the source root: LiDAR taken at the GNSS position)"
@@ -433,15 +445,20 @@ def resolve_lidar_to_vehicle(spec, source_root: Path | str | None) -> tuple[np.n
 
 
 def frame_rasters(frames: Sequence, grid: Grid, params: GeometricParams, progress: bool = False,
-                  desc: str = "LiDAR rasters", lidar_to_vehicle: np.ndarray | None = None) -> np.ndarray:
-    """[N, n, n] rasters of frames with ``lidar`` and ``yaw`` (agplace.data.Frame); errors name the frame."""
+                  desc: str = "LiDAR rasters", lidar_to_vehicle: np.ndarray | list[np.ndarray] | None = None
+                  ) -> np.ndarray:
+    """[N, n, n] rasters of frames with ``lidar`` and ``yaw`` (agplace.data.Frame); errors name the frame.
+    ``lidar_to_vehicle``: one 4x4 for every frame, or a list with one per frame (see :func:`rasterise`)."""
+    per_frame = isinstance(lidar_to_vehicle, list)
+    if per_frame and len(lidar_to_vehicle) != len(frames):
+        raise ValueError(f"{len(lidar_to_vehicle)} LiDAR mountings for {len(frames)} frames")
     out = np.zeros((len(frames), grid.n, grid.n), np.float32)
     for i, f in enumerate(tqdm(frames, desc=desc, disable=not progress, leave=False)):
         if f.lidar is None:
             raise ValueError(f"{f.seq}/{f.frame}: no LiDAR scan, which the geometric baseline needs")
         try:
             out[i] = rasterise(load_points(Path(f.lidar), getattr(f, "lidar_format", "")), float(f.yaw), grid, params,
-                               lidar_to_vehicle=lidar_to_vehicle)
+                               lidar_to_vehicle=lidar_to_vehicle[i] if per_frame else lidar_to_vehicle)
         except ValueError as e:
             raise ValueError(f"{f.lidar} ({f.seq}/{f.frame}): {e}") from None
     return out
@@ -488,9 +505,10 @@ def maptype_sets(labels: Sequence[str], available: Sequence[str]) -> dict[str, t
 def geometric_scores(queries: Sequence, database: Sequence, labels: Sequence[str], available: Sequence[str],
                      grid: Grid, params: GeometricParams = GeometricParams(), progress: bool = False,
                      log: Callable[[str], None] | None = None,
-                     lidar_to_vehicle: np.ndarray | None = None) -> GeometricScores:
+                     lidar_to_vehicle: np.ndarray | list[np.ndarray] | None = None) -> GeometricScores:
     """Similarity matrices of queries (frames with LiDAR and yaw) against database items (frames or grid
-    tiles) for every label; ``both`` averages the per-type NCC scores. lidar_to_vehicle: see :func:`rasterise`."""
+    tiles) for every label; ``both`` averages the per-type NCC scores. lidar_to_vehicle: see
+    :func:`frame_rasters`."""
     sets = maptype_sets(labels, available)
     needed = [t for t in available if any(t in s for s in sets.values())]
     rasters = frame_rasters(queries, grid, params, progress, lidar_to_vehicle=lidar_to_vehicle)
@@ -520,7 +538,7 @@ def geometric_recall_frames(queries: Sequence, database: Sequence, meta: dict, m
     from agplace.evaluation.metrics import recall_table_from_scores
 
     grid = grid_for(meta, crop, params)
-    to_pose, _ = resolve_lidar_to_vehicle(lidar_to_vehicle, meta.get("source_root"))
+    to_pose, _ = resolve_lidar_to_vehicle(lidar_to_vehicle, meta.get("source_root"), queries)
     res = geometric_scores(queries, database, list(maptypes), list(meta["maptypes"]), grid, params, progress,
                            lidar_to_vehicle=to_pose)
     q_xy = np.array([f.xy for f in queries], np.float64).reshape(-1, 2)

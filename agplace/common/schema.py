@@ -18,6 +18,8 @@ columns holding such paths, and :func:`column_root` says which root a column's p
 
 from __future__ import annotations
 
+from .vehicle_frame import rigid_transform
+
 SCHEMA_VERSION = 1  # meta.json "schema_version"
 META_KEYS = ("schema_version", "dataset", "source_root", "tile_source", "maptypes", "zoom", "size_px",
              "metres_per_pixel", "split", "created", "tool_version", "attribution")  # what meta.json must hold
@@ -40,6 +42,32 @@ GRID_COLUMNS = ("id", "row", "col", "lat", "lon", "utm_e", "utm_n", "utm_zone")
 DERIVED_DIR = "ground"
 DERIVED_KEY = "derived"
 DERIVABLE_COLUMNS = ("image", "lidar")
+
+
+# the LiDAR's mounting, per sequence, for a log whose calibration is per sequence (nuScenes' calibrated_sensor):
+# meta.json "lidar_to_vehicle" = {seq: 4 x 4 LiDAR -> vehicle frame (x forward, y left, z up)}. A dataset of
+# a reader in PER_SEQUENCE_MOUNTING has one for every sequence; without the key (a build from before it)
+# such a dataset is refused, as its LiDAR's axes are not the vehicle's.
+LIDAR_TO_VEHICLE_KEY = "lidar_to_vehicle"
+PER_SEQUENCE_MOUNTING = ("nuscenes",)
+
+
+def lidar_mountings(meta: dict) -> dict[str, tuple]:
+    """meta.json's per-sequence LiDAR mountings (:data:`LIDAR_TO_VEHICLE_KEY`): {seq: [4, 4] as nested
+    tuples}, each checked to be a rigid transform; {} for a dataset without them. ValueError for a bad one,
+    and for a dataset of a reader that records them (:data:`PER_SEQUENCE_MOUNTING`) but has none: it was
+    built before they were recorded and its LiDAR's axes are not the vehicle's (an error, not a guess)."""
+    value = meta.get(LIDAR_TO_VEHICLE_KEY)
+    if value is None:
+        if meta.get("dataset") in PER_SEQUENCE_MOUNTING:
+            raise ValueError(f"a {meta['dataset']} dataset without {LIDAR_TO_VEHICLE_KEY!r} (built before the "
+                             "LiDAR's calibration was recorded; its scans are in the LiDAR's axes, not the "
+                             "vehicle's): rebuild it with `datasets_tools build`")
+        return {}
+    if not isinstance(value, dict) or not value:
+        raise ValueError(f"{LIDAR_TO_VEHICLE_KEY!r} must map each sequence to a 4 x 4 matrix")
+    return {str(seq): tuple(map(tuple, rigid_transform(t, f"{LIDAR_TO_VEHICLE_KEY}[{seq!r}]").tolist()))
+            for seq, t in value.items()}
 
 
 def column_root(meta: dict, column: str, dataset_root, source_root):

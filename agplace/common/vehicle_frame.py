@@ -64,3 +64,20 @@ def rotation_or_none(t: np.ndarray, atol: float = 1e-9) -> np.ndarray | None:
     left as it is, bit for bit."""
     r = np.asarray(t, float)[:3, :3]
     return None if np.allclose(r, np.eye(3), rtol=0.0, atol=atol) else r
+
+
+def rigid_transform(value, what: str, atol: float = 1e-6) -> np.ndarray:
+    """``value`` as a [4, 4] float64 rigid transform (an orthonormal rotation of determinant +1 within
+    ``atol``, a finite translation, the last row 0 0 0 1); ValueError naming ``what`` otherwise."""
+    try:
+        t = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: not a 4 x 4 matrix of numbers") from None
+    if t.shape != (4, 4) or not np.isfinite(t).all():
+        raise ValueError(f"{what}: not a finite 4 x 4 matrix (shape {t.shape})")
+    r = t[:3, :3]
+    if not (np.allclose(r @ r.T, np.eye(3), rtol=0.0, atol=atol) and np.linalg.det(r) > 0
+            and np.allclose(t[3], [0.0, 0.0, 0.0, 1.0], rtol=0.0, atol=atol)):
+        raise ValueError(f"{what}: not a rigid transform (its rotation is not orthonormal with determinant +1, "
+                         "or its last row is not 0 0 0 1)")
+    return t

@@ -11,6 +11,8 @@ import math
 import torch
 from torch.utils.data import Dataset
 
+from agplace.common.vehicle_frame import rotation_or_none
+
 from .ground_plane import GroundPlaneTransform
 from .io import SampleError, load_points, load_rgb
 from .manifest import Frame, GridTile
@@ -35,7 +37,8 @@ def _loading(item: Frame | GridTile, load):
 
 
 class GroundDataset(Dataset):
-    """Ground queries: camera image + LiDAR cloud of each frame."""
+    """Ground queries: camera image + LiDAR cloud of each frame (the cloud in the vehicle frame's axes by
+    its sequence's calibration when meta.json records one, else by ``point_tf``'s)."""
 
     def __init__(self, frames: list[Frame], image_tf: ImageTransform | GroundPlaneTransform,
                  point_tf: PointTransform) -> None:
@@ -55,8 +58,9 @@ class GroundDataset(Dataset):
         if self.point_tf.north_up and not math.isfinite(f.yaw):
             raise SampleError(f"{f.lidar or f.image}: frame {f.seq}/{f.frame} has no yaw in the manifest, "
                               "and north_up needs the heading (set data.north_up false)")
-        return {"image": self.image_tf(load_rgb(f.image, f.image_format), f.yaw), "points": self.point_tf(pts, f.yaw),
-                "xy": torch.tensor(f.xy, dtype=torch.float64), "index": i}
+        axes = None if f.lidar_to_vehicle is None else rotation_or_none(f.lidar_to_vehicle)
+        return {"image": self.image_tf(load_rgb(f.image, f.image_format), f.yaw),
+                "points": self.point_tf(pts, f.yaw, axes), "xy": torch.tensor(f.xy, dtype=torch.float64), "index": i}
 
 
 N_DIHEDRAL = 8

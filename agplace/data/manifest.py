@@ -23,7 +23,15 @@ from scipy.spatial import cKDTree
 
 from agplace.common.camera import check_image_format
 from agplace.common.lidar import parse_format
-from agplace.common.schema import GRID_FILE, MANIFEST_COLUMNS, OPTIONAL_ON_LOAD, aerial_column, column_root
+from agplace.common.schema import (
+    GRID_FILE,
+    LIDAR_TO_VEHICLE_KEY,
+    MANIFEST_COLUMNS,
+    OPTIONAL_ON_LOAD,
+    aerial_column,
+    column_root,
+    lidar_mountings,
+)
 
 REQUIRED_COLUMNS = tuple(c for c in MANIFEST_COLUMNS if c not in OPTIONAL_ON_LOAD)
 SPLITS = ("train", "val", "test")
@@ -51,6 +59,9 @@ class Frame:
     line: int = 0  # its line in manifest.csv (0: not from a manifest), for error messages
     image_format: str = ""  # how the image is stored (agplace.common.camera; "": as it is shown)
     lidar_format: str = ""  # how the scan is stored (agplace.common.lidar; "": as its file name says)
+    # [4, 4] LiDAR -> vehicle frame (x forward, y left, z up) as nested tuples, from meta.json's per-sequence
+    # "lidar_to_vehicle" (nuScenes); None: the source root's calibration, if any, says it (KITTI-360)
+    lidar_to_vehicle: tuple | None = None
 
 
 @dataclass
@@ -135,6 +146,10 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
     absent = [m for m in maptypes if m not in available]
     if absent:
         raise DatasetError(f"{meta_path}: map type(s) {absent} not in this dataset (it has {available})")
+    try:
+        mountings = lidar_mountings(meta)
+    except ValueError as e:
+        raise DatasetError(f"{meta_path}: {e}") from None
     src = Path(source_root) if source_root else Path(meta.get("source_root", root))
     # paths of ground files the build made (meta.json "derived": nuScenes-AG's panoramas) are the dataset's
     image_root, lidar_root = (column_root(meta, c, root, src) for c in ("image", "lidar"))
@@ -171,10 +186,13 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
                     parse_format(lidar_format)
             except ValueError as e:
                 raise DatasetError(f"{man_path}:{line}: {e}") from None
+            if mountings and r["seq"] not in mountings:
+                raise DatasetError(f"{man_path}:{line}: sequence {r['seq']!r} has no LiDAR mounting in "
+                                   f"{meta_path}'s {LIDAR_TO_VEHICLE_KEY!r}")
             frames.append(Frame(r["seq"], frame, r["split"], xy, image_root / r["image"],
                                 lidar_root / r["lidar"] if r["lidar"] else None,
                                 {m: root / r[aerial_column(m)] for m in maptypes}, yaw, line,
-                                image_format, lidar_format))
+                                image_format, lidar_format, mountings.get(r["seq"])))
     if not frames:
         raise DatasetError(f"{man_path}: no frames")
     if len(zones) > 1:

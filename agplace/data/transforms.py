@@ -131,8 +131,9 @@ class PointTransform:
 
     ``to_vehicle`` (a [3, 3] rotation as nested tuples, or None) first turns the sensor's axes into the
     vehicle frame's (x forward, y left, z up; :mod:`agplace.common.vehicle_frame`), as the log's calibration
-    gives them (:func:`agplace.data.datamodule.AGDataModule` reads it from a KITTI-360 calibration); None
-    keeps the sensor's axes, which must then be the vehicle's. The cloud stays centred on the sensor.
+    gives them (:func:`agplace.data.datamodule.AGDataModule` reads it from a KITTI-360 calibration; a
+    frame's own, from its sequence's calibration in meta.json, is passed per call); None keeps the sensor's
+    axes, which must then be the vehicle's. The cloud stays centred on the sensor.
 
     ``north_up`` rotates x, y by the frame's heading (ENU yaw: 0 = east, counter-clockwise), so x points
     east and y north, the axes of a north-up aerial tile: the rotation between the scan and the tile is
@@ -152,11 +153,15 @@ class PointTransform:
     grid: float | None = None
     to_vehicle: tuple | None = None
 
-    def __call__(self, pts: np.ndarray, yaw: float | None = None) -> torch.Tensor:
-        """pts [N, >=3] (x, y, z in the sensor frame, then features) -> float32 [M, same columns]."""
-        if self.to_vehicle is not None:
+    def __call__(self, pts: np.ndarray, yaw: float | None = None, to_vehicle: np.ndarray | None = None
+                 ) -> torch.Tensor:
+        """pts [N, >=3] (x, y, z in the sensor frame, then features) -> float32 [M, same columns].
+        ``to_vehicle`` [3, 3]: this frame's own LiDAR axes (its sequence's calibration), in place of the
+        transform's ``to_vehicle``."""
+        rotation = self.to_vehicle if to_vehicle is None else to_vehicle
+        if rotation is not None:
             pts = np.array(pts, dtype=np.float32, copy=True)
-            pts[:, :3] = pts[:, :3].astype(np.float64) @ np.asarray(self.to_vehicle, np.float64).T
+            pts[:, :3] = pts[:, :3].astype(np.float64) @ np.asarray(rotation, np.float64).T
         r = np.hypot(pts[:, 0], pts[:, 1])
         pts = pts[(r <= self.max_range) & (r >= self.min_range)]
         if self.remove_ground and len(pts) >= 3:

@@ -29,8 +29,9 @@ class BaselineResult:
     info: dict
 
 
-def lidar_offset(spec, source_root):
-    """``geo_lidar_offset`` (auto, none, or (forward, left) metres) -> (4x4 LiDAR-to-vehicle or None, description)."""
+def lidar_offset(spec, source_root, frames=()):
+    """``geo_lidar_offset`` (auto, none, or (forward, left) metres) -> (4x4 LiDAR-to-vehicle, one per frame of
+    ``frames`` when they carry their sequence's calibration, or None; description)."""
     if isinstance(spec, str) and spec not in ("auto", "none"):
         try:
             spec = [float(v) for v in spec.split(",")]
@@ -39,9 +40,19 @@ def lidar_offset(spec, source_root):
         if spec is None or len(spec) != 2:
             raise EvalError("--geo-lidar-offset takes auto, none or FWD,LEFT (metres)")
     try:
-        return resolve_lidar_to_vehicle(spec if isinstance(spec, str) else list(spec), source_root)
+        return resolve_lidar_to_vehicle(spec if isinstance(spec, str) else list(spec), source_root, frames)
     except (OSError, ValueError) as e:  # an unreadable calibration file
         raise EvalError(f"--geo-lidar-offset: {e}") from None
+
+
+def mounting_record(to_pose, queries) -> list | dict | None:
+    """The LiDAR mounting the baseline used, for metrics.json: one 4x4, {seq: 4x4} when each sequence had
+    its own (a list with one per query), or None."""
+    if to_pose is None:
+        return None
+    if isinstance(to_pose, list):
+        return {f.seq: np.asarray(t).round(6).tolist() for f, t in zip(queries, to_pose)}
+    return np.asarray(to_pose).round(6).tolist()
 
 
 def table_rows(rows: list[dict]) -> list[dict]:
@@ -67,7 +78,7 @@ def geometric_rows(req: EvalRequest, proto: Protocol, labels: list[str], availab
     """Score every query against every database tile with the baseline, for each label (a map type or
     'both'), and describe what it used (parameters, LiDAR offset, grid, best shifts, seconds)."""
     params = req.geometric
-    to_pose, placed = lidar_offset(req.geo_lidar_offset, source_root)
+    to_pose, placed = lidar_offset(req.geo_lidar_offset, source_root, proto.queries)
     log(f"geometric baseline: LiDAR offset {placed}")
     try:
         grid = grid_for(meta, crop, params)
@@ -91,7 +102,7 @@ def geometric_rows(req: EvalRequest, proto: Protocol, labels: list[str], availab
                      "best_shift_m": {"top1": {t: shift_summary(res.shifts[t][np.arange(n), top1]) for t in types}}})
         csv_rows += proto.csv_rows(tab, label, "none")
     info = {"name": "geometric", "uses": GEO_USES, "params": params.to_dict(), "lidar_offset": placed,
-            "lidar_to_vehicle": None if to_pose is None else np.asarray(to_pose).round(6).tolist(),
+            "lidar_to_vehicle": mounting_record(to_pose, proto.queries),
             "grid": {"cell_m": grid.cell, "raster_cells": grid.n, "footprint_m": grid.footprint_m,
                      "footprint_px": grid.crop, "search_m_used": grid.search_m, "search_cells": grid.search_cells,
                      "metres_per_pixel": grid.mpp},

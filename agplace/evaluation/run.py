@@ -257,7 +257,7 @@ def _rerank(req: EvalRequest, proto: Protocol, tables: dict, sets: dict, dm, log
     built = (meta.get("grid") or {}).get("stride_m")
     search = rerank_search_m(req.database, req.grid_stride, built, req.rerank_search, req.geometric.search_m)
     params = dataclasses.replace(req.geometric, search_m=search)
-    to_pose, placed = lidar_offset(req.geo_lidar_offset, dm.dataset.source_root)
+    to_pose, placed = lidar_offset(req.geo_lidar_offset, dm.dataset.source_root, proto.queries)
     try:
         grid = grid_for(meta, int(dm.hparams.tile_crop), params)
     except ValueError as e:

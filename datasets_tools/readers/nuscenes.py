@@ -33,7 +33,11 @@ earlier keyframe once the chain reaches it), each moved into the keyframe's LiDA
 poses and the sensor calibration, as the devkit's ``LidarPointCloud.from_file_multisweep`` does: the points
 within ``lidar_min_distance`` metres of the sensor in x and in y (the car's own) removed from every sweep,
 and the fifth value of each point the sweep's time lag behind the keyframe in seconds (in place of the ring
-index, which agplace does not read).
+index, which agplace does not read). The cloud stays in the LiDAR's own axes, which on nuScenes' car are
+a quarter turn from the vehicle's (LIDAR_TOP's x points to the car's right): the reader gives each scene's
+LIDAR_TOP ``calibrated_sensor`` (translation and rotation in the ego frame, x forward, y left, z up at the
+rear axle, the point whose position becomes lat/lon) as ``ReadResult.lidar_to_vehicle``, the build records
+it in meta.json, and the loader and the geometric baseline turn the cloud into the vehicle frame with it.
 
 Splits. ``ReadResult.splits`` offers two scene splits by name for ``build --split``: ``official``, the
 paper's (its code trains on every scene of ``v1.0-trainval`` and tests on ``v1.0-test``: read both with
@@ -46,7 +50,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -73,6 +77,9 @@ PANORAMA_CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_
 PANORAMA_FORMATS = {"jpg": ".jpg", "png": ".png"}
 JPEG_QUALITY = 95
 LIDAR = "LIDAR_TOP"
+MOUNTING_TOLERANCE = 1e-9
+"""Keyframes of one scene whose LIDAR_TOP calibrations differ by more than this (any matrix entry) are
+not the one sensor mounting the dataset records per scene."""
 TABLES = ("scene", "log", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor")
 
 
@@ -344,6 +351,7 @@ class _Options:
     lidar_sweeps: int
     lidar_min_distance: float
     check_files: bool
+    mountings: dict = field(default_factory=dict)  # (seq, index) -> the keyframe LiDAR's 4 x 4 in the ego frame
 
 
 def _frame(tables: _Tables, root: Path, seq: str, index: int, sample: dict, location: str,
@@ -362,6 +370,11 @@ def _frame(tables: _Tables, root: Path, seq: str, index: int, sample: dict, loca
     pose = tables.ego_pose.get(lidar_sd["ego_pose_token"])
     if pose is None:
         return None, f"ego_pose {lidar_sd['ego_pose_token']!r} of sample_data {lidar_sd['token']!r} missing"
+    cs = tables.calibrated_sensor[lidar_sd["calibrated_sensor_token"]]  # its channel was read through it
+    try:
+        mounting = transform_matrix(cs["translation"], cs["rotation"])
+    except (KeyError, ValueError) as e:
+        return None, f"calibrated_sensor {cs['token']!r} of {LIDAR}: {e}"
     sweeps = None
     if opt.sweeps is not None:
         try:
@@ -394,6 +407,7 @@ def _frame(tables: _Tables, root: Path, seq: str, index: int, sample: dict, loca
     if sweeps is not None:
         lidar = opt.sweeps.relpath(seq, index)
         opt.sweeps.recipes[(seq, index)] = sweeps
+    opt.mountings[(seq, index)] = mounting
     return RawFrame(seq, index, sample["timestamp"] / 1e6, lat, lon, z, yaw, image, lidar,
                     f"ego_pose {pose['token']}"), None
 
@@ -501,14 +515,23 @@ def read(root: Path, sequences: list[str] | None = None, *, version: str = "v1.0
         t, scene = scenes[name]
         by_version.setdefault(t.version, []).append(name)
         location = _field(t.log, scene["log_token"], "location", "log")
+        first = None  # the scene's LiDAR mounting: that of its first keyframe read
         for index, sample in enumerate(t.samples_of(scene)):
             raw, reason = _frame(t, root, name, index, sample, location, opt)
+            if raw is not None:
+                mounting = opt.mountings[(name, index)]
+                first = mounting if first is None else first
+                if np.abs(mounting - first).max() > MOUNTING_TOLERANCE:
+                    raw, reason = None, (f"sample {sample['token']}: its {LIDAR} calibration differs from the one "
+                                         f"of the scene's first keyframe (one mounting per scene is recorded)")
             if raw is None:
                 skipped.append(SkippedFrame(name, index, reason))
             else:
                 raws.append(raw)
     result = finish(raws, skipped)
     kept = {(f.seq, f.frame) for f in result.frames}
+    for f in result.frames:
+        result.lidar_to_vehicle.setdefault(f.seq, opt.mountings[(f.seq, f.frame)].tolist())
     for d in (panorama, sweeps):
         if d is not None:
             d.recipes = {k: v for k, v in d.recipes.items() if k in kept}
