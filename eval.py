@@ -80,6 +80,7 @@ import sys
 from pathlib import Path
 
 from agplace.baselines.geometric import EDGE_MODES, RASTER_MODES, GeometricParams
+from agplace.common.files import disk_full
 from agplace.data import DatasetError, SampleError, error_line
 from agplace.evaluation.extract import DROPS, TTA_SYMMETRIES
 from agplace.evaluation.request import (
@@ -94,8 +95,8 @@ from agplace.evaluation.request import (
     EvalRequest,
 )
 from agplace.evaluation.retrieval import INDEXES
-from agplace.evaluation.whitening import DEFAULT_SHRINKAGE
 from agplace.evaluation.run import evaluate
+from agplace.evaluation.whitening import DEFAULT_SHRINKAGE
 
 ROOT = Path(__file__).resolve().parent
 
@@ -200,8 +201,9 @@ def parse_args(argv=None) -> EvalRequest:
     g.add_argument("--geo-raster", choices=RASTER_MODES, default=d.raster, help="raster (default: %(default)s)")
     g.add_argument("--geo-edge", choices=EDGE_MODES, default=d.edge, help="tile edges (default: %(default)s)")
     g.add_argument("--geo-lidar-offset", default="auto", metavar="auto|none|FWD,LEFT",
-                   help="where the LiDAR sits relative to the GNSS position the tiles are centred on: auto (the "
-                        "KITTI-360 calibration of the raw log, when it has one), none, or metres forward,left "
+                   help="where the LiDAR sits relative to the GNSS position the tiles are centred on: auto (each "
+                        "sequence's calibration in meta.json (nuScenes), else the KITTI-360 calibration of the raw "
+                        "log, when it has one), none, or metres forward,left "
                         "(default: %(default)s)")
     args, rest = p.parse_known_args(argv)
     renamed = [f"{a} is spelled {RENAMED[a.split('=')[0]]}" for a in rest if a.split("=")[0] in RENAMED]
@@ -239,6 +241,11 @@ def main(argv=None) -> dict:
         raise SystemExit(f"error: {e}") from None
     except (DatasetError, SampleError) as e:  # also when raised in a DataLoader worker
         raise SystemExit(f"error: {error_line(e)}") from None
+    except OSError as e:  # a full disk while writing the report: one line, exit status 1
+        if not disk_full(e):
+            raise
+        print(f"error: {disk_full(e)}", file=sys.stderr)
+        raise SystemExit(1) from None
     print(result.table)
     if req.ckpt is None:
         for t, v in (result.metrics["baseline"]["best_shift_m"]["own_tile"] or {}).items():

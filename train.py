@@ -20,9 +20,18 @@ import shutil
 import sys
 from pathlib import Path
 
+from lightning_fabric.plugins.io.torch_io import TorchCheckpointIO
 from pytorch_lightning.cli import LightningCLI
 
-from agplace.checkpoint_io import UnsafeCheckpoint, allow_checkpoint_classes, load_checkpoint
+from agplace.checkpoint_io import (
+    AtomicCheckpointIO,
+    CheckpointNotSaved,
+    UnsafeCheckpoint,
+    allow_checkpoint_classes,
+    clean_partial_checkpoints,
+    load_checkpoint,
+)
+from agplace.common.files import disk_full
 from agplace.data import AGDataModule, DatasetError, SampleError, error_line
 from agplace.models import PretrainedWeightsUnavailable, defer_pretrained_weights
 from agplace.module import AGPlaceModule
@@ -64,9 +73,17 @@ class AGPlaceCLI(LightningCLI):
             raise ConfigError(str(e)) from None
         except (ValueError, TypeError) as e:
             raise ConfigError(f"{type(e).__name__}: {' '.join(str(e).split())}") from None
+        strategy = self.trainer.strategy
+        if type(strategy.checkpoint_io) is TorchCheckpointIO:  # Lightning's default; a user's own plugin stays
+            strategy.checkpoint_io = AtomicCheckpointIO()
 
     def _run(self, name: str, model, datamodule=None, **kwargs) -> None:
         kwargs["weights_only"] = True
+        for root in dict.fromkeys(_checkpoint_roots(self.config[self.config["subcommand"]]["trainer"])):
+            removed = clean_partial_checkpoints(root)
+            if removed:
+                print(f"removed {len(removed)} partial checkpoint file(s) under {root} left by a save that was "
+                      "interrupted", file=sys.stderr)
         try:
             getattr(self.trainer, name)(model, datamodule=datamodule, **kwargs)
         except BaseException:
@@ -106,15 +123,24 @@ def _checkpoint_roots(trainer_cfg) -> list[Path]:
 
 def resolve_last(trainer_cfg) -> Path:
     """``--ckpt_path last``: the newest ``last.ckpt`` of this config's runs (every run writes under a new
-    ``version_N/``, so Lightning's own lookup, in the new run's folder, never finds one). Exits with one
-    line when there is none: a resume that finds nothing must not quietly start over."""
-    roots = _checkpoint_roots(trainer_cfg)
-    found = [p for r in dict.fromkeys(roots) if r.is_dir() for p in r.rglob("last*.ckpt") if p.is_file()]
+    ``version_N/``, so Lightning's own lookup, in the new run's folder, never finds one), or ``latest.ckpt``
+    where a kill between Lightning's removal of the ``last.ckpt`` link and its re-creation left none. Run
+    folders newer than it that hold no checkpoint (a run killed before its first save) are skipped with a
+    note. Exits with one line when there is none: a resume that finds nothing must not quietly start over."""
+    roots = list(dict.fromkeys(_checkpoint_roots(trainer_cfg)))
+    found = [p for r in roots if r.is_dir() for p in r.rglob("*.ckpt")
+             if p.is_file() and (p.name.startswith("last") or p.name.startswith("latest"))]
     if not found:
-        print(f"error: --ckpt_path last: no last.ckpt under {', '.join(str(r) for r in dict.fromkeys(roots))}; "
+        print(f"error: --ckpt_path last: no last.ckpt under {', '.join(str(r) for r in roots)}; "
               "nothing to resume (leave out --ckpt_path to start a new run)", file=sys.stderr)
         sys.exit(2)
-    return max(found, key=lambda p: p.stat().st_mtime_ns)
+    chosen = max(found, key=lambda p: (p.stat().st_mtime_ns, p.name.startswith("last")))
+    newer = [d for r in roots if r.is_dir() for d in r.glob("version_*")
+             if d.is_dir() and d.stat().st_mtime_ns > chosen.stat().st_mtime_ns and not any(d.rglob("*.ckpt"))]
+    for d in sorted(newer):
+        print(f"note: --ckpt_path last: skipping {d}: it holds no checkpoint (a run stopped before its first "
+              "save)", file=sys.stderr)
+    return chosen
 
 
 def drop_empty_log_dirs(trainer) -> None:
@@ -161,6 +187,14 @@ def main(args=None) -> LightningCLI:
     except (ConfigError, DatasetError, SampleError) as e:
         print(f"error: {error_line(e)}", file=sys.stderr)
         sys.exit(2)
+    except CheckpointNotSaved as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)
+    except OSError as e:
+        if not disk_full(e):
+            raise
+        print(f"error: {disk_full(e)}; `--ckpt_path last` then resumes from the latest checkpoint", file=sys.stderr)
+        sys.exit(1)
     report(cli)
     return cli
 

@@ -1,22 +1,39 @@
-"""Loading checkpoints without running code from them.
+"""Reading checkpoints without running code from them, and writing them so that a kill or a full disk
+never destroys the one already there.
 
 A Lightning checkpoint is a pickle, and a pickle can name any callable to run while it is read. Every
 checkpoint agplace opens (``eval.py --ckpt``, ``train.py fit --ckpt_path``, :func:`load_checkpoint`) goes
 through ``torch.load(..., weights_only=True)``: only tensors, containers and primitive types are rebuilt,
 plus the few classes in :data:`SAFE_GLOBALS` that Lightning puts into checkpoints' hyper-parameters.
 Anything else (a class or a function named by the file) is refused before it is called.
+
+Lightning's own writer stages a save in fsspec's temporary folder and, when that folder is on another
+filesystem than the run, copies it over the checkpoint in place, truncating it first: a kill or a full
+disk mid-copy leaves neither the old checkpoint nor the new one. :class:`AtomicCheckpointIO` (the
+trainer's checkpoint IO plugin, set by ``train.py``) writes a hidden temporary file beside the checkpoint
+(:func:`partial_name`: its name, the host and the writer's PID), flushes it to the disk and renames it into
+place, so the name always holds a whole checkpoint; it checks the free space first. The temporaries of a
+killed writer are removed at the next start (:func:`clean_partial_checkpoints`).
 """
 
 from __future__ import annotations
 
+import errno
+import io
+import os
 import pathlib
 import pickle
 import re
+import shutil
+import socket
 from pathlib import Path
 from typing import Any
 
 import torch
+from lightning_fabric.plugins.io.torch_io import TorchCheckpointIO
 from pytorch_lightning.utilities.parsing import AttributeDict
+
+from agplace.common.files import current_umask
 
 #: classes a train.py checkpoint may hold beyond tensors and primitive types: Lightning's hyper-parameter
 #: container and paths given as hyper-parameters (rebuilding them runs no user code)
@@ -58,3 +75,91 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     except Exception as e:  # noqa: BLE001 - a truncated or foreign file: any failure means it is unusable
         raise UnsafeCheckpoint(f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: "
                                f"{str(e).strip().splitlines()[0] if str(e).strip() else ''})") from None
+
+
+# ------------------------------------------------------------------------------------------------- writing
+PARTIAL = re.compile(r"^\.(?P<name>.+)\.(?P<host>[^.]+)\.(?P<pid>\d+)\.partial$")
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+class CheckpointNotSaved(RuntimeError):
+    """A checkpoint could not be written (no space, an unwritable folder); the previous one is intact."""
+
+
+def partial_name(path: Path) -> Path:
+    """The temporary file a save of ``path`` writes before its rename: ``.<name>.<host>.<pid>.partial``."""
+    host = socket.gethostname().split(".")[0] or "host"
+    return path.parent / f".{path.name}.{host}.{os.getpid()}.partial"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def clean_partial_checkpoints(root: Path | str) -> list[Path]:
+    """Remove the temporary files that saves killed mid-write left under ``root`` (those of this host
+    whose writer is no longer running; a running writer's, or another host's, are left); returns them."""
+    host = socket.gethostname().split(".")[0] or "host"
+    removed = []
+    for p in Path(root).rglob(".*.partial") if Path(root).is_dir() else ():
+        m = PARTIAL.match(p.name)
+        if m and p.is_file() and m["host"] == host and not _alive(int(m["pid"])):
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
+
+
+def write_durably(path: Path, data) -> None:
+    """Write ``data`` to a new file ``path`` (mode 0666 minus the umask) and flush it to the disk."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666 & ~current_umask())
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _mb(n: int) -> str:
+    return f"{n / 2**20:.1f} MB"
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint IO with a save that is a temporary file in the checkpoint's own folder, flushed
+    to the disk and renamed into place (see the module docstring). A full disk or an unwritable folder is
+    :class:`CheckpointNotSaved`, one line naming the folder (and the space needed), with the previous
+    checkpoint left as it was. Loading is Lightning's (``train.py`` checks the file weights-only first)."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options: Any | None = None) -> None:
+        if storage_options is not None:  # Lightning's refusal, word for word
+            return super().save_checkpoint(checkpoint, path, storage_options)
+        path = Path(path)
+        buffer = io.BytesIO()
+        torch.save(checkpoint, buffer)
+        data = buffer.getbuffer()
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            free = shutil.disk_usage(path.parent).free
+        except OSError as e:
+            raise CheckpointNotSaved(f"{path.parent}: cannot save checkpoint {path.name} there "
+                                     f"({e.strerror or e})") from None
+        if free < len(data):
+            raise CheckpointNotSaved(f"{path.parent}: no space to save checkpoint {path.name}: it needs "
+                                     f"{_mb(len(data))}, {_mb(free)} free; the previous checkpoint is kept")
+        tmp = partial_name(path)
+        try:
+            write_durably(tmp, data)
+            os.replace(tmp, path)
+        except BaseException as e:
+            tmp.unlink(missing_ok=True)
+            if isinstance(e, OSError):
+                why = (f"the disk is full (it needs {_mb(len(data))})" if e.errno in DISK_FULL
+                       else e.strerror or str(e))
+                raise CheckpointNotSaved(f"{path.parent}: checkpoint {path.name} not saved: {why}; the previous "
+                                         "checkpoint is kept") from None
+            raise
+        return None

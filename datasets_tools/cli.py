@@ -13,6 +13,8 @@ import ast
 import sys
 from pathlib import Path
 
+from agplace.common.files import disk_full
+
 from .synthtown import cli as synthtown_cli
 
 EPILOG_BUILD = """\
@@ -299,5 +301,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run a subcommand; a full disk is one ``error:`` line and exit status 1 (a failure at run time:
+    everything written so far is kept, and a rerun of a build carries on from it)."""
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except OSError as e:
+        if not disk_full(e):
+            raise
+        print(f"error: {disk_full(e)}; run `datasets_tools {args.command}` again to carry on", file=sys.stderr)
+        return 1

@@ -68,6 +68,15 @@ def atomic_write_text(path: Path | str, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def disk_full(e: BaseException) -> str:
+    """For an OSError of a full disk or an exhausted quota: one line naming the file it was writing and
+    saying that what was done is kept; else an empty string."""
+    if not (isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)):
+        return ""
+    where = f" writing {e.filename}" if e.filename else ""
+    return f"no space left on the device{where}: free some space (what was already written is kept)"
+
+
 def is_temporary(path: Path) -> bool:
     """Whether ``path`` is named like one of :func:`atomic_write_bytes`'s temporary files."""
     return bool(_TEMP.match(path.name))
