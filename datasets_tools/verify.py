@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from agplace.common.camera import check_image_format
 from agplace.common.lidar import parse_format
+from agplace.common.paths import MAX_SENSOR_BYTES, MAX_TILE_BYTES, confined, file_problem
 from agplace.common.schema import (
     DERIVED_KEY,
     FORMAT_COLUMNS,
@@ -62,8 +63,10 @@ class VerifyReport:
 
 
 def _read_and_decode(path: Path) -> tuple[bytes, object] | None:
-    """A file's bytes and their decoded image (None when undecodable), or None when there is no such file
-    (a folder in its place included: reading it fails like reading a missing file)."""
+    """A file's bytes and their decoded image (None when undecodable), or None when it is not a regular file
+    of at most MAX_TILE_BYTES (missing, a folder, a FIFO: never opened; :func:`_check_image` says which)."""
+    if file_problem(path, MAX_TILE_BYTES):
+        return None
     try:
         data = path.read_bytes()
     except OSError:
@@ -80,9 +83,10 @@ def _check_image(path: Path, size: int | None, report: VerifyReport, what: str, 
     whose recorded provenance is that one; with ``height``, an image that many pixels high. ``loaded``: the
     file already read and decoded (:func:`_read_and_decode`), else it is read here."""
     report.saw(path)
-    got = _read_and_decode(path) if loaded is _NOT_LOADED else loaded
+    problem = file_problem(path, MAX_TILE_BYTES)
+    got = None if problem else _read_and_decode(path) if loaded is _NOT_LOADED else loaded
     if got is None:
-        report.add(f"{path}: {what} missing")
+        report.add(f"{path}: {what} {problem or 'missing'}")
         return
     data, img = got
     if img is None:
@@ -128,6 +132,10 @@ def _check_lidar(path: Path, report: VerifyReport, lidar_format: str = "") -> No
     from agplace.data.io import SampleError, load_points
 
     report.saw(path)
+    problem = file_problem(path, MAX_SENSOR_BYTES)
+    if problem:
+        report.add(f"{path}: LiDAR scan {problem}")
+        return
     try:
         load_points(path, lidar_format)
     except SampleError as e:
@@ -143,13 +151,38 @@ def _check_camera(path: Path, image_format: str, report: VerifyReport) -> None:
         _check_image(path, None, report, "camera image")
         return
     report.saw(path)
-    if not path.is_file():
-        report.add(f"{path}: camera image missing")
+    problem = file_problem(path, MAX_SENSOR_BYTES)
+    if problem:
+        report.add(f"{path}: camera image {problem}")
         return
     try:
         load_rgb(path, image_format)
     except SampleError as e:
         report.add(str(e))
+
+
+def _row_paths(r: dict, maptypes: list[str], out: Path, image_root: Path, lidar_root: Path, where: str,
+               report: VerifyReport) -> dict[str, Path | None]:
+    """The row's camera and LiDAR paths inside their roots (None, with a problem reported, for one that is
+    not relative or leaves its root: it is never opened); its tile paths are checked the same way."""
+    paths: dict[str, Path | None] = {}
+    for column, root in (("image", image_root), ("lidar", lidar_root)):
+        rel = r.get(column) or ""
+        if not rel and column == "image":
+            report.add(f"{where}: no camera image (the image cell is empty)")
+        try:
+            paths[column] = confined(root, rel) if rel else None
+        except ValueError as e:
+            report.add(f"{where}: {column} path {e}")
+            paths[column] = None
+    for m in maptypes:
+        rel = r.get(aerial_column(m)) or ""
+        if rel:
+            try:
+                confined(out, rel)
+            except ValueError as e:
+                report.add(f"{where}: {aerial_column(m)} path {e}")
+    return paths
 
 
 PREFETCH_ROWS = 64  # rows whose tiles are read and decoded ahead of the checks, per block
@@ -242,13 +275,24 @@ def _verify(out: Path, check_raw: bool, progress: bool, require_provenance: bool
                        f"{', '.join(unmounted)} of the manifest")
     zones = set()
     zone_points: list[tuple[str, float, float]] = []
-    def tile_path(r: dict, m: str) -> Path:  # an empty cell names the folder itself: "missing"
-        return out / (r.get(aerial_column(m)) or "")
+    seen: dict[tuple[str, str], int] = {}
 
-    tiles_of = lambda r: [tile_path(r, m) for m in maptypes]  # noqa: E731
+    def tile_path(r: dict, m: str) -> Path | None:  # an empty cell names the folder itself: "missing"
+        rel = r.get(aerial_column(m)) or ""
+        try:
+            return confined(out, rel) if rel else out
+        except ValueError:
+            return None  # reported by the row's check, never opened
+
+    tiles_of = lambda r: [t for t in (tile_path(r, m) for m in maptypes) if t is not None]  # noqa: E731
     for i, (r, loaded) in enumerate(tqdm(_prefetched(rows, tiles_of, pool), total=len(rows), desc="verify",
                                          disable=not progress, leave=False), start=2):
         where = f"{man_path}:{i} ({r['seq']}/{r['frame']})"
+        first = seen.setdefault((r["seq"], r["frame"]), i)
+        if first != i:
+            report.add(f"{where}: the same frame as line {first} (a duplicated row)")
+            continue
+        paths = _row_paths(r, maptypes, out, image_root, lidar_root, where, report)
         try:
             lat, lon = float(r["lat"]), float(r["lon"])
             e, n = float(r["utm_e"]), float(r["utm_n"])
@@ -274,8 +318,9 @@ def _verify(out: Path, check_raw: bool, progress: bool, require_provenance: bool
             report.add(f"{where}: split {r['split']!r} is neither train nor test")
         for m in maptypes:
             tile = tile_path(r, m)
-            _check_image(tile, size, report, f"{m} tile", provenance.record(expect[m], lat, lon) if expect else None,
-                         loaded=loaded[tile])
+            if tile is not None:
+                _check_image(tile, size, report, f"{m} tile",
+                             provenance.record(expect[m], lat, lon) if expect else None, loaded=loaded[tile])
         image_format, lidar_format = (r.get("image_format") or "").strip(), (r.get("lidar_format") or "").strip()
         try:
             check_image_format(image_format)
@@ -288,13 +333,13 @@ def _verify(out: Path, check_raw: bool, progress: bool, require_provenance: bool
         except ValueError as ex:
             report.add(f"{where}: {ex}")
             lidar_format = None
-        if check_image and image_format is not None:
+        if check_image and image_format is not None and paths["image"] is not None:
             if "image" in derived:
-                _check_image(image_root / r["image"], None, report, "panorama", height=pano_height)
+                _check_image(paths["image"], None, report, "panorama", height=pano_height)
             else:
-                _check_camera(image_root / r["image"], image_format, report)
-        if check_lidar and r["lidar"] and lidar_format is not None:
-            _check_lidar(lidar_root / r["lidar"], report, lidar_format)
+                _check_camera(paths["image"], image_format, report)
+        if check_lidar and r["lidar"] and lidar_format is not None and paths["lidar"] is not None:
+            _check_lidar(paths["lidar"], report, lidar_format)
     if len(zones) > 1:  # one zone per region (nuScenes: Boston, Singapore); regions apart (agplace.data.manifest)
         from agplace.data.manifest import DatasetError, zone_offsets
 
@@ -310,7 +355,8 @@ def _verify(out: Path, check_raw: bool, progress: bool, require_provenance: bool
         else:
             with gpath.open(newline="") as f:
                 grid_rows = list(csv.DictReader(f))
-            grid_tiles = lambda r: [tile_path(r, m) for m in maptypes if r.get(aerial_column(m))]  # noqa: E731
+            grid_tiles = lambda r: [t for m in maptypes if r.get(aerial_column(m))  # noqa: E731
+                                    for t in [tile_path(r, m)] if t is not None]
             for i, (r, loaded) in enumerate(_prefetched(grid_rows, grid_tiles, pool), start=2):
                 try:
                     centre = float(r["lat"]), float(r["lon"])
@@ -320,6 +366,10 @@ def _verify(out: Path, check_raw: bool, progress: bool, require_provenance: bool
                 for m in maptypes:
                     if r.get(aerial_column(m)):
                         tile = tile_path(r, m)
+                        if tile is None:
+                            report.add(f"{gpath}:{i}: {aerial_column(m)} path {r[aerial_column(m)]!r} is not "
+                                       f"inside the dataset folder {out}")
+                            continue
                         _check_image(tile, size, report, f"grid {m} tile",
                                      provenance.record(expect[m], *centre) if expect else None,
                                      loaded=loaded[tile])

@@ -16,6 +16,7 @@ import json
 import math
 import warnings
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from scipy.spatial import cKDTree
 
 from agplace.common.camera import check_image_format
 from agplace.common.lidar import parse_format
+from agplace.common.paths import confined
 from agplace.common.schema import (
     GRID_FILE,
     LIDAR_TO_VEHICLE_KEY,
@@ -129,6 +131,16 @@ def carve_validation(frames: list[Frame], val_ratio: float, gap: float = 0.0) ->
             else dataclasses.replace(f, split=GAP) if (f.seq, f.frame) in to_gap else f for f in frames]
 
 
+def _inside(table: Path, line: int, root: Path, rel: str, column: str) -> Path:
+    """``root / rel`` for a table's path cell, or a DatasetError naming the table, the line and the column
+    when the path is absolute or leaves its root (:func:`agplace.common.paths.confined`)."""
+    try:
+        return confined(root, rel)
+    except ValueError as e:
+        raise DatasetError(f"{table}:{line}: {column} path {e}: every path of a dataset stays inside its folder "
+                           "(tiles) or the raw log's (sensor files)") from None
+
+
 def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_ratio: float = 0.1,
                     source_root: Path | str | None = None, val_gap: float = 0.0) -> AGDataset:
     """Read ``root``'s meta.json and manifest.csv; raw paths resolve against meta's source root (or
@@ -162,6 +174,7 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
         if missing:
             raise DatasetError(f"{man_path}: columns missing: {', '.join(missing)}")
         frames = []
+        seen: dict[tuple[str, int], int] = {}
         zones = set()
         frame_zones, lat, lon = [], [], []
         for line, r in enumerate(reader, start=2):
@@ -189,10 +202,15 @@ def load_ag_dataset(root: Path | str, maptypes: list[str] | None = None, val_rat
             if mountings and r["seq"] not in mountings:
                 raise DatasetError(f"{man_path}:{line}: sequence {r['seq']!r} has no LiDAR mounting in "
                                    f"{meta_path}'s {LIDAR_TO_VEHICLE_KEY!r}")
-            frames.append(Frame(r["seq"], frame, r["split"], xy, image_root / r["image"],
-                                lidar_root / r["lidar"] if r["lidar"] else None,
-                                {m: root / r[aerial_column(m)] for m in maptypes}, yaw, line,
-                                image_format, lidar_format, mountings.get(r["seq"])))
+            first = seen.setdefault((r["seq"], frame), line)
+            if first != line:
+                raise DatasetError(f"{man_path}:{line}: frame {r['seq']}/{frame} again (first on line {first}): a "
+                                   "duplicated row would count the place twice")
+            inside = partial(_inside, man_path, line)
+            frames.append(Frame(r["seq"], frame, r["split"], xy, inside(image_root, r["image"], "image"),
+                                inside(lidar_root, r["lidar"], "lidar") if r["lidar"] else None,
+                                {m: inside(root, r[aerial_column(m)], aerial_column(m)) for m in maptypes}, yaw,
+                                line, image_format, lidar_format, mountings.get(r["seq"])))
     if not frames:
         raise DatasetError(f"{man_path}: no frames")
     if len(zones) > 1:
@@ -278,7 +296,8 @@ def load_grid(dataset: AGDataset) -> list[GridTile]:
                 raise DatasetError(f"{path}:{line}: bad number ({e})") from None
             if any(not (r[aerial_column(m)] or "").strip() for m in dataset.maptypes):
                 continue  # the build could not fetch this point's tile (its report lists it): not in the database
-            tiles = {m: dataset.root / r[aerial_column(m)] for m in dataset.maptypes}
+            tiles = {m: _inside(path, line, dataset.root, r[aerial_column(m)], aerial_column(m))
+                     for m in dataset.maptypes}
             out.append(GridTile(r["id"], xy, tiles, line))
     if not out:
         raise DatasetError(f"{path}: no grid points with tiles of every map type {dataset.maptypes}")
