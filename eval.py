@@ -237,10 +237,15 @@ def main(argv=None) -> dict:
     req = parse_args(argv)
     try:
         result = evaluate(req, log=lambda line: print(line, flush=True))
-    except EvalError as e:
-        raise SystemExit(f"error: {e}") from None
-    except (DatasetError, SampleError) as e:  # also when raised in a DataLoader worker
-        raise SystemExit(f"error: {error_line(e)}") from None
+    except EvalError as e:  # bad input: exit status 2, as the parser's
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except DatasetError as e:
+        print(f"error: {error_line(e)}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except SampleError as e:  # a file that fails while it is read (changed since the check): at run time
+        print(f"error: {error_line(e)}", file=sys.stderr)
+        raise SystemExit(1) from None
     except OSError as e:  # a full disk while writing the report: one line, exit status 1
         if not disk_full(e):
             raise

@@ -37,6 +37,12 @@ from agplace.models import PretrainedWeightsUnavailable, defer_pretrained_weight
 from agplace.module import AGPlaceModule
 
 
+def _usage_error(message: str) -> None:
+    """Bad input: one ``error:`` line on stderr and exit status 2 (1 is for failures at run time)."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
 class ConfigError(Exception):
     """A config value that the model, data module or trainer refused when built from it."""
 
@@ -55,12 +61,12 @@ class AGPlaceCLI(LightningCLI):
             print(f"resuming from {ckpt}", file=sys.stderr)
         if ckpt:
             if self.config[sub].get("weights_only") is False:
-                sys.exit(f"error: --weights_only false: {ckpt} is loaded weights-only (a checkpoint must not "
-                         "run code when it is read)")
+                _usage_error(f"--weights_only false: {ckpt} is loaded weights-only (a checkpoint must not run "
+                             "code when it is read)")
             try:
                 load_checkpoint(ckpt)
             except (FileNotFoundError, UnsafeCheckpoint) as e:
-                sys.exit(f"error: --ckpt_path: {e}")
+                _usage_error(f"--ckpt_path: {e}")
 
     def instantiate_classes(self) -> None:
         sub = self.config.get("subcommand")

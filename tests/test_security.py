@@ -52,14 +52,15 @@ def test_crafted_checkpoint_is_refused_by_eval_loading(evil_ckpt):
     assert not marker.exists()
 
 
-def test_crafted_checkpoint_is_refused_by_train_resume(evil_ckpt, ag_tiny):
+def test_crafted_checkpoint_is_refused_by_train_resume(evil_ckpt, ag_tiny, capsys):
     import train
 
     path, marker = evil_ckpt
     with pytest.raises(SystemExit) as e:
         train.main(["fit", "--config", str(ROOT / "configs/synthtown.yaml"), "--data.root", str(ag_tiny),
                     "--trainer.logger", "false", "--ckpt_path", str(path)])
-    assert "refused" in str(e.value.code) and str(path) in str(e.value.code)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "refused" in err and str(path) in err
     assert not marker.exists()
 
 

@@ -164,4 +164,4 @@ def test_eval_tta_on_a_checkpoint(tiny_checkpoint, ag_tiny, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         agp_eval.main([*base, "--tta", "dihedral", "--data.north_up", "false", "--data.augment_symmetry", "false",
                        "--out", str(tmp_path / "no")])
-    assert "north-up" in str(e.value.code)
+    assert e.value.code == 2 and "north-up" in capsys.readouterr().err

@@ -276,4 +276,5 @@ def test_whiten_dims_wider_than_the_model(tiny_checkpoint, ag_tiny, tmp_path, ca
     with pytest.raises(SystemExit) as e:
         agp_eval.main(["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data.root", str(ag_tiny), "--whiten",
                        "--whiten-dims", "300", "--out", str(tmp_path), *SMALL])
-    assert "--whiten-dims 300" in str(e.value.code) and "256 dimensions" in str(e.value.code)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--whiten-dims 300" in err and "256 dimensions" in err
