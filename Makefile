@@ -62,6 +62,8 @@ $(STAMP):
 	  echo "[setup] building torch-scatter against torch $$($(PY) -c 'import torch; print(torch.__version__)') (a few minutes)"; \
 	  set -o pipefail; $(PIP) install -q --no-build-isolation --no-cache-dir --force-reinstall --no-deps \
 	    torch-scatter==2.1.2 $(QUIET_PIP); }
+	@# the wheel test builds agplace without build isolation: the build backend comes from here
+	@set -o pipefail; $(PIP) install -q -c constraints.txt 'setuptools>=68' wheel $(QUIET_PIP)
 	@echo "[setup] agplace (editable) and its dependencies"
 	@set -o pipefail; $(PIP) install -q -c constraints.txt -e '.[test,devkits]' $(QUIET_PIP)
 	@# the nuScenes devkit's numpy < 2 pin is not a need (it runs on numpy 2): without its dependencies

@@ -102,7 +102,18 @@ class HardNegativeMining:
     :class:`HardNegativeMiner` (the same names and meaning; the defaults are the official ones) and checks
     them when the config is read, not at the first training step. ``build(db_xy, embed, rank=0)`` returns
     the miner; ``rank`` (the module passes the global rank) seeds it with ``rank_seed(seed, rank)``: each
-    DDP rank draws its own candidates and fills, rank 0 those of a single-process run."""
+    DDP rank draws its own candidates and fills, rank 0 those of a single-process run.
+
+    Args:
+        n_candidates: the cache of random database tiles the negatives are mined from (official: 1000).
+        refresh_every: queries between refreshes of the cache (official: 4000).
+        n_negatives: mined negatives per query, nearest in descriptor space first (official: 10).
+        exclusion_radius: metres; no negative lies within it of the query (official: 25).
+        seed: seed of the candidate draws and fills (each DDP rank's derived from it).
+        n_near: extra negatives per query drawn among the tiles between ``exclusion_radius`` and
+            ``exclusion_radius + near_band`` metres away, along the same streets (0: none, the official mining).
+        near_band: width in metres of the ring the near negatives come from.
+    """
 
     def __init__(self, n_candidates: int = 1000, refresh_every: int = 4000, n_negatives: int = 10,
                  exclusion_radius: float = 25.0, seed: int = 0, n_near: int = 0, near_band: float = 15.0) -> None:

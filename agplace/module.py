@@ -97,7 +97,10 @@ def check_wiring(ground: nn.Module, aerial: nn.Module, voxel_size: float, voxel_
 
 
 class AGPlaceModule(pl.LightningModule):
-    """Args:
+    """AGPlace's training and validation: the ground and aerial models, the loss, the mining and the
+    optimiser settings (``model.*`` in the configs).
+
+    Args:
         ground: the ground model (:mod:`agplace.contract`): ``forward`` takes some of ``images`` [B,3,H,W],
             ``voxels`` and ``points`` (B clouds [N_i, >=3]) by name and returns a
             :class:`~agplace.contract.GroundOutput` (descriptor [B, C], and emb_2d, emb_3d, emb_fuse where it
@@ -111,14 +114,20 @@ class AGPlaceModule(pl.LightningModule):
             the built miner is ``self.miner``, saved in checkpoints by :mod:`agplace.resume`); default
             :class:`~agplace.mining.HardNegativeMining` with the official settings (1000 candidates
             refreshed every 4000 queries, 10 negatives, none within 25 m).
-        voxel_size / voxel_features: voxelisation of the clouds (on the model's device).
-        lr_image: image branch, fusion and stage-2 (official 1e-5); lr_voxel: voxel backbone (1e-4);
-            lr_aerial: aerial model (1e-5). A ground model that reads only the voxels is trained wholly at
-            ``lr_voxel``; one without a voxel backbone wholly at ``lr_image``.
-        eval_threshold / ks: validation recall at K within this distance (25 m; 1, 5, 10).
-        warmup_steps / cosine_schedule: a linear learning-rate warm-up over the first steps, then (with
-            ``cosine_schedule``) a cosine decay to zero at the last training step; off by default (the paper
-            trains at constant rates).
+        voxel_size: voxel edge in metres for voxelising the clouds (on the model's device).
+        voxel_features: the voxels' input features (``ones``, ``position``, ...; the voxel backbone's input
+            width follows).
+        lr_image: learning rate of the image branch, fusion and stage-2 (official 1e-5). A ground model
+            without a voxel backbone is trained wholly at this rate.
+        lr_voxel: learning rate of the voxel backbone (official 1e-4). A ground model that reads only the
+            voxels is trained wholly at this rate.
+        lr_aerial: learning rate of the aerial model (official 1e-5).
+        weight_decay: AdamW's weight decay (0: the paper's Adam).
+        eval_threshold: metres: a validation query is found when a top-K tile lies this near (25).
+        ks: the K of the validation recall (1, 5, 10).
+        warmup_steps: a linear learning-rate warm-up over this many first steps (0: none).
+        cosine_schedule: after the warm-up, a cosine decay of the learning rates to zero at the last
+            training step (off by default: the paper trains at constant rates).
         sensor_dropout: probability that a training query loses one sensor (the camera zeroed or the cloud
             emptied, each half of the time, as eval's ``--drop`` does), so that each branch must carry the
             place on its own and a failing sensor at test time is a condition seen in training (0: off).

@@ -15,7 +15,11 @@ from pathlib import Path
 
 from agplace.common.files import disk_full
 
+from . import __version__
 from .synthtown import cli as synthtown_cli
+
+NETWORK_RATE = 10.0
+"""Requests per second to a network tile source unless ``--rate`` says otherwise."""
 
 EPILOG_BUILD = """\
 exit status: 0 done; 1 tiles missing (see failures.csv; rerun to resume, or --allow-missing); 2 bad input,
@@ -122,7 +126,9 @@ def _add_build(sub) -> None:
     g = p.add_argument_group("fetching")
     g.add_argument("--cache", type=Path, help="tile cache folder (default: OUT/.tile-cache)")
     g.add_argument("--concurrency", type=int, default=4, help="parallel requests (default: %(default)s)")
-    g.add_argument("--rate", type=float, default=10.0, help="requests per second, 0 = unlimited (default: %(default)s)")
+    g.add_argument("--rate", type=float, default=None,
+                   help=f"requests per second, 0 = unlimited (default: {NETWORK_RATE:g} for a network source, "
+                        "unlimited for --source local, which reads files)")
     g.add_argument("--retries", type=int, default=5, help="retries per request (default: %(default)s)")
     g.add_argument("--timeout", type=float, default=20.0, help="seconds per request (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -138,9 +144,10 @@ def _make_source(args):
 
 
 def _run_build(args) -> int:
+    from agplace.common.files import FolderLocked
+
     from .build import BuildConfig, BuildError, build
     from .fetch import FetchPolicy, SourceUnreachable
-    from agplace.common.files import FolderLocked
     from .readers import read_frames
 
     progress = not args.quiet and sys.stderr.isatty()
@@ -158,7 +165,8 @@ def _run_build(args) -> int:
 
             print(plan_build(cfg, result, source, args.cache or args.out / ".tile-cache").summary())
             return 0
-        policy = FetchPolicy(concurrency=args.concurrency, rate=args.rate, retries=args.retries, timeout=args.timeout)
+        rate = args.rate if args.rate is not None else 0.0 if args.source == "local" else NETWORK_RATE
+        policy = FetchPolicy(concurrency=args.concurrency, rate=rate, retries=args.retries, timeout=args.timeout)
         report = build(cfg, result, source, policy, args.cache or args.out / ".tile-cache", progress=progress)
     except (BuildError, ValueError, FileNotFoundError, FolderLocked) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -267,6 +275,7 @@ def _add_serve(sub) -> None:
 
 def _run_serve(args) -> int:
     from agplace.common.files import atomic_write_text
+
     from .serve import make_server
 
     try:
@@ -287,11 +296,12 @@ def _run_serve(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = "python -m datasets_tools") -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m datasets_tools",
+        prog=prog,
         description="Build aerial-ground place-recognition datasets: raw driving logs + aerial tiles.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     synthtown_cli.add_parser(sub)
     _add_build(sub)
@@ -300,10 +310,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def cli() -> None:
+    """The ``agplace-data`` console script."""
+    sys.exit(main(prog="agplace-data"))
+
+
+def main(argv: list[str] | None = None, prog: str = "python -m datasets_tools") -> int:
     """Run a subcommand; a full disk is one ``error:`` line and exit status 1 (a failure at run time:
     everything written so far is kept, and a rerun of a build carries on from it)."""
-    args = build_parser().parse_args(argv)
+    args = build_parser(prog).parse_args(argv)
     try:
         return args.func(args)
     except OSError as e:

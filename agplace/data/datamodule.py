@@ -26,7 +26,10 @@ CAMERA_VIEWS = ("perspective", "bev")
 
 
 class AGDataModule(pl.LightningDataModule):
-    """Args:
+    """An AG dataset for training and evaluation (``data.*`` in the configs): the splits, the camera and
+    LiDAR transforms, the tiles, the loaders.
+
+    Args:
         root: the AG dataset folder (manifest.csv, meta.json).
         maptypes: map types to load (default: all of the dataset's).
         val_ratio: last fraction of each sequence's training frames used for validation.
@@ -42,13 +45,16 @@ class AGDataModule(pl.LightningDataModule):
         camera_height: the camera's height above the road in metres, for ``camera_view: bev``.
         camera_bev_range: half the side of the bird's-eye raster in metres (default: the tile's footprint,
             as ``crop_to_tile`` uses).
-        tile_crop: centre crop of each tile (AGPlace: 256 of 320); tile_resize optionally shrinks it.
-        max_range / remove_ground: LiDAR filtering.
+        tile_crop: centre crop of each tile in pixels (AGPlace: 256 of 320).
+        tile_resize: the side in pixels the crop is resized to (default: kept).
+        max_range: LiDAR points farther than this many metres (horizontally) are dropped.
+        remove_ground: drop the ground plane's points (RANSAC plane fit).
         north_up: rotate each cloud by its frame's heading (manifest ``yaw``) so that it is north-up like
             the tiles (off in the paper's configs: the paper leaves the rotation to the network).
         crop_to_tile: keep only the points over the tile's footprint (the centre crop, ``tile_crop`` x
             meta.json's ``metres_per_pixel``, in the north-up frame when ``north_up``) plus
             ``crop_margin`` metres on each side: the geometry the scan and the tile both see.
+        crop_margin: metres kept beyond the tile's footprint on each side with ``crop_to_tile``.
         grid_downsample: replace the points of each cell of this size (metres) by their mean in the loader
             workers; set it to the model's ``voxel_size`` (same voxels, far fewer points to voxelise).
         augment_symmetry: turn each training cloud and its tiles by a random symmetry of the square (the
@@ -70,7 +76,9 @@ class AGDataModule(pl.LightningDataModule):
         grid_negative_margin: metres (25, the positives' threshold).
         cache_tiles: keep the transformed training tiles in memory (positives and mined negatives are read
             many times; about 2 x 3 x tile_resize^2 x 4 bytes per frame per process).
-        batch_size: training queries per batch (AGPlace: 16); eval_batch_size for extraction.
+        batch_size: training queries per batch (AGPlace: 16).
+        eval_batch_size: frames or tiles per batch when extracting descriptors (validation, evaluation).
+        num_workers: DataLoader worker processes (0: load in the main process).
         source_root: where the raw files are, when not at meta.json's source_root.
         check_files: at setup, check every file of the dataset (``datasets_tools verify``'s checks, see
             :mod:`agplace.data.check`; remembered by size and modification time), so a bad file stops the
