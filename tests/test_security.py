@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import http.client
 import os
 import socket
 import struct
@@ -11,6 +12,7 @@ import time
 import urllib.error
 import urllib.request
 from pathlib import Path
+from typing import Self
 
 import pytest
 import torch
@@ -100,29 +102,78 @@ def test_serve_tiles_does_not_follow_links_out_of_its_folder(tmp_path):
         server.server_close()
 
 
+class _ServeTiles:
+    """``datasets_tools serve-tiles ROOT`` in a subprocess on a free port; ``err`` its stderr once stopped."""
+
+    def __init__(self, root: Path, tmp_path: Path, *flags: str) -> None:
+        self.port_file = tmp_path / f"port{len(list(tmp_path.glob('port*')))}"
+        self.cmd = [sys.executable, "-m", "datasets_tools", "serve-tiles", str(root), "--port", "0", "--port-file",
+                    str(self.port_file), *flags]
+        self.err = ""
+
+    def __enter__(self) -> Self:
+        self.proc = subprocess.Popen(self.cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 30
+        while not (self.port_file.is_file() and self.port_file.read_text().strip()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        self.port = int(self.port_file.read_text())
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.proc.terminate()
+        _, self.err = self.proc.communicate(timeout=10)
+
+
+def _status(port: int, path: str) -> int:
+    """The status of GET ``path``, sent as is (http.client quotes nothing); fails when no response comes."""
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    try:
+        conn.request("GET", path)
+        return conn.getresponse().status
+    finally:
+        conn.close()
+
+
+def _one_tile(tmp_path: Path) -> Path:
+    root = tmp_path / "tiles"
+    (root / "satellite/20/1").mkdir(parents=True)
+    (root / "satellite/20/1/2.png").write_bytes(b"\x89PNG tile")
+    return root
+
+
+LONG_SEGMENT = "/satellite/20/1/" + "9" * 300 + ".png"  # a tile's shape, a name the file system refuses
+
+
+def test_serve_tiles_answers_names_too_long_without_a_traceback(tmp_path):
+    with _ServeTiles(_one_tile(tmp_path), tmp_path) as server:
+        assert _status(server.port, LONG_SEGMENT) == 404
+        assert _status(server.port, "/" + "s" * 300 + "/20/1/2.png") == 404
+        assert _status(server.port, "/satellite/20/1/" + "9" * 2000 + ".png") == 414  # over MAX_PATH
+        assert _status(server.port, "/" + "a" * 70_000) == 414  # over http.server's request line
+        assert _status(server.port, "/satellite/20/1/2.png") == 200
+    assert server.err == ""
+
+
+def test_serve_tiles_logs_bad_requests_only_when_verbose(tmp_path):
+    with _ServeTiles(_one_tile(tmp_path), tmp_path, "--verbose") as server:
+        assert _status(server.port, LONG_SEGMENT) == 404
+        assert _status(server.port, "/satellite/20/1/" + "9" * 2000 + ".png") == 414
+    assert "Traceback" not in server.err and "OSError" not in server.err, server.err
+    assert ' 404 ' in server.err and ' 414 ' in server.err, server.err
+
+
 def test_serve_tiles_logs_an_early_disconnect_in_one_line(tmp_path):
     root = tmp_path / "tiles"
     (root / "satellite/20/1").mkdir(parents=True)
     (root / "satellite/20/1/2.png").write_bytes(os.urandom(8 << 20))  # large enough to outlast the client
-    port_file = tmp_path / "port"
-    proc = subprocess.Popen([sys.executable, "-m", "datasets_tools", "serve-tiles", str(root), "--port", "0",
-                             "--port-file", str(port_file)], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 30
-        while not (port_file.is_file() and port_file.read_text().strip()) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        port = int(port_file.read_text())
-        s = socket.create_connection(("127.0.0.1", port))
+    with _ServeTiles(root, tmp_path) as server:
+        s = socket.create_connection(("127.0.0.1", server.port))
         s.sendall(b"GET /satellite/20/1/2.png HTTP/1.1\r\nHost: x\r\n\r\n")
         s.recv(1024)  # the response has started
         s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # close with a reset
         s.close()
         time.sleep(0.5)
-        assert _get(port, "/satellite/20/1/2.png") == 200  # still serving
-    finally:
-        proc.terminate()
-        _, err = proc.communicate(timeout=10)
-    assert "Traceback" not in err, err
-    lines = [ln for ln in err.splitlines() if "disconnected" in ln]
-    assert len(lines) == 1 and "/satellite/20/1/2.png" in lines[0], err
+        assert _get(server.port, "/satellite/20/1/2.png") == 200  # still serving
+    assert "Traceback" not in server.err, server.err
+    lines = [ln for ln in server.err.splitlines() if "disconnected" in ln]
+    assert len(lines) == 1 and "/satellite/20/1/2.png" in lines[0], server.err
