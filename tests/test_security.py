@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import http.client
 import os
+import pickletools
 import socket
 import struct
 import subprocess
@@ -11,6 +12,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+import zipfile
 from pathlib import Path
 from typing import Self
 
@@ -63,6 +65,71 @@ def test_crafted_checkpoint_is_refused_by_train_resume(evil_ckpt, ag_tiny):
                     "--trainer.logger", "false", "--ckpt_path", str(path)])
     assert "refused" in str(e.value.code) and str(path) in str(e.value.code)
     assert not marker.exists()
+
+
+class _RunsShell:
+    """Unpickling this runs ``touch path`` through ``os.system``, named by STACK_GLOBAL in protocols 4-5."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.path}",))
+
+
+SYSTEM = f"'{os.system.__module__}.system'"  # how a pickle records os.system (posix.system on Linux)
+
+
+@pytest.mark.parametrize(("protocol", "zipped"), [(0, True), (2, True), (4, True), (5, True), (4, False)])
+def test_crafted_checkpoint_of_any_protocol_names_the_call(protocol, zipped, tmp_path):
+    marker, path = tmp_path / "pwned", tmp_path / f"evil{protocol}.ckpt"
+    torch.save({"state_dict": {"weight": torch.zeros(1)}, "x": _RunsShell(marker)}, path, pickle_protocol=protocol,
+               _use_new_zipfile_serialization=zipped)
+    with pytest.raises(UnsafeCheckpoint) as e:
+        load_checkpoint(path)
+    msg = str(e.value)
+    assert msg.startswith(f"{path}: refused: the file asks to call {SYSTEM} while loading"), msg
+    assert "\n" not in msg and "operand" not in msg
+    assert not marker.exists()
+
+
+def _with_data_pkl(template: Path, data: bytes, out: Path) -> Path:
+    """``template`` (a torch zip checkpoint) with its data.pkl member replaced by ``data``."""
+    with zipfile.ZipFile(template) as src, zipfile.ZipFile(out, "w", zipfile.ZIP_STORED) as dst:
+        for info in src.infolist():
+            dst.writestr(info, data if info.filename.endswith("/data.pkl") else src.read(info))
+    return out
+
+
+def _str(text: str) -> bytes:
+    """SHORT_BINUNICODE ``text``."""
+    return b"\x8c" + bytes([len(text)]) + text.encode()
+
+
+def test_stack_global_is_named_from_the_stack_not_the_last_strings(tmp_path):
+    """The module taken back from the memo (MEMOIZE, POP, BINGET), a string pushed and popped just before
+    STACK_GLOBAL: the call named is still the module and name on the stack."""
+    forged = (b"\x80\x04" + _str(os.system.__module__) + b"\x94" + b"0" + b"h\x00" + _str("system") + _str("decoy")
+              + b"0" + b"\x93" + _str("true") + b"\x85" + b"R" + b".")
+    names = [op.name for op, _, _ in pickletools.genops(forged)]
+    assert names == ["PROTO", "SHORT_BINUNICODE", "MEMOIZE", "POP", "BINGET", "SHORT_BINUNICODE", "SHORT_BINUNICODE",
+                     "POP", "STACK_GLOBAL", "SHORT_BINUNICODE", "TUPLE1", "REDUCE", "STOP"]
+    template = tmp_path / "plain.ckpt"
+    torch.save({"w": torch.zeros(1)}, template, pickle_protocol=4)
+    path = _with_data_pkl(template, forged, tmp_path / "forged.ckpt")
+    with pytest.raises(UnsafeCheckpoint, match=f"refused: the file asks to call {SYSTEM} while") as e:
+        load_checkpoint(path)
+    assert str(path) in str(e.value) and "decoy" not in str(e.value)
+
+
+def test_a_protocol_4_checkpoint_of_tensors_is_not_said_to_call_anything(tmp_path):
+    """torch's weights-only unpickler takes no STACK_GLOBAL at all: the tensors' own rebuild functions are
+    allowed, so the refusal says the file is unreadable, not that it asks for a call."""
+    path = tmp_path / "p4.ckpt"
+    torch.save({"w": torch.zeros(2)}, path, pickle_protocol=4)
+    with pytest.raises(UnsafeCheckpoint, match="not a readable PyTorch checkpoint") as e:
+        load_checkpoint(path)
+    assert "asks to call" not in str(e.value) and str(path) in str(e.value)
 
 
 def test_real_checkpoint_still_loads(tiny_checkpoint):
