@@ -13,9 +13,13 @@ or one of the log's own named scene splits (``ReadResult.splits``, e.g. nuScenes
 Every tile records what it was made from (:mod:`datasets_tools.provenance`) and meta.json the build's
 parameters and fingerprints. A rebuild into a folder that holds another build's dataset (other source,
 map types, zoom, size, scale, ``every``, frames, split or grid) is refused, unless ``force``, which rewrites
-the tiles that differ and removes the ones the new build does not list. One build writes into a folder at
-a time (:class:`agplace.common.files.OutputLock`); a rerun first removes the temporary files a killed run
-left behind.
+the tiles that differ and removes the ones the new build does not list. Only what a build wrote is ever
+removed: a PNG under ``aerial/`` without a provenance record, or a file under ``ground/`` outside what a
+build makes there (:func:`datasets_tools.derived.built_files`), is someone else's, left in place and
+counted in one log line. An ``--out`` that is, lies inside or holds the raw log or a local tile folder is
+refused before anything is written (:func:`check_folders`). One build writes into a folder at a time
+(:class:`agplace.common.files.OutputLock`); a rerun first removes the temporary files a killed run left
+behind.
 """
 
 from __future__ import annotations
@@ -219,6 +223,27 @@ def check_source(cfg: BuildConfig, source: TileSource) -> None:
                          "and size)")
 
 
+def check_folders(cfg: BuildConfig, source: TileSource) -> None:
+    """Raise :class:`BuildError` when ``cfg.out`` is the raw log's folder or a folder the source reads in
+    place (a local pyramid), lies inside one or holds one: a build there would write among its own input,
+    and a forced rebuild remove it (what ``build`` and its dry-run plan both refuse, before anything is
+    written)."""
+    out = Path(cfg.out).resolve()
+    inputs = {"--root": (Path(cfg.root), "the raw log"),
+              **{flag: (folder, "a tile folder read in place") for flag, folder in source.local_folders().items()}}
+    for flag, (folder, what) in inputs.items():
+        given = folder.resolve()
+        if out == given:
+            where = f"--out {cfg.out} and {flag} {folder} ({what}) are the same folder"
+        elif out.is_relative_to(given):
+            where = f"--out {cfg.out} lies inside {flag} {folder} ({what})"
+        elif given.is_relative_to(out):
+            where = f"{flag} {folder} ({what}) lies inside --out {cfg.out}"
+        else:
+            continue
+        raise BuildError(f"{where}: a build writes outside what it reads; choose another --out")
+
+
 def make_grid(frames: list[FrameRecord], stride: float, margin: float) -> Grid:
     """A regular UTM grid over the drives' bounding box plus ``margin``, row-major from the north-west,
     in the first frame's zone; positions by ``utm.to_latlon`` on arrays (the same values as point by point)."""
@@ -362,8 +387,9 @@ def _check_folder(out: Path, params: dict, planned: dict[Path, dict], force: boo
     """Refuse (unless ``force``) a folder holding another build's dataset: other parameters in meta.json,
     tiles recorded as made from other parameters or centres, tiles this build does not list, ground files
     (``ground/``) made with other parameters or not listed (``ground``: the ones this build makes). With
-    ``force`` the tiles and ground files not listed are removed, a ground folder made with other parameters
-    is emptied (the differing tiles are rewritten as the build goes)."""
+    ``force`` the tiles and ground files not listed are removed, and the files a build made in a ground
+    folder made with other parameters (the differing tiles are rewritten as the build goes). Files no build
+    wrote are neither a reason to refuse nor removed: they are left, and one log line counts them."""
     changes = param_changes(out / "meta.json", params)
     conflicts = []
     for path, expected in planned.items():
@@ -372,17 +398,19 @@ def _check_folder(out: Path, params: dict, planned: dict[Path, dict], force: boo
             if found is not None and not provenance.matches(found, expected):
                 conflicts.append((path, provenance.differences(found, expected)))
     aerial = out / "aerial"
-    unlisted = sorted(p for p in aerial.rglob("*.png") if p not in planned) if aerial.is_dir() else []
+    unlisted, foreign = _unlisted_tiles(aerial, planned)
     derived = list(result.derived.values()) if result is not None else []
     stale = [(d, why) for d in derived if (why := derived_files.conflict(out, d, source_root or out))]
     stale_folders = {derived_files.folder_of(out, d) for d, _ in stale}
     current = {derived_files.folder_of(out, d) for d in derived}
     ground_dir, ground = out / DERIVED_DIR, ground or set()
+    made, foreign_ground = derived_files.built_files(ground_dir) if ground_dir.is_dir() else ([], [])
     # ground files this build does not make (other frames, a column it no longer derives, that column's marker)
-    unlisted_ground = sorted(p for p in ground_dir.rglob("*") if p.is_file() and p not in ground
-                             and not (p.name == derived_files.MARKER and p.parent in current)
-                             and not any(f in p.parents for f in stale_folders)) if ground_dir.is_dir() else []
+    unlisted_ground = [p for p in made if p not in ground
+                       and not (p.name == derived_files.MARKER and p.parent in current)
+                       and not any(f in p.parents for f in stale_folders)]
     if not (changes or conflicts or unlisted or stale or unlisted_ground):
+        _note_foreign(out, foreign + foreign_ground, log)
         return
     what = []
     if changes:
@@ -399,6 +427,7 @@ def _check_folder(out: Path, params: dict, planned: dict[Path, dict], force: boo
         raise BuildError(f"{out} holds a dataset built with other parameters: " + "; ".join(what)
                          + ". Choose another --out, or pass --force to rewrite what differs")
     log(f"--force: rebuilding {out}: " + "; ".join(what))
+    _note_foreign(out, foreign + foreign_ground, log)
     for name in ("meta.json", "manifest.csv"):  # until the rebuild ends, the folder is no dataset at all
         (out / name).unlink(missing_ok=True)
     for p in unlisted + unlisted_ground:
@@ -410,6 +439,24 @@ def _check_folder(out: Path, params: dict, planned: dict[Path, dict], force: boo
                 d.rmdir()
 
 
+def _unlisted_tiles(aerial: Path, planned: dict[Path, dict]) -> tuple[list[Path], list[Path]]:
+    """The PNGs under ``aerial`` this build does not list, sorted, as (another build's: they carry a
+    provenance record; someone else's: they do not)."""
+    built, foreign = [], []
+    for p in sorted(aerial.rglob("*.png")) if aerial.is_dir() else []:
+        if p not in planned:
+            (built if provenance.is_record(provenance.read(p)) else foreign).append(p)
+    return built, foreign
+
+
+def _note_foreign(out: Path, foreign: list[Path], log) -> None:
+    """One log line for the files in ``out`` that no build wrote, which it leaves where they are."""
+    if foreign:
+        files = "1 file" if len(foreign) == 1 else f"{len(foreign)} files"
+        log(f"{out}: kept {files} that no build wrote (PNGs under aerial/ without an agplace "
+            f"provenance record, files under {DERIVED_DIR}/ outside what a build makes there), e.g. {foreign[0]}")
+
+
 def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: FetchPolicy, cache_dir: Path | None,
           progress: bool = True, log=print) -> BuildReport:
     """Build the dataset in ``cfg.out`` from the reader's ``result``; see the module docstring.
@@ -418,6 +465,7 @@ def build(cfg: BuildConfig, result: ReadResult, source: TileSource, policy: Fetc
     ``cfg.force``), :class:`agplace.common.files.FolderLocked` while another build writes into it."""
     out = Path(cfg.out)
     check_source(cfg, source)
+    check_folders(cfg, source)
     frames = selected_frames(cfg, result)
     splits = frame_splits(cfg, frames, result)
     check_derived(result, frames)

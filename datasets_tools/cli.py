@@ -18,8 +18,9 @@ from agplace.common.files import disk_full
 from .synthtown import cli as synthtown_cli
 
 EPILOG_BUILD = """\
-exit status: 0 done; 1 tiles missing (see failures.csv; rerun to resume, or --allow-missing); 2 bad input,
-an --out holding another build's dataset (see --force), or another build writing into --out.
+exit status: 0 done; 1 tiles missing (see failures.csv; rerun to resume, or --allow-missing); 2 bad input
+(an --out that is, lies inside or holds --root or --tiles included), an --out holding another build's
+dataset (see --force), or another build writing into --out.
 """
 
 
@@ -112,7 +113,7 @@ def _add_build(sub) -> None:
     p.add_argument("--force", action="store_true",
                    help="rebuild an --out holding a dataset built with other parameters (source, tiles, map types, "
                         "zoom, size, every, frames, split, grid): rewrite the tiles that differ, remove the ones "
-                        "not listed; without it such a rebuild is refused")
+                        "not listed (files no build wrote are left); without it such a rebuild is refused")
     p.add_argument("--reader-opt", type=_reader_option, action="append", default=[], metavar="KEY=VALUE",
                    help="option for the dataset reader (e.g. camera=CAM_FRONT, version=v1.0-mini, tolerance_s=0.05; "
                         "nuscenes: camera=panorama panorama_height=192 lidar_sweeps=10, see the README)")
@@ -138,7 +139,7 @@ def _make_source(args):
 
 
 def _run_build(args) -> int:
-    from .build import BuildConfig, BuildError, build
+    from .build import BuildConfig, BuildError, build, check_folders
     from .fetch import FetchPolicy, SourceUnreachable
     from agplace.common.files import FolderLocked
     from .readers import read_frames
@@ -151,6 +152,7 @@ def _run_build(args) -> int:
                           size=args.size, train_ratio=args.train_ratio, split=args.split, every=args.every,
                           grid_stride=args.grid, grid_margin=args.grid_margin, allow_missing=args.allow_missing,
                           force=args.force, workers=args.workers)
+        check_folders(cfg, source)  # before the log is read: refused whatever it holds
         result = read_frames(args.dataset, args.root, args.sequences, **dict(args.reader_opt))
         print(f"{args.dataset} at {args.root}: {result.summary()}")
         if args.dry_run:

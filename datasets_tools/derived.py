@@ -11,16 +11,18 @@ any other log.
 Resuming and rebuilds: every file is written atomically, so a file that exists is whole. What decides the
 files besides the raw data (the column's parameters and the raw root) is written to
 ``ground/<folder>/derivation.json`` before the first file; a rebuild that finds other parameters there is
-refused unless ``force``, which empties the folder first (:func:`conflict`). A frame whose file cannot be
-made (an undecodable camera image, a scan that is not whole points) is left out of the dataset and listed
-in ``skipped_frames.csv`` with the reason.
+refused unless ``force``, which removes the folder's files first (:func:`conflict`, :func:`clear`). Only
+what a build makes is ever removed: a folder's marker and the ``<seq>/<frame:010d><suffix>`` files of a
+folder that has one (:func:`built_files`); anything else under ``ground/`` is someone else's and is left
+in place. A frame whose file cannot be made (an undecodable camera image, a scan that is not whole points)
+is left out of the dataset and listed in ``skipped_frames.csv`` with the reason.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
+import re
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -29,10 +31,11 @@ from typing import Any
 
 from tqdm import tqdm
 
-from agplace.common.files import atomic_write_text, atomic_write_bytes
+from agplace.common.files import atomic_write_bytes, atomic_write_text
 from agplace.common.schema import DERIVABLE_COLUMNS, DERIVED_DIR
 
 MARKER = "derivation.json"
+_MADE = re.compile(r"\d{10}\.[A-Za-z0-9.]+")  # <frame:010d><suffix>, the name of every file a build makes
 
 
 class DerivedError(ValueError):
@@ -100,14 +103,31 @@ def conflict(out: Path, d: DerivedFiles, source_root: Path | str) -> str | None:
     return f"{path}: its {d.column} files were made with other parameters ({'; '.join(diffs) or 'column'})"
 
 
+def built_files(ground: Path) -> tuple[list[Path], list[Path]]:
+    """The files under ``ground`` (a dataset's ``ground/``), sorted, as (made by a build, someone else's): a
+    build makes a folder's :data:`MARKER` and, in a folder holding one, ``<seq>/<frame:010d><suffix>``."""
+    made, foreign = [], []
+    claimed = {p.parent for p in Path(ground).glob(f"*/{MARKER}") if p.is_file()}
+    for p in sorted(Path(ground).rglob("*")):
+        if not p.is_file():
+            continue
+        rel = p.relative_to(ground).parts
+        by_build = (len(rel) == 2 and rel[1] == MARKER) or (len(rel) == 3 and _MADE.fullmatch(rel[2]) is not None)
+        (made if by_build and p.parents[len(rel) - 2] in claimed else foreign).append(p)
+    return made, foreign
+
+
 def clear(out: Path, d: DerivedFiles) -> int:
-    """Remove the folder's files (a ``force`` rebuild with other parameters); returns how many."""
+    """Remove the files a build made in the column's folder, its marker last (a ``force`` rebuild with other
+    parameters); returns how many, the marker not counted. Anything else there is left."""
     folder = folder_of(out, d)
     if not folder.is_dir():
         return 0
-    n = sum(1 for p in folder.rglob("*") if p.is_file() and p.name != MARKER)
-    shutil.rmtree(folder)
-    return n
+    made = [p for p in built_files(folder.parent)[0] if folder in p.parents and p.name != MARKER]
+    for p in made:
+        p.unlink()
+    (folder / MARKER).unlink(missing_ok=True)
+    return len(made)
 
 
 @dataclass
@@ -152,5 +172,5 @@ def make_files(out: Path, source_root: Path, d: DerivedFiles, keys: list[tuple[s
     return report
 
 
-__all__ = ["DerivedError", "DerivedFiles", "MARKER", "MadeReport", "clear", "conflict", "make_files",
+__all__ = ["MARKER", "DerivedError", "DerivedFiles", "MadeReport", "built_files", "clear", "conflict", "make_files",
            "marker_record"]

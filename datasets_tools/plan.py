@@ -26,8 +26,8 @@ import numpy as np
 from agplace.common.schema import GRID_DIR
 
 from . import derived as derived_files
-from .build import (RATIO_SPLIT, BuildConfig, BuildError, Grid, build_params, check_derived, check_source,
-                    frame_splits, make_grid, param_changes, selected_frames)
+from .build import (RATIO_SPLIT, BuildConfig, BuildError, Grid, build_params, check_derived, check_folders,
+                    check_source, frame_splits, make_grid, param_changes, selected_frames)
 from .fetch import Fetcher
 from .frames import FrameRecord, ReadResult
 from .sources.base import TileSource
@@ -200,6 +200,7 @@ def plan_build(cfg: BuildConfig, result: ReadResult, source: TileSource, cache_d
     t0 = time.perf_counter()
     out = Path(cfg.out)
     check_source(cfg, source)
+    check_folders(cfg, source)
     frames = selected_frames(cfg, result)
     if cfg.split == RATIO_SPLIT:
         train, test = split_counts(frames, cfg.train_ratio)

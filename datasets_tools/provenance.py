@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import struct
 import zlib
 from pathlib import Path
@@ -19,6 +20,8 @@ from pathlib import Path
 KEYWORD = b"agplace-provenance"
 _SIG = b"\x89PNG\r\n\x1a\n"
 CENTRE_TOL_DEG = 1e-9  # ~0.1 mm: a centre that moved by more is another tile
+_FINGERPRINT = re.compile(r"[0-9a-f]{16}")
+_FIELDS = ("source", "maptype", "zoom", "size", "scale", "lat", "lon")
 
 
 def tile_params(identity: dict, maptype: str, zoom: int, size: int, scale: int) -> dict:
@@ -37,6 +40,13 @@ def record(params: dict, lat: float, lon: float) -> dict:
     return {"fingerprint": fingerprint(params), "source": params["source"].get("name", ""),
             "maptype": params["maptype"], "zoom": params["zoom"], "size": params["size"], "scale": params["scale"],
             "lat": float(lat), "lon": float(lon)}
+
+
+def is_record(found: object) -> bool:
+    """Whether ``found`` is a record as :func:`record` writes it: the mark of a tile a build wrote (what
+    ``build --force`` may remove), as opposed to a PNG someone else put there."""
+    return (isinstance(found, dict) and isinstance(found.get("fingerprint"), str)
+            and _FINGERPRINT.fullmatch(found["fingerprint"]) is not None and all(k in found for k in _FIELDS))
 
 
 def matches(found: dict | None, expected: dict) -> bool:

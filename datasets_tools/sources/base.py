@@ -21,6 +21,7 @@ import http.client
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 from urllib.parse import urlsplit, urlunsplit
 
@@ -127,6 +128,11 @@ class TileSource(ABC):
     @property
     def attribution(self) -> str:
         return ""
+
+    def local_folders(self) -> dict[str, Path]:
+        """The folders this source reads in place, by the option that names them: ``build`` refuses an
+        ``--out`` among them (a forced rebuild would remove what it reads). None for a remote source."""
+        return {}
 
 
 def add_user_agent(group, help: str) -> None:  # noqa: A002 - argparse's name

@@ -188,6 +188,9 @@ class LocalSource(_MosaicSource):
     def identity(self) -> dict:
         return dict(super().identity(), tiles=str(self.tiles.resolve()))
 
+    def local_folders(self) -> dict[str, Path]:
+        return {"--tiles": self.tiles}
+
     @property
     def attribution(self) -> str:
         return self._attribution
