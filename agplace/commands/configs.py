@@ -24,7 +24,7 @@ def resolve_config(value: str) -> str:
     """The file a ``--config`` value means (see the module docstring); ConfigNotFound otherwise."""
     if Path(value).is_file():
         return value
-    name = value[len("configs/"):] if value.startswith("configs/") else value
+    name = value.removeprefix("configs/")
     for candidate in (CONFIG_DIR / name, CONFIG_DIR / f"{name}.yaml"):
         if candidate.is_file() and candidate.resolve().is_relative_to(CONFIG_DIR):
             return str(candidate)

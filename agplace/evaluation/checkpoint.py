@@ -33,7 +33,7 @@ def build_from_config(configs: Sequence[str | Path], overrides: Sequence[str] = 
     for c in configs:
         if not Path(c).is_file():
             raise FileNotFoundError(f"{c}: config file not found")
-    args = [a for c in configs for a in ("--config", str(c))]
+    args = [a for c in configs for a in ("--config", _config_arg(c))]
     args += [*overrides, "--trainer.logger", "false", "--trainer.callbacks", "null"]
     try:
         with defer_pretrained_weights():
@@ -41,6 +41,25 @@ def build_from_config(configs: Sequence[str | Path], overrides: Sequence[str] = 
     except (argparse.ArgumentError, TypeError) as e:  # an unknown key, a wrong type, a class refusing its values
         raise ValueError(f"{', '.join(str(c) for c in configs)}: {' '.join(str(e).split())}") from None
     return cli.model, cli.datamodule
+
+
+RUN_ONLY_KEYS = ("ckpt_path", "weights_only")
+"""Keys of a run's saved config (train.py's ``version_N/config.yaml``) that belong to the ``fit`` call,
+not to the model or the data: an evaluation builds from that config without them."""
+
+
+def _config_arg(path: str | Path) -> str:
+    """A ``--config`` value for ``path``: the path itself, or for a run's saved config the YAML text
+    without :data:`RUN_ONLY_KEYS` (jsonargparse takes a config as a path or as its text)."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return str(path)  # the parser reports it, naming the file
+    if isinstance(data, dict) and any(k in data for k in RUN_ONLY_KEYS):
+        return yaml.safe_dump({k: v for k, v in data.items() if k not in RUN_ONLY_KEYS}, sort_keys=False)
+    return str(path)
 
 
 def parse_cli(cli_class, args: Sequence[str]):

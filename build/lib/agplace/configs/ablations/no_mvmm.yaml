@@ -1,0 +1,4 @@
+model:
+  loss:
+    init_args:
+      alpha: 0.0

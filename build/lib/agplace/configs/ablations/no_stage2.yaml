@@ -1,0 +1,4 @@
+model:
+  ground:
+    init_args:
+      stage2: null

@@ -1,0 +1,14 @@
+# Image-only baseline with GeM (configs/model/ground_image_gem.yaml): ResNet-18 to layer3, GeM and a
+# learned linear whitening, following Radenovic, Tolias, Chum, "Fine-tuning CNN Image Retrieval with No
+# Human Annotation" (TPAMI 2019). Pass it after the dataset config:
+#   python train.py fit --config configs/synthtown.yaml --config configs/baselines/image_gem.yaml
+# The model reads the camera only and returns the descriptor alone (no modal embeddings): the loss keeps
+# the demo's descriptor terms, triplet + InfoNCE, with the MVMM off (alpha 0, as ablations/no_mvmm.yaml).
+# Sensor dropout off: dropping the camera would leave an empty query, and dropping the LiDAR does nothing
+# to a model that never reads it.
+model:
+  ground: ../model/ground_image_gem.yaml
+  loss:
+    init_args:
+      alpha: 0.0
+  sensor_dropout: 0.0

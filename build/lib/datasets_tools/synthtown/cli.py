@@ -1,0 +1,75 @@
+"""``python -m datasets_tools synthtown``: generate a synthetic town and print what it holds."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from agplace.common.memory import hold_freed_memory
+
+from .generate import DEFAULT_LAT, DEFAULT_LON, SynthtownConfig, SynthtownError, generate
+from .presets import PRESETS
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    sizes = "; ".join(f"{p.name}: ~{p.extent_m:.0f} m square, {p.n_sequences} drives of ~{p.route_m:.0f} m, "
+                      f"camera {p.image_size[0]}x{p.image_size[1]}, {p.lidar_beams}-beam LiDAR"
+                      for p in PRESETS.values())
+    p = sub.add_parser(
+        "synthtown",
+        help="generate the built-in synthetic town (KITTI-360 raw layout + XYZ tile pyramids)",
+        description=(
+            "Generate a procedural town, drive through it and render camera images, LiDAR scans, "
+            "poses/OXTS/calibration in the KITTI-360 raw layout, satellite and road-map XYZ tile pyramids "
+            "(tiles/<style>/{z}/{x}/{y}.png), world.geojson and a preview PNG per sequence. "
+            "Deterministic for a seed. A rerun with the same parameters reuses the finished town; an "
+            f"interrupted run resumes. Presets: {sizes}."),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="tiny", help="size of the town and sensors")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
+    p.add_argument("--lat", type=float, default=DEFAULT_LAT, help="latitude of the town centre")
+    p.add_argument("--lon", type=float, default=DEFAULT_LON, help="longitude of the town centre")
+    p.add_argument("--gnss-noise", type=float, default=0.0, metavar="METRES",
+                   help="std. dev. of noise added to the OXTS lat/lon (poses.txt stays exact)")
+    p.add_argument("--force", action="store_true", help="replace a town made with other parameters in --out")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="processes rendering frames and tiles (the output does not depend on it)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def print_summary(out: Path, s: dict) -> None:
+    print(f"synthtown '{s['params']['preset']}' (seed {s['params']['seed']}) in {out}"
+          + (" [reused: already complete]" if s.get("reused") else ""))
+    w = s["world"]
+    print(f"  world: {w['extent_m']:.0f} m square, {w['roads']} road segments, {w['buildings']} buildings, "
+          f"{w['trees']} trees, {w['parks']} parks, {w['plazas']} plazas")
+    for q in s["sequences"]:
+        print(f"  {q['name']}: {q['frames']} frames, {q['length_m'] / 1000:.2f} km, {q['lighting']['name']}")
+    t = s["tiles"]
+    per = ", ".join(f"z{z}: {n}" for z, n in t["per_style"].items())
+    print(f"  total: {s['frames']} frames, {s['km_driven']:.2f} km driven; tiles per style ({', '.join(t['styles'])}): "
+          f"{per}")
+    print(f"  previews: {out / 'previews'}")
+    if "timings" in s:
+        tm = s["timings"]
+        print(f"  time: {tm['total_s']:.1f} s (world {tm['world_s']:.1f} s, drives {tm['drives_s']:.1f} s, "
+              f"tiles {tm['tiles_s']:.1f} s)")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = SynthtownConfig(preset=args.preset, seed=args.seed, lat=args.lat, lon=args.lon,
+                          gnss_noise_m=args.gnss_noise)
+    hold_freed_memory()  # this process renders too when --workers is 1 (the pool's workers hold theirs)
+    try:
+        summary = generate(args.out, cfg, progress=not args.quiet and sys.stderr.isatty(), force=args.force,
+                           workers=args.workers)
+    except SynthtownError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print_summary(args.out, summary)
+    return 0
