@@ -309,6 +309,8 @@ def build_parser(prog: str = "python -m datasets_tools") -> argparse.ArgumentPar
     _add_build(sub)
     _add_verify(sub)
     _add_serve(sub)
+    for p in sub.choices.values():  # an unknown option is the subcommand's error, with its own usage
+        p.set_defaults(_parser=p)
     return parser
 
 
@@ -320,7 +322,10 @@ def cli() -> None:
 def main(argv: list[str] | None = None, prog: str = "python -m datasets_tools") -> int:
     """Run a subcommand; a full disk is one ``error:`` line and exit status 1 (a failure at run time:
     everything written so far is kept, and a rerun of a build carries on from it)."""
-    args = build_parser(prog).parse_args(argv)
+    parser = build_parser(prog)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        getattr(args, "_parser", parser).error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return args.func(args)
     except OSError as e:

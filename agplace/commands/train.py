@@ -166,9 +166,9 @@ def drop_empty_log_dirs(trainer) -> None:
         files = [p for p in Path(d).rglob("*") if p.is_file()]
         if all(p.name in ("config.yaml", "hparams.yaml", "metrics.csv") for p in files):
             shutil.rmtree(d, ignore_errors=True)
-            parent = Path(d).parent  # logs/ itself, when this run created it
-            if parent.is_dir() and not any(parent.iterdir()):
-                parent.rmdir()
+            for parent in list(Path(d).parents)[:2]:  # logs/, then the run root, when they are left empty
+                if parent.is_dir() and not any(parent.iterdir()):
+                    parent.rmdir()
 
 
 def report(cli: LightningCLI) -> None:
