@@ -12,6 +12,7 @@ repository's working directory or files.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -37,12 +38,16 @@ def _run(cmd: list, cwd: Path, env: dict, timeout: int = 600) -> str:
 
 
 @pytest.fixture(scope="module")
-def installed(tmp_path_factory) -> tuple[Path, dict]:
-    """(the fresh environment's bin folder, the environment to run its commands in)."""
+def installed(tmp_path_factory) -> tuple[Path, dict, Path]:
+    """(the fresh environment's bin folder, the environment to run its commands in, the wheel)."""
     tmp = tmp_path_factory.mktemp("install")
+    # built from a copy of the sources: setuptools writes its build/ folder beside them, not into the clone
+    src = tmp / "src"
+    shutil.copytree(ROOT, src, symlinks=True, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "data", "runs", "reports", "build", "dist", "*.egg-info", "__pycache__", ".*_cache"))
     wheels = tmp / "wheels"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                    str(wheels), str(ROOT)], check=True, capture_output=True, cwd=tmp)
+                    str(wheels), str(src)], check=True, capture_output=True, cwd=tmp)
     wheel = next(wheels.glob("agplace-*.whl"))
     env_dir = tmp / "env"
     venv.EnvBuilder(with_pip=False).create(env_dir)

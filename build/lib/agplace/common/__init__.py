@@ -1,8 +1,0 @@
-"""What agplace and datasets_tools share: facts of the on-disk contract and small utilities.
-
-The arrow points one way: ``datasets_tools`` imports shared facts and utilities from here (and scans
-through :mod:`agplace.data.io`); nothing here imports ``datasets_tools``, torch or the rest of agplace,
-so the dataset tools stay light. Modules: :mod:`~agplace.common.files` (atomic writes, the output lock),
-:mod:`~agplace.common.schema` (the AG dataset's meta.json keys and manifest columns),
-:mod:`~agplace.common.lidar` (the LiDAR scan layouts).
-"""

@@ -1,4 +1,0 @@
-model:
-  loss:
-    init_args:
-      alpha: 0.0

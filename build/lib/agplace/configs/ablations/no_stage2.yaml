@@ -1,4 +1,0 @@
-model:
-  ground:
-    init_args:
-      stage2: null
