@@ -180,7 +180,7 @@ def test_short_run_learns(ag_tiny):
     geometric baseline: chance there is R@1 32 % / R@5 87 % / R@10 99 %, and the baseline (printed)
     gets R@1 ~85-88 % from 118 training frames' worth of nothing. So the stated margins are: R@1 at
     least 20 points above chance and 10 above the untrained model, R@5 not below chance (R@10 of chance is
-    ~99 %, no room). The demo town's test table (README) holds the model to the baseline.
+    ~99 %, no room). The demo town's test table (docs/training.md) holds the model to the baseline.
 
     The camera keeps the perspective view here (the demo projects it onto the road plane): with the
     bird's-eye raster this run ended at val R@1/5/10 75.0 / 86.5 / 90.4: R@5 0.5 points under chance's

@@ -60,7 +60,7 @@ EDGE_MODES = ("sobel", "canny")
 
 @dataclass(frozen=True)
 class GeometricParams:
-    """The matcher's parameters (defaults: see the module docstring and the README)."""
+    """The matcher's parameters (defaults: see the module docstring and docs/evaluation.md)."""
 
     z_min: float = 1.0  # metres above the estimated ground
     z_max: float = 6.0
