@@ -120,7 +120,7 @@ def _add_build(sub) -> None:
                         "not listed (files no build wrote are left); without it such a rebuild is refused")
     p.add_argument("--reader-opt", type=_reader_option, action="append", default=[], metavar="KEY=VALUE",
                    help="option for the dataset reader (e.g. camera=CAM_FRONT, version=v1.0-mini, tolerance_s=0.05; "
-                        "nuscenes: camera=panorama panorama_height=192 lidar_sweeps=10, see the README)")
+                        "nuscenes: camera=panorama panorama_height=192 lidar_sweeps=10, see docs/datasets.md)")
     p.add_argument("--workers", type=int, default=0,
                    help="threads making the reader's ground files, e.g. nuScenes panoramas (default: one per core, "
                         "up to 8)")

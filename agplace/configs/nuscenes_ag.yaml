@@ -1,4 +1,4 @@
-# AGPlace on nuScenes-AG with the paper's settings. The dataset as the paper builds it (README,
+# AGPlace on nuScenes-AG with the paper's settings. The dataset as the paper builds it (docs/datasets.md,
 # "nuScenes-AG"):
 #   python -m datasets_tools build --dataset nuscenes --root /data/nuscenes --out data/nuscenes-ag \
 #     --reader-opt version=v1.0-trainval,v1.0-test --reader-opt camera=panorama \
@@ -8,7 +8,7 @@
 # test), per keyframe one panorama of the six cameras, each resized to 192 px high and put side by side
 # (front-left, front, front-right, back-left, back, back-right), with the LIDAR_TOP keyframe cloud, and
 # tiles centred where the official code centres them (positions=official; the default is the devkit's
-# export_poses.py conversion, README "nuScenes-AG").
+# export_poses.py conversion; docs/datasets.md, "nuScenes positions").
 # `--split train-val` (the devkit's 700 / 150 scenes of v1.0-trainval) or the default per-scene ratio
 # (first 85 % of each scene train) are the alternatives without v1.0-test. A validation split (last 10 % of
 # each sequence's training frames) picks the checkpoint, never the test split. Tiles 320 px at zoom 20

@@ -5,8 +5,8 @@
 # and evaluate the best checkpoint with the same two configs (eval.py --config ... --config ...).
 # Constant learning rates (the demo's cosine decay would be planned over 30 epochs and cut at the hour,
 # near its middle), and the learning rates it was measured with (1e-4 for the image branch, the fusion and
-# the aerial encoders; the demo's 3e-4 is tuned for its 3 epochs with the decay): the numbers in the
-# README and docs/training.md were measured so.
+# the aerial encoders; the demo's 3e-4 is tuned for its 3 epochs with the decay): the numbers in
+# docs/training.md were measured so.
 model:
   cosine_schedule: false
   lr_image: 1.0e-4

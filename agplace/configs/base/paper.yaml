@@ -1,4 +1,4 @@
-# The paper's recipe (its official settings; README, "Training"), shared by the configs of the real
+# The paper's recipe (its official settings; docs/training.md, "Commands"), shared by the configs of the real
 # datasets (kitti360_ag.yaml, nuscenes_ag.yaml). Each of them names this file with `config: base/paper.yaml`
 # and states only its own facts: its dataset folder (data.root), query image size, voxel size and run
 # folder. Not a config to train with alone (data.root is the dataset's).

@@ -1,4 +1,4 @@
-# The paper's recipe (its official settings; README, "Training") but for where its ResNet-18s start:
+# The paper's recipe (its official settings; docs/training.md, "Commands") but for where its ResNet-18s start:
 # named by base/paper.yaml, which adds the ImageNet weights (a file's section paths can be changed by dotted
 # keys only in a file that names it with `config:`). Not a config to train with alone (data.root is the
 # dataset's); the dataset configs name base/paper.yaml.
