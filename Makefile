@@ -125,10 +125,13 @@ demo: setup
 	echo "evaluation $$(( $$(date +%s) - t0 ))" >> $(DEMO_TIMES)
 	@awk '{ t += $$2; printf "%s%s %d s", (NR > 1 ? ", " : "[demo] stage times: "), $$1, $$2 } END { printf " (make demo %d s, after set-up)\n", t }' $(DEMO_TIMES)
 
+# the lint first (pyproject's [tool.ruff]: a few seconds), then the tests
 test: setup
+	$(PY) -m ruff check
 	$(PY) -m pytest
 
 test-all: setup
+	$(PY) -m ruff check
 	$(PY) -m pytest -m ''
 
 clean-venv:

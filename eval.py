@@ -2,7 +2,7 @@
 
 import sys
 
-from agplace.commands.evaluate import *  # the command's names, for ``import eval``
+from agplace.commands.evaluate import *  # noqa: F403 - the command's names, for ``import eval``
 from agplace.commands.evaluate import main
 
 if __name__ == "__main__":

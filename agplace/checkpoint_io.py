@@ -72,7 +72,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
             return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
         raise _refusal(path, e) from None
-    except Exception as e:  # noqa: BLE001 - a truncated or foreign file: any failure means it is unusable
+    except Exception as e:
         raise UnsafeCheckpoint(f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: "
                                f"{str(e).strip().splitlines()[0] if str(e).strip() else ''})") from None
 

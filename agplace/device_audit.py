@@ -184,7 +184,7 @@ class DeviceAudit(TorchFunctionMode):
                 if moved is not None and moved != self._tags.get(out):
                     out = out.clone()
             self._follow(func, args, kwargs, out)
-        except Exception as e:  # noqa: BLE001 - the audit must never break the audited code
+        except Exception as e:
             self.findings.append(Finding(_name(func), self._where() or "?", f"audit error: {e!r}"))
         return out
 

@@ -22,10 +22,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-from agplace.baselines.geometric import (  # noqa: E402
+from agplace.baselines.geometric import (
     GeometricParams,
     frame_rasters,
     grid_for,
@@ -33,8 +33,8 @@ from agplace.baselines.geometric import (  # noqa: E402
     score_matrix,
     tile_edges,
 )
-from agplace.data import load_ag_dataset  # noqa: E402
-from agplace.evaluation import chance_recall, recall_table_from_scores  # noqa: E402
+from agplace.data import load_ag_dataset
+from agplace.evaluation import chance_recall, recall_table_from_scores
 
 
 def main() -> None:

@@ -42,7 +42,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agplace.experiments.cli import main  # noqa: E402
+from agplace.experiments.cli import main
 
 if __name__ == "__main__":
     sys.exit(main(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2]))

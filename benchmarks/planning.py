@@ -58,8 +58,8 @@ import utm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from datasets_tools.geodesy import KITTI360_FRAME  # noqa: E402
-from datasets_tools.kitti360_format import format_timestamp, poses_path  # noqa: E402
+from datasets_tools.geodesy import KITTI360_FRAME
+from datasets_tools.kitti360_format import format_timestamp, poses_path
 
 BEFORE = "cae66f1f74265aa28ff75cf626aae8c0d72c438d"  # main before issue 13, target 6
 CENTRE = (49.0, 8.42)  # Karlsruhe
@@ -90,7 +90,7 @@ def drives(n_frames: int, n_seq: int, side_m: float, block_m: float = 125.0,
         blocks, count = [], 0
         while count < n:
             if not (s < 2 and len(blocks) < k):
-                ok = [dd for dd in range(4) if dd != (d + 2) % 4 and (0 <= ij + dirs[dd]).all()
+                ok = [dd for dd in range(4) if dd != (d + 2) % 4 and (ij + dirs[dd] >= 0).all()
                       and (ij + dirs[dd] <= k).all()]
                 d = d if d in ok and rng.random() < 0.6 else int(rng.choice(ok))
             p = (ij[None, :] + step * dirs[d][None, :]) * block_m

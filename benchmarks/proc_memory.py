@@ -3,6 +3,7 @@ so a benchmark can report what one call adds to the resident set."""
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
 from pathlib import Path
@@ -23,10 +24,8 @@ def reset_high_water() -> bool:
     """Free what Python and malloc hold (``malloc_trim(0)``), then reset VmHWM to the current RSS through
     /proc/self/clear_refs; False where VmHWM cannot be reset."""
     gc.collect()
-    try:
+    with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
     try:
         Path("/proc/self/clear_refs").write_text("5")
     except OSError:

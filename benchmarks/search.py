@@ -39,12 +39,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
+from proc_memory import reset_high_water, status_kib
 
-from agplace.evaluation import DescriptorIndex  # noqa: E402
-from agplace.evaluation.retrieval import HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH, HNSW_M, faiss  # noqa: E402
-from proc_memory import reset_high_water, status_kib  # noqa: E402  (benchmarks/, the script's folder)
+from agplace.evaluation import DescriptorIndex
+from agplace.evaluation.retrieval import HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH, HNSW_M, faiss
 
 CHUNK = 100_000  # database rows generated at once
 

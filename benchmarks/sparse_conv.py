@@ -47,27 +47,28 @@ import torch.nn.functional as F
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from proc_memory import reset_high_water, status_kib  # benchmarks/, the script's folder
+
 from agplace.data.transforms import grid_mean
 from agplace.models import VoxelBackbone
-from agplace.sparse import CoordIndex, CoordinateManager, KeyPacker, SparseConv3d, SparseTensor, voxelize
+from agplace.sparse import CoordinateManager, CoordIndex, KeyPacker, SparseConv3d, SparseTensor, voxelize
 from agplace.sparse.conv_ops import TABLE_MAX_CHANNELS, _group_rows, offset_loop_conv, table_conv
 from agplace.sparse.kernel_map import KernelMap
 from agplace.sparse.voxelize import POSITION_SCALE
-from proc_memory import reset_high_water, status_kib  # benchmarks/, the script's folder
 
 try:
     import spconv.pytorch as spconv
 
     SPCONV_VERSION = __import__("spconv").__version__
     SPCONV_ABSENT = None
-except Exception as exc:  # noqa: BLE001 - any import failure means "not available"
+except Exception as exc:
     spconv = None
     SPCONV_VERSION = None
     SPCONV_ABSENT = f"spconv not importable ({type(exc).__name__}: {exc}); pip install spconv"
 
 try:
     import torch_scatter
-except Exception:  # noqa: BLE001
+except Exception:
     torch_scatter = None
 
 VOXEL = 0.5
@@ -256,7 +257,7 @@ def probe(fn: Callable[[], object]) -> str | None:
     """None if one call works, else the error (spconv's CPU backward asks for a CUDA stream, for one)."""
     try:
         fn()
-    except Exception as exc:  # noqa: BLE001 - recorded in the report
+    except Exception as exc:
         return f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
     return None
 
@@ -1007,7 +1008,7 @@ def main() -> None:
     env = environment()
     env["sections"] = list(args.sections)
     report["environment"] = env
-    report.setdefault("environment_by_section", {}).update({name: env for name in args.sections})
+    report.setdefault("environment_by_section", {}).update(dict.fromkeys(args.sections, env))
     report["voxel_size_m"] = VOXEL
     t0 = time.perf_counter()
     clouds = [kitti_like_scan(seed) for seed in range(args.scans)]

@@ -47,21 +47,22 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import cv2  # noqa: E402
-import open3d as o3d  # noqa: E402
+import cv2
+import open3d as o3d
 
-from datasets_tools.geodesy import KITTI360_FRAME  # noqa: E402
-from datasets_tools.kitti360_format import image_path, velodyne_path  # noqa: E402
-from datasets_tools.tiles import local_tile_path  # noqa: E402
+from datasets_tools.geodesy import KITTI360_FRAME
+from datasets_tools.kitti360_format import image_path, velodyne_path
+from datasets_tools.tiles import local_tile_path
 
 gen = importlib.import_module("datasets_tools.synthtown.generate")
 now_mesh = importlib.import_module("datasets_tools.synthtown.mesh")
 now_sensors = importlib.import_module("datasets_tools.synthtown.sensors")
 now_aerial = importlib.import_module("datasets_tools.synthtown.aerial")
-from datasets_tools.synthtown.drive import AERIAL_LIGHTING, plan_drives  # noqa: E402
-from datasets_tools.synthtown.presets import PRESETS  # noqa: E402
-from datasets_tools.synthtown.world import generate_world, parked_cars  # noqa: E402
-from town_time import digest, unpack  # noqa: E402  (benchmarks/, this script's folder, is first on the path)
+from town_time import digest, unpack
+
+from datasets_tools.synthtown.drive import AERIAL_LIGHTING, plan_drives
+from datasets_tools.synthtown.presets import PRESETS
+from datasets_tools.synthtown.world import generate_world, parked_cars
 
 BEFORE = "2f6deb45c365b2a2874f5b3a268b479500a94324"
 _CHANGED = ("mesh", "shading", "sensors", "aerial")  # in import order

@@ -22,10 +22,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from datasets_tools.fetch import FetchPolicy, Fetcher  # noqa: E402
-from datasets_tools.readers import read_frames  # noqa: E402
-from datasets_tools.sources import XYZSource  # noqa: E402
-from datasets_tools.synthtown import SynthtownConfig, generate  # noqa: E402
+from datasets_tools.fetch import Fetcher, FetchPolicy
+from datasets_tools.readers import read_frames
+from datasets_tools.sources import XYZSource
+from datasets_tools.synthtown import SynthtownConfig, generate
 
 
 def start_server(tiles: Path) -> tuple[subprocess.Popen, int]:
@@ -63,7 +63,7 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as cache:
                 fetcher = Fetcher(src, Path(cache), FetchPolicy(concurrency=c, rate=0, timeout=10), progress=False)
                 t0 = time.perf_counter()
-                ok, failed = fetcher.fetch(reqs)
+                _ok, failed = fetcher.fetch(reqs)
                 dt = time.perf_counter() - t0
             results["runs"].append({"concurrency": c, "tiles": unique, "seconds": dt, "tiles_per_s": unique / dt,
                                     "failed": len(failed)})

@@ -49,7 +49,8 @@ def unpack(rev: str, dest: Path) -> None:
     """``datasets_tools`` and ``agplace`` as of ``rev`` into ``dest`` (``git archive``)."""
     tar = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "datasets_tools", "agplace"], check=True,
                          capture_output=True).stdout
-    tarfile.open(fileobj=io.BytesIO(tar)).extractall(dest, filter="data")
+    with tarfile.open(fileobj=io.BytesIO(tar)) as archive:
+        archive.extractall(dest, filter="data")
 
 
 def _run_town(cwd: Path, out: Path, preset: str, workers: int) -> dict:

@@ -37,15 +37,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import pytorch_lightning as pl  # noqa: E402
-import torch  # noqa: E402
+import contextlib
 
-from agplace.data import AGDataModule  # noqa: E402
-from agplace.data.datasets import TrainPairDataset, collate  # noqa: E402
-from agplace.contract import LossBatch  # noqa: E402
-from agplace.losses import AGPlaceLoss, MVMMLoss, TripletLoss  # noqa: E402
-from agplace.models import AerialEncoder, AerialModel, build_ground_model  # noqa: E402
-from agplace.sparse import voxelize  # noqa: E402
+import pytorch_lightning as pl
+import torch
+
+from agplace.contract import LossBatch
+from agplace.data import AGDataModule
+from agplace.data.datasets import TrainPairDataset, collate
+from agplace.losses import AGPlaceLoss, MVMMLoss, TripletLoss
+from agplace.models import AerialEncoder, AerialModel, build_ground_model
+from agplace.sparse import voxelize
 
 SETTINGS = {
     "synthtown": {"image_short_side": 64, "tile_resize": 96, "batch": 8, "negatives": 4, "voxel_size": 1.0},
@@ -287,10 +289,8 @@ def main() -> None:
                 print(f"{key}: {d['queries_per_s_before']:.2f} -> {d['queries_per_s_after']:.2f} queries/s "
                       f"({d['speedup_after_vs_before']:.2f}x), same weights: {d['same_weights']}")
     if args.skip_models and args.out.is_file():  # keep the model settings of the last full run
-        try:
+        with contextlib.suppress(json.JSONDecodeError):
             out["results"] = json.loads(args.out.read_text()).get("results", [])
-        except json.JSONDecodeError:
-            pass
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(out, indent=2) + "\n")

@@ -31,7 +31,7 @@ import math
 import os
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import cv2
@@ -349,7 +349,7 @@ def _csv_text(columns, rows) -> str:
 def _created() -> str:
     """Creation time, or SOURCE_DATE_EPOCH's when set (reproducible builds)."""
     epoch = os.environ.get("SOURCE_DATE_EPOCH")
-    t = datetime.fromtimestamp(int(epoch), timezone.utc) if epoch else datetime.now(timezone.utc)
+    t = datetime.fromtimestamp(int(epoch), UTC) if epoch else datetime.now(UTC)
     return t.replace(microsecond=0).isoformat()
 
 

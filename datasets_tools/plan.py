@@ -26,8 +26,20 @@ import numpy as np
 from agplace.common.schema import GRID_DIR
 
 from . import derived as derived_files
-from .build import (RATIO_SPLIT, BuildConfig, BuildError, Grid, build_params, check_derived, check_folders,
-                    check_source, frame_splits, make_grid, param_changes, selected_frames)
+from .build import (
+    RATIO_SPLIT,
+    BuildConfig,
+    BuildError,
+    Grid,
+    build_params,
+    check_derived,
+    check_folders,
+    check_source,
+    frame_splits,
+    make_grid,
+    param_changes,
+    selected_frames,
+)
 from .fetch import Fetcher
 from .frames import FrameRecord, ReadResult
 from .sources.base import TileSource

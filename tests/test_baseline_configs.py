@@ -11,12 +11,12 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import TINY_TRAIN_CLI
+from test_lidar_image_baselines import POINTS_OVERLAYS
 
 import agplace.module
 import eval as agp_eval
 import train
-from conftest import TINY_TRAIN_CLI
-from test_lidar_image_baselines import POINTS_OVERLAYS
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = str(ROOT / "configs/synthtown.yaml")

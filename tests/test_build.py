@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -23,7 +25,7 @@ import pytest
 from datasets_tools import provenance
 from datasets_tools.build import BuildConfig, build, grid_points
 from datasets_tools.cli import main as cli_main
-from datasets_tools.fetch import FetchPolicy, Fetcher, RateLimiter, SourceUnreachable, decode_image
+from datasets_tools.fetch import Fetcher, FetchPolicy, RateLimiter, SourceUnreachable, decode_image
 from datasets_tools.readers import read_frames
 from datasets_tools.sources import GoogleStaticSource, LocalSource, WMSSource, XYZSource
 from datasets_tools.tiles import crop_centered, local_tile_reader
@@ -55,7 +57,7 @@ class FaultServer:
             def log_message(self, *a):  # quiet
                 pass
 
-            def do_GET(self):  # noqa: N802
+            def do_GET(self):
                 url = urlparse(self.path)
                 with outer.lock:
                     outer.log.append((time.monotonic(), url.path, url.query))
@@ -122,10 +124,8 @@ class FaultServer:
         h.send_header("Content-Type", "image/png")
         h.send_header("Content-Length", str(len(data)))
         h.end_headers()
-        try:
+        with contextlib.suppress(BrokenPipeError):
             h.wfile.write(data)
-        except BrokenPipeError:
-            pass
 
     def times(self, path: str) -> list[float]:
         return [t for t, p, _ in self.log if p == path]
@@ -219,7 +219,7 @@ def test_grid_database(frames, synthtown_tiny, tmp_path):
     assert min(p["utm_e"] for p in pts) == pytest.approx(min(e) - 50.0)
     assert max(p["utm_e"] for p in pts) >= max(e) + 50.0 - 25.0 and max(p["utm_n"] for p in pts) == pytest.approx(
         max(n) + 50.0)
-    assert all(abs(a["utm_e"] - b["utm_e"]) == pytest.approx(25.0) for a, b in zip(pts, pts[1:]) if a["row"] == b["row"])
+    assert all(abs(a["utm_e"] - b["utm_e"]) == pytest.approx(25.0) for a, b in itertools.pairwise(pts) if a["row"] == b["row"])
 
 
 def test_fetcher_faults(synthtown_tiny, frames, server, tmp_path):

@@ -13,11 +13,11 @@ from pathlib import Path
 
 import pytest
 
+from agplace.common.files import LOCK_NAME, FolderLocked, OutputLock
 from datasets_tools import provenance
 from datasets_tools.build import BuildConfig, BuildError, build
 from datasets_tools.cli import main as cli_main
 from datasets_tools.fetch import FetchPolicy
-from agplace.common.files import LOCK_NAME, FolderLocked, OutputLock
 from datasets_tools.readers import read_frames
 from datasets_tools.serve import serve_in_thread
 from datasets_tools.sources import LocalSource, XYZSource
@@ -160,9 +160,8 @@ def test_a_second_build_into_the_same_folder_stops(synthtown_tiny, frames, tmp_p
 
 
 def test_lock_is_exclusive_within_a_process_too(tmp_path):
-    with OutputLock(tmp_path, "build"):
-        with pytest.raises(FolderLocked):
-            OutputLock(tmp_path, "build").acquire()
+    with OutputLock(tmp_path, "build"), pytest.raises(FolderLocked):
+        OutputLock(tmp_path, "build").acquire()
     with OutputLock(tmp_path, "build") as again:
         assert again.stale is None
 

@@ -7,7 +7,15 @@ import pytest
 import torch
 
 from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss
-from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, VoxelBackbone
+from agplace.models import (
+    AerialEncoder,
+    AerialModel,
+    FusionManifold,
+    GroundModel,
+    ImageBackbone,
+    Stage2,
+    VoxelBackbone,
+)
 from agplace.module import AGPlaceModule
 
 pytestmark = pytest.mark.usefixtures("one_thread")

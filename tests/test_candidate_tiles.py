@@ -7,8 +7,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import pytorch_lightning as pl
 import pytest
+import pytorch_lightning as pl
 import torch
 
 import agplace.module as module_mod
@@ -18,8 +18,15 @@ from agplace.data.candidate_tiles import CandidateTiles
 from agplace.data.datasets import TileDataset
 from agplace.losses import AGPlaceLoss, MVMMLoss, TripletLoss
 from agplace.mining import HardNegativeMining
-from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, \
-    VoxelBackbone
+from agplace.models import (
+    AerialEncoder,
+    AerialModel,
+    FusionManifold,
+    GroundModel,
+    ImageBackbone,
+    Stage2,
+    VoxelBackbone,
+)
 from agplace.module import AGPlaceModule
 
 

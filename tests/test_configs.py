@@ -19,7 +19,6 @@ from unittest import mock
 import pytest
 import torch
 import yaml
-
 from fixtures_weights import refuse_download, write_imagenet_stand_in
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,9 +58,9 @@ def resolve(*configs: str) -> dict:
 
     args = ["fit", *[a for c in configs for a in ("--config", str(CONFIGS / c))], "--print_config"]
     out = io.StringIO()
-    with mock.patch.object(sys, "argv", ["train.py"]), contextlib.redirect_stdout(out):
-        with pytest.raises(SystemExit) as e:
-            train.main(args)
+    with mock.patch.object(sys, "argv", ["train.py"]), contextlib.redirect_stdout(out), \
+            pytest.raises(SystemExit) as e:
+        train.main(args)
     assert e.value.code in (0, None), f"{configs}: exit status {e.value.code}"
     return yaml.safe_load(out.getvalue())
 
@@ -253,8 +252,15 @@ def test_a_model_variant_differs_from_its_original_only_where_it_says(variant):
 
 # ----- what the module's arguments and its models must agree on is refused at construction --------------
 def _small_models(in_channels: int = 1, aerial_width: int = 256):
-    from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2
-    from agplace.models import VoxelBackbone
+    from agplace.models import (
+        AerialEncoder,
+        AerialModel,
+        FusionManifold,
+        GroundModel,
+        ImageBackbone,
+        Stage2,
+        VoxelBackbone,
+    )
 
     img, vox = ImageBackbone(), VoxelBackbone(in_channels=in_channels, planes=(8, 16, 24))
     ground = GroundModel(img, vox, FusionManifold(img.level_channels, vox.level_channels),

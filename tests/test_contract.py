@@ -14,7 +14,6 @@ from pathlib import Path
 from unittest import mock
 
 import numpy as np
-
 import pytest
 import torch
 import torch.nn.functional as F
@@ -101,8 +100,9 @@ class NoBuild:
 
 
 def _fit(tmp_path: Path, model: dict, steps: int = 2, extra: tuple = ()) -> Path:
-    import train
     from conftest import TINY_TRAIN_CLI
+
+    import train
 
     cli = list(TINY_TRAIN_CLI)
     if "miner" in model:  # the shared options set HardNegativeMining's arguments: not this miner's
@@ -342,7 +342,7 @@ def test_plain_triplet_and_sample4geo_losses_by_hand():
 def test_mvmm_leaves_out_the_modal_terms_a_model_does_not_have():
     gen = torch.Generator().manual_seed(6)
     batch = _batch(gen)
-    b, k, c = batch.negatives.shape
+    _b, _k, c = batch.negatives.shape
     aerial = torch.cat([batch.positive.unsqueeze(1), batch.negatives], 1).reshape(-1, c)
     a_xy = torch.cat([batch.ground_xy.unsqueeze(1), batch.negatives_xy], 1).reshape(-1, 2)
     full = MVMMLoss().terms(aerial, batch.ground.descriptor, batch.ground.emb_2d, batch.ground.emb_3d, a_xy,

@@ -20,8 +20,8 @@ from agplace.data import (
     load_ag_dataset,
     load_points,
     load_rgb,
+    transforms,
 )
-from agplace.data import transforms
 from agplace.data.transforms import IMAGENET_MEAN, IMAGENET_STD, PointTransform, grid_mean
 
 
@@ -255,8 +255,14 @@ def test_camera_image_is_mirrored_with_the_mirrors_only():
 
 
 def test_augmented_pairs_turn_cloud_tile_and_image_by_one_symmetry(ag_tiny):
-    from agplace.data.datasets import (N_DIHEDRAL, TileDataset, TrainPairDataset, dihedral_image, dihedral_points,
-                                       dihedral_tile)
+    from agplace.data.datasets import (
+        N_DIHEDRAL,
+        TileDataset,
+        TrainPairDataset,
+        dihedral_image,
+        dihedral_points,
+        dihedral_tile,
+    )
 
     dm = AGDataModule(str(ag_tiny), image_short_side=48, tile_crop=256, tile_resize=64, num_workers=0,
                       north_up=True, augment_symmetry=True)

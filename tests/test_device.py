@@ -31,14 +31,28 @@ from agplace.data import AGDataModule
 from agplace.device_audit import DeviceAudit
 from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss
 from agplace.mining import HardNegativeMiner, HardNegativeMining, rank_seed
-from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, \
-    VoxelBackbone
+from agplace.models import (
+    AerialEncoder,
+    AerialModel,
+    FusionManifold,
+    GroundModel,
+    ImageBackbone,
+    Stage2,
+    VoxelBackbone,
+)
 from agplace.models.fusion import ODEUpdate
 from agplace.module import AGPlaceModule
 from agplace.precision import at_least_float32, float32_fields
 from agplace.resume import apply_training_state
-from agplace.sparse import SparseConv3d, SparseConvTranspose3d, SparseTensor, gem_pool, global_avg_pool, \
-    grid_avg_pool, voxelize
+from agplace.sparse import (
+    SparseConv3d,
+    SparseConvTranspose3d,
+    SparseTensor,
+    gem_pool,
+    global_avg_pool,
+    grid_avg_pool,
+    voxelize,
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -272,7 +286,7 @@ def test_16_mixed_trains_and_validates_on_the_cpu(ag_tiny):
     settling). Two steps on 16 px inputs: torch's float16 convolution backward on the CPU is a slow
     fallback (15 s a step at 32 px)."""
     scaler = torch.amp.GradScaler("cpu", init_scale=1024.0)
-    module, steps, trainer, before = _fit_mixed(ag_tiny, 2, 16,
+    module, steps, _, before = _fit_mixed(ag_tiny, 2, 16,
                                                 plugins=[MixedPrecision("16-mixed", "cpu", scaler=scaler)])
     _check_mixed_fit(module, steps, before, n_steps=2)
     assert any(s["negatives"].dtype == torch.float16 for s in steps.steps)

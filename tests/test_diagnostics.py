@@ -103,7 +103,8 @@ def _outputs(ground, positive, negatives):
 def _collapsed(b=8, k=3, c=32, seed=0):
     g = torch.Generator().manual_seed(seed)
     centre = F.normalize(torch.randn(c, generator=g), dim=0)
-    noisy = lambda *s: F.normalize(centre + 1e-3 * torch.randn(*s, c, generator=g), dim=-1)
+    def noisy(*s):
+        return F.normalize(centre + 1e-3 * torch.randn(*s, c, generator=g), dim=-1)
     return noisy(b), noisy(b), noisy(b, k)
 
 
@@ -248,7 +249,8 @@ def test_real_trainer_reads_this_epochs_eval_and_logs_next_to_val_recall(tmp_pat
     assert val[1]["distinct_top1_frac"] > 0.3 and val[1]["R@1"] == 50.0
     with open(tmp_path / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    step_of = lambda key: [r["step"] for r in rows if r.get(key)]
+    def step_of(key):
+        return [r["step"] for r in rows if r.get(key)]
     assert step_of("diag/val_distinct_top1") == step_of("val/R@1") == ["2", "5"]
     assert step_of("diag/val_chance_R@5") == ["2", "5"]
     assert len(step_of("diag/active_triplets")) == 6 and len(step_of("diag/term_triplet")) == 6

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from datasets_tools.cli import main as cli_main
-from datasets_tools.fetch import FetchPolicy, Fetcher
+from datasets_tools.fetch import Fetcher, FetchPolicy
 from datasets_tools.sources import GoogleStaticSource, WMSSource, XYZSource
 
 FAST = FetchPolicy(concurrency=2, rate=0, retries=3, timeout=2.0, backoff=0.01, max_backoff=0.05)
@@ -37,7 +37,7 @@ class CuttingServer:
             def log_message(self, *a):
                 pass
 
-            def do_GET(self):  # noqa: N802
+            def do_GET(self):
                 with outer.lock:
                     outer.hits.append(self.path)
                     todo = outer.faults.get(self.path, [])

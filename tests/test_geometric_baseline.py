@@ -4,6 +4,7 @@ shift search on a hand-made map, the score-matrix recall table, and end to end o
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from pathlib import Path
@@ -65,7 +66,10 @@ def _walls(rects=RECTS, step=0.05) -> np.ndarray:
     return np.concatenate(pts)
 
 
-def _scan(vehicle_en, yaw, walls_en, heights=np.arange(0.2, 9.0, 0.6), ground_step=0.5, ground_radius=12.0):
+WALL_HEIGHTS = np.arange(0.2, 9.0, 0.6)
+
+
+def _scan(vehicle_en, yaw, walls_en, heights=WALL_HEIGHTS, ground_step=0.5, ground_radius=12.0):
     """A LiDAR scan (sensor frame: x forward, y left, z up) of walls and a flat road, seen from a vehicle at
     world position vehicle_en (east, north) with heading yaw."""
     g = np.arange(-ground_radius, ground_radius, ground_step)
@@ -281,7 +285,7 @@ def test_geometric_recall_beats_chance_on_tiny(tiny_tables, ag_tiny):
 
 def test_eval_baseline_writes_a_report(ag_tiny, tmp_path, capsys):
     out = tmp_path / "geo"
-    metrics = agp_eval.main(["--baseline", "geometric", "--config", CFG, "--data.root", str(ag_tiny),
+    agp_eval.main(["--baseline", "geometric", "--config", CFG, "--data.root", str(ag_tiny),
                              "--split", "test", "--maptype", "satellite", "roadmap", "both", "--drop", "none",
                              "lidar", "--thresholds", "10", "25", "--out", str(out), "--quiet"])
     printed = capsys.readouterr().out
@@ -312,9 +316,11 @@ def test_eval_baseline_writes_a_report(ag_tiny, tmp_path, capsys):
     api = geometric_recall_frames(ds.split("test"), ds.split("test"), ds.meta, ["roadmap"], thresholds=(25,))
     api = api["roadmap"].results[25.0]
     assert api.recall[1] == pytest.approx(saved["results"][1]["thresholds"]["25"]["recall"]["1"])
-    with pytest.raises(SystemExit, match="nothing to evaluate"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
         agp_eval.main(["--baseline", "geometric", "--config", CFG, "--data.root", str(ag_tiny), "--drop", "lidar",
                        "--out", str(tmp_path / "x"), "--quiet"])
+    assert e.value.code == 2 and "nothing to evaluate" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         agp_eval.parse_args(["--config", CFG])  # neither --ckpt nor --baseline
 
@@ -346,7 +352,7 @@ def test_verify_alignment_measures_a_displaced_tile(ag_tiny, tmp_path):
 
     rows = list(csv.DictReader((ag_tiny / "manifest.csv").open()))
     out = []
-    for a, b in zip(rows, rows[1:]):
+    for a, b in itertools.pairwise(rows):
         if a["seq"] == b["seq"]:
             out.append(dict(a, aerial_roadmap=str(ag_tiny / b["aerial_roadmap"]),
                             aerial_satellite=str(ag_tiny / b["aerial_satellite"])))
@@ -356,7 +362,7 @@ def test_verify_alignment_measures_a_displaced_tile(ag_tiny, tmp_path):
         w.writerows(out)
     (tmp_path / "meta.json").write_text((ag_tiny / "meta.json").read_text())
     step = np.median([math.hypot(float(a["utm_e"]) - float(b["utm_e"]), float(a["utm_n"]) - float(b["utm_n"]))
-                      for a, b in zip(rows, rows[1:]) if a["seq"] == b["seq"]])
+                      for a, b in itertools.pairwise(rows) if a["seq"] == b["seq"]])
     rep = alignment(tmp_path, progress=False, max_median_m=1.0)
     for s in rep.sequences:
         print(s, step)

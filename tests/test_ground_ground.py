@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from ground_ground_reference import brute_force
 
 from agplace.evaluation import EvalError, EvalRequest
 from agplace.evaluation.ground_ground import chance_average, drive_pairs, ground_ground_recall
-from ground_ground_reference import brute_force
 
 
 @pytest.fixture(scope="module")

@@ -20,11 +20,17 @@ from torch import nn
 import agplace.module
 from agplace.contract import GroundOutput, ground_inputs, reads_sensors
 from agplace.device_audit import DeviceAudit
-from agplace.evaluation.extract import ground_descriptors_by_drop
 from agplace.evaluation.report import sensors_note
 from agplace.losses import PlainTripletLoss
-from agplace.models import (AerialEncoder, AerialModel, ImageBackbone, PDPRModel, RangeImageModel,
-                            RangeProjection, build_ground_model)
+from agplace.models import (
+    AerialEncoder,
+    AerialModel,
+    ImageBackbone,
+    PDPRModel,
+    RangeImageModel,
+    RangeProjection,
+    build_ground_model,
+)
 from agplace.models.colormap import FalseColour, colormap_table
 from agplace.models.range_image_model import adapt_input_channels
 from agplace.module import AGPlaceModule

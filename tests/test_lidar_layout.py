@@ -4,7 +4,14 @@ and the KITTI-360 reader accept and refuse the same files."""
 import numpy as np
 import pytest
 
-from agplace.common.lidar import KITTI_BIN_VALUES, values_per_point
+from agplace.common.lidar import (
+    KITTI_BIN_VALUES,
+    LAYOUTS,
+    format_spec,
+    legacy_layout,
+    parse_format,
+    values_per_point,
+)
 from agplace.data.io import SampleError, load_points
 from datasets_tools.kitti360_format import read_velodyne
 from datasets_tools.verify import VerifyReport, _check_lidar
@@ -37,7 +44,6 @@ def test_loader_and_verify_agree_on_each_layout(tmp_path, suffix, values):
 
 
 # ------------------------------------------------------------------------------ layouts named by the manifest
-from agplace.common.lidar import LAYOUTS, format_spec, legacy_layout, parse_format  # noqa: E402
 
 CLOUD = np.array([[1.5, -2.0, 0.25, 7.0], [10.0, 3.0, -1.5, 0.5], [-4.0, 8.5, 2.0, 99.0]], np.float32)
 

@@ -214,8 +214,8 @@ def test_fusion_follows_eqs_4_to_6():
     with torch.no_grad():
         e_fuse = fm(maps_2d, maps_3d)
         momenta = [
-            fm.charts_2d[l](maps_2d[l].mean(dim=(2, 3))) + fm.charts_3d[l](global_avg_pool(maps_3d[l]))
-            for l in range(3)
+            fm.charts_2d[k](maps_2d[k].mean(dim=(2, 3))) + fm.charts_3d[k](global_avg_pool(maps_3d[k]))
+            for k in range(3)
         ]
     gamma = 2 * momenta[2]  # top level: gamma(0) = m^L
     gamma = 2 * (momenta[1] + gamma)  # below: gamma(0) = m^l + gamma^(l+1)(T)
@@ -233,7 +233,7 @@ def test_direction_sets_the_level_order():
         assert list(fm.order) == expected
         calls: list[int] = []
         for level, update in enumerate(fm.updates):
-            update.register_forward_hook(lambda mod, inp, out, level=level: calls.append(level))
+            update.register_forward_hook(lambda mod, inp, out, level=level, calls=calls: calls.append(level))
         assert fm(maps_2d, maps_3d).shape == (2, 24)
         assert calls == expected
 

@@ -123,10 +123,10 @@ def test_positions_on_wgs84_and_as_the_official_code(nusc, tmp_path):
     lat_w, _ = derive_latlon_wgs84("singapore-queenstown", 0.0, 3687.1)
     assert 24.0 < math.radians(lat_w - lat_d) * 6335500.0 < 25.5
     # official: the UTM coordinates of the corner plus the translation; Boston's turned 1.5 deg clockwise
-    e0, n0, zn, zl = utm.from_latlon(*REFERENCE_COORDINATES["singapore-onenorth"])
+    e0, n0, zn, _ = utm.from_latlon(*REFERENCE_COORDINATES["singapore-onenorth"])
     e, n, _, _ = utm.from_latlon(*derive_latlon_official("singapore-onenorth", 300.0, 400.0), force_zone_number=zn)
     assert (e, n) == pytest.approx((e0 + 300.0, n0 + 400.0), abs=1e-4)
-    e0, n0, zn, zl = utm.from_latlon(*REFERENCE_COORDINATES["boston-seaport"])
+    e0, n0, zn, _zl = utm.from_latlon(*REFERENCE_COORDINATES["boston-seaport"])
     e, n, _, _ = utm.from_latlon(*derive_latlon_official("boston-seaport", 1000.0, 0.0), force_zone_number=zn)
     turn = math.radians(1.5)
     assert (e, n) == pytest.approx((e0 + 1000.0 * math.cos(turn), n0 - 1000.0 * math.sin(turn)), abs=1e-4)

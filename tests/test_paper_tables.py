@@ -6,10 +6,12 @@ config file stops everything before any training; a missing eval.py --whiten fai
 from __future__ import annotations
 
 import json
+import typing
 from pathlib import Path
 
 import pytest
 import torch
+from conftest import REPO, TINY_TRAIN_CLI
 
 from agplace.experiments import claims as cl
 from agplace.experiments.cli import main as tables_main
@@ -19,7 +21,6 @@ from agplace.experiments.plan import TABLES, PlanError, select_rows, training, t
 from agplace.experiments.report import load_report, render_markdown
 from agplace.experiments.runner import TablesJob, TablesRunner
 from agplace.experiments.runs import Budget
-from conftest import REPO, TINY_TRAIN_CLI
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -135,7 +136,7 @@ def test_row_selection_and_the_full_plan():
 
 def test_a_missing_config_file_stops_before_any_training(tmp_path, capsys):
     class Refuse:
-        calls: list = []
+        calls: typing.ClassVar[list] = []
 
         def run(self, script, args, log):
             raise AssertionError(f"{script} must not run")

@@ -59,7 +59,7 @@ def test_global_pixels_equal_mercantile_point_by_point():
         # the C library's log/tan and numpy's may differ in the last bit on some machines; ties are redone
         np.testing.assert_allclose(px, ref[:, 0], rtol=0, atol=1e-6)
         np.testing.assert_allclose(py, ref[:, 1], rtol=0, atol=1e-6)
-        wx, wy = mercantile.xy(float(lon[0]), float(lat[0]))
+        wx, _wy = mercantile.xy(float(lon[0]), float(lat[0]))
         assert px[0] == pytest.approx((wx + math.pi * 6378137.0) / (2 * math.pi * 6378137.0) * 256 * 2**z)
     px, py = global_pixels(np.array([90.0, -90.0]), np.array([0.0, 0.0]), 10)
     assert py[0] == -np.inf and py[1] == np.inf  # mercantile.xy: +-inf at the poles

@@ -12,12 +12,16 @@ from unittest import mock
 
 import pytest
 import torch
+from fixtures_weights import refuse_download, resnet18_state, write_imagenet_stand_in
 from torchvision.models import ResNet18_Weights
 
-from agplace.models import AerialEncoder, ImageBackbone, PretrainedWeightsUnavailable
-from agplace.models import defer_pretrained_weights
+from agplace.models import (
+    AerialEncoder,
+    ImageBackbone,
+    PretrainedWeightsUnavailable,
+    defer_pretrained_weights,
+)
 from agplace.models.image_backbone import imagenet_cache_path
-from fixtures_weights import refuse_download, resnet18_state, write_imagenet_stand_in
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -121,8 +125,9 @@ def test_a_run_resumed_from_a_checkpoint_reads_no_pretrained_weights(torch_home,
                                                                       tmp_path):
     """train.py with --ckpt_path: the checkpoint replaces every weight, so a config asking for ImageNet
     runs offline (here `validate` of the tiny run, its image backbone asking for imagenet)."""
-    import train
     from conftest import TINY_TRAIN_CLI
+
+    import train
 
     base = ["--config", str(ROOT / "configs/synthtown.yaml"), "--data.root", str(ag_tiny), *TINY_TRAIN_CLI,
             "--model.ground.init_args.image_backbone.init_args.weights", "imagenet",

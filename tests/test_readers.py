@@ -440,7 +440,13 @@ def test_kitti360_poses_route_equals_frame_by_frame(tmp_path):
     memoised timestamps, UTM zone by zone on arrays) gives exactly what the frame-by-frame path gives."""
     from datasets_tools.frames import make_record
     from datasets_tools.geodesy import pose_to_oxts
-    from datasets_tools.kitti360_format import format_poses, image_path, parse_timestamp, poses_path, velodyne_path
+    from datasets_tools.kitti360_format import (
+        format_poses,
+        image_path,
+        parse_timestamp,
+        poses_path,
+        velodyne_path,
+    )
     from datasets_tools.readers._common import wrap_angle
 
     rng = np.random.default_rng(7)

@@ -21,8 +21,16 @@ from datasets_tools.frames import SkippedFrame
 from datasets_tools.plan import plan_build
 from datasets_tools.readers import READERS, read_frames, reader_options, register_reader
 from datasets_tools.readers._common import RawFrame, finish
-from datasets_tools.sources import (SOURCES, GoogleStaticSource, LocalSource, TileRequest, TileSource, WMSSource,
-                                    XYZSource, register_source)
+from datasets_tools.sources import (
+    SOURCES,
+    GoogleStaticSource,
+    LocalSource,
+    TileRequest,
+    TileSource,
+    WMSSource,
+    XYZSource,
+    register_source,
+)
 
 
 # ------------------------------------------------------------------------------- a reader of our own

@@ -56,7 +56,7 @@ def test_reader_and_build_record_the_formats(robotcar):
     from agplace.data.io import load_points, load_rgb
     from datasets_tools.verify import verify
 
-    root, out, truth, result = robotcar
+    _root, out, truth, result = robotcar
     assert not result.skipped and len(result.frames) == len(ROBOTCAR_DRIVES) * DRIVE_FRAMES
     for f in result.frames:
         assert f.image_format == "bayer_gbrg" and f.lidar_format == "robotcar_velodyne_f32_4xN"
@@ -130,15 +130,16 @@ def test_eval_ground_ground_all_against_all(robotcar, checkpoint, tmp_path):
     rows = list(csv.DictReader((report / "per_query.csv").open()))
     assert len(rows) == 2 * len(pairs) * DRIVE_FRAMES // 2  # per drop, per pair, per query of its drive
     # the database descriptors are what the model gives the frames (described again through the library)
+    from torch.utils.data import DataLoader
+
     from agplace.data import GroundDataset, collate
     from agplace.evaluation.extract import ground_descriptors
     from agplace.evaluation.loading import load_model
     from agplace.evaluation.request import EvalRequest
-    from torch.utils.data import DataLoader
 
     module, dm, _ = load_model(EvalRequest(config=[CFG], ckpt=checkpoint, overrides=["--data.root", str(out), *SMALL],
                                            protocol="ground-ground"))
-    frames = [f for f in dm.frames["test"]]
+    frames = list(dm.frames["test"])
     assert [f.seq for f in frames] == list(seq) and [f.frame for f in frames] == list(npz["frame"])
     again = ground_descriptors(module, DataLoader(GroundDataset(frames, dm.image_tf, dm.point_tf), batch_size=16,
                                                   collate_fn=collate), progress=False)

@@ -13,7 +13,6 @@ from agplace.sparse import (
     SparseTensor,
 )
 
-
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 

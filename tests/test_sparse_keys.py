@@ -7,7 +7,6 @@ import torch
 
 from agplace.sparse import CoordIndex, KeyPacker, kernel_offsets, submanifold_map
 
-
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 

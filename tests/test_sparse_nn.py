@@ -23,7 +23,6 @@ from agplace.sparse import (
     global_sum_pool,
 )
 
-
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 

@@ -7,7 +7,6 @@ import torch
 
 from agplace.sparse import SparseTensor, voxelize
 
-
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import itertools
 import json
 import platform
 import shutil
@@ -57,7 +58,7 @@ def test_raw_layout_parses_back(synthtown_tiny: Path):
     for m in (cam_to_pose, cam_to_velo):
         np.testing.assert_allclose(m[:3, :3] @ m[:3, :3].T, np.eye(3), atol=1e-9)
     for seq in seqs:
-        frames, poses = read_poses(root / f"data_poses/{seq}/poses.txt")
+        frames, _poses = read_poses(root / f"data_poses/{seq}/poses.txt")
         assert (np.loadtxt(root / f"data_poses/{seq}/poses.txt", ndmin=2).shape[1]) == 13
         images = sorted((root / f"data_2d_raw/{seq}/image_00/data_rect").glob("*.png"))
         scans = sorted((root / f"data_3d_raw/{seq}/velodyne_points/data").glob("*.bin"))
@@ -68,7 +69,7 @@ def test_raw_layout_parses_back(synthtown_tiny: Path):
             folder = "data_2d_raw" if name == "image_00" else "data_3d_raw"
             stamps = (root / f"{folder}/{seq}/{name}/timestamps.txt").read_text().splitlines()
             times = [parse_timestamp(s) for s in stamps]
-            assert len(times) == len(frames) and all(a < b for a, b in zip(times, times[1:]))
+            assert len(times) == len(frames) and all(a < b for a, b in itertools.pairwise(times))
         for k in (0, len(frames) // 2, len(frames) - 1):
             img = cv2.imread(str(images[k]), cv2.IMREAD_UNCHANGED)
             assert img is not None and img.shape == (h, w, 3) and img.dtype == np.uint8

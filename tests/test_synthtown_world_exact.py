@@ -9,6 +9,7 @@ references below are the code before that rewrite (commit 2b114b7), verbatim but
 from __future__ import annotations
 
 import importlib
+import itertools
 
 import numpy as np
 import pytest
@@ -46,7 +47,7 @@ class RefMeshBuilder:
     add_polygon = MeshBuilder.add_polygon  # unchanged since 2b114b7 (it calls this class's add)
 
     def add_walls(self, ring, z0, z1, material, colour=None):
-        for p, q in zip(ring[:-1], ring[1:]):
+        for p, q in itertools.pairwise(ring):
             d = q - p
             length = np.hypot(*d)
             if length < 1e-6:

@@ -16,12 +16,19 @@ import torch
 import yaml
 
 from agplace.callbacks import state_digest
-from agplace.data import AGDataModule
-from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, \
-    VoxelBackbone
 from agplace.contract import LossBatch
+from agplace.data import AGDataModule
 from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss
 from agplace.mining import HardNegativeMining
+from agplace.models import (
+    AerialEncoder,
+    AerialModel,
+    FusionManifold,
+    GroundModel,
+    ImageBackbone,
+    Stage2,
+    VoxelBackbone,
+)
 from agplace.module import AGPlaceModule
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -17,7 +17,15 @@ from torch.utils.data import DataLoader
 import eval as agp_eval
 from agplace.data.datasets import collate, dihedral_image, dihedral_points, dihedral_tile
 from agplace.evaluation.extract import TTA_SYMMETRIES, aerial_descriptors, fuse_aerial, ground_descriptors
-from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, VoxelBackbone
+from agplace.models import (
+    AerialEncoder,
+    AerialModel,
+    FusionManifold,
+    GroundModel,
+    ImageBackbone,
+    Stage2,
+    VoxelBackbone,
+)
 from agplace.module import AGPlaceModule
 from agplace.sparse import grid_avg_pool, voxelize
 

@@ -8,7 +8,6 @@ import torch
 from agplace.models import VoxelBackbone, VoxelBackboneOutput
 from agplace.sparse import BasicBlock, voxelize
 
-
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 

@@ -18,9 +18,26 @@ from .metrics import (
 from .request import EvalError, EvalRequest
 from .retrieval import DescriptorIndex, positives, search
 
-__all__ = ["DescriptorIndex", "EvalError", "EvalRequest", "EvalResult", "RecallResult", "RecallTable", "ThresholdRecall", "average_recall_over_pairs",
-           "chance_recall", "positives", "recall_at_k", "recall_at_one_percent", "recall_result", "recall_table",
-           "recall_table_from_index", "recall_table_from_scores", "search", "evaluate"]
+__all__ = [
+    "DescriptorIndex",
+    "EvalError",
+    "EvalRequest",
+    "EvalResult",
+    "RecallResult",
+    "RecallTable",
+    "ThresholdRecall",
+    "average_recall_over_pairs",
+    "chance_recall",
+    "evaluate",
+    "positives",
+    "recall_at_k",
+    "recall_at_one_percent",
+    "recall_result",
+    "recall_table",
+    "recall_table_from_index",
+    "recall_table_from_scores",
+    "search",
+]
 
 
 def __getattr__(name: str):

@@ -9,7 +9,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agplace.baselines.geometric import geometric_scores, grid_for, maptype_sets, resolve_lidar_to_vehicle, shift_summary
+from agplace.baselines.geometric import (
+    geometric_scores,
+    grid_for,
+    maptype_sets,
+    resolve_lidar_to_vehicle,
+    shift_summary,
+)
 
 from .metrics import RecallTable, recall_table_from_scores
 from .request import EvalError, EvalRequest

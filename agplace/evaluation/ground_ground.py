@@ -104,7 +104,7 @@ def ground_ground_recall(query_desc, db_desc, query_xy, db_xy, query_seq, db_seq
             raise ValueError(f"pair {a} -> {b}: {len(qi)} queries, {len(di)} database frames")
         tab = recall_table(q[qi], d[di], q_xy[qi], d_xy[di], ks=ks, thresholds=thresholds, backend=backend)
         out.append(PairResult(a, b, qi, di, tab))
-    return GroundGroundResult(tuple(sorted(set(int(k) for k in ks))), tuple(float(t) for t in thresholds), out)
+    return GroundGroundResult(tuple(sorted({int(k) for k in ks})), tuple(float(t) for t in thresholds), out)
 
 
 def chance_average(query_xy, db_xy, query_seq, db_seq, pairs, ks, thresholds) -> dict:

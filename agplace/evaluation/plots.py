@@ -16,8 +16,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from agplace.data.io import load_points, load_rgb
 from agplace.common.files import atomic_write_bytes
+from agplace.data.io import load_points, load_rgb
 
 GREEN, RED = "#1a9850", "#d73027"
 

@@ -27,8 +27,8 @@ class Protocol:
     database: str
 
     def __post_init__(self) -> None:
-        self.thresholds = sorted(set(float(t) for t in self.thresholds))
-        self.ks = sorted(set(int(k) for k in self.ks))
+        self.thresholds = sorted({float(t) for t in self.thresholds})
+        self.ks = sorted({int(k) for k in self.ks})
         self.q_xy = np.array([f.xy for f in self.queries], np.float64)  # [Nq, 2]
         self.d_xy = np.array([f.xy for f in self.db_items], np.float64)  # [Nd, 2]
         self.q_seq = np.array([f.seq for f in self.queries])  # [Nq]

@@ -24,20 +24,27 @@ import numpy as np
 from torch.utils.data import DataLoader
 
 from agplace.baselines.geometric import grid_for, maptype_sets
-from agplace.data import GroundDataset, TileDataset, collate
 from agplace.common.files import atomic_write_bytes, atomic_write_text
 from agplace.contract import ground_inputs
+from agplace.data import GroundDataset, TileDataset, collate
 
-from .baseline import check_baseline_drops, geometric_rows, lidar_offset, table_rows
 from . import ground_ground as gg
 from . import whiten_eval
+from .baseline import check_baseline_drops, geometric_rows, lidar_offset, table_rows
 from .extract import aerial_descriptors, fuse_aerial, ground_descriptors_by_drop
 from .loading import database_items, load_data, load_model, model_maptype_sets, split_queries
 from .metrics import average_recall_over_pairs, recall_table_from_index
 from .offsets import curve_line, offset_curve
 from .plots import embed_2d, embedding_plot, offset_curve_plot, recall_curve, retrieval_examples
-from .report import (SENSORS, environment, git_state, recall_table_text, sensors_note, write_json,
-                     write_per_query_csv)
+from .report import (
+    SENSORS,
+    environment,
+    git_state,
+    recall_table_text,
+    sensors_note,
+    write_json,
+    write_per_query_csv,
+)
 from .request import EvalError, EvalRequest
 from .rerank import centre_position_error, position_lines, rerank_search_m, reranked_rows
 from .retrieval import DescriptorIndex
@@ -382,8 +389,8 @@ def _evaluate_ground_ground(req: EvalRequest, log: Callable[[str], None]) -> Eva
     log(f"{req.split} split of {ds.root}: ground-ground, {len(q_idx)} queries in {len(q_drives)} drives against "
         f"{len(d_idx)} database frames in {len(d_drives)} drives ({len(pairs)} pairs); device {module.device}")
     desc = _describe_ground(module, dm, req, frames, drops, f"ground ({', '.join(SENSORS[d] for d in drops)})")
-    thresholds = sorted(set(float(t) for t in req.thresholds))
-    ks = sorted(set(int(k) for k in req.ks))
+    thresholds = sorted({float(t) for t in req.thresholds})
+    ks = sorted({int(k) for k in req.ks})
     smallest_db = min(int((seq[d_idx] == b).sum()) for b in d_drives)
     curve_k = min(25, smallest_db)
     table_ks = sorted(set(ks) | set(range(1, curve_k + 1)))

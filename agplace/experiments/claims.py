@@ -17,8 +17,8 @@ hold and is within noise when all are either.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 from .paper_numbers import PaperCell, paper_cell
 

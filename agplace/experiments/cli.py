@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None, description: str = "", epilog: str = "",
     try:
         if args.dry_run:
             summary = runner.plan_summary()
-            statuses, runs = runner.statuses()
+            _statuses, runs = runner.statuses()
             wanted = set(summary["trainings"])
             summary["state"] = {f"{r['training']} seed {r['seed']}": r["state"] for r in runs
                                 if r["training"] in wanted}

@@ -99,7 +99,7 @@ class InProcessExecutor:
                     f.write(f"{e.code}\n")
                     f.flush()
                     raise step_failure(script, e.code if isinstance(e.code, int) else 1, log) from None
-            except Exception as e:  # noqa: BLE001 - a run's crash is that run's failure, not the runner's
+            except Exception as e:
                 f.write(f"{type(e).__name__}: {e}\n")
                 f.flush()
                 raise step_failure(script, f"1 ({type(e).__name__})", log) from None

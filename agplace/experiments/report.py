@@ -4,8 +4,8 @@ rendered from that JSON alone (so ``--report-only`` can redo it at any time)."""
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from agplace.common.files import atomic_write_text
 

@@ -4,13 +4,14 @@ after each finished run."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import platform
 import subprocess
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import yaml
 from tqdm import tqdm
@@ -88,10 +89,8 @@ def header(job: TablesJob) -> dict:
     b = job.budget
     meta = {}
     meta_path = Path(b.data_root) / "meta.json"
-    try:
+    with contextlib.suppress(OSError, ValueError):
         meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError):
-        pass
     try:
         cfg = yaml.safe_load((job.repo / b.dataset_config).read_text()) or {}
         config_epochs = (cfg.get("trainer") or {}).get("max_epochs")

@@ -22,12 +22,39 @@ from agplace.models.stage2 import Stage2
 from agplace.models.voxel_backbone import VoxelBackbone, VoxelBackboneOutput
 
 __all__ = [
-    "AerialEncoder", "AerialModel", "AttentionUpdate", "FusionManifold", "GeM2d", "GeMLinear", "GroundModel",
-    "GroundOutput", "ImageBackbone", "ImageOnlyModel", "LidarOnlyModel", "MLPUpdate", "MixVPR", "NetVLAD",
-    "ODEUpdate", "PretrainedWeightsUnavailable", "ReLULinearField", "Stage2", "StateUpdate", "VoxelBackbone",
-    "VoxelBackboneOutput", "build_ground_model", "defer_pretrained_weights", "drop_image", "drop_lidar",
+    "AerialEncoder",
+    "AerialModel",
+    "AttentionUpdate",
+    "FusionManifold",
+    "GeM2d",
+    "GeMLinear",
+    "GroundModel",
+    "GroundOutput",
+    "ImageBackbone",
+    "ImageOnlyModel",
+    # re-exported from the modules imported below (they import this package's names themselves)
+    "LateFusionModel",
+    "LidarOnlyModel",
+    "MLPUpdate",
+    "MixVPR",
+    "NetVLAD",
+    "ODEUpdate",
+    "PDPRModel",
+    "PretrainedWeightsUnavailable",
+    "RangeImageModel",
+    "RangeProjection",
+    "ReLULinearField",
+    "Stage2",
+    "StateUpdate",
+    "VoxelBackbone",
+    "VoxelBackboneOutput",
+    "build_ground_model",
+    "build_late_fusion_model",
+    "defer_pretrained_weights",
+    "drop_image",
+    "drop_lidar",
 ]
-from agplace.models.late_fusion import LateFusionModel, build_late_fusion_model  # noqa: F401 (re-export)
-from agplace.models.pdpr import PDPRModel  # noqa: F401,E402 (re-export)
-from agplace.models.range_image import RangeProjection  # noqa: F401,E402 (re-export)
-from agplace.models.range_image_model import RangeImageModel  # noqa: F401,E402 (re-export)
+from agplace.models.late_fusion import LateFusionModel, build_late_fusion_model
+from agplace.models.pdpr import PDPRModel
+from agplace.models.range_image import RangeProjection
+from agplace.models.range_image_model import RangeImageModel

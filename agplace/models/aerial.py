@@ -16,6 +16,7 @@ from torch import Tensor, nn
 from agplace.models.image_backbone import ImageBackbone
 from agplace.models.pooling import GeM2d, grid_gem2d
 
+
 def _mean_fusion(per_type: list[Tensor]) -> Tensor:
     """The L2-normalised mean of per-map-type unit descriptors, each [B, D] -> [B, D]."""
     return F.normalize(torch.stack(per_type).mean(dim=0), dim=-1)

@@ -21,6 +21,7 @@ import http.client
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
+from datetime import UTC
 from pathlib import Path
 from typing import TYPE_CHECKING
 from urllib.parse import urlsplit, urlunsplit
@@ -73,7 +74,7 @@ class TileSource(ABC):
         self.zoom = zoom
         self.size = size
 
-    @classmethod
+    @classmethod  # noqa: B027 - optional: a source without options of its own keeps this default
     def add_arguments(cls, group) -> None:
         """Add this source's ``build`` options to ``group`` (argparse's ``add_argument``; the group is titled
         with the source's name). A flag that another source declares too (``--user-agent``,
@@ -135,12 +136,12 @@ class TileSource(ABC):
         return {}
 
 
-def add_user_agent(group, help: str) -> None:  # noqa: A002 - argparse's name
+def add_user_agent(group, help: str) -> None:
     """``--user-agent UA``, the option the HTTP sources share (each with its own ``help``)."""
     group.add_argument("--user-agent", metavar="UA", help=help)
 
 
-def add_attribution(group, help: str = "attribution text recorded in meta.json") -> None:  # noqa: A002
+def add_attribution(group, help: str = "attribution text recorded in meta.json") -> None:
     """``--attribution TEXT`` (default empty), the option the sources without an attribution of their own
     share."""
     group.add_argument("--attribution", default="", metavar="TEXT", help=help)
@@ -210,13 +211,13 @@ def _retry_after(value: str | None) -> float | None:
         return max(0.0, float(value))
     except ValueError:
         pass
+    from datetime import datetime
     from email.utils import parsedate_to_datetime
-    from datetime import datetime, timezone
 
     try:
         when = parsedate_to_datetime(value)
     except (TypeError, ValueError):
         return None
     if when.tzinfo is None:
-        when = when.replace(tzinfo=timezone.utc)
-    return max(0.0, (when - datetime.now(timezone.utc)).total_seconds())
+        when = when.replace(tzinfo=UTC)
+    return max(0.0, (when - datetime.now(UTC)).total_seconds())

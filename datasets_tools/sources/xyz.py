@@ -18,8 +18,15 @@ import numpy as np
 import requests
 
 from ..tiles import TILE_SIZE, crop_centered, crop_origins, crop_tile_ranges, global_pixel
-from .base import (FetchError, TileRequest, TileSource, add_attribution, add_user_agent, check_http_url,
-                   http_get)
+from .base import (
+    FetchError,
+    TileRequest,
+    TileSource,
+    add_attribution,
+    add_user_agent,
+    check_http_url,
+    http_get,
+)
 from .crop_requests import TileGridRequests
 
 

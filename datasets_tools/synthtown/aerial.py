@@ -13,8 +13,9 @@ import cv2
 import mercantile
 import numpy as np
 
-from ..geodesy import MercatorFrame
 from agplace.common.files import atomic_write_bytes
+
+from ..geodesy import MercatorFrame
 from ..tiles import TILE_SIZE, local_tile_path, tiles_covering
 from .materials import (
     MATERIAL_ID,

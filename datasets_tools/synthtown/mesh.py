@@ -30,7 +30,7 @@ class MeshArrays:
     tangent: np.ndarray
 
     @staticmethod
-    def concat(parts: list["MeshArrays"]) -> "MeshArrays":
+    def concat(parts: list[MeshArrays]) -> MeshArrays:
         offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
         return MeshArrays(
             np.concatenate([p.vertices for p in parts]),

@@ -65,9 +65,9 @@ class Rig:
 
     def cameras_to_vehicle(self) -> dict[str, np.ndarray]:
         """image_00 ... image_03 -> vehicle frame [4, 4] each (KITTI-360's four cameras)."""
-        f, l, u = self.cam_in_vehicle
+        f, lf, u = self.cam_in_vehicle
         ff, fl, fu = self.fisheye_in_vehicle
-        return {"image_00": self.cam_to_vehicle, "image_01": _rigid(_FORWARD, (f, l - self.stereo_baseline, u)),
+        return {"image_00": self.cam_to_vehicle, "image_01": _rigid(_FORWARD, (f, lf - self.stereo_baseline, u)),
                 "image_02": _rigid(_LEFT, (ff, fl, fu)), "image_03": _rigid(_RIGHT, (ff, -fl, fu))}
 
     @property

@@ -15,6 +15,7 @@ from .materials import MATERIAL_ID, NOISE_AMP, NOISE_FREQ, REFLECTANCE
 from .mesh import Scene
 from .world import CURB_HEIGHT, FLOOR_HEIGHT
 
+
 @dataclass(frozen=True)
 class Lighting:
     """Sun direction (compass azimuth and elevation, degrees), sun and sky colours, light levels."""

@@ -350,7 +350,7 @@ def generate_world(preset: Preset, seed: int) -> World:
     faces.sort(key=lambda f: (round(f.centroid.x, 3), round(f.centroid.y, 3)))
     blocks: list[tuple[Polygon, str]] = []
     inner = [k for k, f in enumerate(faces) if not f.intersects(town.exterior)]
-    uses = {k: "buildings" for k in range(len(faces))}
+    uses = dict.fromkeys(range(len(faces)), "buildings")
     if inner:
         n_green = max(1 if len(inner) >= 3 else 0, int(round(0.14 * len(inner))))
         picks = rng.permutation(inner)
