@@ -354,13 +354,13 @@ def test_verify_alignment_measures_a_displaced_tile(ag_tiny, tmp_path):
     out = []
     for a, b in itertools.pairwise(rows):
         if a["seq"] == b["seq"]:
-            out.append(dict(a, aerial_roadmap=str(ag_tiny / b["aerial_roadmap"]),
-                            aerial_satellite=str(ag_tiny / b["aerial_satellite"])))
+            out.append(dict(a, aerial_roadmap=b["aerial_roadmap"], aerial_satellite=b["aerial_satellite"]))
     with (tmp_path / "manifest.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(out)
     (tmp_path / "meta.json").write_text((ag_tiny / "meta.json").read_text())
+    (tmp_path / "aerial").symlink_to(ag_tiny / "aerial")  # the tiles, inside the dataset folder as they must be
     step = np.median([math.hypot(float(a["utm_e"]) - float(b["utm_e"]), float(a["utm_n"]) - float(b["utm_n"]))
                       for a, b in itertools.pairwise(rows) if a["seq"] == b["seq"]])
     rep = alignment(tmp_path, progress=False, max_median_m=1.0)

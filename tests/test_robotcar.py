@@ -161,4 +161,5 @@ def test_eval_ground_ground_chosen_drives(robotcar, checkpoint, tmp_path, capsys
     with pytest.raises(SystemExit) as err:
         agp_eval.main(["--config", CFG, "--ckpt", str(checkpoint), "--data.root", str(out), *SMALL,
                        "--protocol", "ground-ground", "--db-drives", "2099-01-01-00-00-00", "--quiet"])
-    assert "--db-drives 2099-01-01-00-00-00: not a drive of the test split" in str(err.value)
+    assert err.value.code == 2
+    assert "--db-drives 2099-01-01-00-00-00: not a drive of the test split" in capsys.readouterr().err
