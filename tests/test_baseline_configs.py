@@ -40,12 +40,12 @@ def test_every_overlay_in_the_folder_is_tested():
     assert {p.stem for p in (ROOT / "configs/baselines").glob("*.yaml")} == tested
 
 
-READS_LIDAR = {n for n, (_, inputs) in BASELINES.items() if "voxels" in inputs}
-"""Their runs take about twice the image-only ones' (the sparse convolutions): marked slow (30-50 s on a
-loaded 2-core machine; the image-only ones 20-35 s)."""
+FAST_BASELINE = "image_gem"
+"""The one baseline trained in the fast suite (20-35 s on a loaded 2-core machine; those reading the LiDAR
+twice that): the command path is the same for all of them, `make test-all` trains every one."""
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in READS_LIDAR else n
+@pytest.mark.parametrize("name", [n if n == FAST_BASELINE else pytest.param(n, marks=pytest.mark.slow)
                                   for n in BASELINES])
 def test_a_baseline_trains_and_evaluates_through_the_commands(name, ag_tiny, tmp_path, monkeypatch):
     cls, inputs = BASELINES[name]

@@ -76,6 +76,7 @@ def main_process_loads(monkeypatch):
     return calls
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_same_run_and_no_tile_loaded_in_the_main_process(ag_tiny, main_process_loads, monkeypatch):
     new_digest, module = _fit(ag_tiny, workers=2)
     assert main_process_loads == [], "a tile was decoded in the training process"

@@ -148,6 +148,7 @@ def test_a_toy_image_model_and_loss_from_this_file_train_through_train_py(run_di
     assert next(out.rglob("last.ckpt")).is_file()
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_a_toy_miner_from_this_file_trains_through_train_py(run_dir):
     """class_path to a mining factory defined here: its miner gives every training step's negatives
     (it asserts they are far from the queries) and agplace.resume saves its own state in the checkpoint."""
@@ -253,6 +254,7 @@ def test_the_miner_option_is_spelled_through_init_args():
                                   "exclusion_radius": 25.0, "seed": 0, "n_near": 2, "near_band": 15.0}
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_late_fusion_trains_and_evaluates(run_dir, tmp_path):
     """The MinkLoc++ late-fusion config with the plain triplet loss trains through train.py fit and its
     checkpoint is scored by the evaluation library like AGPlace's."""

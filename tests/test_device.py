@@ -274,6 +274,7 @@ def _check_mixed_fit(module, steps, before, half_descriptors: bool = True, n_ste
     assert state_digest(module, buffers=False) != before  # the optimiser stepped
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_bf16_mixed_trains_and_validates_on_the_cpu(ag_tiny):
     module, steps, _, before = _fit_mixed(ag_tiny, precision="bf16-mixed")
     _check_mixed_fit(module, steps, before)

@@ -104,6 +104,7 @@ def test_grid_database_and_single_maptype(tiny_checkpoint, ag_tiny, tmp_path):
     assert (tmp_path / "retrieval_examples.png").is_file()
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_recall_matches_metrics_function(full_report, tiny_checkpoint, ag_tiny):
     """The table's R@K is agplace.evaluation's recall on the same descriptors (frames database)."""
     import torch
@@ -127,6 +128,7 @@ def test_recall_matches_metrics_function(full_report, tiny_checkpoint, ag_tiny):
     assert both["thresholds"]["25"]["recall"] == pytest.approx(rec)
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_drops_in_one_pass_equal_one_pass_per_drop(tiny_checkpoint, ag_tiny):
     """Evaluation describes every sensor failure from one pass of each backbone per batch (Table 2's rows);
     each drop's descriptors are exactly those of a pass of its own, under the test-time symmetries too."""

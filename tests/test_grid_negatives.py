@@ -77,6 +77,7 @@ class _SpyLoss(AGPlaceLoss):
         return super().forward(batch)
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_the_training_step_gives_the_loss_the_grid_tiles_with_their_positions(ag_tiny):
     pl.seed_everything(5)
     ground = GroundModel(ImageBackbone(), VoxelBackbone(4, planes=(16, 32, 64)),

@@ -39,6 +39,7 @@ def _calls(executor, script: str) -> list[list[str]]:
     return [a for s, a in executor.calls if s == script]
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_miniature_is_resumed_without_retraining_the_finished_row(ag_tiny, tmp_path):
     job = _job(ag_tiny, tmp_path)
     first = InProcessExecutor(REPO)

@@ -46,6 +46,7 @@ def _r1(metrics: Path, maptype: str, drop: str, reranked: bool = False) -> float
                 and (r.get("method") == "rerank-geometric") == reranked)["thresholds"]["25"]["recall"]["1"]
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_two_tiny_towns_are_cut_off_and_resumed(tmp_path, capsys):
     root, out_json, out_md = tmp_path / "root", tmp_path / "out/towns.json", tmp_path / "out/towns.md"
     ex, tools = InProcessExecutor(REPO), DatasetTools(REPO)

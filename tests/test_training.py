@@ -64,6 +64,7 @@ def _trainer(**kw) -> pl.Trainer:
                       enable_progress_bar=False, enable_model_summary=False, **kw)
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_seeded_runs_are_reproducible(ag_tiny):
     digests = []
     for _ in range(2):
@@ -80,6 +81,7 @@ def _cli(args: list[str], env_extra: dict | None = None, timeout: int = 600) -> 
                           capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_ddp_two_cpu_processes_end_identical(ag_tiny, tmp_path):
     """`--trainer.strategy ddp --trainer.devices 2` with the synthtown config: two gloo processes, two
     steps, and both ranks end with identical weights; each rank mined from its own candidate draw and
@@ -116,6 +118,7 @@ def test_ddp_two_cpu_processes_end_identical(ag_tiny, tmp_path):
     assert torch.equal(state["miner"]["generator"], state["ranks"][0]["miner"]["generator"])
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_cli_config_trains_and_checkpoints(ag_tiny, tmp_path):
     res = _cli(["fit", "--config", "configs/synthtown.yaml", "--data.root", str(ag_tiny), *SMALL_CLI,
                 "--trainer.accelerator", "cpu", "--trainer.max_steps", "3", "--trainer.limit_val_batches", "1",
