@@ -18,6 +18,7 @@ import math
 import numpy as np
 import pytorch_lightning as pl
 import torch
+from pytorch_lightning.trainer.states import TrainerFn
 from torch import nn
 
 from .contract import GroundOutput, LossBatch, ground_inputs, reads_sensors
@@ -30,7 +31,7 @@ from .models.ground import CONFIG_KEY as GROUND_KEY
 from .models.ground import DROPS, drop_image, drop_lidar
 from .precision import at_least_float32, autocast_off, float32_fields
 from .resume import KEY as RESUME_KEY
-from .resume import apply_training_state, training_state
+from .resume import apply_rng_state, apply_training_state, training_state
 from .sparse import voxelize
 from .sparse.voxelize import feature_width
 
@@ -292,7 +293,8 @@ class AGPlaceModule(pl.LightningModule):
         # the draws are made on the CPU (the same on every device); under DDP each rank has its own stream,
         # rank 0 the configured seed itself (agplace.mining.rank_seed)
         self._sensor_gen = torch.Generator().manual_seed(rank_seed(hp.sensor_dropout_seed, self.global_rank))
-        # resuming: the miner, generator and random states of the checkpoint (agplace.resume)
+        # resuming: the miner and generator of the checkpoint (agplace.resume; its global random states are
+        # set in on_load_checkpoint)
         apply_training_state(self, getattr(self, "_resumed_state", None))
         self._resumed_state = None
         resumed = getattr(self.miner, "candidate_indices", None)  # a resumed miner's cache: its tiles now
@@ -329,7 +331,12 @@ class AGPlaceModule(pl.LightningModule):
         checkpoint[RESUME_KEY] = training_state(self)
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
-        self._resumed_state = checkpoint.get(RESUME_KEY)  # applied in on_fit_start, once the miner exists
+        self._resumed_state = checkpoint.get(RESUME_KEY)  # the miner's: applied in on_fit_start, once it exists
+        trainer = self._trainer
+        if trainer is not None and trainer.state.fn == TrainerFn.FITTING:
+            # the global random states now, before Lightning builds the training iterator (agplace.resume);
+            # never when a checkpoint is only read (load_from_checkpoint, validate, test)
+            apply_rng_state(self, self._resumed_state)
 
     # ------------------------------------------------------------------------------------------ training
     def _drop_sensors(self, batch: dict) -> tuple[dict, torch.Tensor]:

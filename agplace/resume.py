@@ -2,15 +2,23 @@
 
 A run resumed from a checkpoint saved at the end of an epoch continues as the uninterrupted run would:
 the checkpoint carries the hard-negative miner's state (:meth:`agplace.mining.HardNegativeMiner.state_dict`),
-the sensor-dropout generator and the global random states (torch, CUDA, numpy, Python), from which the
-next epoch's sample order and the loader workers' seeds are drawn. Everything is stored as tensors,
-ints and lists, so the checkpoint still loads weights-only (:mod:`agplace.checkpoint_io`).
+the sensor-dropout generator and the global random states (torch, CUDA, numpy, Python). The global states
+are set when the checkpoint is loaded (``on_load_checkpoint`` of a fit), not in ``on_fit_start``: Lightning
+builds the resumed epoch's training iterator in between (``estimated_stepping_batches``, which the cosine
+schedule reads in ``configure_optimizers``), and a loader without workers draws that epoch's order and its
+items' augmentation from them, as the uninterrupted run did at the same point. Loader workers have random
+states of their own, which persistent workers carry from one epoch into the next and a resumed run
+starts afresh: with workers the order and each item's draws come instead from
+:class:`agplace.data.shuffle.KeyedShuffle`, keyed on (seed, pass over the data), whose state the data
+module keeps in the checkpoint, and every loader seeds its workers from a generator of its own, so that
+starting them does not move the global states. Everything is stored as tensors, ints and lists, so the
+checkpoint still loads weights-only (:mod:`agplace.checkpoint_io`).
 
 A checkpoint saved in the middle of an epoch (``max_steps``, ``val_check_interval``) resumes that epoch
 with a new sample order: Lightning restarts a non-resumable loader from its start and runs the epoch's
 remaining number of batches, so such a resume is not the uninterrupted run (its next epochs are not
-either). Resume from epoch-end checkpoints (``last.ckpt`` of a run stopped between epochs) for an exact
-continuation.
+either). Resume from epoch-end checkpoints (every checkpoint ``configs/trainer/checkpoint.yaml`` writes)
+for an exact continuation.
 
 Multi-process (DDP) runs: every rank has its own miner and sensor-dropout streams (seeded per rank,
 :func:`agplace.mining.rank_seed`) and its own global random states, so the checkpoint (written by rank 0)
@@ -88,23 +96,41 @@ def training_state(module) -> dict:
     return {**own, "ranks": ranks} if ranks is not None else own
 
 
-def apply_training_state(module, state: dict | None) -> None:
-    """Restore :func:`training_state` into a module whose miner has just been built (``on_fit_start``):
-    rank r of a multi-process run takes entry r of ``"ranks"`` where the checkpoint has one."""
+def rank_state(module, state: dict | None) -> dict | None:
+    """This process's entry of :func:`training_state`: entry r of ``"ranks"`` on rank r where the checkpoint
+    has one, else the top-level entries on rank 0 and None on another rank (they are rank 0's)."""
     if not state:
-        return
+        return None
     rank = int(getattr(module, "global_rank", 0) or 0)
     ranks = state.get("ranks")
     if ranks is not None and rank < len(ranks) and ranks[rank] is not None:
-        state = ranks[rank]
-    elif rank > 0:  # the top-level entries are rank 0's: never give them to another rank
+        return ranks[rank]
+    return state if rank == 0 else None
+
+
+def apply_rng_state(module, state: dict | None) -> None:
+    """Set this process's global random states from :func:`training_state` (``on_load_checkpoint`` of a fit):
+    Lightning builds the resumed epoch's training iterator before ``on_fit_start``, and a loader without
+    workers draws its order and its items' augmentation from them when it does."""
+    own = rank_state(module, state)
+    if own is not None and own.get("rng") is not None:
+        restore_rng(own["rng"])
+
+
+def apply_training_state(module, state: dict | None) -> None:
+    """Restore the miner and the sensor-dropout generator of :func:`training_state` into a module whose miner
+    has just been built (``on_fit_start``; the global random states are set earlier, :func:`apply_rng_state`)."""
+    if not state:
+        return
+    own = rank_state(module, state)
+    if own is None:
+        ranks = state.get("ranks")
         logger.warning("the checkpoint holds no training state of rank %d (it was written by %s): this rank keeps "
                        "its freshly seeded miner and sensor-dropout generator, so the resume is not exact on it",
-                       rank, f"{len(ranks)} processes" if ranks is not None else "a single process")
+                       int(getattr(module, "global_rank", 0) or 0),
+                       f"{len(ranks)} processes" if ranks is not None else "a single process")
         return
-    if state.get("miner") is not None and getattr(module, "miner", None) is not None:
-        module.miner.load_state_dict(state["miner"])
-    if state.get("sensor_generator") is not None and getattr(module, "_sensor_gen", None) is not None:
-        module._sensor_gen.set_state(state["sensor_generator"])
-    if state.get("rng") is not None:
-        restore_rng(state["rng"])
+    if own.get("miner") is not None and getattr(module, "miner", None) is not None:
+        module.miner.load_state_dict(own["miner"])
+    if own.get("sensor_generator") is not None and getattr(module, "_sensor_gen", None) is not None:
+        module._sensor_gen.set_state(own["sensor_generator"])

@@ -1,17 +1,21 @@
 """Training resumes exactly: a run resumed from an epoch-end checkpoint ends with the weights and losses of
-the uninterrupted run (CPU); what a mid-epoch resume does; the miner's state round trip."""
+the uninterrupted run (CPU), in a narrow module and with the demo config itself killed and resumed through
+train.py (0 and 2 loader workers); what a mid-epoch resume does; the miner's and the training order's state."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 import pytorch_lightning as pl
 import torch
 from pytorch_lightning.callbacks import ModelCheckpoint
+from resume_probe import Killed, StepLosses
 
 from agplace.checkpoint_io import load_checkpoint
 from agplace.data import AGDataModule
+from agplace.data.shuffle import KeyedShuffle
 from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss
 from agplace.mining import HardNegativeMiner, HardNegativeMining
 from agplace.models import AerialEncoder, AerialModel, FusionManifold, GroundModel, ImageBackbone, Stage2, \
@@ -152,3 +156,76 @@ def test_failed_setup_leaves_no_version_folder(tmp_path, capsys):
         _train(tmp_path / "no-such-dataset", run, "--trainer.max_steps", "2")
     assert e.value.code == 2 and "meta.json: missing" in capsys.readouterr().err
     assert not list(run.rglob("version_*"))
+
+
+# ------------------------------------------------------------------ the demo config, killed and resumed
+def _probe(**init) -> str:
+    return "--trainer.callbacks+=" + json.dumps({"class_path": "resume_probe.StepLosses", "init_args": init})
+
+
+def _real(ag_root: Path, run: Path, workers: int, epochs: int, *extra: str):
+    """configs/synthtown.yaml through train.main (its miner, cosine schedule, sensor dropout, symmetries,
+    checkpoints, one validation batch per epoch), on 32 px inputs and BATCHES batches an epoch; the miner
+    refreshes every 8 queries, so its cache and counter cross the epoch boundary mid-way."""
+    return _train(ag_root, run, "--data.num_workers", str(workers), "--data.eval_batch_size", "16",
+                  "--model.miner.init_args.refresh_every", "8", "--trainer.limit_train_batches", str(BATCHES),
+                  "--trainer.limit_val_batches", "1", "--trainer.max_epochs", str(epochs), *extra)
+
+
+def _losses(cli) -> list[tuple[int, float]]:
+    return next(c for c in cli.trainer.callbacks if isinstance(c, StepLosses)).losses
+
+
+def _killed_and_resumed_equals_straight(ag_root: Path, tmp_path: Path, workers: int, epochs: int) -> None:
+    """A run killed in epoch 1 and resumed with ``--ckpt_path last`` (from the end of epoch 0) logs the
+    straight run's loss at every step from the first resumed one and ends with its weights, bit for bit."""
+    straight = _real(ag_root, tmp_path / "a", workers, epochs, _probe())
+    hp = straight.model.hparams
+    assert hp.cosine_schedule and hp.sensor_dropout > 0 and straight.datamodule.hparams.augment_symmetry
+    with pytest.raises(Killed):
+        _real(ag_root, tmp_path / "b", workers, epochs, _probe(kill_epoch=1, kill_batch=1))
+    assert load_checkpoint(next((tmp_path / "b").rglob("last.ckpt")))["global_step"] == BATCHES
+    resumed = _real(ag_root, tmp_path / "b", workers, epochs, _probe(), "--ckpt_path", "last")
+    expected = _losses(straight)[BATCHES:]
+    assert len(expected) == (epochs - 1) * BATCHES and _losses(resumed) == expected
+    assert resumed.model.miner.n_refreshes == straight.model.miner.n_refreshes > 2
+    sa, sb = straight.model.state_dict(), resumed.model.state_dict()
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_demo_config_killed_and_resumed_equals_straight(ag_tiny, tmp_path):
+    _killed_and_resumed_equals_straight(ag_tiny, tmp_path, workers=0, epochs=2)
+
+
+def test_demo_config_killed_and_resumed_with_loader_workers(ag_tiny, tmp_path):
+    """Two persistent workers, and two epochs after the resume: the resumed run starts its workers again
+    where the straight run's carry on, for training and validation alike."""
+    _killed_and_resumed_equals_straight(ag_tiny, tmp_path, workers=2, epochs=3)
+
+
+def test_training_order_is_keyed_on_seed_and_pass():
+    a = KeyedShuffle(30, seed=5)
+    first, second = list(a), list(a)
+    assert sorted(i for i, _ in first) == list(range(30)) and first != second
+    b = KeyedShuffle(30, seed=99)
+    b.load_state_dict({"seed": 5, "passes": 1})
+    assert list(b) == second and b.state_dict() == {"seed": 5, "passes": 2}
+    assert list(KeyedShuffle(30, seed=6)) != first
+
+
+def test_keyed_training_items_are_the_same_in_any_process(ag_tiny):
+    """With workers, the order and each item's symmetry come from the training order alone: a batch that
+    two workers load is the one the main process makes from the same keys, whatever its global RNG."""
+    from agplace.data.datasets import collate
+
+    dm = AGDataModule(str(ag_tiny), image_short_side=32, tile_resize=32, batch_size=6, num_workers=2,
+                      north_up=True, crop_to_tile=True, augment_symmetry=True)
+    dm.setup("fit")
+    loader = dm.train_dataloader()
+    got = next(iter(loader))
+    torch.manual_seed(123)
+    want = collate([loader.dataset[key] for key in dm.train_order.order(0)[:6]])
+    assert dm.train_order.passes == 1 and torch.equal(got["index"], want["index"])
+    assert torch.equal(got["image"], want["image"]) and all(torch.equal(got["tiles"][m], want["tiles"][m])
+                                                            for m in got["tiles"])
+    assert all(torch.equal(p, q) for p, q in zip(got["points"], want["points"]))

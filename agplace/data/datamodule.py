@@ -2,7 +2,11 @@
 
 Validation and test each give two loaders: the ground queries and the aerial database of the same split
 (tiles at the split's frames). The training set pairs each query with its own tiles; hard negatives are
-mined by the LightningModule from :attr:`train_tiles`.
+mined by the LightningModule from :attr:`train_tiles`. With loader workers, the training order and the
+training items' random draws come from :attr:`train_order` (:mod:`agplace.data.shuffle`), whose state the
+data module keeps in checkpoints, so that a resumed run loads what the uninterrupted one would; without
+workers they come from the global RNG, as they always did, which the module restores from the checkpoint
+before Lightning builds the loader (:mod:`agplace.resume`).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytorch_lightning as pl
+import torch
 from torch.utils.data import DataLoader
 
 from .check import check_dataset
@@ -20,6 +25,7 @@ from .datasets import GroundDataset, TileDataset, TrainPairDataset, collate
 from .manifest import AGDataset, DatasetError, grid_negative_points, load_ag_dataset, load_grid
 from .calibration import lidar_axes
 from .ground_plane import GroundPlaneTransform, kitti360_camera
+from .shuffle import KeyedShuffle
 from .transforms import ImageTransform, PointTransform, TileTransform
 
 CAMERA_VIEWS = ("perspective", "bev")
@@ -115,6 +121,8 @@ class AGDataModule(pl.LightningDataModule):
         self.point_tf = PointTransform(max_range=max_range, remove_ground=remove_ground, north_up=north_up,
                                        grid=grid_downsample)
         self.dataset: AGDataset | None = None
+        self.train_order: KeyedShuffle | None = None  # built in setup, on the training frames
+        self._order_state: dict | None = None  # a checkpoint's, when it is loaded before setup
 
     def setup(self, stage: str | None = None) -> None:
         if self.dataset is not None:
@@ -136,6 +144,10 @@ class AGDataModule(pl.LightningDataModule):
         self.train_tiles = TileDataset(self.frames["train"], self.maptypes, self.tile_tf, cache=hp.cache_tiles,
                                        augment=hp.augment_symmetry, margin=self.offset_margin())
         self.train_xy = AGDataset.xy(self.frames["train"])
+        # the run's seed (seed_everything), read without drawing from the global RNG
+        self.train_order = KeyedShuffle(len(self.frames["train"]), torch.initial_seed())
+        if self._order_state is not None:
+            self.train_order.load_state_dict(self._order_state)
         self.grid_tiles, self.grid_xy = None, None
         if hp.grid_negatives:
             grid = grid_negative_points(load_grid(self.dataset), self.frames["val"] + self.frames["test"],
@@ -183,10 +195,30 @@ class AGDataModule(pl.LightningDataModule):
     def tiles(self, split: str) -> TileDataset:
         return TileDataset(self.frames[split], self.maptypes, self.tile_tf)
 
-    def _loader(self, ds, batch_size: int, shuffle: bool, drop_last: bool = False) -> DataLoader:
+    def state_dict(self) -> dict:
+        """What a checkpoint keeps of the data module: the training order's seed and passes begun."""
+        if self.train_order is not None:
+            return {"train_order": self.train_order.state_dict()}
+        return {"train_order": self._order_state} if self._order_state is not None else {}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict` (Lightning calls it after ``setup`` and before ``train_dataloader``)."""
+        self._order_state = state.get("train_order")
+        if self.train_order is not None and self._order_state is not None:
+            self.train_order.load_state_dict(self._order_state)
+
+    def _loader(self, ds, batch_size: int, shuffle: bool = False, sampler=None, drop_last: bool = False
+                ) -> DataLoader:
+        """A loader; with workers, they take their seeds from a generator of its own: a resumed run starts
+        its workers again where the persistent ones of the uninterrupted run carry on, and that must not move
+        the global RNG (the training step's draws). Without workers the loader draws from the global RNG, as
+        it always did: a run without workers is what it was before the order was keyed."""
         workers = self.hparams.num_workers
-        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, drop_last=drop_last, collate_fn=collate,
-                          num_workers=workers, persistent_workers=workers > 0)
+        seed = self.train_order.seed if self.train_order is not None else 0
+        generator = torch.Generator().manual_seed(seed) if workers > 0 else None
+        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, sampler=sampler, drop_last=drop_last,
+                          collate_fn=collate, num_workers=workers, persistent_workers=workers > 0,
+                          generator=generator)
 
     def _require(self, split: str) -> None:
         if not self.frames[split]:
@@ -196,12 +228,14 @@ class AGDataModule(pl.LightningDataModule):
         self._require("train")
         ds = TrainPairDataset(self.ground("train"), self.train_tiles, augment=self.hparams.augment_symmetry,
                               metres_per_output_pixel=self.output_pixel_metres() if self.train_tiles.margin else 0.0)
-        return self._loader(ds, self.hparams.batch_size, shuffle=True, drop_last=len(ds) > self.hparams.batch_size)
+        keyed = self.hparams.num_workers > 0  # workers' own random states do not survive a restart
+        return self._loader(ds, self.hparams.batch_size, shuffle=not keyed,
+                            sampler=self.train_order if keyed else None, drop_last=len(ds) > self.hparams.batch_size)
 
     def _eval_loaders(self, split: str) -> list[DataLoader]:
         self._require(split)
         bs = self.hparams.eval_batch_size
-        return [self._loader(self.ground(split), bs, False), self._loader(self.tiles(split), bs, False)]
+        return [self._loader(self.ground(split), bs), self._loader(self.tiles(split), bs)]
 
     def val_dataloader(self) -> list[DataLoader]:
         return self._eval_loaders("val")

@@ -197,12 +197,17 @@ class TrainPairDataset(Dataset):
     def __len__(self) -> int:
         return len(self.ground)
 
-    def __getitem__(self, i: int) -> dict:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict:
+        """Item ``key``: an index, whose random draws come from the global RNG (of the process loading it), or
+        ``(index, seed)`` as :class:`agplace.data.shuffle.KeyedShuffle` yields them, drawn from that seed
+        alone: the same item in any process, worker or resumed run."""
+        i, seed = key if isinstance(key, tuple) else (key, None)
+        gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
         item = self.ground[i]
-        k = int(torch.randint(N_DIHEDRAL, ())) if self.augment else 0
+        k = int(torch.randint(N_DIHEDRAL, (), generator=gen)) if self.augment else 0
         m = self.tiles.margin
         if m:
-            dx, dy = (int(v) for v in torch.randint(-m, m + 1, (2,)))
+            dx, dy = (int(v) for v in torch.randint(-m, m + 1, (2,), generator=gen))
             item["tiles"] = self.tiles.tiles(i, symmetry=k, offset=(dx, dy))
             east, north = dx * self.metres_per_output_pixel, -dy * self.metres_per_output_pixel
             item["offset"] = dihedral_points(torch.tensor([[east, north]], dtype=torch.float64), k)[0]
