@@ -28,7 +28,7 @@ DEMO_TIMES  := $(DEMO_RUN).stage_times
 # `$(call timed,NAME,COMMANDS)`: run COMMANDS in one shell and record how long they took as stage NAME
 timed = t0=$$(date +%s); $(2); echo "$(1) $$(( $$(date +%s) - t0 ))" >> $(DEMO_TIMES)
 
-.PHONY: help setup demo test test-all system-deps clean-venv
+.PHONY: help setup scatter demo test test-all system-deps clean-venv
 
 help:
 	@echo "make demo      synthetic town ($(DEMO_DIR)) -> aerial-ground dataset ($(DEMO_AG)) through a local tile server"
@@ -36,6 +36,7 @@ help:
 	@echo "make test      run the test suite (fast tests)"
 	@echo "make test-all  run every test, the slow ones too"
 	@echo "make setup     only create $(VENV) and install what is missing"
+	@echo "make scatter   also build the optional torch-scatter (only the sparse benchmarks use it)"
 
 # open3d loads libusb-1.0 at import time; it is a Debian package, not a wheel.
 system-deps:
@@ -56,23 +57,27 @@ $(STAMP):
 	  || { echo "$(VENV) is not Python 3.11: remove it (make clean-venv) and rerun"; exit 1; }
 	@echo "[setup] torch 2.14.1 + torchvision 0.29.1"
 	@set -o pipefail; $(PIP) install -q torch==2.14.1 torchvision==0.29.1 $(QUIET_PIP)
-	@# torch-scatter has no wheels: compile it against the torch just installed. A wheel cached
-	@# from another torch fails to load (_scatter_cpu.so), hence --no-cache-dir and the import test.
-	@$(PY) -c 'import torch_scatter' 2>/dev/null || { \
-	  echo "[setup] building torch-scatter against torch $$($(PY) -c 'import torch; print(torch.__version__)') (a few minutes)"; \
-	  set -o pipefail; $(PIP) install -q --no-build-isolation --no-cache-dir --force-reinstall --no-deps \
-	    torch-scatter==2.1.2 $(QUIET_PIP); }
 	@echo "[setup] agplace (editable) and its dependencies"
 	@set -o pipefail; $(PIP) install -q -c constraints.txt -e '.[test,devkits]' $(QUIET_PIP)
 	@# the nuScenes devkit's numpy < 2 pin is not a need (it runs on numpy 2): without its dependencies
 	@set -o pipefail; $(PIP) install -q --no-deps -c constraints.txt nuscenes-devkit $(QUIET_PIP)
-	@$(PY) -c 'import torch, torch_scatter, open3d, torchvision, kitti360scripts, nuscenes' \
+	@$(PY) -c 'import torch, open3d, torchvision, kitti360scripts, nuscenes' \
 	  || { echo "[setup] import check failed"; exit 1; }
 	@rm -f $(VENV)/.agplace-deps-*
 	@touch $@
 	@echo "[setup] done"
 
 setup: system-deps $(STAMP)
+
+# Opt-in: torch-scatter, which only benchmarks/sparse_scatter.py and sparse_conv.py compare against (agplace
+# never imports it). It has no wheels: compiled against the torch installed above, a few minutes. A wheel
+# cached from another torch fails to load (_scatter_cpu.so), hence --no-cache-dir and the import test.
+scatter: setup
+	@$(PY) -c 'import torch_scatter' 2>/dev/null || { \
+	  echo "[scatter] building torch-scatter against torch $$($(PY) -c 'import torch; print(torch.__version__)') (a few minutes)"; \
+	  set -o pipefail; $(PIP) install -q --no-build-isolation --no-cache-dir --force-reinstall --no-deps \
+	    -c constraints.txt torch-scatter $(QUIET_PIP); }
+	@$(PY) -c 'import torch_scatter' || { echo "[scatter] import check failed"; exit 1; }
 
 # The demo's aerial tiles travel the real network path: synthtown's pyramid is served on 127.0.0.1 and
 # fetched with the xyz source (cache, retries, rate limit), exactly as a public tile server would be.
