@@ -44,6 +44,7 @@ skipped and exits 0.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -68,7 +69,7 @@ try:
     import torch_scatter
 
     SCATTER = getattr(torch_scatter, "__version__", "unknown")
-except Exception as exc:  # noqa: BLE001 - any import failure means "not available"
+except Exception as exc:
     torch_scatter = None
     SCATTER = f"not installed ({type(exc).__name__})"
 
@@ -551,7 +552,7 @@ def timed(fns: dict[str, Callable[[], object]], repeat: int, device: torch.devic
 def probe(fn: Callable[[], object]) -> str | None:
     try:
         fn()
-    except Exception as exc:  # noqa: BLE001 - recorded in the report
+    except Exception as exc:
         return f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
     return None
 
@@ -592,11 +593,9 @@ def measure(fam: Family, threads: list[int], repeat: int, device: torch.device) 
 
 def environment(device: torch.device) -> dict:
     cpu = platform.processor()
-    try:
+    with contextlib.suppress(OSError, StopIteration):
         cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                    if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
     return {"python": platform.python_version(), "torch": torch.__version__, "torch_scatter": SCATTER,
             "cpu": cpu, "cpu_count": os.cpu_count(), "load_average_start": os.getloadavg(),
             "device": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
