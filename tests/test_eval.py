@@ -30,6 +30,7 @@ def full_report(tiny_checkpoint, ag_tiny, tmp_path_factory):
     return out, metrics
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_eval_writes_every_artifact(full_report, ag_tiny, tiny_checkpoint):
     out, metrics = full_report
     for name in ("metrics.json", "per_query.csv", "recall_curve.png", "retrieval_examples.png", "embedding.png",
@@ -197,6 +198,7 @@ def test_clear_errors(tiny_checkpoint, ag_tiny, tmp_path, capsys):
 
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_ivf_index_with_every_list_probed_matches_flat(full_report, tiny_checkpoint, ag_tiny, tmp_path):
     """--index ivf with 2 lists, both probed, ranks as the exact index: the flat report's recall and top-1,
     one index serving both drops. (With the default lists the test split's 31 tiles, fewer than two lists
@@ -259,6 +261,7 @@ def test_requests_are_checked_when_made(capsys, ag_tiny, tmp_path):
         assert e.value.code == 2 and f"{old} is spelled {new}" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_index_options_are_checked(tiny_checkpoint, ag_tiny, tmp_path, capsys):
     base = ["--config", CFG, "--ckpt", str(tiny_checkpoint), "--data.root", str(ag_tiny), "--out", str(tmp_path),
             *SMALL]

@@ -37,14 +37,23 @@ def _run(cmd: list, cwd: Path, env: dict, timeout: int = 600) -> str:
     return proc.stdout + proc.stderr
 
 
+TOP_LEVEL_OUTPUTS = {".git", ".venv", "data", "runs", "reports", "build", "dist", "lightning_logs"}
+"""What a clone holds beside its sources at the top (agplace/data/ is a package: only the top is skipped)."""
+
+
+def _not_sources(folder: str, names: list[str]) -> set[str]:
+    top = Path(folder).resolve() == ROOT
+    return {n for n in names if (top and n in TOP_LEVEL_OUTPUTS) or n == "__pycache__" or n.endswith(".egg-info")
+            or (n.startswith(".") and n.endswith("_cache"))}
+
+
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory) -> tuple[Path, dict, Path]:
     """(the fresh environment's bin folder, the environment to run its commands in, the wheel)."""
     tmp = tmp_path_factory.mktemp("install")
     # built from a copy of the sources: setuptools writes its build/ folder beside them, not into the clone
     src = tmp / "src"
-    shutil.copytree(ROOT, src, symlinks=True, ignore=shutil.ignore_patterns(
-        ".git", ".venv", "data", "runs", "reports", "build", "dist", "*.egg-info", "__pycache__", ".*_cache"))
+    shutil.copytree(ROOT, src, symlinks=True, ignore=_not_sources)
     wheels = tmp / "wheels"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
                     str(wheels), str(src)], check=True, capture_output=True, cwd=tmp)
@@ -66,7 +75,7 @@ def installed(tmp_path_factory) -> tuple[Path, dict, Path]:
 def test_the_wheel_holds_the_commands_configs_and_type_marker(installed):
     _, _, wheel = installed
     names = set(zipfile.ZipFile(wheel).namelist())
-    assert {"agplace/commands/train.py", "agplace/commands/evaluate.py", "agplace/configs/synthtown.yaml",
+    assert {"agplace/data/manifest.py", "agplace/commands/train.py", "agplace/commands/evaluate.py", "agplace/configs/synthtown.yaml",
             "agplace/configs/model/ground_agplace.yaml", "agplace/configs/trainer/checkpoint.yaml",
             "agplace/py.typed", "datasets_tools/py.typed"} <= names
     entry = next(n for n in names if n.endswith("entry_points.txt"))

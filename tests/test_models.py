@@ -305,7 +305,8 @@ def test_ground_model_descriptor_is_eq_12():
     torch.testing.assert_close(out.descriptor, 1.0 * e_fuse + 0.1 * (e_2d + e_3d))
 
 
-@pytest.mark.parametrize("fusion,stage2", [(False, True), (True, False), (False, False)])
+@pytest.mark.parametrize("fusion,stage2", [pytest.param(False, True, marks=pytest.mark.slow),
+                                           pytest.param(True, False, marks=pytest.mark.slow), (False, False)])
 def test_ablations_give_256_d_descriptors(fusion, stage2):
     torch.manual_seed(0)
     model = small_ground(fusion=fusion, stage2=stage2)
@@ -349,7 +350,8 @@ def test_ground_model_wiring_errors():
         model(images(3), voxelize([cloud(0), cloud(1)], 0.5))
 
 
-@pytest.mark.parametrize("fusion,stage2", [(True, True), (False, True), (True, False)])
+@pytest.mark.parametrize("fusion,stage2", [pytest.param(True, True, marks=pytest.mark.slow),
+                                           pytest.param(False, True, marks=pytest.mark.slow), (True, False)])
 def test_camera_only_view_equals_a_forward_without_lidar(fusion, stage2):
     """forward_with_camera_only (eval mode) gives forward(x) and forward(images, drop_lidar(voxels)); in
     training mode the full view keeps forward's voxel batch statistics and both views carry gradients."""

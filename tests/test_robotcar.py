@@ -93,6 +93,7 @@ def checkpoint(robotcar, tmp_path_factory):
     return next(run.rglob("last.ckpt"))
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_eval_ground_ground_all_against_all(robotcar, checkpoint, tmp_path):
     import eval as agp_eval
 
@@ -146,6 +147,7 @@ def test_eval_ground_ground_all_against_all(robotcar, checkpoint, tmp_path):
     np.testing.assert_allclose(again, npz["descriptor_none"], atol=1e-5)
 
 
+@pytest.mark.slow  # a minute or more on 2 cores: `make test-all` runs it
 def test_eval_ground_ground_chosen_drives(robotcar, checkpoint, tmp_path, capsys):
     import eval as agp_eval
 
