@@ -64,6 +64,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from sparse_conv import timed  # benchmarks/, the script's folder: the same timing as sparse_conv.py
 
 try:
     import torch_scatter
@@ -493,11 +494,6 @@ def families(inputs: dict, device: torch.device) -> dict[str, Family]:
 
 
 # ----- measurement ----------------------------------------------------------------------------------------
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-
-
 def _step(fam: Family, fn: Callable[[dict], Tensor], backward: bool) -> list[Tensor]:
     outs = []
     for k in fam.cases:
@@ -532,21 +528,6 @@ def _max_diff(native: list[Tensor], other: list[Tensor]) -> float:
         if keep.any():
             worst = max(worst, float((x[keep] - y[keep]).abs().max()))
     return worst
-
-
-def timed(fns: dict[str, Callable[[], object]], repeat: int, device: torch.device) -> dict[str, dict]:
-    """Median and min wall time (ms) per function, repeats interleaved so load hits all alike."""
-    for fn in fns.values():
-        fn()
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeat):
-        for name, fn in fns.items():
-            sync(device)
-            t = time.perf_counter()
-            fn()
-            sync(device)
-            times[name].append((time.perf_counter() - t) * 1e3)
-    return {k: {"median_ms": statistics.median(v), "min_ms": min(v), "repeats": len(v)} for k, v in times.items()}
 
 
 def probe(fn: Callable[[], object]) -> str | None:
