@@ -280,6 +280,7 @@ def test_bf16_mixed_trains_and_validates_on_the_cpu(ag_tiny):
     _check_mixed_fit(module, steps, before)
 
 
+@pytest.mark.slow  # float16 convolution backward on the CPU is a slow fallback; bf16-mixed is the fast CPU test: `make test-all` runs it
 def test_16_mixed_trains_and_validates_on_the_cpu(ag_tiny):
     """Lightning turns ``precision='16-mixed'`` on the CPU into bf16-mixed; its plugin, given directly, runs
     float16 autocast and the gradient scaler on the CPU. At a scale of 1024 no step is skipped for inf/NaN

@@ -88,7 +88,8 @@ WRITER = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("delay", [0.0, 0.03, 0.11])
+@pytest.mark.parametrize("delay", [pytest.param(0.0, marks=pytest.mark.slow), 0.03,
+                                   pytest.param(0.11, marks=pytest.mark.slow)])  # 5 s each: one in the fast suite
 def test_a_save_killed_at_any_moment_leaves_a_whole_checkpoint(tmp_path, delay):
     path = tmp_path / "latest.ckpt"
     proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True,

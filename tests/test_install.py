@@ -80,7 +80,7 @@ def test_the_wheel_holds_the_commands_configs_and_type_marker(installed):
             "agplace/py.typed", "datasets_tools/py.typed"} <= names
     entry = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry).decode()
-    for script in ("agplace-train = agplace.commands.train:cli", "agplace-eval = agplace.commands.evaluate:cli",
+    for script in ("agplace-train = agplace.commands.launch:train", "agplace-eval = agplace.commands.launch:evaluate",
                    "agplace-data = datasets_tools.cli:cli"):
         assert script in text
 

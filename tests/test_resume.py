@@ -78,6 +78,7 @@ def _same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
     return sa.keys() == sb.keys() and all(torch.allclose(sa[k].float(), sb[k].float(), atol=1e-6) for k in sa)
 
 
+@pytest.mark.slow  # the demo config killed and resumed with loader workers (fast) checks the same through train.py: `make test-all` runs it
 def test_resume_at_an_epoch_boundary_equals_the_straight_run(ag_tiny, tmp_path):
     straight, losses = _fit(ag_tiny, tmp_path / "a", max_epochs=2)
     _, first = _fit(ag_tiny, tmp_path / "b", max_epochs=1)
@@ -137,6 +138,7 @@ def _train(ag_root: Path, run: Path, *extra: str):
                        *extra])
 
 
+@pytest.mark.slow  # the demo config killed and resumed with loader workers (fast) resumes with --ckpt_path last too: `make test-all` runs it
 def test_ckpt_path_last_resumes_the_runs_last_checkpoint(ag_tiny, tmp_path):
     run = tmp_path / "run"
     _train(ag_tiny, run, "--trainer.max_steps", "2")
@@ -200,6 +202,7 @@ def _killed_and_resumed_equals_straight(ag_root: Path, tmp_path: Path, workers: 
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
+@pytest.mark.slow  # the run with two loader workers (fast) is the harder case of the same: `make test-all` runs it
 def test_demo_config_killed_and_resumed_equals_straight(ag_tiny, tmp_path):
     _killed_and_resumed_equals_straight(ag_tiny, tmp_path, workers=0, epochs=2)
 

@@ -182,24 +182,41 @@ def _digest(root: Path) -> dict[str, str]:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+def _break(town: Path) -> None:
+    """No completion mark, a frame's image and another's scan gone, tiles of both pyramids and levels gone."""
+    (town / "synthtown.json").unlink()
+    seq = _sequences(town)[0]
+    for rel in (f"data_2d_raw/{seq}/image_00/data_rect/0000000003.png",
+                f"data_3d_raw/{seq}/velodyne_points/data/0000000004.bin"):
+        (town / rel).unlink()
+    column = next((town / "tiles/satellite/20").iterdir())  # one x of zoom 20, its z19 parents kept
+    shutil.rmtree(column)
+    shutil.rmtree(town / "tiles/roadmap/19")  # every road-map parent, its children kept
+    other = sorted((town / "tiles/satellite/20").iterdir())[-1]  # another x, and its parents' column:
+    shutil.rmtree(other)  # those parents are built from two children rendered again and two read back
+    shutil.rmtree(town / f"tiles/satellite/19/{int(other.name) // 2}")
+
+
+def test_resuming_a_broken_town_restores_its_bytes(synthtown_tiny: Path, synthtown_tiny_config, tmp_path: Path):
+    """A copy of the session's town (rendered by two processes), broken, is completed by one process to the
+    very same files."""
+    ref = _digest(synthtown_tiny)
+    again = tmp_path / "again"
+    shutil.copytree(synthtown_tiny, again)
+    _break(again)
+    assert _digest(again) != ref
+    generate(again, synthtown_tiny_config, progress=False, workers=1)
+    assert _digest(again) == ref and len(ref) > 500
+
+
+@pytest.mark.slow  # renders the whole tiny town again (10 s): `make test-all` runs it
 def test_same_seed_same_bytes_and_resume(synthtown_tiny: Path, synthtown_tiny_config, tmp_path: Path):
     """A second run (one process instead of two) gives identical files; so does resuming a broken run."""
     again = tmp_path / "again"
     generate(again, synthtown_tiny_config, progress=False, workers=1)
     ref = _digest(synthtown_tiny)
     assert _digest(again) == ref and len(ref) > 500
-    # break it: no completion mark, some frames and tiles gone -> a rerun restores the same bytes
-    (again / "synthtown.json").unlink()
-    seq = _sequences(again)[0]
-    for rel in (f"data_2d_raw/{seq}/image_00/data_rect/0000000003.png",
-                f"data_3d_raw/{seq}/velodyne_points/data/0000000004.bin"):
-        (again / rel).unlink()
-    column = next((again / "tiles/satellite/20").iterdir())  # one x of zoom 20, its z19 parents kept
-    shutil.rmtree(column)
-    shutil.rmtree(again / "tiles/roadmap/19")  # every road-map parent, its children kept
-    other = sorted((again / "tiles/satellite/20").iterdir())[-1]  # another x, and its parents' column:
-    shutil.rmtree(other)  # those parents are built from two children rendered again and two read back
-    shutil.rmtree(again / f"tiles/satellite/19/{int(other.name) // 2}")
+    _break(again)
     generate(again, synthtown_tiny_config, progress=False, workers=1)
     assert _digest(again) == ref
 

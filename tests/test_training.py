@@ -182,6 +182,50 @@ def _probe_loss(module: AGPlaceModule, dm: AGDataModule, n_queries: int = 24, n_
     return float(np.mean(losses))
 
 
+def _learn(ag_tiny: Path, epochs: int) -> dict:
+    """A seeded run of the demo recipe for ``epochs`` epochs on synthtown tiny: the probe loss before and
+    after, validation R@1/5/10 untrained and trained, chance and the geometric baseline on the validation
+    split, and the diagnostics' warnings (collapse onto a few tiles, ...)."""
+    from agplace.baselines.geometric import geometric_recall_frames
+    from agplace.diagnostics import TrainingDiagnostics
+    from agplace.evaluation import chance_recall
+
+    pl.seed_everything(0)
+    module, dm = _small_module(seed=0), _datamodule(ag_tiny)
+    before = _trainer().validate(module, dm, verbose=False)[0]
+    diag = TrainingDiagnostics()
+    trainer = _trainer(max_epochs=epochs, limit_val_batches=1.0, check_val_every_n_epoch=epochs, callbacks=[diag])
+    loss_before = _probe_loss(module, dm)
+    trainer.fit(module, dm)
+    after = {k: float(trainer.callback_metrics[f"val/R@{k}"]) for k in (1, 5, 10)}
+    loss_after = _probe_loss(module, dm)
+    val = dm.frames["val"]
+    val_xy = np.array([f.xy for f in val])
+    chance = chance_recall(val_xy, val_xy, (1, 5, 10), 25.0)
+    geo = geometric_recall_frames(val, val, dm.dataset.meta, ["both"], thresholds=(25.0,))["both"].results[25.0]
+    last_val = [h for h in diag.history if h.get("stage") == "val"][-1]
+    print(f"{epochs} epochs: probe loss {loss_before:.4f} -> {loss_after:.4f}; val R@1/5/10 untrained "
+          f"{before['val/R@1']:.1f}/{before['val/R@5']:.1f}/{before['val/R@10']:.1f} -> trained "
+          f"{after[1]:.1f}/{after[5]:.1f}/{after[10]:.1f}; chance {chance[1]:.1f}/{chance[5]:.1f}/{chance[10]:.1f}; "
+          f"geometric baseline (both) {geo.recall[1]:.1f}/{geo.recall[5]:.1f}/{geo.recall[10]:.1f}; "
+          f"distinct top-1 {last_val.get('distinct_top1')}, warnings {diag.warnings}")
+    return {"loss_before": loss_before, "loss_after": loss_after, "before": before, "after": after,
+            "chance": chance, "warnings": diag.warnings}
+
+
+def test_three_epochs_learn(ag_tiny):
+    """The fast suite's learning test: three epochs of the demo recipe halve the probe loss (5.44 -> 2.72
+    when written) and lift validation R@1 from the untrained model's 32.7 % (chance 32.3 %) to 61.5 %,
+    without collapse. The margins asserted are about half of those: the probe loss below 0.75 of its start,
+    R@1 at least 15 points above the untrained model and chance. test_short_run_learns (slow) trains six."""
+    r = _learn(ag_tiny, 3)
+    assert r["loss_after"] < 0.75 * r["loss_before"], r
+    assert r["after"][1] > r["before"]["val/R@1"] + 15.0, r
+    assert r["after"][1] > r["chance"][1] + 15.0, r
+    assert not r["warnings"], r["warnings"]
+
+
+@pytest.mark.slow  # a minute on 2 cores: `make test-all` runs it; test_three_epochs_learn is the fast one
 def test_short_run_learns(ag_tiny):
     """A seeded short run of the demo recipe on synthtown tiny lowers the training loss (fixed probe) and
     ends with a validation recall well above the untrained model's and chance's, without collapse.
@@ -195,32 +239,9 @@ def test_short_run_learns(ag_tiny):
     The camera keeps the perspective view here (the demo projects it onto the road plane): with the
     bird's-eye raster this run ended at val R@1/5/10 75.0 / 86.5 / 90.4: R@5 0.5 points under chance's
     87.0, less than one of the 52 queries."""
-    from agplace.baselines.geometric import geometric_recall_frames
-    from agplace.diagnostics import TrainingDiagnostics
-    from agplace.evaluation import chance_recall
-
-    pl.seed_everything(0)
-    module, dm = _small_module(seed=0), _datamodule(ag_tiny)
-    before = _trainer().validate(module, dm, verbose=False)[0]
-    diag = TrainingDiagnostics()
-    trainer = _trainer(max_epochs=EPOCHS_TO_LEARN, limit_val_batches=1.0, check_val_every_n_epoch=EPOCHS_TO_LEARN,
-                       callbacks=[diag])
-    loss_before = _probe_loss(module, dm)
-    trainer.fit(module, dm)
-    after = {k: float(trainer.callback_metrics[f"val/R@{k}"]) for k in (1, 5, 10)}
-    loss_after = _probe_loss(module, dm)
-    val = dm.frames["val"]
-    val_xy = np.array([f.xy for f in val])
-    chance = chance_recall(val_xy, val_xy, (1, 5, 10), 25.0)
-    geo = geometric_recall_frames(val, val, dm.dataset.meta, ["both"], thresholds=(25.0,))["both"].results[25.0]
-    last_val = [h for h in diag.history if h.get("stage") == "val"][-1]
-    print(f"probe loss {loss_before:.4f} -> {loss_after:.4f}; val R@1/5/10 untrained "
-          f"{before['val/R@1']:.1f}/{before['val/R@5']:.1f}/{before['val/R@10']:.1f} -> trained "
-          f"{after[1]:.1f}/{after[5]:.1f}/{after[10]:.1f}; chance {chance[1]:.1f}/{chance[5]:.1f}/{chance[10]:.1f}; "
-          f"geometric baseline (both) {geo.recall[1]:.1f}/{geo.recall[5]:.1f}/{geo.recall[10]:.1f}; "
-          f"distinct top-1 {last_val.get('distinct_top1')}, warnings {diag.warnings}")
-    assert loss_after < 0.8 * loss_before, (loss_before, loss_after)
-    assert after[1] > before["val/R@1"] + 10.0, (before, after)
-    assert after[1] > chance[1] + 20.0, (chance, after)
-    assert after[5] >= chance[5], (chance, after)
-    assert not diag.warnings, diag.warnings
+    r = _learn(ag_tiny, EPOCHS_TO_LEARN)
+    assert r["loss_after"] < 0.8 * r["loss_before"], r
+    assert r["after"][1] > r["before"]["val/R@1"] + 10.0, r
+    assert r["after"][1] > r["chance"][1] + 20.0, r
+    assert r["after"][5] >= r["chance"][5], r
+    assert not r["warnings"], r["warnings"]
