@@ -130,14 +130,17 @@ demo: setup
 	echo "evaluation $$(( $$(date +%s) - t0 ))" >> $(DEMO_TIMES)
 	@awk '{ t += $$2; printf "%s%s %d s", (NR > 1 ? ", " : "[demo] stage times: "), $$1, $$2 } END { printf " (make demo %d s, after set-up)\n", t }' $(DEMO_TIMES)
 
-# the lint first (pyproject's [tool.ruff]: a few seconds), then the tests
+# the lint first (pyproject's [tool.ruff]: a few seconds), then the tests in TEST_WORKERS processes
+# (pytest-xdist): most of the suite's time is single-threaded Python (imports, config parsing, data
+# loading), so two processes on two cores finish it in about 6.5 min where one takes 8.3
+TEST_WORKERS ?= 2
 test: setup
 	$(PY) -m ruff check
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS)
 
 test-all: setup
 	$(PY) -m ruff check
-	$(PY) -m pytest -m ''
+	$(PY) -m pytest -n $(TEST_WORKERS) -m ''
 
 clean-venv:
 	rm -rf $(VENV)
