@@ -28,7 +28,7 @@ import numpy as np
 import pytorch_lightning as pl
 import torch
 
-from .evaluation import chance_recall
+from .retrieval import chance_recall
 
 logger = logging.getLogger(__name__)
 
@@ -170,7 +170,7 @@ class TrainingDiagnostics(pl.Callback):
 
     Validation, from ``pl_module.last_eval``: ``diag/val_distinct_top1`` / ``diag/val_distinct_top1_frac``
     / ``diag/val_top1_max_share`` (:func:`distinct_top1`), ``diag/val_chance_R@K`` (the expected recall of a
-    random ranking, :func:`agplace.evaluation.chance_recall`, to read next to ``val/R@K``), and
+    random ranking, :func:`agplace.retrieval.chance_recall`, to read next to ``val/R@K``), and
     ``diag/val_ground_spread`` / ``_erank``, ``diag/val_aerial_spread`` / ``_erank`` (all validation
     queries / database tiles, in eval mode). These are computed in ``on_validation_end``, not
     ``on_validation_epoch_end``: in pytorch_lightning 2.x (checked in 2.6,

@@ -354,16 +354,7 @@ class AGPlaceLoss(nn.Module):
         ground, ground_2d, ground_3d, ground_xy = g.descriptor, g.emb_2d, g.emb_3d, batch.ground_xy
         positive, positive_xy, negatives, negatives_xy = batch.positive, batch.positive_xy, batch.negatives, \
             batch.negatives_xy
-        pool, pool_xy = batch.pool, batch.pool_xy
-        _check_matrix("positive", positive)
-        b, c = positive.shape
-        if negatives.dim() != 3 or negatives.shape[0] != b or negatives.shape[2] != c:
-            raise ValueError(f"negatives must have shape [{b}, K, {c}], got {list(negatives.shape)}")
-        k = negatives.shape[1]
-        if positive_xy.shape != (b, 2):
-            raise ValueError(f"positive_xy must have shape [{b}, 2], got {list(positive_xy.shape)}")
-        if negatives_xy.shape != (b, k, 2):
-            raise ValueError(f"negatives_xy must have shape [{b}, {k}, 2], got {list(negatives_xy.shape)}")
+        b, k, c = check_loss_batch(batch)
         aerial = torch.cat([positive.unsqueeze(1), negatives], 1).reshape(b * (k + 1), c)
         pos_xy = positive_xy.to(torch.float64).unsqueeze(1)
         aerial_xy = torch.cat([pos_xy, negatives_xy.to(pos_xy.device, torch.float64)], 1)
@@ -374,12 +365,7 @@ class AGPlaceLoss(nn.Module):
         out = {"loss": self.alpha * mvmm + triplet, "mvmm": mvmm, "triplet": triplet}
         out.update({f"mvmm_{key}": value for key, value in terms.items()})
         if self.contrastive is not None:
-            if pool is None:
-                pool, pool_xy = negatives.reshape(b * k, c), negatives_xy.reshape(b * k, 2)
-            elif pool_xy is None or pool_xy.shape != (pool.shape[0], 2):
-                raise ValueError("pool_xy must give the [U, 2] positions of pool's U descriptors")
-            cand = torch.cat([positive, pool])
-            cand_xy = torch.cat([positive_xy.to(torch.float64), pool_xy.to(positive_xy.device, torch.float64)])
+            cand, cand_xy = contrastive_candidates(positive, positive_xy, *batch_pool(batch))
             nce = self.contrastive(ground, ground_xy, cand, cand_xy)
             out["contrastive"] = nce
             out["loss"] = out["loss"] + self.beta * nce
@@ -392,16 +378,40 @@ class AGPlaceLoss(nn.Module):
         return out
 
 
-def _check_negatives(batch: LossBatch) -> tuple[int, int, int]:
-    """(B, K, C) of a batch whose positives are [B, C] and negatives [B, K, C] with [B, K, 2] positions."""
+def check_loss_batch(batch: LossBatch) -> tuple[int, int, int]:
+    """(B, K, C) of a batch whose positives are [B, C] at [B, 2] positions and whose negatives are
+    [B, K, C] at [B, K, 2]; ValueError naming the field otherwise."""
     _check_matrix("positive", batch.positive)
     b, c = batch.positive.shape
     if batch.negatives.dim() != 3 or batch.negatives.shape[0] != b or batch.negatives.shape[2] != c:
         raise ValueError(f"negatives must have shape [{b}, K, {c}], got {list(batch.negatives.shape)}")
     k = batch.negatives.shape[1]
+    if batch.positive_xy.shape != (b, 2):
+        raise ValueError(f"positive_xy must have shape [{b}, 2], got {list(batch.positive_xy.shape)}")
     if batch.negatives_xy.shape != (b, k, 2):
         raise ValueError(f"negatives_xy must have shape [{b}, {k}, 2], got {list(batch.negatives_xy.shape)}")
     return b, k, c
+
+
+def batch_pool(batch: LossBatch) -> tuple[Tensor, Tensor]:
+    """The in-batch contrastive candidates besides the positives: ``batch.pool`` [U, C] at ``pool_xy``
+    [U, 2], by default the negatives flattened ([B * K, C] at [B * K, 2])."""
+    if batch.pool is None:
+        b, k, c = batch.negatives.shape
+        return batch.negatives.reshape(b * k, c), batch.negatives_xy.reshape(b * k, 2)
+    if batch.pool_xy is None or batch.pool_xy.shape != (batch.pool.shape[0], 2):
+        raise ValueError("pool_xy must give the [U, 2] positions of pool's U descriptors")
+    return batch.pool, batch.pool_xy
+
+
+def contrastive_candidates(positive: Tensor, positive_xy: Tensor, pool: Tensor,
+                           pool_xy: Tensor) -> tuple[Tensor, Tensor]:
+    """The candidates of an in-batch contrastive term: the B positives first (row i is query i's, as
+    :class:`InfoNCELoss` reads them), then the pool: ([B + U, C], [B + U, 2] float64 positions). Every loss
+    places a positive at its tile's centre (``LossBatch.positive_xy``), not at its query's position: the two
+    differ when training cuts the positive off the query's centre (``data.train_offset``)."""
+    xy = positive_xy.to(torch.float64)
+    return torch.cat([positive, pool]), torch.cat([xy, pool_xy.to(xy.device, torch.float64)])
 
 
 class PlainTripletLoss(nn.Module):
@@ -414,7 +424,7 @@ class PlainTripletLoss(nn.Module):
         self.triplet = triplet if triplet is not None else TripletLoss()
 
     def forward(self, batch: LossBatch) -> dict[str, Tensor]:
-        _check_negatives(batch)
+        check_loss_batch(batch)
         triplet = self.triplet(batch.ground.descriptor, batch.positive, batch.negatives)
         return {"loss": triplet, "triplet": triplet}
 
@@ -429,14 +439,7 @@ class Sample4GeoLoss(nn.Module):
         self.contrastive = contrastive if contrastive is not None else InfoNCELoss()
 
     def forward(self, batch: LossBatch) -> dict[str, Tensor]:
-        b, k, c = _check_negatives(batch)
-        pool, pool_xy = batch.pool, batch.pool_xy
-        if pool is None:
-            pool, pool_xy = batch.negatives.reshape(b * k, c), batch.negatives_xy.reshape(b * k, 2)
-        elif pool_xy is None or pool_xy.shape != (pool.shape[0], 2):
-            raise ValueError("pool_xy must give the [U, 2] positions of pool's U descriptors")
-        xy = batch.ground_xy.to(torch.float64)
-        cand = torch.cat([batch.positive, pool])
-        cand_xy = torch.cat([xy, pool_xy.to(xy.device, torch.float64)])
+        check_loss_batch(batch)
+        cand, cand_xy = contrastive_candidates(batch.positive, batch.positive_xy, *batch_pool(batch))
         nce = self.contrastive(batch.ground.descriptor, batch.ground_xy, cand, cand_xy)
         return {"loss": nce, "contrastive": nce}

@@ -1,7 +1,7 @@
 """Hard negatives from metric coordinates (CosPlace-style: thresholds are parameters).
 
 Nothing here is stored with a dataset (positives for evaluation are radius queries on the positions,
-:func:`agplace.evaluation.retrieval.positives`; a training query's positive is its own tile), and hard
+:func:`agplace.retrieval.index.positives`; a training query's positive is its own tile), and hard
 negatives come from a cache of descriptors of random aerial tiles, refreshed as training moves on, the
 way the official AGPlace code mines them (1000 random tiles, refreshed every 4000 queries, the 10 nearest in
 descriptor space among those farther than 25 m from the query).

@@ -21,17 +21,18 @@ import torch
 from pytorch_lightning.trainer.states import TrainerFn
 from torch import nn
 
+from .common.conditions import DROPS
 from .contract import GroundOutput, LossBatch, ground_inputs, reads_sensors
 from .data.candidate_tiles import CandidateTiles
 from .diagnostics import TrainingDiagnostics
-from .evaluation import recall_at_k
-from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
+from .losses import AGPlaceLoss, MVMMLoss, TripletLoss, contrastive_candidates
 from .mining import HardNegativeMining, Miner, MinerFactory, rank_seed
 from .models.ground import CONFIG_KEY as GROUND_KEY
-from .models.ground import DROPS, drop_image, drop_lidar
+from .models.ground import drop_image, drop_lidar
 from .precision import at_least_float32, autocast_off, float32_fields
 from .resume import KEY as RESUME_KEY
 from .resume import apply_rng_state, apply_training_state, training_state
+from .retrieval import recall_at_k
 from .sparse import voxelize
 from .sparse.voxelize import feature_width
 
@@ -366,19 +367,20 @@ class AGPlaceModule(pl.LightningModule):
         return dict(batch, image=images, points=points), lost_camera
 
     def _camera_only_term(self, camera: torch.Tensor, keep: torch.Tensor, xy: torch.Tensor, positive: torch.Tensor,
-                          pool: torch.Tensor, pool_xy: torch.Tensor) -> torch.Tensor | None:
-        """The contrastive term of the camera-only descriptors [B, C] of the queries ``keep`` [B] bool against
-        every positive [B, C] and the mined pool [U, C] (the kept queries' own positives first); None when no
-        query is kept. The descriptors are taken in float32 (agplace.precision)."""
+                          positive_xy: torch.Tensor, pool: torch.Tensor, pool_xy: torch.Tensor) -> torch.Tensor | None:
+        """The contrastive term of the camera-only descriptors [B, C] at ``xy`` [B, 2] of the queries ``keep``
+        [B] bool against every positive [B, C] at ``positive_xy`` and the mined pool [U, C] (the kept queries'
+        own positives first, :func:`agplace.losses.contrastive_candidates`); None when no query is kept. The
+        descriptors are taken in float32 (agplace.precision)."""
         camera, positive, pool = (at_least_float32(t) for t in (camera, positive, pool))
         keep = keep.to(camera.device)
         if not bool(keep.any()):
             return None
-        cand = torch.cat([positive[keep], positive[~keep], pool])
-        cand_xy = torch.cat([xy[keep], xy[~keep], pool_xy.to(xy.device, xy.dtype)])
+        cand, cand_xy = contrastive_candidates(torch.cat([positive[keep], positive[~keep]]),
+                                               torch.cat([positive_xy[keep], positive_xy[~keep]]), pool, pool_xy)
         return self.loss.contrastive(camera[keep], xy[keep], cand, cand_xy)
 
-    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+    def training_step(self, batch: dict, batch_idx: int) -> dict[str, torch.Tensor]:
         check_batch_device(batch, self.device, "training_step")
         camera_dropped = torch.zeros(len(batch["points"]), dtype=torch.bool, device=self.device)
         if self.hparams.sensor_dropout > 0:
@@ -414,8 +416,8 @@ class AGPlaceModule(pl.LightningModule):
                 raise TypeError(f"loss {type(self.loss).__name__} returned {type(out).__name__}; a loss returns "
                                 "{'loss': total, <term>: value, ...} (agplace.contract)")
             if camera_only is not None:
-                term = self._camera_only_term(camera_only.descriptor, ~camera_dropped, xy, positive, aerial[b:],
-                                              pool_xy)
+                term = self._camera_only_term(camera_only.descriptor, ~camera_dropped, xy, positive,
+                                              xy if pos_xy is None else pos_xy, aerial[b:], pool_xy)
                 if term is not None:
                     out["contrastive_camera"] = term
                     out["loss"] = out["loss"] + self.hparams.camera_only_weight * term

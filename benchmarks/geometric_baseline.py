@@ -34,7 +34,7 @@ from agplace.baselines.geometric import (
     tile_edges,
 )
 from agplace.data import load_ag_dataset
-from agplace.evaluation import chance_recall, recall_table_from_scores
+from agplace.retrieval import chance_recall, recall_table_from_scores
 
 
 def main() -> None:

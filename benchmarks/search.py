@@ -1,4 +1,4 @@
-"""Descriptor search speed at database scale (agplace.evaluation.DescriptorIndex): exact flat search against
+"""Descriptor search speed at database scale (agplace.retrieval.DescriptorIndex): exact flat search against
 IVF (and optionally HNSW) over N random unit descriptors, in one process. Writes JSON.
 
     OMP_NUM_THREADS=1 python benchmarks/search.py [--n 1000000] [--dim 256] [--queries 1000] [--single 200]
@@ -43,8 +43,8 @@ import numpy as np
 import torch
 from proc_memory import reset_high_water, status_kib
 
-from agplace.evaluation import DescriptorIndex
-from agplace.evaluation.retrieval import HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH, HNSW_M, faiss
+from agplace.retrieval import DescriptorIndex
+from agplace.retrieval.index import HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH, HNSW_M, faiss
 
 CHUNK = 100_000  # database rows generated at once
 
@@ -200,7 +200,7 @@ def main() -> None:
             db, "hnsw", "faiss", hnsw_m=args.hnsw_m, ef_construction=args.ef_construction, ef_search=args.ef_search),
             q, args.k, exact, flat)
     result = {
-        "what": "agplace.evaluation.DescriptorIndex on random unit descriptors, queries = noisy database rows",
+        "what": "agplace.retrieval.DescriptorIndex on random unit descriptors, queries = noisy database rows",
         "n": args.n, "dim": args.dim, "queries": args.queries, "k": args.k, "noise": args.noise, "seed": args.seed,
         "database_mib": round(db.nbytes / 2**20, 1), "data_s": round(data_s, 1),
         "threads": args.threads, "omp_num_threads_env": os.environ.get("OMP_NUM_THREADS"),

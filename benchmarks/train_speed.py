@@ -185,9 +185,9 @@ def fit_run(ag: Path, loading: str, cache_tiles: bool, steps: int, skip: int = 4
     (TileDataset.tiles in the training step, as before)."""
     import agplace.module as module_mod
     import train as train_script
-    from agplace.callbacks import state_digest
     from agplace.data.candidate_tiles import CandidateTiles
     from agplace.data.datasets import TileDataset
+    from agplace.digest import state_digest
 
     clock = _Clock(skip)
     pid = os.getpid()

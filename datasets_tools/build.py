@@ -10,7 +10,7 @@ sweeps accumulated into one cloud) are written first, into ``ground/<folder>/<se
 (:mod:`datasets_tools.derived`), resumably too. The split is the per-sequence ratio (``split="ratio"``)
 or one of the log's own named scene splits (``ReadResult.splits``, e.g. nuScenes' ``official``).
 
-Every tile records what it was made from (:mod:`datasets_tools.provenance`) and meta.json the build's
+Every tile records what it was made from (:mod:`agplace.common.provenance`) and meta.json the build's
 parameters and fingerprints. A rebuild into a folder that holds another build's dataset (other source,
 map types, zoom, size, scale, ``every``, frames, split or grid) is refused, unless ``force``, which rewrites
 the tiles that differ and removes the ones the new build does not list. Only what a build wrote is ever
@@ -39,6 +39,7 @@ import numpy as np
 import utm
 from tqdm import tqdm
 
+from agplace.common import provenance
 from agplace.common.files import OutputLock, atomic_write_bytes, atomic_write_text, clean_stale_temporaries
 from agplace.common.schema import (
     DERIVED_DIR,
@@ -51,10 +52,11 @@ from agplace.common.schema import (
     SCHEMA_VERSION,
     aerial_column,
 )
+from agplace.data.io import decode_image
 
-from . import __version__, provenance
+from . import __version__
 from . import derived as derived_files
-from .fetch import Failure, Fetcher, FetchPolicy, decode_image
+from .fetch import Failure, Fetcher, FetchPolicy
 from .frames import FrameRecord, ReadResult, SkippedFrame
 from .sources.base import TileSource
 from .tiles import metres_per_pixel

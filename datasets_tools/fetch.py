@@ -16,14 +16,14 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
-import numpy as np
 import requests
 from tqdm import tqdm
 
 from agplace.common.files import atomic_write_bytes
+from agplace.data.io import decode_image
 
-from .sources.base import FetchError, TileRequest, TileSource
+from .sources.base import FetchError, TileSource
+from .sources.crop_requests import TileRequest
 
 
 @dataclass(frozen=True)
@@ -44,18 +44,6 @@ class Failure:
     status: int | None
     error: str
     attempts: int
-
-
-def decode_image(data: bytes) -> np.ndarray | None:
-    """RGB uint8 [H, W, 3] of PNG/JPEG bytes, or None when empty, truncated or undecodable."""
-    if not data:
-        return None  # cv2.imdecode raises on an empty buffer
-    if data.startswith(b"\x89PNG") and not data.rstrip(b"\0").endswith(b"IEND\xaeB`\x82"):
-        return None
-    if data.startswith(b"\xff\xd8") and not data.rstrip(b"\0").endswith(b"\xff\xd9"):
-        return None
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 class RateLimiter:

@@ -11,15 +11,13 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import asdict, dataclass, field, fields
-from typing import TYPE_CHECKING
 
 import numpy as np
 import utm
 
 from agplace.common.schema import MANIFEST_COLUMNS
 
-if TYPE_CHECKING:
-    from .derived import DerivedFiles
+from .derived import DerivedFiles
 
 
 @dataclass(frozen=True, slots=True)

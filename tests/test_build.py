@@ -22,10 +22,11 @@ import mercantile
 import numpy as np
 import pytest
 
-from datasets_tools import provenance
+from agplace.common import provenance
+from agplace.data.io import decode_image
 from datasets_tools.build import BuildConfig, build, grid_points
 from datasets_tools.cli import main as cli_main
-from datasets_tools.fetch import Fetcher, FetchPolicy, RateLimiter, SourceUnreachable, decode_image
+from datasets_tools.fetch import Fetcher, FetchPolicy, RateLimiter, SourceUnreachable
 from datasets_tools.readers import read_frames
 from datasets_tools.sources import GoogleStaticSource, LocalSource, WMSSource, XYZSource
 from datasets_tools.tiles import crop_centered, local_tile_reader

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets_tools import provenance
+from agplace.common import provenance
 from datasets_tools.build import BuildConfig, BuildError, build
 from datasets_tools.cli import main as cli_main
 from datasets_tools.derived import MARKER, DerivedFiles

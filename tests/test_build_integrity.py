@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from agplace.common import provenance
 from agplace.common.files import LOCK_NAME, FolderLocked, OutputLock
-from datasets_tools import provenance
 from datasets_tools.build import BuildConfig, BuildError, build
 from datasets_tools.cli import main as cli_main
 from datasets_tools.fetch import FetchPolicy

@@ -57,14 +57,22 @@ def test_camera_only_term_is_infonce_over_the_kept_queries():
                               for n in (b, b, u))
     xy = torch.arange(b, dtype=torch.float64)[:, None] * torch.tensor([[100.0, 0.0]], dtype=torch.float64)
     pool_xy = torch.tensor([[0.0, 500.0], [0.0, 600.0], [50.0, 10.0]], dtype=torch.float64)
-    every = module._camera_only_term(camera, torch.ones(b, dtype=torch.bool), xy, positive, pool, pool_xy)
+    every = module._camera_only_term(camera, torch.ones(b, dtype=torch.bool), xy, positive, xy, pool, pool_xy)
     torch.testing.assert_close(every, module.loss.contrastive(camera, xy, torch.cat([positive, pool]),
                                                               torch.cat([xy, pool_xy])))
     keep = torch.tensor([True, False, True, True, False])
-    some = module._camera_only_term(camera, keep, xy, positive, pool, pool_xy)
+    some = module._camera_only_term(camera, keep, xy, positive, xy, pool, pool_xy)
     order = torch.tensor([0, 2, 3, 1, 4])  # the kept queries' positives first, then the others, then the pool
     torch.testing.assert_close(some, module.loss.contrastive(camera[keep], xy[keep],
                                                              torch.cat([positive[order], pool]),
                                                              torch.cat([xy[order], pool_xy])))
     assert not torch.isclose(some, every)
-    assert module._camera_only_term(camera, torch.zeros(b, dtype=torch.bool), xy, positive, pool, pool_xy) is None
+    # positives cut off their queries' centres (data.train_offset) sit at their tiles' centres, as in the loss
+    tile_xy = xy + torch.tensor([[80.0, 0.0]], dtype=torch.float64)  # 20 m from the next query: inside its band
+    moved = module._camera_only_term(camera, keep, xy, positive, tile_xy, pool, pool_xy)
+    torch.testing.assert_close(moved, module.loss.contrastive(camera[keep], xy[keep],
+                                                              torch.cat([positive[order], pool]),
+                                                              torch.cat([tile_xy[order], pool_xy])))
+    assert not torch.isclose(moved, some)
+    assert module._camera_only_term(camera, torch.zeros(b, dtype=torch.bool), xy, positive, xy, pool,
+                                    pool_xy) is None

@@ -12,10 +12,10 @@ import pytorch_lightning as pl
 import torch
 
 import agplace.module as module_mod
-from agplace.callbacks import state_digest
 from agplace.data import AGDataModule
 from agplace.data.candidate_tiles import CandidateTiles
 from agplace.data.datasets import TileDataset
+from agplace.digest import state_digest
 from agplace.losses import AGPlaceLoss, MVMMLoss, TripletLoss
 from agplace.mining import HardNegativeMining
 from agplace.models import (

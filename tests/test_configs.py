@@ -4,7 +4,7 @@ their own facts, eval.py's YAML reader of the data section sees what the CLI res
 is applied over another states only what it changes. Widths that disagree are refused when the model is
 built, naming the key to set. The paper configs start the ResNet-18s from ImageNet, the demo from random
 initialisation; the ImageNet file the paper configs' models read here is a stand-in in a temporary
-TORCH_HOME (tests/fixtures_weights.py), and downloads are refused."""
+TORCH_HOME (tests/helpers/fixtures_weights.py), and downloads are refused."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from unittest import mock
 import pytest
 import torch
 import yaml
-from fixtures_weights import refuse_download, write_imagenet_stand_in
+from helpers.fixtures_weights import refuse_download, write_imagenet_stand_in
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"

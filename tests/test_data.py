@@ -205,7 +205,8 @@ def test_datamodule_crops_to_the_tile_footprint(ag_tiny):
 
 
 def test_square_symmetries_move_cloud_and_tile_together():
-    from agplace.data.datasets import N_DIHEDRAL, dihedral_points, dihedral_tile
+    from agplace.common.conditions import N_DIHEDRAL
+    from agplace.data.datasets import dihedral_points, dihedral_tile
 
     # a tile 8 x 8 with one bright pixel north-north-east of the centre (row 1, column 5), and a
     # point at the matching place in a north-up frame (x east, y north; 1 px = 1 m, centre at 4, 4)
@@ -227,7 +228,8 @@ def test_square_symmetries_move_cloud_and_tile_together():
 def test_camera_image_is_mirrored_with_the_mirrors_only():
     """A quarter turn of the world about the vehicle changes only its heading (same image); a mirror in a
     vertical plane mirrors the image left-right: checked on a pinhole camera, then on dihedral_image."""
-    from agplace.data.datasets import N_DIHEDRAL, dihedral_image, dihedral_points
+    from agplace.common.conditions import N_DIHEDRAL
+    from agplace.data.datasets import dihedral_image, dihedral_points
 
     f, cx = 100.0, 50.0
 

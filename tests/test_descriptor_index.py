@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agplace.evaluation import DescriptorIndex, recall_table, recall_table_from_index, search
-from agplace.evaluation.retrieval import MISSING, ivf_nlist, ivf_nprobe
+from agplace.retrieval import DescriptorIndex, recall_table, recall_table_from_index, search
+from agplace.retrieval.index import MISSING, ivf_nlist, ivf_nprobe
 
 faiss = pytest.importorskip("faiss")
 

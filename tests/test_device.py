@@ -25,10 +25,10 @@ import torch.nn.functional as F
 from pytorch_lightning.plugins.precision import MixedPrecision
 from torch import nn
 
-from agplace.callbacks import state_digest
 from agplace.contract import GroundOutput
 from agplace.data import AGDataModule
 from agplace.device_audit import DeviceAudit
+from agplace.digest import state_digest
 from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss
 from agplace.mining import HardNegativeMiner, HardNegativeMining, rank_seed
 from agplace.models import (

@@ -1,6 +1,6 @@
 """The official nuScenes devkit (``nuscenes-devkit``) as the judge of the nuScenes reader.
 
-The fixture of :func:`fixtures_raw.write_nuscenes` must load in the devkit's ``NuScenes(version, dataroot)``;
+The fixture of :func:`helpers.fixtures_raw.write_nuscenes` must load in the devkit's ``NuScenes(version, dataroot)``;
 then the reader's frames must be the devkit's rows (sample, LIDAR_TOP keyframe, its ego pose, the camera
 keyframe), its lat/lon the devkit's ``scripts/export_poses.py`` conversion, its yaw the ego pose's
 (pyquaternion), its scene splits ``utils/splits.py``'s ``create_splits_scenes()`` and its accumulated LiDAR
@@ -21,7 +21,7 @@ import pytest
 
 pytest.importorskip("nuscenes")
 
-from fixtures_raw import NUSC_CAMERAS, NUSC_CHANNELS, NUSC_MAP_MASK_SIZE, NUSC_TABLES, write_nuscenes
+from helpers.fixtures_raw import NUSC_CAMERAS, NUSC_CHANNELS, NUSC_MAP_MASK_SIZE, NUSC_TABLES, write_nuscenes
 from nuscenes import NuScenes
 from nuscenes.utils.data_classes import LidarPointCloud
 from nuscenes.utils.splits import create_splits_scenes
@@ -135,7 +135,7 @@ def test_the_fixture_loads_in_the_devkit(raw, nusc):
         assert ann["category_name"] in ("vehicle.car", "human.pedestrian.adult")
         assert nusc.get("attribute", ann["attribute_tokens"][0])["name"] in ("vehicle.parked", "pedestrian.moving")
         # the box in the LIDAR_TOP frame: 10 m ahead of the ego, 0.9 m up; the sensor 1 m ahead, 2 m up, its x
-        # axis along the car's y (fixtures_raw.NUSC_LIDAR_CALIB)
+        # axis along the car's y (helpers.fixtures_raw.NUSC_LIDAR_CALIB)
         path, boxes, intrinsic = nusc.get_sample_data(sample["data"]["LIDAR_TOP"])
         assert os.path.isfile(path) and len(boxes) == 1 and intrinsic is None
         assert boxes[0].center == pytest.approx([0.0, -9.0, -1.1], abs=1e-9) and boxes[0].name == ann["category_name"]

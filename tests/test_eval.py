@@ -14,7 +14,7 @@ import pytest
 
 import eval as agp_eval
 from agplace.data import load_ag_dataset
-from agplace.evaluation import chance_recall, recall_result
+from agplace.retrieval import chance_recall, recall_result
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = str(ROOT / "configs/synthtown.yaml")

@@ -29,7 +29,7 @@ from agplace.baselines.geometric import (
     resolve_lidar_to_vehicle,
     score_matrix,
 )
-from agplace.evaluation import chance_recall, recall_table, recall_table_from_scores
+from agplace.retrieval import chance_recall, recall_table, recall_table_from_scores
 from datasets_tools.cli import main as dt_main
 from datasets_tools.verify import alignment
 

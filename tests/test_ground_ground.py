@@ -1,12 +1,12 @@
 """The ground-ground protocol's metric (agplace.evaluation.ground_ground, the paper's Table 3): AR@1 and
 AR@1% over (query drive, database drive) pairs, checked against a brute-force computation
-(tests/ground_ground_reference.py), and the request's checks."""
+(tests/helpers/ground_ground_reference.py), and the request's checks."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from ground_ground_reference import brute_force
+from helpers.ground_ground_reference import brute_force
 
 from agplace.evaluation import EvalError, EvalRequest
 from agplace.evaluation.ground_ground import chance_average, drive_pairs, ground_ground_recall

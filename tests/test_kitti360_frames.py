@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.kitti360_published import CAM_TO_POSE, VEHICLE_FROM_POSE, matrix, write_published_calibration
 
 from agplace.baselines.geometric import GeometricParams, Grid, kitti360_lidar_to_vehicle, rasterise
 from agplace.common.vehicle_frame import vehicle_from_pose
@@ -37,7 +38,6 @@ from datasets_tools.kitti360_format import (
     read_vehicle_from_pose,
 )
 from datasets_tools.synthtown.sensors import POSE_FROM_VEHICLE, Rig
-from tests.kitti360_published import CAM_TO_POSE, VEHICLE_FROM_POSE, matrix, write_published_calibration
 
 ROAD_Z = -0.95  # the road plane in the vehicle frame (the pose origin above the road)
 FLU = np.eye(4)

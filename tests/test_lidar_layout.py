@@ -13,8 +13,8 @@ from agplace.common.lidar import (
     values_per_point,
 )
 from agplace.data.io import SampleError, load_points
+from agplace.data.verify import VerifyReport, _check_lidar
 from datasets_tools.kitti360_format import read_velodyne
-from datasets_tools.verify import VerifyReport, _check_lidar
 
 
 def _verify_problems(path) -> list[str]:

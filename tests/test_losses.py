@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from agplace.contract import GroundOutput, LossBatch
-from agplace.losses import AGPlaceLoss, MVMMLoss, TripletLoss, pairwise_distances
+from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss, pairwise_distances
 
 
 def _bce_logit(d: float, y: int) -> float:
@@ -300,3 +300,32 @@ def test_agplace_loss_adds_contrastive_term_with_its_weight():
     expected = InfoNCELoss()(g, xy, torch.cat([pos, neg.reshape(-1, c)]), torch.cat([xy, neg_xy.reshape(-1, 2)]))
     assert full["contrastive"].item() == pytest.approx(expected.item(), rel=1e-6)
     assert full["loss"].item() == pytest.approx(plain["loss"].item() + 0.5 * expected.item(), rel=1e-6)
+
+
+def test_every_contrastive_loss_places_the_positives_at_their_tiles():
+    """One rule for the positives' positions: AGPlaceLoss's contrastive term and Sample4GeoLoss both read
+    ``positive_xy`` (the positive tile's centre), which differs from the query's position when training cuts
+    the tile off its centre. Moved 80 m, each positive lies 20 m from the next query, inside its band."""
+    from agplace.losses import Sample4GeoLoss, batch_pool, contrastive_candidates
+
+    gen = torch.Generator().manual_seed(4)
+    b, k, c = 3, 2, 8
+    norm = torch.nn.functional.normalize
+    g, pos = (norm(torch.randn(b, c, generator=gen), dim=1) for _ in range(2))
+    negs = norm(torch.randn(b, k, c, generator=gen), dim=2)
+    gxy = torch.tensor([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0]], dtype=torch.float64)
+    negs_xy = torch.stack([gxy + 300.0, gxy - 300.0], 1)
+    nce = InfoNCELoss()
+
+    def batch(pos_xy):
+        return LossBatch(GroundOutput(g), gxy, pos, negs, negs_xy, positive_xy=pos_xy)
+
+    for pos_xy in (gxy, gxy + torch.tensor([[80.0, 0.0]], dtype=torch.float64)):
+        cand, cand_xy = contrastive_candidates(pos, pos_xy, *batch_pool(batch(pos_xy)))
+        expected = nce(g, gxy, cand, cand_xy)
+        assert torch.equal(cand_xy[:b], pos_xy) and cand.shape == (b + b * k, c)
+        torch.testing.assert_close(Sample4GeoLoss(nce)(batch(pos_xy))["contrastive"], expected)
+        out = AGPlaceLoss(MVMMLoss(), TripletLoss(), contrastive=nce)(batch(pos_xy))
+        torch.testing.assert_close(out["contrastive"], expected)
+    moved = Sample4GeoLoss(nce)(batch(gxy + torch.tensor([[80.0, 0.0]], dtype=torch.float64)))["loss"]
+    assert not torch.isclose(moved, Sample4GeoLoss(nce)(batch(gxy))["loss"])

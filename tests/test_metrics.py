@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from agplace.evaluation import (
+from agplace.retrieval import (
     average_recall_over_pairs,
     recall_at_k,
     recall_at_one_percent,
@@ -272,7 +272,7 @@ def test_average_recall_nan_when_no_pair_counts():
 
 def test_chance_recall_hand_case_and_simulation():
     """Random-ranking recall: hand values (hypergeometric) and agreement with shuffled rankings."""
-    from agplace.evaluation import chance_recall
+    from agplace.retrieval import chance_recall
 
     db = np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0], [300.0, 0.0]])
     q = np.array([[1.0, 0.0], [50.0, 0.0], [1000.0, 0.0]])  # q0: 1 positive; q1: 0 (50 m); q2: none

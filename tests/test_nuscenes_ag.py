@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from fixtures_raw import (
+from helpers.fixtures_raw import (
     NUSC_CAM_COLOURS,
     NUSC_CAM_SIZE,
     NUSC_CAM_STRIPE,

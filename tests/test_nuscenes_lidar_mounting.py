@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from fixtures_raw import NUSC_KEY_POINTS, NUSC_LIDAR_CALIB, write_nuscenes
+from helpers.fixtures_raw import NUSC_KEY_POINTS, NUSC_LIDAR_CALIB, write_nuscenes
 
 from agplace.baselines.geometric import (
     GeometricParams,

@@ -12,7 +12,7 @@ from unittest import mock
 
 import pytest
 import torch
-from fixtures_weights import refuse_download, resnet18_state, write_imagenet_stand_in
+from helpers.fixtures_weights import refuse_download, resnet18_state, write_imagenet_stand_in
 from torchvision.models import ResNet18_Weights
 
 from agplace.models import (

@@ -10,7 +10,7 @@ from datetime import UTC, timedelta
 import numpy as np
 import pytest
 import utm
-from fixtures_raw import (
+from helpers.fixtures_raw import (
     KITTI_SEQ_OXTS,
     KITTI_SEQ_POSES,
     NUSC_MISSING,
@@ -333,7 +333,7 @@ def test_robotcar_errors(robotcar_raw, tmp_path):
 def test_robotcar_yaw_ned_to_enu_hand_values(tmp_path):
     """INS yaw is NED (0 north, clockwise); the manifest's is ENU (0 east, counter-clockwise), in
     [-pi, pi): north pi/2, east 0, south -pi/2, west -pi (the wrap), and the diagonals between."""
-    from fixtures_raw import _touch, _write_ins
+    from helpers.fixtures_raw import _touch, _write_ins
 
     ned = [0.0, math.pi / 2, math.pi, -math.pi / 2, math.pi / 4, 3 * math.pi / 4, -3 * math.pi / 4, -math.pi / 4,
            -math.pi, 2 * math.pi]

@@ -13,10 +13,11 @@ import cv2
 import numpy as np
 import pytest
 
+from agplace.data.io import decode_image
 from datasets_tools.build import BuildConfig, BuildError, build
 from datasets_tools.cli import _make_source, build_parser
 from datasets_tools.cli import main as cli_main
-from datasets_tools.fetch import FetchPolicy, decode_image
+from datasets_tools.fetch import FetchPolicy
 from datasets_tools.frames import SkippedFrame
 from datasets_tools.plan import plan_build
 from datasets_tools.readers import READERS, read_frames, reader_options, register_reader

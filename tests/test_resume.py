@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import pytorch_lightning as pl
 import torch
+from helpers.resume_probe import Killed, StepLosses
 from pytorch_lightning.callbacks import ModelCheckpoint
-from resume_probe import Killed, StepLosses
 
 from agplace.checkpoint_io import load_checkpoint
 from agplace.data import AGDataModule
@@ -169,7 +169,7 @@ def test_failed_setup_leaves_no_version_folder(tmp_path, capsys):
 
 # ------------------------------------------------------------------ the demo config, killed and resumed
 def _probe(**init) -> str:
-    return "--trainer.callbacks+=" + json.dumps({"class_path": "resume_probe.StepLosses", "init_args": init})
+    return "--trainer.callbacks+=" + json.dumps({"class_path": "helpers.resume_probe.StepLosses", "init_args": init})
 
 
 def _real(ag_root: Path, run: Path, workers: int, epochs: int, *extra: str):

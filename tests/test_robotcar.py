@@ -13,14 +13,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures_raw import (
+from helpers.fixtures_raw import (
     DRIVE_FRAMES,
     ROBOTCAR_DRIVES,
     drive_scene,
     write_robotcar_drives,
     write_tile_pyramid,
 )
-from ground_ground_reference import brute_force
+from helpers.ground_ground_reference import brute_force
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = str(REPO / "configs/synthtown.yaml")

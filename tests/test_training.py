@@ -15,9 +15,9 @@ import pytorch_lightning as pl
 import torch
 import yaml
 
-from agplace.callbacks import state_digest
 from agplace.contract import LossBatch
 from agplace.data import AGDataModule
+from agplace.digest import state_digest
 from agplace.losses import AGPlaceLoss, InfoNCELoss, MVMMLoss, TripletLoss
 from agplace.mining import HardNegativeMining
 from agplace.models import (
@@ -92,8 +92,8 @@ def test_ddp_two_cpu_processes_end_identical(ag_tiny, tmp_path):
 
     extra = tmp_path / "callbacks.yaml"
     extra.write_text(yaml.safe_dump({"trainer": {"callbacks": [
-        {"class_path": "agplace.callbacks.WeightDigest", "init_args": {"dirpath": str(tmp_path / "digests")}},
-        {"class_path": "ddp_probe.RankDraws", "init_args": {"dirpath": str(tmp_path / "draws")}}]}}))
+        {"class_path": "helpers.weight_digest.WeightDigest", "init_args": {"dirpath": str(tmp_path / "digests")}},
+        {"class_path": "helpers.ddp_probe.RankDraws", "init_args": {"dirpath": str(tmp_path / "draws")}}]}}))
     tests = str(Path(__file__).resolve().parent)
     res = _cli(["fit", "--config", "configs/synthtown.yaml", "--config", str(extra), "--data.root", str(ag_tiny),
                 *SMALL_CLI, "--trainer.accelerator", "cpu", "--trainer.strategy", "ddp", "--trainer.devices", "2",
@@ -188,7 +188,7 @@ def _learn(ag_tiny: Path, epochs: int) -> dict:
     split, and the diagnostics' warnings (collapse onto a few tiles, ...)."""
     from agplace.baselines.geometric import geometric_recall_frames
     from agplace.diagnostics import TrainingDiagnostics
-    from agplace.evaluation import chance_recall
+    from agplace.retrieval import chance_recall
 
     pl.seed_everything(0)
     module, dm = _small_module(seed=0), _datamodule(ag_tiny)

@@ -15,8 +15,9 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 import eval as agp_eval
+from agplace.common.conditions import TTA_SYMMETRIES
 from agplace.data.datasets import collate, dihedral_image, dihedral_points, dihedral_tile
-from agplace.evaluation.extract import TTA_SYMMETRIES, aerial_descriptors, fuse_aerial, ground_descriptors
+from agplace.evaluation.extract import aerial_descriptors, fuse_aerial, ground_descriptors
 from agplace.models import (
     AerialEncoder,
     AerialModel,

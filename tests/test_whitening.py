@@ -1,4 +1,4 @@
-"""Learned whitening (agplace.evaluation.whitening): a numpy reference by another route (Cholesky whitening
+"""Learned whitening (agplace.retrieval.whitening): a numpy reference by another route (Cholesky whitening
 and the PCA of all whitened descriptors, as in Radenovic et al.'s learned whitening), the whitened
 within-place covariance is the identity and the between-place covariance diagonal and decreasing on the
 fitted pairs, singular within-place covariances, blocks of test-time symmetries, the npz round trip, and
@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 import eval as agp_eval
-from agplace.evaluation import EvalError, EvalRequest, recall_result
-from agplace.evaluation.whitening import DEFAULT_SHRINKAGE, Whitening, fit_whitening
+from agplace.evaluation import EvalError, EvalRequest
+from agplace.retrieval import recall_result
+from agplace.retrieval.whitening import DEFAULT_SHRINKAGE, Whitening, fit_whitening
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = str(ROOT / "configs/synthtown.yaml")

@@ -51,7 +51,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from agplace.common.kitti360_calibration import read_lidar_to_vehicle
 from agplace.data.io import load_points, load_rgb
+from agplace.data.manifest import load_ag_dataset, load_grid
+from agplace.retrieval.metrics import recall_table_from_scores
 
 BOTH = "both"  # the fused label: mean of the per-type scores
 RASTER_MODES = ("occupancy", "density")
@@ -399,12 +402,10 @@ def kitti360_lidar_to_vehicle(source_root: Path | str | None) -> np.ndarray | No
     origin) of a raw log in the KITTI-360 layout (synthtown's too), read from its calibration: the
     mounting ``calib_cam_to_pose @ inv(calib_cam_to_velo)`` turned from the pose frame's axes (KITTI-360's:
     x forward, y right, z down) into the vehicle's
-    (:func:`datasets_tools.kitti360_format.read_lidar_to_vehicle`); None when its calibration files are
+    (:func:`agplace.common.kitti360_calibration.read_lidar_to_vehicle`); None when its calibration files are
     absent."""
     if not source_root:
         return None
-    from datasets_tools.kitti360_format import read_lidar_to_vehicle
-
     return read_lidar_to_vehicle(source_root)
 
 
@@ -535,8 +536,6 @@ def geometric_recall_frames(queries: Sequence, database: Sequence, meta: dict, m
     metres_per_pixel, size_px, maptypes, source_root). ``maptypes``: map types or ``both``; ``crop``: the
     footprint in tile pixels (the model's ``data.tile_crop``; None = the whole tile); ``lidar_to_vehicle``: see
     :func:`resolve_lidar_to_vehicle` (default: the source root's KITTI-360 calibration when present)."""
-    from agplace.evaluation.metrics import recall_table_from_scores
-
     grid = grid_for(meta, crop, params)
     to_pose, _ = resolve_lidar_to_vehicle(lidar_to_vehicle, meta.get("source_root"), queries)
     res = geometric_scores(queries, database, list(maptypes), list(meta["maptypes"]), grid, params, progress,
@@ -557,8 +556,6 @@ def geometric_recall(dataset_root: Path | str, split: str = "test", maptypes: Se
     protocol) or the dataset's grid (``grid``). ``val_ratio`` carves the validation split as training
     does; ``source_root``: the raw log when it has moved; the rest as :func:`geometric_recall_frames`.
     """
-    from agplace.data.manifest import load_ag_dataset, load_grid
-
     ds = load_ag_dataset(dataset_root, None, val_ratio, source_root)
     queries = ds.split(split)
     if not queries:

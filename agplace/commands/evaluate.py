@@ -48,7 +48,7 @@ time (agplace.evaluation.extract).
 ground descriptor with both sensors against its own tile's aerial descriptor, extracted as the queries
 are, ``--tta`` included) and evaluates with whitened descriptors: x -> normalise(P (x - m)), P the inverse
 square root of the within-place covariance of the pairs followed by the PCA of the between-place one
-(agplace.evaluation.whitening). One whitening per ``--maptype`` label, applied to the database and to
+(agplace.retrieval.whitening). One whitening per ``--maptype`` label, applied to the database and to
 every ``--drop`` row; ``--whiten-dims D`` keeps the D dimensions of largest between-place variance. The
 table's header line, metrics.json (``whitening``, each row's ``whitened``) and the default report folder
 (``<split>-<database>-whitened``) say so, and each label's fitted whitening is saved as
@@ -66,7 +66,7 @@ Config overrides (``--data.root DIR``, ``--data.eval_batch_size 64``, ``--data.n
 the loader workers have the training config's spelling only. They must leave the model the checkpoint
 was trained as.
 
-Writes into --out (default: reports/<checkpoint run>/<split>-<database> under the current folder):
+Writes into --out (default: reports/<run>-<checkpoint stem>/<split>-<database> under the current folder):
 metrics.json, per_query.csv, recall_curve.png, retrieval_examples.png, embedding.png (t-SNE or PCA of one drive's descriptors
 coloured by frame index, the paper's Figure 6), table.txt. The baseline alone writes the same but
 embedding.png (default: reports/geometric-<dataset>/<split>-<database>); next to a checkpoint it adds
@@ -82,9 +82,9 @@ from pathlib import Path
 
 from agplace import __version__
 from agplace.baselines.geometric import EDGE_MODES, RASTER_MODES, GeometricParams
+from agplace.common.conditions import DROPS, TTA_SYMMETRIES
 from agplace.common.files import disk_full
 from agplace.data import DatasetError, SampleError, error_line
-from agplace.evaluation.extract import DROPS, TTA_SYMMETRIES
 from agplace.evaluation.request import (
     BACKENDS,
     BASELINES,
@@ -96,9 +96,9 @@ from agplace.evaluation.request import (
     EvalError,
     EvalRequest,
 )
-from agplace.evaluation.retrieval import INDEXES
 from agplace.evaluation.run import evaluate
-from agplace.evaluation.whitening import DEFAULT_SHRINKAGE
+from agplace.retrieval.index import INDEXES
+from agplace.retrieval.whitening import DEFAULT_SHRINKAGE
 
 from .configs import ConfigNotFound, resolve_config
 

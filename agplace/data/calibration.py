@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from agplace.common.kitti360_calibration import read_lidar_to_vehicle
 from agplace.common.vehicle_frame import rotation_or_none
 
 from .manifest import DatasetError
@@ -15,8 +16,6 @@ def lidar_axes(source_root: Path | str | None) -> tuple | None:
     :class:`~agplace.data.transforms.PointTransform`'s ``to_vehicle``) from the KITTI-360 calibration of the
     source root; None when it has none (the sensor's axes are then taken as the vehicle's) or when the
     LiDAR is aligned with the vehicle to the file's precision (synthtown's)."""
-    from datasets_tools.kitti360_format import read_lidar_to_vehicle
-
     if not source_root:
         return None
     try:

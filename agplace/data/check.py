@@ -17,10 +17,12 @@ import logging
 import os
 from pathlib import Path
 
+from agplace import __version__
 from agplace.common.files import atomic_write_text
 from agplace.common.schema import GRID_FILE
 
-from .manifest import DatasetError
+from .manifest import DatasetError, load_ag_dataset, load_grid
+from .verify import verify
 
 log = logging.getLogger(__name__)
 CACHE_NAME = ".agplace-verified.json"
@@ -62,8 +64,6 @@ def _content(root: Path) -> str:
 def _named_files(root: Path, source_root: str | None) -> set[Path]:
     """Every file the dataset's tables name (frames' camera, LiDAR and tiles; the grid's tiles), which a
     passing check must have opened; empty when the tables do not load (the check then runs and says why)."""
-    from .manifest import load_ag_dataset, load_grid
-
     try:
         ds = load_ag_dataset(root, None, 0.0, source_root)
         grid = load_grid(ds) if ds.meta.get("grid") else []
@@ -74,8 +74,6 @@ def _named_files(root: Path, source_root: str | None) -> set[Path]:
 
 
 def _version() -> str:
-    from datasets_tools import __version__
-
     return f"{CACHE_VERSION}:{__version__}"
 
 
@@ -118,8 +116,6 @@ def check_dataset(root: Path | str, source_root: Path | str | None = None, progr
         DatasetError: one line: how many problems, the first one (it names the file, and the manifest line
             for a bad field), and the command that lists them all.
     """
-    from datasets_tools.verify import verify
-
     root = Path(root)
     src = str(source_root) if source_root else None
     if _cached_ok(root, src):

@@ -11,6 +11,7 @@ import math
 import torch
 from torch.utils.data import Dataset
 
+from agplace.common.conditions import N_DIHEDRAL
 from agplace.common.vehicle_frame import rotation_or_none
 
 from .ground_plane import GroundPlaneTransform
@@ -61,10 +62,6 @@ class GroundDataset(Dataset):
         axes = None if f.lidar_to_vehicle is None else rotation_or_none(f.lidar_to_vehicle)
         return {"image": self.image_tf(load_rgb(f.image, f.image_format), f.yaw),
                 "points": self.point_tf(pts, f.yaw, axes), "xy": torch.tensor(f.xy, dtype=torch.float64), "index": i}
-
-
-N_DIHEDRAL = 8
-"""The symmetries of a square: 4 quarter turns, each with or without an east-west mirror."""
 
 
 def dihedral_points(points: torch.Tensor, k: int) -> torch.Tensor:

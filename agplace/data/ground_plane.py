@@ -22,6 +22,8 @@ import cv2
 import numpy as np
 import torch
 
+from agplace.common.kitti360_calibration import read_calib_file, read_cam_to_pose, read_vehicle_from_pose
+
 from .manifest import DatasetError
 from .transforms import IMAGENET_MEAN, to_tensor
 
@@ -79,9 +81,7 @@ def kitti360_camera(source_root: Path | str, height: float, camera: str = "00") 
     ``calibration/perspective.txt`` (P_rect, S_rect: the rectified images' intrinsics and size) and
     ``calibration/calib_cam_to_pose.txt``. The rectifying rotation R_rect is applied to the mounting, and the
     pose frame's axes are read from image_00's mounting (KITTI-360's pose frame is x forward, y right, z
-    down; :func:`datasets_tools.kitti360_format.read_vehicle_from_pose`)."""
-    from datasets_tools.kitti360_format import read_calib_file, read_cam_to_pose, read_vehicle_from_pose
-
+    down; :func:`agplace.common.kitti360_calibration.read_vehicle_from_pose`)."""
     cal = Path(source_root) / "calibration"
     persp, to_pose = cal / "perspective.txt", cal / "calib_cam_to_pose.txt"
     for p in (persp, to_pose):

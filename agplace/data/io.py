@@ -35,6 +35,18 @@ class SampleError(ValueError):
     """A raw file that cannot be used; the message names the file."""
 
 
+def decode_image(data: bytes) -> np.ndarray | None:
+    """RGB uint8 [H, W, 3] of PNG/JPEG bytes, or None when empty, truncated or undecodable."""
+    if not data:
+        return None  # cv2.imdecode raises on an empty buffer
+    if data.startswith(b"\x89PNG") and not data.rstrip(b"\0").endswith(b"IEND\xaeB`\x82"):
+        return None
+    if data.startswith(b"\xff\xd8") and not data.rstrip(b"\0").endswith(b"\xff\xd9"):
+        return None
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
 def error_line(exc: BaseException) -> str:
     """One line for a user-facing error. An error raised in a DataLoader worker comes back with the
     worker's traceback in its message ("Caught SampleError in DataLoader worker process 0. Original

@@ -1,49 +1,9 @@
-"""Evaluation: retrieval (a faiss index built once and searched many times, with a torch fallback), recall
-metrics, and whole evaluations as a library call (:func:`evaluate` of an :class:`EvalRequest`, what
-eval.py runs)."""
+"""Evaluation, the layer above the model, the data module and retrieval: whole evaluations as a library
+call (:func:`evaluate` of an :class:`EvalRequest`, what ``agplace-eval`` runs), with checkpoint loading,
+descriptor extraction, the geometric baseline's rows, re-ranking and the report. The search and the
+metrics it uses are :mod:`agplace.retrieval`."""
 
-from .metrics import (
-    RecallResult,
-    RecallTable,
-    ThresholdRecall,
-    average_recall_over_pairs,
-    chance_recall,
-    recall_at_k,
-    recall_at_one_percent,
-    recall_result,
-    recall_table,
-    recall_table_from_index,
-    recall_table_from_scores,
-)
 from .request import EvalError, EvalRequest
-from .retrieval import DescriptorIndex, positives, search
+from .run import EvalResult, evaluate
 
-__all__ = [
-    "DescriptorIndex",
-    "EvalError",
-    "EvalRequest",
-    "EvalResult",
-    "RecallResult",
-    "RecallTable",
-    "ThresholdRecall",
-    "average_recall_over_pairs",
-    "chance_recall",
-    "evaluate",
-    "positives",
-    "recall_at_k",
-    "recall_at_one_percent",
-    "recall_result",
-    "recall_table",
-    "recall_table_from_index",
-    "recall_table_from_scores",
-    "search",
-]
-
-
-def __getattr__(name: str):
-    # the orchestration imports the model and data modules, which import this package: loaded on first use
-    if name in ("evaluate", "EvalResult"):
-        from . import run
-
-        return getattr(run, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__all__ = ["EvalError", "EvalRequest", "EvalResult", "evaluate"]

@@ -16,8 +16,8 @@ from agplace.baselines.geometric import (
     resolve_lidar_to_vehicle,
     shift_summary,
 )
+from agplace.retrieval.metrics import RecallTable, recall_table_from_scores
 
-from .metrics import RecallTable, recall_table_from_scores
 from .request import EvalError, EvalRequest
 from .rows import Protocol
 

@@ -1,8 +1,8 @@
 """Descriptor extraction for evaluation: ground queries (optionally with a failed sensor) and aerial tiles
 (one descriptor set per map type, fused afterwards), in dataset order, with progress bars.
 
-Test-time symmetries (``symmetries``, e.g. :data:`TTA_SYMMETRIES` ``["dihedral"]``): each north-up cloud
-and each tile is described once per symmetry of the square (:func:`agplace.data.datasets.dihedral_points`,
+Test-time symmetries (``symmetries``, e.g. ``TTA_SYMMETRIES["dihedral"]`` of
+:mod:`agplace.common.conditions`): each north-up cloud and each tile is described once per symmetry of the square (:func:`agplace.data.datasets.dihedral_points`,
 ``dihedral_tile`` and, for the query's image, ``dihedral_image``: the transforms ``data.augment_symmetry``
 trains with), and the unit
 descriptors are concatenated and divided by sqrt(n). The inner product of two such descriptors is the mean,
@@ -13,21 +13,15 @@ with the whole group, turning a query and its tile together leaves their score u
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
-from agplace.data.datasets import N_DIHEDRAL, dihedral_image, dihedral_points, dihedral_tile
-from agplace.models.ground import DROPS
-
-if TYPE_CHECKING:  # agplace.module imports agplace.evaluation
-    from agplace.module import AGPlaceModule
-
-TTA_SYMMETRIES = {"none": (0,), "dihedral": tuple(range(N_DIHEDRAL))}
-"""Test-time symmetry sets by name: none, or the 8 symmetries of the square."""
+from agplace.common.conditions import DROPS, N_DIHEDRAL
+from agplace.data.datasets import dihedral_image, dihedral_points, dihedral_tile
+from agplace.module import AGPlaceModule
 
 
 def _check_symmetries(symmetries: Sequence[int]) -> tuple[int, ...]:

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .metrics import RecallTable, _one_percent_k, chance_recall, recall_table
+from agplace.retrieval.metrics import RecallTable, _one_percent_k, chance_recall, recall_table
 
 
 def drive_pairs(available: Sequence[str], query_drives: Sequence[str] | None,
@@ -46,7 +46,7 @@ def drive_pairs(available: Sequence[str], query_drives: Sequence[str] | None,
 @dataclass
 class PairResult:
     """One (query drive, database drive) pair: ``query_index`` [n] and ``db_index`` [m] into the frames
-    described, and the pair's :class:`~agplace.evaluation.metrics.RecallTable` (its database indices are
+    described, and the pair's :class:`~agplace.retrieval.metrics.RecallTable` (its database indices are
     local: ``db_index[table.top1]`` is the frame)."""
 
     query_seq: str
@@ -109,7 +109,7 @@ def ground_ground_recall(query_desc, db_desc, query_xy, db_xy, query_seq, db_seq
 
 def chance_average(query_xy, db_xy, query_seq, db_seq, pairs, ks, thresholds) -> dict:
     """What a random ranking gets, averaged over the pairs as AR is: {threshold: {"AR@K": {k: %},
-    "AR@1%": %}} (hypergeometric expectation per pair, :func:`~agplace.evaluation.metrics.chance_recall`)."""
+    "AR@1%": %}} (hypergeometric expectation per pair, :func:`~agplace.retrieval.metrics.chance_recall`)."""
     qs, ds = np.asarray(query_seq).astype(str), np.asarray(db_seq).astype(str)
     out = {}
     for t in thresholds:

@@ -14,6 +14,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from torch.utils.data import DataLoader
+
+from agplace.data import TileDataset, collate
+from agplace.retrieval.index import DescriptorIndex
+from agplace.retrieval.metrics import recall_table_from_index
+
+from .extract import aerial_descriptors, fuse_aerial
 
 DIRECTION_SEED = 0
 
@@ -52,14 +59,6 @@ def offset_curve(module, dm, queries: list, ground: np.ndarray, sets: dict[str, 
     """{"offsets_m", "R@1": {label: [...]}, "skipped_m", ...}: per label of ``sets`` (label -> map types
     fused), R@1 at the largest threshold of ``ground`` [Nq, C] (the queries' descriptors) against their own
     tiles cut each offset off their positions. Offsets the stored tiles cannot hold are skipped and listed."""
-    from torch.utils.data import DataLoader
-
-    from agplace.data import TileDataset, collate
-
-    from .extract import aerial_descriptors, fuse_aerial
-    from .metrics import recall_table_from_index
-    from .retrieval import DescriptorIndex
-
     meta = dm.dataset.meta
     mpp, size, crop = float(meta["metres_per_pixel"]), int(meta["size_px"]), int(dm.tile_tf.crop)
     limit = max_offset_m(size, crop, mpp)

@@ -13,10 +13,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agplace.baselines.geometric import GeometricParams
-
-from .extract import DROPS, TTA_SYMMETRIES
-from .retrieval import INDEXES, check_index
-from .whitening import DEFAULT_SHRINKAGE
+from agplace.common.conditions import DROPS, TTA_SYMMETRIES
+from agplace.retrieval.index import INDEXES, check_index
+from agplace.retrieval.whitening import DEFAULT_SHRINKAGE
 
 SPLITS = ("test", "val", "train")
 DATABASES = ("frames", "grid")
@@ -65,7 +64,7 @@ class EvalRequest:
             ``reports_root / geometric-<dataset>/...`` for the baseline alone).
         reports_root: where default report folders go.
         device: auto (CUDA when present), cpu, cuda, cuda:1 ...
-        backend / index / nprobe / nlist: the descriptor search (:class:`agplace.evaluation.DescriptorIndex`).
+        backend / index / nprobe / nlist: the descriptor search (:class:`agplace.retrieval.DescriptorIndex`).
         examples: queries shown in retrieval_examples.png.
         embedding / embedding_seq: method and drive of embedding.png (default drive: the split's longest).
         progress: progress bars.
@@ -77,7 +76,7 @@ class EvalRequest:
             averaged over the (query drive, database drive) pairs of different drives).
         query_drives / db_drives: ground-ground only: the drives of the split whose frames are queries /
             databases (None: every drive of the split).
-        whiten: learned whitening (:mod:`agplace.evaluation.whitening`) fitted on the training split's
+        whiten: learned whitening (:mod:`agplace.retrieval.whitening`) fitted on the training split's
             matching pairs, one per map-type label, applied to the queries and the database.
         whiten_dims: keep this many whitened dimensions (None: all).
         whiten_shrinkage: the whitening's shrinkage (a fraction of the mean within-place eigenvalue).

@@ -20,6 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from agplace.baselines.geometric import GeometricParams, Grid, frame_rasters, ncc_surfaces, tile_edges
+from agplace.retrieval.metrics import recall_table_from_ranking
 
 from .report import RERANK_SUFFIX, RERANKED, SENSORS
 
@@ -111,8 +112,6 @@ def reranked_rows(proto, tables: dict, sets: dict, drops: Sequence[str], grid: G
     """(metrics rows, per-query CSV rows, {(label, drop): RecallTable}) of every model table ``tables``
     {(label, drop): RecallTable} re-ranked by the geometric check; the LiDAR-failing rows have nothing to
     check and are left out (said in ``log``)."""
-    from .metrics import recall_table_from_ranking
-
     if "lidar" in drops:
         log("note: re-ranking skips the LiDAR-failing rows: the geometric check matches the LiDAR scan")
     rasters = frame_rasters(proto.queries, grid, params, progress, desc="LiDAR rasters (re-rank)",

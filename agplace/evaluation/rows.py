@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .metrics import RecallTable, chance_recall
+from agplace.retrieval.metrics import RecallTable, chance_recall
 
 CURVE_K = 25
 """recall_curve.png shows K = 1..25 (or up to the database size)."""

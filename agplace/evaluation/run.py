@@ -27,13 +27,14 @@ from agplace.baselines.geometric import grid_for, maptype_sets
 from agplace.common.files import atomic_write_bytes, atomic_write_text
 from agplace.contract import ground_inputs
 from agplace.data import GroundDataset, TileDataset, collate
+from agplace.retrieval.index import DescriptorIndex
+from agplace.retrieval.metrics import average_recall_over_pairs, recall_table_from_index
 
 from . import ground_ground as gg
 from . import whiten_eval
 from .baseline import check_baseline_drops, geometric_rows, lidar_offset, table_rows
 from .extract import aerial_descriptors, fuse_aerial, ground_descriptors_by_drop
 from .loading import database_items, load_data, load_model, model_maptype_sets, split_queries
-from .metrics import average_recall_over_pairs, recall_table_from_index
 from .offsets import curve_line, offset_curve
 from .plots import embed_2d, embedding_plot, offset_curve_plot, recall_curve, retrieval_examples
 from .report import (
@@ -47,7 +48,6 @@ from .report import (
 )
 from .request import EvalError, EvalRequest
 from .rerank import centre_position_error, position_lines, rerank_search_m, reranked_rows
-from .retrieval import DescriptorIndex
 from .rows import Protocol
 
 CODE_ROOT = Path(__file__).resolve().parents[2]

@@ -13,16 +13,14 @@ whitening is applied block by block (:meth:`Whitening.transform`)."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from agplace.module import AGPlaceModule
+from agplace.retrieval.whitening import Whitening, fit_whitening
+
 from .extract import fuse_aerial
 from .request import EvalError
-from .whitening import Whitening, fit_whitening
-
-if TYPE_CHECKING:
-    from agplace.module import AGPlaceModule
 
 
 def fit_per_maptype(module: AGPlaceModule, ground: np.ndarray, aerial: dict[str, np.ndarray],

@@ -8,6 +8,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from agplace.common.files import atomic_write_text
+
 from .executor import InProcessExecutor, SubprocessExecutor
 from .plan import TABLE_IDS, PlanError
 from .report import load_report, render_markdown
@@ -87,8 +89,6 @@ def main(argv: list[str] | None = None, description: str = "", epilog: str = "",
         except (FileNotFoundError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-        from agplace.common.files import atomic_write_text
-
         atomic_write_text(args.out_md, render_markdown(rep))
         print(f"wrote {args.out_md} from {args.out_json}")
         return 0

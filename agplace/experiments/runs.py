@@ -200,7 +200,9 @@ class Run:
     def choose_checkpoint(self) -> tuple[Path, str, float | None]:
         """(checkpoint, how it was chosen, its validation score): the best-*.ckpt with the highest saved
         val/R@1 over every version folder, else the last checkpoint."""
-        from agplace.checkpoint_io import load_checkpoint
+        from agplace.checkpoint_io import (
+            load_checkpoint,  # torch: only a run that chooses a checkpoint needs it
+        )
 
         best: tuple[float, int, Path] | None = None
         for p in self.train_dir.rglob("best-*.ckpt"):

@@ -33,15 +33,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agplace.common.conditions import DROPS
 from agplace.common.files import atomic_write_text
-from datasets_tools.synthtown.presets import PRESETS
 
 from .cli import OneLineParser
 from .executor import Executor, InProcessExecutor, StepFailed, SubprocessExecutor, step_failure
 from .plan import Method, PlanError, Training
 from .runner import cpu_of, git_describe, town_identity
 from .runs import Budget, EvalResult, Run, RunStatus, cell_key, read_cells, read_json, spec_hash, write_json
-from .towns_report import DROPS, MAPTYPES, build_report, load_report, render_markdown, write_report
+from .towns_report import MAPTYPES, build_report, load_report, render_markdown, write_report
 
 REPO = Path(__file__).resolve().parents[2]
 THRESHOLD = 25.0
@@ -516,8 +516,9 @@ def parser(description: str = "", epilog: str = "") -> argparse.ArgumentParser:
     p = OneLineParser(prog="towns.py", description=description, epilog=epilog,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="town seeds (e.g. 11 12 13; required)")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="demo",
-                   help="synthtown preset (default: demo)")
+    p.add_argument("--preset", default="demo",
+                   help="synthtown preset (default: demo; `python -m datasets_tools synthtown --help` lists them: "
+                        "an unknown one stops the first step with that command's error)")
     p.add_argument("--config", action="append", default=None,
                    help="training config, repeatable (default: configs/synthtown.yaml)")
     p.add_argument("--train-seeds", nargs="+", type=int, default=[0], help="training seeds (default: 0)")

@@ -10,6 +10,7 @@ import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from agplace.common.conditions import DROPS
 from agplace.evaluation.report import RERANK_SUFFIX
 
 from .claims import mean_sd
@@ -18,7 +19,6 @@ from .report import KS, format_stat, write_json_and_markdown
 
 SCHEMA = 1
 MAPTYPES = ("satellite", "roadmap", "both")
-DROPS = ("none", "image", "lidar")
 FLOOR_LABEL = "geometric floor (LiDAR + heading)"
 RERANKED_LABEL = ", re-ranked"
 

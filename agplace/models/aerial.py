@@ -24,7 +24,6 @@ def _mean_fusion(per_type: list[Tensor]) -> Tensor:
 
 FUSIONS = {"mean": _mean_fusion}
 """How several map types' descriptors combine, by ``AerialModel(fuse=...)`` name (add a rule here)."""
-FUSE_MODES = tuple(FUSIONS)
 
 
 class AerialEncoder(nn.Module):

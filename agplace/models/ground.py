@@ -5,7 +5,7 @@ Either stage can be left out (``None``) for the paper's Table 4 ablation:
 
 - without stage 1 there is no e_fuse: stage 2 (built with ``fusion_dim=None``) decodes the last-level
   maps without injection, e_G = lambda' * (e'_2D + e'_3D), and ``emb_fuse`` is the mean of the two
-  modal embeddings (so the loss's fusion terms still see the best available joint vector);
+  modal embeddings (a joint vector beside the others, as with stage 1; no loss reads ``emb_fuse``);
 - without stage 2, e'_2D is GeM of the last image map and e'_3D the voxel backbone's GeM of its final map
   (each projected to the embedding width where it differs), and e_G = lambda_fuse * e_fuse.
 
@@ -36,11 +36,6 @@ from agplace.sparse import SparseTensor
 
 CONFIG_KEY = "model.ground.init_args"
 """Where a :class:`GroundModel`'s arguments sit in a train.py config; its wiring errors name keys under it."""
-
-
-DROPS = ("none", "image", "lidar")
-"""Sensor conditions by name: full sensors, the camera failed (:func:`drop_image`), the LiDAR failed
-(:func:`drop_lidar`)."""
 
 
 def drop_image(images: Tensor) -> Tensor:

@@ -10,7 +10,8 @@ call in a script that then runs ``datasets_tools.cli.main``).
 from __future__ import annotations
 
 from ..registry import Registry
-from .base import FetchError, TileRequest, TileSource
+from .base import FetchError, TileSource
+from .crop_requests import TileRequest
 from .google import GoogleStaticSource
 from .wms import WMSSource
 from .xyz import LocalSource, XYZSource

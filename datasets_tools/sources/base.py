@@ -20,29 +20,15 @@ import argparse
 import http.client
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
-from dataclasses import dataclass
 from datetime import UTC
 from pathlib import Path
-from typing import TYPE_CHECKING
 from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
 import requests
 import urllib3
 
-if TYPE_CHECKING:
-    from .crop_requests import CropRequests
-
-
-@dataclass(frozen=True)
-class TileRequest:
-    """One request. ``key`` is its identity for the cache: stable and free of secrets (no API key);
-    ``label`` is what logs, failures.csv and errors may show."""
-
-    key: str
-    label: str
-    url: str = ""
-    params: tuple[tuple[str, str], ...] = ()
+from .crop_requests import CropRequests, PerCropRequests, TileRequest
 
 
 class FetchError(Exception):
@@ -96,8 +82,6 @@ class TileSource(ABC):
         """The requests of the crops centred on ``(lat[i], lon[i])`` (arrays), deduplicated across crops:
         the keys :meth:`requests_for` gives crop by crop. This default asks it crop by crop; a source
         whose requests follow from array arithmetic overrides it."""
-        from .crop_requests import PerCropRequests
-
         return PerCropRequests.ask(lambda a, b: self.requests_for(a, b, maptype), lat, lon)
 
     @abstractmethod
@@ -115,7 +99,7 @@ class TileSource(ABC):
     def identity(self) -> dict:
         """What decides the imagery this source returns: :meth:`describe` without what does not (the
         User-Agent, the API key's origin), and without the port of a server on this machine (``serve-tiles
-        --port 0`` picks a new one each time). Part of every tile's fingerprint (datasets_tools.provenance)."""
+        --port 0`` picks a new one each time). Part of every tile's fingerprint (agplace.common.provenance)."""
         out = {k: v for k, v in self.describe().items() if k not in ("user_agent", "api_key")}
         for k in ("url", "endpoint"):
             if isinstance(out.get(k), str):

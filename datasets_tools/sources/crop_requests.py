@@ -11,11 +11,22 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Collection, Iterator
+from dataclasses import dataclass
 
 import mercantile
 import numpy as np
 
-from .base import TileRequest
+
+@dataclass(frozen=True)
+class TileRequest:
+    """One request. ``key`` is its identity for the cache: stable and free of secrets (no API key);
+    ``label`` is what logs, failures.csv and errors may show."""
+
+    key: str
+    label: str
+    url: str = ""
+    params: tuple[tuple[str, str], ...] = ()
+
 
 # tile indices (tx, ty) packed into one int64, ty major: sorted ids are row-major (north to south, west to
 # east); tx is offset so that a crop hanging over the antimeridian (tx = -1 or 2**zoom) still packs

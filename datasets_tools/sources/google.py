@@ -15,7 +15,8 @@ import cv2
 import numpy as np
 import requests
 
-from .base import TileRequest, TileSource, check_http_url, http_get
+from .base import TileSource, check_http_url, http_get
+from .crop_requests import TileRequest
 
 DEFAULT_ENDPOINT = "https://maps.googleapis.com/maps/api/staticmap"
 KEY_ENV = "GOOGLE_MAPS_API_KEY"

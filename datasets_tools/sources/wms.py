@@ -12,7 +12,8 @@ import numpy as np
 import requests
 
 from ..tiles import TILE_SIZE
-from .base import TileRequest, TileSource, add_attribution, add_user_agent, check_http_url, http_get
+from .base import TileSource, add_attribution, add_user_agent, check_http_url, http_get
+from .crop_requests import TileRequest
 
 
 class WMSSource(TileSource):

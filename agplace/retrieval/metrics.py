@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .retrieval import DescriptorIndex, as_float32, as_numpy, as_xy, check_index, positives, search
+from .index import DescriptorIndex, as_float32, as_numpy, as_xy, check_index, positives, search
 
 
 @dataclass

@@ -1,25 +1,13 @@
-"""Training callbacks beyond Lightning's own."""
+"""A callback for DDP tests: each rank's weight digest when training ends."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
 import pytorch_lightning as pl
-import torch
 
-
-def state_digest(module: torch.nn.Module, buffers: bool = True) -> str:
-    """SHA-256 over every parameter (and buffer, unless ``buffers=False``): name, dtype, shape, bytes."""
-    h = hashlib.sha256()
-    tensors = module.state_dict() if buffers else dict(module.named_parameters())
-    for name, t in sorted(tensors.items()):
-        t = t.detach().cpu().contiguous()
-        h.update(name.encode())
-        h.update(str((t.dtype, tuple(t.shape))).encode())
-        h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
-    return h.hexdigest()
+from agplace.digest import state_digest
 
 
 class WeightDigest(pl.Callback):
