@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import dataclass
+from typing import TypedDict
 
 from torch import Tensor, nn
 
@@ -32,6 +33,29 @@ GROUND_INPUTS = ("images", "voxels", "points")
 
 LIDAR_INPUTS = ("voxels", "points")
 """The inputs that come from the LiDAR (a failed LiDAR empties both); ``images`` is the camera's."""
+
+
+class Batch(TypedDict, total=False):
+    """What the data module's loaders give the training module (``agplace.data.collate``), one spelling of
+    every key; a dataset item has the same keys without the batch dimension (``points`` one cloud).
+
+    Keys:
+        images: [B, 3, H, W] float32 camera images, ImageNet-normalised (ground datasets).
+        points: B clouds [N_i, >=3] float32 (x, y, z[, intensity ...]) in the loader's frame; the module
+            voxelises them on its device (ground datasets).
+        xy: [B, 2] float64 metric positions (UTM east, north, the dataset's zone offsets applied).
+        index: [B] int64 rows of the split the items come from.
+        tiles: {maptype: [B, 3, h, w]} aerial tiles (training pairs and tile datasets).
+        offset: [B, 2] float64 metres from each query to its positive tile's centre, when training cuts the
+            tile off the query's centre (``data.train_offset``).
+    """
+
+    images: Tensor
+    points: list[Tensor]
+    xy: Tensor
+    index: Tensor
+    tiles: dict[str, Tensor]
+    offset: Tensor
 
 
 def reads_sensors(inputs: tuple[str, ...] | list[str]) -> dict[str, bool]:

@@ -22,7 +22,7 @@ from pytorch_lightning.trainer.states import TrainerFn
 from torch import nn
 
 from .common.conditions import DROPS
-from .contract import GroundOutput, LossBatch, ground_inputs, reads_sensors
+from .contract import Batch, GroundOutput, LossBatch, ground_inputs, reads_sensors
 from .data.candidate_tiles import CandidateTiles
 from .diagnostics import TrainingDiagnostics
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss, contrastive_candidates
@@ -56,7 +56,7 @@ def _batch_tensors(value, name: str):
             yield from _batch_tensors(v, f"{name}[{i}]")
 
 
-def check_batch_device(batch: dict, device: torch.device, where: str) -> None:
+def check_batch_device(batch: Batch, device: torch.device, where: str) -> None:
     """Refuse a batch that is not on the module's ``device``, naming the first tensor that is elsewhere.
 
     Every tensor of the batch must be on ``device``, except the clouds (``batch['points']``), which may also
@@ -243,8 +243,8 @@ class AGPlaceModule(pl.LightningModule):
                                 f"{type(o).__name__}, not a GroundOutput (agplace.contract)")
         return outs
 
-    def ground_descriptors(self, batch: dict) -> GroundOutput:
-        return self.describe_ground(batch["image"], batch["points"])
+    def ground_descriptors(self, batch: Batch) -> GroundOutput:
+        return self.describe_ground(batch["images"], batch["points"])
 
     def _train_tiles(self, indices: torch.Tensor) -> dict[str, torch.Tensor]:
         """Tiles of training frames ``indices`` [N] as {maptype: [N, 3, h, w]} on the model's device: during
@@ -349,7 +349,7 @@ class AGPlaceModule(pl.LightningModule):
             apply_rng_state(self, self._resumed_state)
 
     # ------------------------------------------------------------------------------------------ training
-    def _drop_sensors(self, batch: dict) -> tuple[dict, torch.Tensor]:
+    def _drop_sensors(self, batch: Batch) -> tuple[Batch, torch.Tensor]:
         """The batch with, per query and with probability ``sensor_dropout``, the camera zeroed or the cloud
         emptied (half and half), and which queries lost their camera [B] bool on the module's device; draws
         from the module's own seeded generator, on the CPU (the same draws whatever the device)."""
@@ -359,12 +359,12 @@ class AGPlaceModule(pl.LightningModule):
         camera = torch.rand(b, generator=self._sensor_gen) < 0.5
         if not bool(drop.any()):
             return batch, torch.zeros(b, dtype=torch.bool, device=self.device)
-        images = batch["image"].clone()
+        images = batch["images"].clone()
         lost_camera = (drop & camera).to(images.device)
         images[lost_camera] = 0.0
         points = [pts[:0] if bool(d and not c) else pts for pts, d, c in zip(batch["points"], drop.tolist(),
                                                                              camera.tolist())]
-        return dict(batch, image=images, points=points), lost_camera
+        return dict(batch, images=images, points=points), lost_camera
 
     def _camera_only_term(self, camera: torch.Tensor, keep: torch.Tensor, xy: torch.Tensor, positive: torch.Tensor,
                           positive_xy: torch.Tensor, pool: torch.Tensor, pool_xy: torch.Tensor) -> torch.Tensor | None:
@@ -380,14 +380,14 @@ class AGPlaceModule(pl.LightningModule):
                                                torch.cat([positive_xy[keep], positive_xy[~keep]]), pool, pool_xy)
         return self.loss.contrastive(camera[keep], xy[keep], cand, cand_xy)
 
-    def training_step(self, batch: dict, batch_idx: int) -> dict[str, torch.Tensor]:
+    def training_step(self, batch: Batch, batch_idx: int) -> dict[str, torch.Tensor]:
         check_batch_device(batch, self.device, "training_step")
         camera_dropped = torch.zeros(len(batch["points"]), dtype=torch.bool, device=self.device)
         if self.hparams.sensor_dropout > 0:
             batch, camera_dropped = self._drop_sensors(batch)
         camera_only = None
         if self.hparams.camera_only_weight:
-            g, camera_only = self.ground.forward_with_camera_only(batch["image"], self.voxelize(batch["points"]))
+            g, camera_only = self.ground.forward_with_camera_only(batch["images"], self.voxelize(batch["points"]))
         else:
             g = self.ground_descriptors(batch)
         xy = batch["xy"].to(torch.float64)
@@ -434,7 +434,7 @@ class AGPlaceModule(pl.LightningModule):
 
     # ------------------------------------------------------------------------------------------ validation
     # dataloader 0: ground queries of the split; dataloader 1: the aerial tiles of the same split's frames
-    def _eval_step(self, batch: dict, dataloader_idx: int, where: str = "validation_step") -> None:
+    def _eval_step(self, batch: Batch, dataloader_idx: int, where: str = "validation_step") -> None:
         check_batch_device(batch, self.device, where)
         if dataloader_idx == 0:
             desc = self.ground_descriptors(batch).descriptor
@@ -474,7 +474,7 @@ class AGPlaceModule(pl.LightningModule):
     def on_validation_epoch_start(self) -> None:
         self._val = {0: [], 1: []}
 
-    def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+    def validation_step(self, batch: Batch, batch_idx: int, dataloader_idx: int = 0) -> None:
         self._eval_step(batch, dataloader_idx)
 
     def on_validation_epoch_end(self) -> None:
@@ -483,7 +483,7 @@ class AGPlaceModule(pl.LightningModule):
     def on_test_epoch_start(self) -> None:
         self._val = {0: [], 1: []}
 
-    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+    def test_step(self, batch: Batch, batch_idx: int, dataloader_idx: int = 0) -> None:
         self._eval_step(batch, dataloader_idx, "test_step")
 
     def on_test_epoch_end(self) -> None:

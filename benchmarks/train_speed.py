@@ -94,7 +94,7 @@ def measure(ag: Path, name: str, cfg: dict, steps: int, device: torch.device) ->
     aerial = AerialModel({m: AerialEncoder() for m in dm.maptypes}).to(device)
     loss_fn = AGPlaceLoss(MVMMLoss(), TripletLoss())
     opt = torch.optim.Adam(list(ground.parameters()) + list(aerial.parameters()), lr=1e-5)
-    images = batch["image"].to(device)
+    images = batch["images"].to(device)
     tiles = {m: t.to(device) for m, t in batch["tiles"].items()}
     neg_tiles = {m: t.to(device) for m, t in negs.items()}
     xy = batch["xy"].to(device)

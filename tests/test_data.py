@@ -86,7 +86,7 @@ def test_datamodule_batches(ag_tiny, tmp_path):
                       eval_batch_size=8, num_workers=0)
     dm.setup("fit")
     b = next(iter(dm.train_dataloader()))
-    assert b["image"].shape == (4, 3, 64, 235) and b["image"].dtype == torch.float32
+    assert b["images"].shape == (4, 3, 64, 235) and b["images"].dtype == torch.float32
     assert len(b["points"]) == 4 and all(p.shape[1] == 4 and len(p) > 1000 for p in b["points"])
     assert set(b["tiles"]) == {"satellite", "roadmap"} and b["tiles"]["roadmap"].shape == (4, 3, 64, 64)
     assert b["xy"].dtype == torch.float64
@@ -282,5 +282,5 @@ def test_augmented_pairs_turn_cloud_tile_and_image_by_one_symmetry(ag_tiny):
         for m in plain["tiles"]:
             assert torch.equal(item["tiles"][m], dihedral_tile(plain["tiles"][m], k))
         assert torch.equal(item["points"], dihedral_points(plain["points"], k))
-        assert torch.equal(item["image"], dihedral_image(plain["image"], k))
+        assert torch.equal(item["images"], dihedral_image(plain["images"], k))
     assert {k >= 4 for k in seen} == {False, True}

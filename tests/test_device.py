@@ -229,7 +229,7 @@ class _ToyAerial(nn.Module):
 
 
 def _batch(device: str = "cpu") -> dict:
-    return {"image": torch.zeros(2, 3, 8, 8, device=device), "points": [torch.zeros(5, 4), torch.zeros(3, 4)],
+    return {"images": torch.zeros(2, 3, 8, 8, device=device), "points": [torch.zeros(5, 4), torch.zeros(3, 4)],
             "tiles": {"satellite": torch.zeros(2, 3, 8, 8, device=device)},
             "xy": torch.zeros(2, 2, dtype=torch.float64, device=device), "index": torch.arange(2, device=device)}
 
@@ -237,9 +237,9 @@ def _batch(device: str = "cpu") -> dict:
 def test_a_batch_on_another_device_than_the_module_fails_with_our_message():
     module = AGPlaceModule(_ToyGround(), _ToyAerial(), diagnostics=False)
     meta = _batch("meta")
-    with pytest.raises(RuntimeError, match=r"training_step: batch\['image'\] is on meta but the module is on cpu"):
+    with pytest.raises(RuntimeError, match=r"training_step: batch\['images'\] is on meta but the module is on cpu"):
         module.training_step(meta, 0)
-    with pytest.raises(RuntimeError, match=r"validation_step: batch\['image'\] is on meta"):
+    with pytest.raises(RuntimeError, match=r"validation_step: batch\['images'\] is on meta"):
         module.validation_step(meta, 0, 0)
     with pytest.raises(RuntimeError, match=r"batch\['tiles'\]\['satellite'\] is on meta"):
         module.validation_step(dict(_batch(), tiles={"satellite": meta["tiles"]["satellite"]}), 0, 1)

@@ -151,7 +151,7 @@ def test_drops_in_one_pass_equal_one_pass_per_drop(tiny_checkpoint, ag_tiny):
         lambda m, args, out: calls.append((tuple(args[0].shape), bool((args[0] == 0).all()))))
     joint = ground_descriptors_by_drop(module, loader, drops, progress=False, symmetries=(0, 3), bird_eye=True)
     hook.remove()
-    shapes = {(len(b["points"]), *b["image"].shape[1:]) for b in loader}
+    shapes = {(len(b["points"]), *b["images"].shape[1:]) for b in loader}
     assert sorted(c for c in calls if c[1]) == sorted((s, True) for s in shapes)
     assert len([c for c in calls if not c[1]]) == 2 * len(loader)  # the real camera, per batch and symmetry
     for d in drops:
@@ -159,15 +159,15 @@ def test_drops_in_one_pass_equal_one_pass_per_drop(tiny_checkpoint, ag_tiny):
         np.testing.assert_array_equal(joint[d], alone)
     assert not np.allclose(joint["none"], joint["image"]) and not np.allclose(joint["none"], joint["lidar"])
     batch = next(iter(loader))
-    one = module.describe_ground_drops(batch["image"], batch["points"], ("lidar",))
+    one = module.describe_ground_drops(batch["images"], batch["points"], ("lidar",))
     assert set(one) == {"lidar"}
-    torch.testing.assert_close(one["lidar"].descriptor, module.describe_ground(batch["image"], batch["points"],
+    torch.testing.assert_close(one["lidar"].descriptor, module.describe_ground(batch["images"], batch["points"],
                                                                                "lidar").descriptor, rtol=0, atol=0)
     with pytest.raises(ValueError, match="unknown drop"):
-        module.describe_ground_drops(batch["image"], batch["points"], ("camera",))
+        module.describe_ground_drops(batch["images"], batch["points"], ("camera",))
     module.train()
     with pytest.raises(RuntimeError, match="eval mode"):
-        module.describe_ground_drops(batch["image"], batch["points"], drops)
+        module.describe_ground_drops(batch["images"], batch["points"], drops)
 
 
 def _fails(capsys, argv) -> str:

@@ -126,15 +126,15 @@ def test_datamodule_bev_view(ag_tiny):
     dm.setup("fit")
     assert dm.image_tf.bird_eye
     item = GroundDataset(dm.frames["train"], dm.image_tf, dm.point_tf)[0]
-    assert item["image"].shape == (3, 32, 32)
-    assert (item["image"].abs() > 0.05).float().mean() > 0.1  # the road ahead is seen
+    assert item["images"].shape == (3, 32, 32)
+    assert (item["images"].abs() > 0.05).float().mean() > 0.1  # the road ahead is seen
     # the training pair turns the raster with its tiles
     torch.manual_seed(0)
     pairs = TrainPairDataset(dm.ground("train"), dm.train_tiles, augment=True)
-    ground = dm.ground("train")[0]["image"]
+    ground = dm.ground("train")[0]["images"]
     for _ in range(8):
         torch.manual_seed(_)
         k = int(torch.randint(8, ()))
         torch.manual_seed(_)
-        got = pairs[0]["image"]
+        got = pairs[0]["images"]
         assert torch.equal(got, dihedral_tile(ground, k))

@@ -337,10 +337,10 @@ def test_pdpr_steps_and_evaluation_pass_the_device_audit(ag_tiny):
     assert module.last_eval is not None
     dm.setup("test")
     batch = next(iter(dm.test_dataloader()[0]))  # the test queries, as the evaluation loads them
-    audit.on_device(module, batch["image"])
+    audit.on_device(module, batch["images"])
     with audit:
         module.eval()
-        module.describe_ground_drops(batch["image"], batch["points"], ("none", "image", "lidar"))
+        module.describe_ground_drops(batch["images"], batch["points"], ("none", "image", "lidar"))
     assert not audit.findings, "\n".join(map(str, audit.findings))
     assert audit.ops > 1000
 

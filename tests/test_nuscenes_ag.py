@@ -417,7 +417,7 @@ def test_build_nuscenes_ag_end_to_end(nusc, tmp_path):
     f = ds.frames[1]
     assert f.image == out / rows[1]["image"] and f.lidar == out / rows[1]["lidar"]
     sample = GroundDataset(ds.frames, ImageTransform(24), PointTransform(max_range=100.0))[1]
-    assert tuple(sample["image"].shape) == (3, 24, 258)
+    assert tuple(sample["images"].shape) == (3, 24, 258)
     pts = sample["points"].numpy()
     # keyframe + sweep in the keyframe's LiDAR frame (close ones out; LiDAR x {5, -3, 5, 2}, y {0, 4, 2, -5}),
     # then in the vehicle's axes by LIDAR_TOP's calibration: a quarter turn, the LiDAR's x is the car's left

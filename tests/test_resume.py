@@ -236,6 +236,6 @@ def test_keyed_training_items_are_the_same_in_any_process(ag_tiny):
     torch.manual_seed(123)
     want = collate([loader.dataset[key] for key in dm.train_order.order(0)[:6]])
     assert dm.train_order.passes == 1 and torch.equal(got["index"], want["index"])
-    assert torch.equal(got["image"], want["image"]) and all(torch.equal(got["tiles"][m], want["tiles"][m])
+    assert torch.equal(got["images"], want["images"]) and all(torch.equal(got["tiles"][m], want["tiles"][m])
                                                             for m in got["tiles"])
     assert all(torch.equal(p, q) for p, q in zip(got["points"], want["points"]))

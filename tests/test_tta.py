@@ -54,7 +54,7 @@ def queries(n: int = 4, turn: int = 0, bird_eye: bool = False) -> list[dict]:
         # keep points off voxel boundaries so that turned clouds voxelise exactly alike
         pts[:, :2] = torch.floor(pts[:, :2]) + 0.25 + 0.5 * torch.rand(300, 2, generator=gen)
         image = torch.randn(3, 32, 32 if bird_eye else 64, generator=gen)
-        out.append({"image": dihedral_image(image, turn, bird_eye), "points": dihedral_points(pts, turn),
+        out.append({"images": dihedral_image(image, turn, bird_eye), "points": dihedral_points(pts, turn),
                     "xy": torch.zeros(2, dtype=torch.float64), "index": i})
     return out
 

@@ -13,6 +13,7 @@ from torch.utils.data import Dataset
 
 from agplace.common.conditions import N_DIHEDRAL
 from agplace.common.vehicle_frame import rotation_or_none
+from agplace.contract import Batch
 
 from .ground_plane import GroundPlaneTransform
 from .io import SampleError, load_points, load_rgb
@@ -60,7 +61,7 @@ class GroundDataset(Dataset):
             raise SampleError(f"{f.lidar or f.image}: frame {f.seq}/{f.frame} has no yaw in the manifest, "
                               "and north_up needs the heading (set data.north_up false)")
         axes = None if f.lidar_to_vehicle is None else rotation_or_none(f.lidar_to_vehicle)
-        return {"image": self.image_tf(load_rgb(f.image, f.image_format), f.yaw),
+        return {"images": self.image_tf(load_rgb(f.image, f.image_format), f.yaw),
                 "points": self.point_tf(pts, f.yaw, axes), "xy": torch.tensor(f.xy, dtype=torch.float64), "index": i}
 
 
@@ -212,18 +213,19 @@ class TrainPairDataset(Dataset):
             item["tiles"] = self.tiles.tiles(i, symmetry=k)
         if k:
             item["points"] = dihedral_points(item["points"], k)
-            item["image"] = dihedral_image(item["image"], k, self.ground.image_tf.bird_eye)
+            item["images"] = dihedral_image(item["images"], k, self.ground.image_tf.bird_eye)
         return item
 
 
-def collate(batch: list[dict]) -> dict:
-    """Stack images, tiles and positions; clouds stay a list (voxelised on the model's device)."""
-    out: dict = {"xy": torch.stack([b["xy"] for b in batch]), "index": torch.tensor([b["index"] for b in batch])}
-    if "image" in batch[0]:
-        shapes = {tuple(b["image"].shape) for b in batch}
+def collate(batch: list[dict]) -> Batch:
+    """Stack images, tiles and positions into a :class:`agplace.contract.Batch`; clouds stay a list
+    (voxelised on the model's device)."""
+    out: Batch = {"xy": torch.stack([b["xy"] for b in batch]), "index": torch.tensor([b["index"] for b in batch])}
+    if "images" in batch[0]:
+        shapes = {tuple(b["images"].shape) for b in batch}
         if len(shapes) > 1:
             raise ValueError(f"images of different sizes in one batch {sorted(shapes)}: resize them to one size")
-        out["image"] = torch.stack([b["image"] for b in batch])
+        out["images"] = torch.stack([b["images"] for b in batch])
         out["points"] = [b["points"] for b in batch]
     if "offset" in batch[0]:
         out["offset"] = torch.stack([b["offset"] for b in batch])

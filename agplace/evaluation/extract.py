@@ -67,7 +67,7 @@ def ground_descriptors_by_drop(module: AGPlaceModule, loader: DataLoader, drops:
     out: dict[str, np.ndarray] = {}
     failed_camera: dict = {}  # the all-zero camera's image maps, once per batch shape (the weights are fixed)
     for batch in tqdm(loader, desc=desc, disable=not progress, leave=False):
-        images = batch["image"].to(module.device)
+        images = batch["images"].to(module.device)
         parts: dict[str, list[torch.Tensor]] = {d: [] for d in drops}
         for k in symmetries:
             points = [dihedral_points(p, k) for p in batch["points"]] if k else batch["points"]
