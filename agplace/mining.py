@@ -43,7 +43,15 @@ def rank_seed(seed: int, rank: int) -> int:
 @runtime_checkable
 class Miner(Protocol):
     """What :class:`agplace.module.AGPlaceModule` needs from a built miner: ``training_step`` mines the
-    negatives of each batch, :mod:`agplace.resume` saves and restores the miner's state in checkpoints."""
+    negatives of each batch, :mod:`agplace.resume` saves and restores the miner's state in checkpoints.
+
+    Attributes:
+        candidate_indices: LongTensor [M] (CPU) of the training tiles the miner embeds at its refreshes, which
+            the module keeps decoded ahead of time (a resumed run's cache: its tiles at once), or None for a
+            miner that draws from no such cache.
+    """
+
+    candidate_indices: Tensor | None
 
     def mine(self, query_desc: Tensor, query_xy: Tensor) -> Tensor:
         """Negatives of a batch: query descriptors [B, C] (detached, on the model's device; in the autocast

@@ -299,7 +299,7 @@ class AGPlaceModule(pl.LightningModule):
         self.miner = self._build_miner(dm.train_xy)
         if not isinstance(self.miner, Miner):
             raise TypeError(f"{type(self.mining).__name__}.build returned {type(self.miner).__name__}, which lacks "
-                            "mine, state_dict or load_state_dict (agplace.mining.Miner)")
+                            "mine, state_dict, load_state_dict or candidate_indices (agplace.mining.Miner)")
         # the draws are made on the CPU (the same on every device); under DDP each rank has its own stream,
         # rank 0 the configured seed itself (agplace.mining.rank_seed)
         self._sensor_gen = torch.Generator().manual_seed(rank_seed(hp.sensor_dropout_seed, self.global_rank))
@@ -307,7 +307,7 @@ class AGPlaceModule(pl.LightningModule):
         # set in on_load_checkpoint)
         apply_training_state(self, getattr(self, "_resumed_state", None))
         self._resumed_state = None
-        resumed = getattr(self.miner, "candidate_indices", None)  # a resumed miner's cache: its tiles now
+        resumed = self.miner.candidate_indices  # a resumed miner's cache: its tiles now
         if self._candidates is not None and isinstance(resumed, torch.Tensor) and len(resumed):
             self._candidates.retain(resumed.tolist())
 

@@ -64,6 +64,7 @@ class FarRandomMiner:
         self.k, self.radius = k, radius
         self.generator = torch.Generator().manual_seed(seed)
         self.calls = self.queries = 0
+        self.candidate_indices = None  # no cache of candidate tiles: it draws from the whole database
 
     def mine(self, query_desc: torch.Tensor, query_xy: torch.Tensor) -> torch.Tensor:
         assert query_desc.dim() == 2 and not query_desc.requires_grad

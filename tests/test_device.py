@@ -149,6 +149,7 @@ class _CPUIndexingMiner:
 
     def __init__(self, db_xy) -> None:
         self.db_xy = torch.as_tensor(db_xy)  # CPU
+        self.candidate_indices = None
 
     def mine(self, query_desc, query_xy):
         order = query_desc.argsort(dim=1)[:, :2]  # on the model's device
@@ -445,6 +446,41 @@ def test_module_gives_the_factory_its_rank_and_seeds_sensor_dropout_per_rank(cap
     with caplog.at_level(logging.WARNING, logger="agplace.module"):
         module.on_fit_start()
     assert "takes no rank" in caplog.text
+    module._trainer = None
+
+
+def test_a_built_miner_must_meet_the_miner_protocol():
+    """A factory whose miner lacks a member of agplace.mining.Miner (here candidate_indices) is refused at
+    the start of fit, naming the class and the protocol; with the member it is taken as it is."""
+    module = AGPlaceModule(_ToyGround(), _ToyAerial(), diagnostics=False)
+    xy = np.cumsum(np.ones((30, 2)) * 5, axis=0)
+    module._trainer = SimpleNamespace(global_rank=0, world_size=1, datamodule=SimpleNamespace(train_xy=xy))
+
+    class NoCache:
+        def mine(self, query_desc, query_xy):
+            return torch.zeros(len(query_desc), 2, dtype=torch.long)
+
+        def state_dict(self):
+            return {}
+
+        def load_state_dict(self, state):
+            pass
+
+    class Factory:
+        def __init__(self, miner):
+            self.miner = miner
+
+        def build(self, db_xy, embed):
+            return self.miner
+
+    module.mining = Factory(NoCache())
+    with pytest.raises(TypeError, match="NoCache, which lacks .*candidate_indices"):
+        module.on_fit_start()
+    ok = NoCache()
+    ok.candidate_indices = None
+    module.mining = Factory(ok)
+    module.on_fit_start()
+    assert module.miner is ok
     module._trainer = None
 
 
