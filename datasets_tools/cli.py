@@ -209,7 +209,8 @@ def _add_verify(sub) -> None:
                      "ground, north-up with the manifest's yaw) against its own tile with the geometric "
                      "baseline's shift search (agplace.baselines.geometric) and reports, per sequence, the "
                      "median and 90th percentile of the best shift: how far GNSS + tile are from where the "
-                     "LiDAR says the vehicle is. A sequence whose median exceeds --max-offset is a problem.")
+                     "LiDAR says the vehicle is. A sequence whose median exceeds --max-offset is a problem; "
+                     "one with fewer than --min-frames placed frames is reported as not judged.")
     a.add_argument("--alignment", action="store_true", help="run the LiDAR-to-tile alignment check")
     a.add_argument("--search", type=float, default=8.0, metavar="M",
                    help="shift search, +- metres east and north (default: %(default)s)")
@@ -218,6 +219,9 @@ def _add_verify(sub) -> None:
     a.add_argument("--maptype", default=None,
                    help="tiles to align against (default: roadmap when the dataset has it, else satellite)")
     a.add_argument("--every", type=int, default=1, metavar="N", help="only every N-th frame of each sequence")
+    a.add_argument("--min-frames", type=int, default=10, metavar="N",
+                   help="sequences with fewer placed frames are not judged: said, never flagged (default: "
+                        "%(default)s)")
     a.add_argument("--downsample", type=int, default=2, metavar="N",
                    help="raster cell = N tile pixels (default: %(default)s)")
     a.add_argument("--min-structure", type=float, default=30.0, metavar="M",
@@ -246,11 +250,15 @@ def _run_verify(args) -> int:
                     raise ValueError(f"--lidar-offset {args.lidar_offset}: expected auto, none or FWD,LEFT")
             al = alignment(args.out, search_m=args.search, max_median_m=args.max_offset, maptype=args.maptype,
                            downsample=args.downsample, every=args.every, min_structure_m=args.min_structure,
-                           lidar_to_vehicle=offset, progress=progress)
+                           lidar_to_vehicle=offset, progress=progress, min_frames=args.min_frames)
         except (ValueError, OSError) as e:  # agplace's DatasetError names the file
             rep.add(f"alignment: {e}")
         else:
             print(al.text())
+            for s in al.unjudged:
+                rep.warnings.append(f"{args.out}: sequence {s.seq}: {s.frames} frames placed ({s.low_structure} with "
+                                    f"too little structure), fewer than --min-frames {args.min_frames}: too few to "
+                                    "judge its alignment")
             for s in al.flagged:
                 rep.add(f"{args.out}: sequence {s.seq}: median offset {s.median_m:.2f} m between the LiDAR and its "
                         f"own {al.maptype} tiles exceeds {args.max_offset:g} m (GNSS, heading or tiles off?)")

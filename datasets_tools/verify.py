@@ -29,7 +29,9 @@ class SequenceAlignment:
     its own tile (median, 90th percentile, mean); the mean signed shift along and across the heading (a
     constant along-track offset is a LiDAR-to-GNSS lever arm left uncorrected); the consensus shift, the
     argmax of the NCC surfaces summed over the drive (east, north: a constant GNSS or tile bias, robust to
-    single frames' false peaks); the mean NCC score; the frames whose best shift hit the search limit."""
+    single frames' false peaks); the mean NCC score; the frames whose best shift hit the search limit.
+    ``judged``: whether enough frames were placed to judge the drive (``min_frames``); a drive not judged is
+    never flagged, and the report says why."""
 
     seq: str
     frames: int
@@ -43,6 +45,7 @@ class SequenceAlignment:
     mean_score: float
     at_limit: int
     flagged: bool
+    judged: bool = True
 
 
 @dataclass
@@ -54,12 +57,18 @@ class AlignmentReport:
     max_median_m: float
     min_structure_m: float
     lidar_to_vehicle: str  # how the LiDAR was placed relative to the GNSS position
+    min_frames: int = 10  # a drive with fewer placed frames is not judged
     sequences: list[SequenceAlignment] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)  # frames that could not be aligned, with the reason
 
     @property
     def flagged(self) -> list[SequenceAlignment]:
         return [s for s in self.sequences if s.flagged]
+
+    @property
+    def unjudged(self) -> list[SequenceAlignment]:
+        """The drives with too few placed frames (under ``min_frames``) to say whether they are aligned."""
+        return [s for s in self.sequences if not s.judged]
 
     def text(self) -> str:
         head = (f"{'sequence':<28} {'frames':>6} {'low':>4} {'median m':>8} {'p90 m':>6} {'mean m':>6} "
@@ -68,12 +77,14 @@ class AlignmentReport:
                  f"each frame's own {self.maptype} tile; shift search +-{self.search_m:.2f} m in {self.cell_m:.2f} m "
                  f"cells over a {self.footprint_m:.1f} m footprint; LiDAR offset: {self.lidar_to_vehicle}",
                  f"frames with under {self.min_structure_m:g} m of occupied cells are 'low' structure and left out; "
-                 f"a drive is flagged when its median exceeds {self.max_median_m:g} m", head, "-" * len(head)]
+                 f"a drive is flagged when its median over at least {self.min_frames} placed frames exceeds "
+                 f"{self.max_median_m:g} m", head, "-" * len(head)]
         for s in self.sequences:
             e, n = s.consensus_en
             lines.append(f"{s.seq:<28} {s.frames:>6} {s.low_structure:>4} {s.median_m:>8.2f} {s.p90_m:>6.2f} "
                          f"{s.mean_m:>6.2f} {s.along_m:>+7.2f} {s.across_m:>+8.2f} {f'{e:+.2f},{n:+.2f}':>15} "
-                         f"{s.mean_score:>5.2f} {s.at_limit:>8}" + ("  FLAGGED" if s.flagged else ""))
+                         f"{s.mean_score:>5.2f} {s.at_limit:>8}" + ("  FLAGGED" if s.flagged else "")
+                         + ("" if s.judged else f"  too few frames to judge (under {self.min_frames})"))
         if self.skipped:
             lines.append(f"{len(self.skipped)} frames skipped (e.g. {self.skipped[0]})")
         return "\n".join(lines)
@@ -81,7 +92,8 @@ class AlignmentReport:
 
 def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0, maptype: str | None = None,
               downsample: int = 2, every: int = 1, min_structure_m: float = 30.0, footprint_px: int | None = None,
-              lidar_to_vehicle="auto", batch: int = 64, progress: bool = True) -> AlignmentReport:
+              lidar_to_vehicle="auto", batch: int = 64, progress: bool = True,
+              min_frames: int = 10) -> AlignmentReport:
     """Per drive, how far each frame's LiDAR raster lies from its own tile: the best shift of
     :mod:`agplace.baselines.geometric`'s NCC search (up to ``search_m`` metres east and north), on the
     road map when the dataset has one (else satellite, or ``maptype``). A drive whose median offset exceeds
@@ -93,7 +105,11 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
     tile the edge image is zero. lidar_to_vehicle: where the LiDAR sits relative to the GNSS position
     (default: each sequence's calibration in meta.json, else a KITTI-360-layout source root's; see
     ``agplace.baselines.geometric.resolve_lidar_to_vehicle``). every: only every N-th frame of each drive.
+    min_frames: a drive with fewer placed frames (with enough structure) is reported as not judged instead
+    of flagged: a median of a handful of frames says more about those frames' streets than about the drive.
     """
+    if min_frames < 1:
+        raise ValueError(f"min_frames must be at least 1, got {min_frames}")
     import numpy as np
 
     from agplace.baselines.geometric import (
@@ -126,7 +142,8 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
         by_seq.setdefault(f.seq, []).append(f)
     todo = [f for fs in by_seq.values() for f in sorted(fs, key=lambda f: f.frame)[::max(1, every)]]
     to_pose, placed = resolve_lidar_to_vehicle(lidar_to_vehicle, ds.meta.get("source_root"), todo)
-    rep = AlignmentReport(maptype, grid.search_m, grid.cell, grid.footprint_m, max_median_m, min_structure_m, placed)
+    rep = AlignmentReport(maptype, grid.search_m, grid.cell, grid.footprint_m, max_median_m, min_structure_m, placed,
+                          min_frames)
     k = 2 * grid.search_cells + 1
     found: dict[str, list] = {s: [] for s in by_seq}  # seq -> [(east, north, yaw, score)]
     total = {s: np.zeros((k, k)) for s in by_seq}  # summed NCC surfaces
@@ -168,7 +185,7 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
         if not rows:
             nan = float("nan")
             rep.sequences.append(SequenceAlignment(seq, 0, low[seq], nan, nan, nan, nan, nan, (nan, nan), nan, 0,
-                                                   False))
+                                                   False, judged=False))
             continue
         e, n, yaw, sc = np.array(rows).T
         mag = np.hypot(e, n)
@@ -177,7 +194,9 @@ def alignment(out: Path | str, search_m: float = 8.0, max_median_m: float = 2.0,
         cu, cv = divmod(int(total[seq].argmax()), k)
         ce, cn = (float(x) for x in grid.shift_metres(cu, cv))
         med = float(np.median(mag))
+        judged = len(rows) >= min_frames
         rep.sequences.append(SequenceAlignment(seq, len(rows), low[seq], med, float(np.percentile(mag, 90)),
                                                float(mag.mean()), float(along.mean()), float(across.mean()),
-                                               (ce, cn), float(sc.mean()), at_limit, med > max_median_m))
+                                               (ce, cn), float(sc.mean()), at_limit, judged and med > max_median_m,
+                                               judged))
     return rep

@@ -341,8 +341,26 @@ def test_verify_alignment_on_tiny(ag_tiny, capsys):
     assert dt_main(["verify", str(ag_tiny), "--alignment", "--every", "4", "--no-raw"]) == 0
     out = capsys.readouterr().out
     assert "alignment" in out and "median m" in out and "0 problems" in out
-    assert dt_main(["verify", str(ag_tiny), "--alignment", "--every", "8", "--max-offset", "-1", "--no-raw"]) == 1
+    assert dt_main(["verify", str(ag_tiny), "--alignment", "--every", "8", "--max-offset", "-1", "--no-raw",
+                    "--min-frames", "2"]) == 1
     assert "FLAGGED" in capsys.readouterr().out
+
+
+def test_verify_alignment_says_when_a_drive_has_too_few_frames_to_judge(ag_tiny, capsys):
+    """A drive with fewer placed frames than min_frames is reported as not judged, never flagged, even at a
+    threshold every drive exceeds; the command warns and passes; given enough frames it flags again."""
+    few = alignment(ag_tiny, progress=False, every=8, max_median_m=-1.0)
+    assert few.min_frames == 10 and few.sequences and all(0 < s.frames < 10 for s in few.sequences)
+    assert few.unjudged == few.sequences and not few.flagged
+    assert "too few frames to judge (under 10)" in few.text() and "FLAGGED" not in few.text()
+    judged = alignment(ag_tiny, progress=False, every=8, max_median_m=-1.0, min_frames=1)
+    assert not judged.unjudged and judged.flagged == judged.sequences
+    with pytest.raises(ValueError, match="min_frames must be at least 1"):
+        alignment(ag_tiny, progress=False, min_frames=0)
+    assert dt_main(["verify", str(ag_tiny), "--alignment", "--every", "8", "--max-offset", "-1", "--no-raw"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("fewer than --min-frames 10: too few to judge its alignment") == len(few.sequences)
+    assert "FLAGGED" not in out and "0 problems" in out
 
 
 def test_verify_alignment_measures_a_displaced_tile(ag_tiny, tmp_path):
