@@ -347,11 +347,17 @@ def broadcast_family(calls: list[dict], what: str, device: torch.device, gen: to
                          "segment_coo / segment_csr")])
 
 
+def _pool_case(index: Tensor, rows: int, channels: int, device: torch.device, gen: torch.Generator) -> dict:
+    """One pooling case: ``index`` [N] -> ``rows`` pooled rows, random features [N, channels] to pool (with
+    gradient) and a random upstream gradient [rows, channels]."""
+    src = torch.randn(index.numel(), channels, generator=gen).to(device).requires_grad_()
+    return {"index": index.to(device), "rows": rows, "src": src,
+            "grad": torch.randn(rows, channels, generator=gen).to(device)}
+
+
 def max_pool_family(index: Tensor, rows: int, channels: int, device: torch.device, gen: torch.Generator
                     ) -> Family:
-    src = torch.randn(index.numel(), channels, generator=gen).to(device).requires_grad_()
-    case = {"index": index.to(device), "rows": rows, "src": src,
-            "grad": torch.randn(rows, channels, generator=gen).to(device)}
+    case = _pool_case(index, rows, channels, device, gen)
 
     def native(k: dict) -> Tensor:
         out = k["src"].new_zeros(k["rows"], k["src"].shape[1])
@@ -371,9 +377,7 @@ def max_pool_family(index: Tensor, rows: int, channels: int, device: torch.devic
 
 def grid_pool_family(index: Tensor, rows: int, channels: int, device: torch.device, gen: torch.Generator
                      ) -> Family:
-    src = torch.randn(index.numel(), channels, generator=gen).to(device).requires_grad_()
-    case = {"index": index.to(device), "rows": rows, "src": src,
-            "grad": torch.randn(rows, channels, generator=gen).to(device)}
+    case = _pool_case(index, rows, channels, device, gen)
 
     def csr_sorted_in_call(k: dict) -> Tensor:
         perm = torch.argsort(k["index"], stable=True)

@@ -1,5 +1,6 @@
-"""Names that training and evaluation share, kept below both so that neither imports the other for them:
-the sensor conditions a ground model is run under and the test-time symmetry sets."""
+"""Names that training, evaluation and the benchmarks' reports share, kept below all of them so that none
+imports another for them (a report reader then loads without torch or Lightning): the sensor conditions a
+ground model is run under, the test-time symmetry sets and the label of re-ranked rows."""
 
 from __future__ import annotations
 
@@ -13,3 +14,9 @@ augmented with and described under (:func:`agplace.data.datasets.dihedral_tile`)
 
 TTA_SYMMETRIES = {"none": (0,), "dihedral": tuple(range(N_DIHEDRAL))}
 """Test-time symmetry sets by name: none, or the 8 symmetries of the square."""
+
+RERANKED = "rerank-geometric"
+"""The ``method`` of a metrics row re-ranked by the geometric check (:mod:`agplace.evaluation.rerank`)."""
+
+RERANK_SUFFIX = "+rr"
+"""What the text table's sensors column adds for a re-ranked row."""

@@ -122,19 +122,25 @@ def _tile_expectations(meta: dict, meta_path: Path, report: VerifyReport, requir
     return out
 
 
+def _check_sample(path: Path, what: str, load, report: VerifyReport) -> None:
+    """A raw sensor file a bounded regular file that ``load(path)`` reads as training reads it; a
+    :class:`SampleError` (it names the file) or the file's problem is reported."""
+    report.saw(path)
+    problem = file_problem(path, MAX_SENSOR_BYTES)
+    if problem:
+        report.add(f"{path}: {what} {problem}")
+        return
+    try:
+        load(path)
+    except SampleError as e:
+        report.add(str(e))
+
+
 def _check_lidar(path: Path, report: VerifyReport, lidar_format: str = "") -> None:
     """The scan loads as training loads it (agplace.data.io.load_points: whole points in the layout its
     manifest row's ``lidar_format`` names, or without one the layout agplace.common.lidar gives its file
     name; at least one finite)."""
-    report.saw(path)
-    problem = file_problem(path, MAX_SENSOR_BYTES)
-    if problem:
-        report.add(f"{path}: LiDAR scan {problem}")
-        return
-    try:
-        load_points(path, lidar_format)
-    except SampleError as e:
-        report.add(str(e))
+    _check_sample(path, "LiDAR scan", lambda p: load_points(p, lidar_format), report)
 
 
 def _check_camera(path: Path, image_format: str, report: VerifyReport) -> None:
@@ -143,15 +149,7 @@ def _check_camera(path: Path, image_format: str, report: VerifyReport) -> None:
     if not image_format:
         _check_image(path, None, report, "camera image")
         return
-    report.saw(path)
-    problem = file_problem(path, MAX_SENSOR_BYTES)
-    if problem:
-        report.add(f"{path}: camera image {problem}")
-        return
-    try:
-        load_rgb(path, image_format)
-    except SampleError as e:
-        report.add(str(e))
+    _check_sample(path, "camera image", lambda p: load_rgb(p, image_format), report)
 
 
 def _row_paths(r: dict, maptypes: list[str], out: Path, image_root: Path, lidar_root: Path, where: str,

@@ -12,13 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from agplace.common.conditions import RERANK_SUFFIX, RERANKED
 from agplace.common.files import atomic_write_text
 from agplace.contract import reads_sensors
 
-RERANKED = "rerank-geometric"
-"""The ``method`` of a row re-ranked by the geometric check (:mod:`agplace.evaluation.rerank`)."""
-RERANK_SUFFIX = "+rr"
-"""What the text table's sensors column adds for a re-ranked row."""
 SENSORS = {"none": "camera+LiDAR", "image": "camera failing", "lidar": "LiDAR failing"}  # --drop -> label
 
 

@@ -20,9 +20,10 @@ import numpy as np
 from tqdm import tqdm
 
 from agplace.baselines.geometric import GeometricParams, Grid, frame_rasters, ncc_surfaces, tile_edges
+from agplace.common.conditions import RERANK_SUFFIX, RERANKED
 from agplace.retrieval.metrics import recall_table_from_ranking
 
-from .report import RERANK_SUFFIX, RERANKED, SENSORS
+from .report import SENSORS
 
 QUERY_CHUNK = 32
 """Queries whose K pairs are correlated together (K x 128 x 128 float32 edge windows each)."""

@@ -27,8 +27,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from agplace.common.conditions import RERANK_SUFFIX, RERANKED
 from agplace.common.files import atomic_write_text
-from agplace.evaluation.report import RERANK_SUFFIX, RERANKED
 
 from .executor import Executor
 from .plan import EVAL_VARIANTS, PlanError, Training

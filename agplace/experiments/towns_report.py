@@ -10,8 +10,7 @@ import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from agplace.common.conditions import DROPS
-from agplace.evaluation.report import RERANK_SUFFIX
+from agplace.common.conditions import DROPS, RERANK_SUFFIX
 
 from .claims import mean_sd
 from .plan import DROP_LABELS
