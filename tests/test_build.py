@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import hashlib
 import itertools
 import json
@@ -34,6 +35,10 @@ from datasets_tools.verify import verify
 
 SECRET = "SECRET-KEY-7f3a9c"
 FAST = FetchPolicy(concurrency=4, rate=0, retries=3, timeout=1.0, backoff=0.05, max_backoff=0.2)
+# For servers that render each answer (WMS GetMap, the Static API): the test server crops and encodes in this
+# process, so on a busy machine an answer can take longer than FAST's 1 s stall timeout; the timeout is not
+# what these tests check.
+RENDERED = dataclasses.replace(FAST, timeout=30.0)
 
 
 class FaultServer:
@@ -201,7 +206,7 @@ def test_wms_source(synthtown_tiny, frames, server, tmp_path):
     """GetMap in EPSG:3857 with the zoom's pixel size; the tiles equal the XYZ crops of the same centre."""
     src = WMSSource(20, 320, f"http://127.0.0.1:{server.port}/wms", layers="{maptype}")
     sub = type(frames)(frames.frames[:12], [])
-    rep = build(_cfg(synthtown_tiny, tmp_path / "w"), sub, src, FAST, tmp_path / "wc", progress=False)
+    rep = build(_cfg(synthtown_tiny, tmp_path / "w"), sub, src, RENDERED, tmp_path / "wc", progress=False)
     assert not rep.missing and len(server.wms_checks) == 24
     px = 2 * math.pi * 6378137.0 / (256 * 2**20)
     assert all(abs(a - px) < 1e-5 and abs(b - px) < 1e-5 and z == 20 for a, b, z in server.wms_checks)  # BBOX in mm
@@ -288,7 +293,7 @@ def test_google_source_logo_and_secret(synthtown_tiny, frames, server, tmp_path,
     bad = dict(src.requests_for(sub.frames[1].lat, sub.frames[1].lon, "roadmap")[0].params)
     server.refuse = [{"center": bad["center"], "maptype": "roadmap"}]  # refused with 403: never retried
     out, cache = tmp_path / "g", tmp_path / "gcache"
-    rep = build(_cfg(synthtown_tiny, out), sub, src, FAST, cache, progress=False)
+    rep = build(_cfg(synthtown_tiny, out), sub, src, RENDERED, cache, progress=False)
     assert rep.missing == [("roadmap", sub.frames[1].seq, str(sub.frames[1].frame))]
     assert all(SECRET in q for _, p, q in server.log if p == "/staticmap")  # the key was sent...
     assert _grep_tree(out, SECRET) == [] and _grep_tree(cache, SECRET) == []  # ...and written nowhere
