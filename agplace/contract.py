@@ -13,6 +13,13 @@ An **aerial model** maps ``{maptype: tiles [B, 3, h, w]}`` to unit descriptors [
 ``maptypes``, ``out_channels``, ``descriptors(tiles, maptypes) -> {maptype: [B, D]}`` and
 ``combine(per_type) -> [B, D]`` (:class:`agplace.models.AerialModel`: the one place map types are fused).
 
+Every contract is a :class:`typing.Protocol` below: :class:`GroundNetwork`, :class:`AerialNetwork`,
+:class:`TrainingLoss`, :class:`Miner` and :class:`MinerFactory`, :class:`TrainingData`; and the optional
+capabilities a component may add (:class:`BranchParameters`, :class:`VoxelInput`, :class:`CameraOnlyPass`,
+:class:`SharedDropPasses`, :class:`ContrastiveTerm`, :class:`TripletMargin`), which the module uses where a
+component has them. The dataset tools' contracts (tile sources, frame readers) are Protocols of their own in
+``datasets_tools/contract.py``: they speak of the tools' types, which agplace never imports.
+
 A **loss** is any ``nn.Module`` called with one :class:`LossBatch` that returns a dict of 0-d tensors: the
 total under ``"loss"`` and any named terms beside it; the module logs every term as ``train/<name>``
 (:mod:`agplace.losses`: AGPlace's MVMM + triplet, a plain triplet loss, Sample4Geo's symmetric InfoNCE).
@@ -23,9 +30,11 @@ Under mixed precision the module hands a loss its :class:`LossBatch` in float32,
 from __future__ import annotations
 
 import inspect
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TypedDict
+from typing import Any, Protocol, TypedDict, runtime_checkable
 
+import numpy as np
 from torch import Tensor, nn
 
 GROUND_INPUTS = ("images", "voxels", "points")
@@ -124,3 +133,162 @@ class LossBatch:
     def __post_init__(self) -> None:
         if self.positive_xy is None:
             self.positive_xy = self.ground_xy
+
+
+# ---------------------------------------------------------------------------------------------- components
+@runtime_checkable
+class GroundNetwork(Protocol):
+    """A ground model: ``forward`` takes some of :data:`GROUND_INPUTS` by name (see the module docstring)
+    and returns a :class:`GroundOutput` whose descriptor is ``out_channels`` wide. It may declare what it
+    reads in a class attribute ``inputs``; otherwise its ``forward`` parameters say it (:func:`ground_inputs`)."""
+
+    out_channels: int
+
+    def __call__(self, **inputs: Any) -> GroundOutput: ...
+
+
+@runtime_checkable
+class AerialNetwork(Protocol):
+    """An aerial model: ``{maptype: tiles [B, 3, h, w]}`` -> unit descriptors [B, out_channels], per map type
+    (``descriptors``) and combined (``combine``, the one place map types are fused)."""
+
+    maptypes: tuple[str, ...]
+    out_channels: int
+
+    def __call__(self, tiles: Mapping[str, Tensor]) -> Tensor: ...
+
+    def descriptors(self, tiles: Mapping[str, Tensor], maptypes: Sequence[str] | None = None
+                    ) -> dict[str, Tensor]: ...
+
+    def combine(self, per_type: Mapping[str, Tensor]) -> Tensor: ...
+
+
+@runtime_checkable
+class TrainingLoss(Protocol):
+    """A loss: one :class:`LossBatch` -> ``{"loss": total, <term>: value, ...}`` of 0-d tensors."""
+
+    def __call__(self, batch: LossBatch) -> dict[str, Tensor]: ...
+
+
+@runtime_checkable
+class Miner(Protocol):
+    """What :class:`agplace.module.AGPlaceModule` needs from a built miner: ``training_step`` mines the
+    negatives of each batch, :mod:`agplace.resume` saves and restores the miner's state in checkpoints.
+
+    Attributes:
+        candidate_indices: LongTensor [M] (CPU) of the training tiles the miner embeds at its refreshes, which
+            the module keeps decoded ahead of time (a resumed run's cache: its tiles at once), or None for a
+            miner that draws from no such cache.
+    """
+
+    candidate_indices: Tensor | None
+
+    def mine(self, query_desc: Tensor, query_xy: Tensor) -> Tensor:
+        """Negatives of a batch: query descriptors [B, C] (detached, on the model's device; in the autocast
+        dtype under mixed precision) and metric positions [B, 2] (float64, CPU) -> LongTensor [B, K] of
+        training-database indices (K fixed per run, on either device: the module moves them), none of them
+        the query's own place."""
+        ...
+
+    def state_dict(self) -> dict:
+        """What a resumed run needs to mine as the uninterrupted run would; tensors, ints, floats, lists and
+        dicts only (checkpoints load weights-only)."""
+        ...
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict`'s output into a miner just built on the same database."""
+        ...
+
+
+@runtime_checkable
+class MinerFactory(Protocol):
+    """What ``model.miner`` names: the settings, and ``build`` to make the :class:`Miner` once the
+    training database is known. ``build`` is left unannotated on purpose: jsonargparse checks a
+    ``class_path`` against this signature and would require equal annotations; unannotated, a ``build``
+    whose parameters are named ``db_xy`` and ``embed`` passes whatever its annotations."""
+
+    def build(self, db_xy, embed):
+        """``db_xy``: [Nd, 2] metric positions (float64 numpy array) of the training database;
+        ``embed(indices: LongTensor [n]) -> Tensor [n, C]``: aerial descriptors of those tiles (eval mode, no
+        gradient; costly, call it on a sample). Returns a :class:`Miner` of indices into ``db_xy``.
+
+        A ``build`` may also take a keyword ``rank`` (optional, default 0): the module then passes the
+        process's global rank, so that each DDP rank can seed its own draws (:func:`agplace.mining.rank_seed`)."""
+        ...
+
+
+@runtime_checkable
+class TrainingData(Protocol):
+    """What the module reads of the data module in a fit (:class:`agplace.data.AGDataModule` has it).
+
+    Attributes:
+        train_xy: [N, 2] float64 metric positions of the training frames (the miner's database).
+        train_tiles: the training frames' tiles, ``tiles(i) -> {maptype: [3, h, w]}`` and ``maptypes``.
+        grid_tiles: grid-database tiles drawn as extra contrastive negatives, or None; ``grid_xy`` [G, 2].
+        loader_workers: the loader workers that also decode the mined negatives' tiles (0: in the step).
+        grid_negatives: grid tiles drawn per training step (0 without ``grid_tiles``).
+    """
+
+    train_xy: np.ndarray
+    train_tiles: Any
+    grid_tiles: Any
+    grid_xy: np.ndarray | None
+
+    @property
+    def loader_workers(self) -> int: ...
+
+    @property
+    def grid_negatives(self) -> int: ...
+
+
+# ---------------------------------------------------------------------------------------------- capabilities
+@runtime_checkable
+class BranchParameters(Protocol):
+    """A ground model that names its branches' parameters: ``{"voxel": [...]}`` are trained at
+    ``model.lr_voxel``, the rest at ``model.lr_image``. Without it every parameter is trained at
+    ``lr_image``, or at ``lr_voxel`` for a model that reads only ``voxels``."""
+
+    def branch_parameters(self) -> dict[str, list[nn.Parameter]]: ...
+
+
+@runtime_checkable
+class VoxelInput(Protocol):
+    """A ground model that checks, at the module's construction, the voxels it will be given: the module's
+    ``voxel_features`` (names, :mod:`agplace.sparse.voxelize`) on a grid of ``voxel_size`` metres (a
+    ValueError naming the config key to change)."""
+
+    def check_voxel_input(self, voxel_size: float, features: Sequence[str]) -> None: ...
+
+
+@runtime_checkable
+class CameraOnlyPass(Protocol):
+    """A ground model that describes a batch and the same batch with its LiDAR failed from one pass of each
+    backbone: ``(full, camera_only)`` GroundOutputs (``model.camera_only_weight`` needs it)."""
+
+    def forward_with_camera_only(self, images: Tensor, voxels: Any) -> tuple[GroundOutput, GroundOutput]: ...
+
+
+@runtime_checkable
+class SharedDropPasses(Protocol):
+    """A ground model reading images and voxels that describes several failed-sensor conditions of one
+    batch with each backbone run once per real or failed input: ``{drop: GroundOutput}`` (evaluation)."""
+
+    def forward_drops(self, images: Tensor, voxels: Any, drops: tuple[str, ...],
+                      failed_camera: dict | None = None) -> dict[str, GroundOutput]: ...
+
+
+@runtime_checkable
+class ContrastiveTerm(Protocol):
+    """A loss with a contrastive term ``contrastive(query [n, C], query_xy [n, 2], candidates [M, C],
+    candidates_xy [M, 2]) -> 0-d``, or None (``model.camera_only_weight`` applies it to the camera's own
+    descriptors)."""
+
+    contrastive: Any
+
+
+@runtime_checkable
+class TripletMargin(Protocol):
+    """A loss with a triplet term, whose margin the training diagnostics compare distances with."""
+
+    @property
+    def triplet_margin(self) -> float: ...

@@ -336,6 +336,11 @@ class AGPlaceLoss(nn.Module):
     def extra_repr(self) -> str:
         return f"alpha={self.alpha}, beta={self.beta}, modal_beta={self.modal_beta}"
 
+    @property
+    def triplet_margin(self) -> float:
+        """The triplet term's margin, for the diagnostics (agplace.contract.TripletMargin)."""
+        return self.triplet.margin
+
     def forward(self, batch: LossBatch) -> dict[str, Tensor]:
         """Total loss and its parts for one :class:`~agplace.contract.LossBatch`.
 
@@ -422,6 +427,11 @@ class PlainTripletLoss(nn.Module):
     def __init__(self, triplet: TripletLoss | None = None) -> None:
         super().__init__()
         self.triplet = triplet if triplet is not None else TripletLoss()
+
+    @property
+    def triplet_margin(self) -> float:
+        """The triplet's margin, for the diagnostics (agplace.contract.TripletMargin)."""
+        return self.triplet.margin
 
     def forward(self, batch: LossBatch) -> dict[str, Tensor]:
         check_loss_batch(batch)

@@ -14,16 +14,20 @@ to get the :class:`Miner` it mines with.
 
 from __future__ import annotations
 
+import inspect
+import logging
 from collections.abc import Callable
-from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from .contract import Miner, MinerFactory
 from .precision import at_least_float32, autocast_off
 
-__all__ = ["HardNegativeMiner", "HardNegativeMining", "Miner", "MinerFactory", "rank_seed"]
+__all__ = ["HardNegativeMiner", "HardNegativeMining", "Miner", "MinerFactory", "build_miner", "rank_seed"]
+
+logger = logging.getLogger(__name__)
 
 
 def rank_seed(seed: int, rank: int) -> int:
@@ -40,51 +44,20 @@ def rank_seed(seed: int, rank: int) -> int:
     return int(np.random.SeedSequence([int(seed) % 2**64, rank]).generate_state(1, np.uint32)[0])
 
 
-@runtime_checkable
-class Miner(Protocol):
-    """What :class:`agplace.module.AGPlaceModule` needs from a built miner: ``training_step`` mines the
-    negatives of each batch, :mod:`agplace.resume` saves and restores the miner's state in checkpoints.
-
-    Attributes:
-        candidate_indices: LongTensor [M] (CPU) of the training tiles the miner embeds at its refreshes, which
-            the module keeps decoded ahead of time (a resumed run's cache: its tiles at once), or None for a
-            miner that draws from no such cache.
-    """
-
-    candidate_indices: Tensor | None
-
-    def mine(self, query_desc: Tensor, query_xy: Tensor) -> Tensor:
-        """Negatives of a batch: query descriptors [B, C] (detached, on the model's device; in the autocast
-        dtype under mixed precision) and metric positions [B, 2] (float64, CPU) -> LongTensor [B, K] of
-        training-database indices (K fixed per run, on either device: the module moves them), none of them
-        the query's own place."""
-        ...
-
-    def state_dict(self) -> dict:
-        """What a resumed run needs to mine as the uninterrupted run would; tensors, ints, floats, lists and
-        dicts only (checkpoints load weights-only)."""
-        ...
-
-    def load_state_dict(self, state: dict) -> None:
-        """Restore :meth:`state_dict`'s output into a miner just built on the same database."""
-        ...
-
-
-@runtime_checkable
-class MinerFactory(Protocol):
-    """What ``model.miner`` names: the settings, and ``build`` to make the :class:`Miner` once the
-    training database is known. ``build`` is left unannotated on purpose: jsonargparse checks a
-    ``class_path`` against this signature and would require equal annotations; unannotated, a ``build``
-    whose parameters are named ``db_xy`` and ``embed`` passes whatever its annotations."""
-
-    def build(self, db_xy, embed):
-        """``db_xy``: [Nd, 2] metric positions (float64 numpy array) of the training database;
-        ``embed(indices: LongTensor [n]) -> Tensor [n, C]``: aerial descriptors of those tiles (eval mode, no
-        gradient; costly, call it on a sample). Returns a :class:`Miner` of indices into ``db_xy``.
-
-        A ``build`` may also take a keyword ``rank`` (optional, default 0): the module then passes the
-        process's global rank, so that each DDP rank can seed its own draws (:func:`rank_seed`)."""
-        ...
+def build_miner(factory: MinerFactory, db_xy: np.ndarray, embed: Callable[[Tensor], Tensor], rank: int = 0,
+                world_size: int = 1) -> Miner:
+    """``factory.build(db_xy, embed)`` for process ``rank`` of ``world_size``: a ``build`` that takes a
+    ``rank`` keyword is given it, so that DDP ranks draw their own candidates (:class:`HardNegativeMining`
+    seeds rank r with :func:`rank_seed`; rank 0 keeps the configured seed); one without it builds the same
+    miner on every rank, which a multi-process run warns about (on rank 0)."""
+    build = factory.build
+    if "rank" in inspect.signature(build).parameters:
+        return build(db_xy, embed, rank=rank)
+    if world_size > 1 and rank == 0:
+        logger.warning("%s.build takes no rank: every one of the %d processes builds the same miner and draws "
+                       "the same candidates; give build a `rank` parameter to seed each rank's draws "
+                       "(docs/extending.md)", type(factory).__name__, world_size)
+    return build(db_xy, embed)
 
 
 def _check_settings(n_candidates, refresh_every, n_negatives, exclusion_radius, n_near, near_band) -> None:

@@ -17,6 +17,7 @@ from agplace.models import (
     VoxelBackbone,
 )
 from agplace.module import AGPlaceModule
+from agplace.sensor_dropout import camera_only_term
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -24,8 +25,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 def small_parts() -> tuple[GroundModel, AerialModel]:
     torch.manual_seed(0)
     img, vox = ImageBackbone(), VoxelBackbone(4, planes=(8, 16, 24))
-    ground = GroundModel(img, vox, FusionManifold(img.level_channels, vox.level_channels, dim=64),
-                         Stage2(img.out_channels, vox.out_channels, fusion_dim=64, out_dim=64), embedding_dim=64)
+    ground = GroundModel(img, vox, FusionManifold, Stage2, embedding_dim=64)
     return ground, AerialModel({"roadmap": AerialEncoder(out_dim=64)})
 
 
@@ -41,8 +41,11 @@ def test_camera_only_weight_is_checked_at_start():
     with pytest.raises(ValueError, match=">= 0"):
         AGPlaceModule(ground, aerial, nce_loss(), voxel_features=("ones", "position"), camera_only_weight=-1.0)
 
-    class NoViews(torch.nn.Module):
-        voxel_backbone = ground.voxel_backbone
+    class NoViews(torch.nn.Module):  # a ground model of the contract without the camera-only pass
+        out_channels = 64
+
+        def forward(self, images, voxels):
+            raise AssertionError("not called")
 
     with pytest.raises(ValueError, match="forward_with_camera_only"):
         AGPlaceModule(NoViews(), aerial, nce_loss(), voxel_features=("ones", "position"), camera_only_weight=1.0)
@@ -57,11 +60,11 @@ def test_camera_only_term_is_infonce_over_the_kept_queries():
                               for n in (b, b, u))
     xy = torch.arange(b, dtype=torch.float64)[:, None] * torch.tensor([[100.0, 0.0]], dtype=torch.float64)
     pool_xy = torch.tensor([[0.0, 500.0], [0.0, 600.0], [50.0, 10.0]], dtype=torch.float64)
-    every = module._camera_only_term(camera, torch.ones(b, dtype=torch.bool), xy, positive, xy, pool, pool_xy)
+    every = camera_only_term(module.loss.contrastive, camera, torch.ones(b, dtype=torch.bool), xy, positive, xy, pool, pool_xy)
     torch.testing.assert_close(every, module.loss.contrastive(camera, xy, torch.cat([positive, pool]),
                                                               torch.cat([xy, pool_xy])))
     keep = torch.tensor([True, False, True, True, False])
-    some = module._camera_only_term(camera, keep, xy, positive, xy, pool, pool_xy)
+    some = camera_only_term(module.loss.contrastive, camera, keep, xy, positive, xy, pool, pool_xy)
     order = torch.tensor([0, 2, 3, 1, 4])  # the kept queries' positives first, then the others, then the pool
     torch.testing.assert_close(some, module.loss.contrastive(camera[keep], xy[keep],
                                                              torch.cat([positive[order], pool]),
@@ -69,10 +72,10 @@ def test_camera_only_term_is_infonce_over_the_kept_queries():
     assert not torch.isclose(some, every)
     # positives cut off their queries' centres (data.train_offset) sit at their tiles' centres, as in the loss
     tile_xy = xy + torch.tensor([[80.0, 0.0]], dtype=torch.float64)  # 20 m from the next query: inside its band
-    moved = module._camera_only_term(camera, keep, xy, positive, tile_xy, pool, pool_xy)
+    moved = camera_only_term(module.loss.contrastive, camera, keep, xy, positive, tile_xy, pool, pool_xy)
     torch.testing.assert_close(moved, module.loss.contrastive(camera[keep], xy[keep],
                                                               torch.cat([positive[order], pool]),
                                                               torch.cat([tile_xy[order], pool_xy])))
     assert not torch.isclose(moved, some)
-    assert module._camera_only_term(camera, torch.zeros(b, dtype=torch.bool), xy, positive, xy, pool,
-                                    pool_xy) is None
+    assert camera_only_term(module.loss.contrastive, camera, torch.zeros(b, dtype=torch.bool), xy, positive, xy,
+                            pool, pool_xy) is None

@@ -40,8 +40,7 @@ def _datamodule(ag: Path, workers: int) -> AGDataModule:
 def _module() -> AGPlaceModule:
     torch.manual_seed(3)
     ground = GroundModel(ImageBackbone(), VoxelBackbone(4, planes=(16, 32, 64)),
-                         FusionManifold(channels_3d=(16, 32, 64), dim=64), Stage2(channels_3d=64, fusion_dim=64,
-                                                                                   out_dim=64), embedding_dim=64)
+                         FusionManifold, Stage2, embedding_dim=64)
     aerial = AerialModel({"satellite": AerialEncoder(out_dim=64), "roadmap": AerialEncoder(out_dim=64)})
     # 40 candidates refreshed every 24 queries (3 steps of 8): a refresh in the middle of the run; 3 near
     # negatives per query: tiles that are not candidates, loaded on demand

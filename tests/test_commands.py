@@ -77,8 +77,8 @@ def test_fit_help_shows_the_descriptions(capsys):
     text = " ".join(capsys.readouterr().out.split())
     for option, words in [("--data.root ROOT", "the AG dataset folder"),
                           ("--data.num_workers NUM_WORKERS", "DataLoader worker processes"),
-                          ("--model.lr_voxel LR_VOXEL", "learning rate of the voxel backbone"),
-                          ("--model.cosine_schedule {true,false}", "after the warm-up, a cosine decay")]:
+                          ("--model.lr_voxel LR_VOXEL", "learning rate of the voxel branch"),
+                          ("--model.lr_scheduler LR_SCHEDULER", "``lr_scheduler(optimizer, total_steps)``, stepped every")]:
         assert f"{option} {words}" in text, option
 
 

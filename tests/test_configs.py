@@ -263,8 +263,7 @@ def _small_models(in_channels: int = 1, aerial_width: int = 256):
     )
 
     img, vox = ImageBackbone(), VoxelBackbone(in_channels=in_channels, planes=(8, 16, 24))
-    ground = GroundModel(img, vox, FusionManifold(img.level_channels, vox.level_channels),
-                         Stage2(img.out_channels, vox.out_channels))
+    ground = GroundModel(img, vox, FusionManifold, Stage2)
     return ground, AerialModel({"roadmap": AerialEncoder(out_dim=aerial_width)})
 
 

@@ -30,11 +30,13 @@ CFG = str(ROOT / "configs/synthtown.yaml")
 
 
 class ToyImageGround(nn.Module):
-    """An image-only ground model: two convolutions, global average pooling, a linear layer; it declares
-    nothing, so its forward's parameter (images) says what it reads."""
+    """An image-only ground model (agplace.contract.GroundNetwork): two convolutions, global average
+    pooling, a linear layer, and its descriptor width; it declares no inputs, so its forward's parameter
+    (images) says what it reads."""
 
     def __init__(self, dim: int = 256) -> None:
         super().__init__()
+        self.out_channels = dim
         self.conv = nn.Sequential(nn.Conv2d(3, 16, 3, 2, 1), nn.ReLU(), nn.Conv2d(16, 32, 3, 2, 1), nn.ReLU())
         self.head = nn.Linear(32, dim)
 
@@ -55,7 +57,7 @@ class ToyLoss(nn.Module):
 
 
 class FarRandomMiner:
-    """A user's miner (agplace.mining.Miner): k random training tiles farther than ``radius`` from each
+    """A user's miner (agplace.contract.Miner): k random training tiles farther than ``radius`` from each
     query, whatever the descriptors; it checks what it is given and counts its calls in its state (so the
     checkpoint shows them)."""
 
@@ -86,7 +88,7 @@ class FarRandomMiner:
 
 
 class FarRandomMining:
-    """The factory a config names for :class:`FarRandomMiner` (agplace.mining.MinerFactory)."""
+    """The factory a config names for :class:`FarRandomMiner` (agplace.contract.MinerFactory)."""
 
     def __init__(self, k: int = 2, radius: float = 25.0, seed: int = 0) -> None:
         self.k, self.radius, self.seed = k, radius, seed
@@ -209,7 +211,7 @@ def test_the_paper_mining_builds_a_hard_negative_miner_with_its_values():
                                           PlainTripletLoss())
     assert isinstance(module.mining, HardNegativeMining) and module.mining.n_negatives == 10
     assert module.miner is None  # built at the start of fit, on the training frames
-    with pytest.raises(TypeError, match="miner must be a mining factory with build"):
+    with pytest.raises(TypeError, match="model.miner must be an agplace.contract.MinerFactory"):
         agplace.module.AGPlaceModule(ToyImageGround(), AerialModel({"satellite": AerialEncoder(layers=3)}),
                                      PlainTripletLoss(), miner=NoBuild())
 

@@ -64,8 +64,7 @@ def _module(seed: int = 0, miner: HardNegativeMining | None = None, camera_only:
     near negatives, refreshes of the mining cache during the run, InfoNCE and the modal terms."""
     torch.manual_seed(seed)
     ground = GroundModel(ImageBackbone(), VoxelBackbone(4, planes=(16, 32, 64)),
-                         FusionManifold(channels_3d=(16, 32, 64), dim=64),
-                         Stage2(channels_3d=64, fusion_dim=64, out_dim=64), embedding_dim=64)
+                         FusionManifold, Stage2, embedding_dim=64)
     aerial = AerialModel({"satellite": AerialEncoder(out_dim=64), "roadmap": AerialEncoder(out_dim=64)})
     loss = AGPlaceLoss(MVMMLoss(), TripletLoss(), contrastive=InfoNCELoss(), modal_beta=0.5)
     miner = miner or HardNegativeMining(n_candidates=24, refresh_every=6, n_negatives=2, n_near=1)
@@ -209,7 +208,9 @@ def test_audit_finds_a_miner_indexing_cpu_positions_with_device_indices(ag_tiny)
     assert "mine" in audit.findings[0].where
 
 
-class _ToyGround(nn.Module):
+class _ToyGround(nn.Module):  # agplace.contract.GroundNetwork
+    out_channels = 8
+
     def __init__(self) -> None:
         super().__init__()
         self.head = nn.Linear(3, 8)
@@ -218,15 +219,22 @@ class _ToyGround(nn.Module):
         return GroundOutput(F.normalize(self.head(images.mean((2, 3))), dim=-1))
 
 
-class _ToyAerial(nn.Module):
+class _ToyAerial(nn.Module):  # agplace.contract.AerialNetwork
     out_channels = 8
+    maptypes = ("satellite",)
 
     def __init__(self) -> None:
         super().__init__()
         self.head = nn.Linear(3, 8)
 
+    def descriptors(self, tiles, maptypes=None):
+        return {"satellite": F.normalize(self.head(tiles["satellite"].mean((2, 3))), dim=-1)}
+
+    def combine(self, per_type):
+        return per_type["satellite"]
+
     def forward(self, tiles):
-        return F.normalize(self.head(next(iter(tiles.values())).mean((2, 3))), dim=-1)
+        return self.combine(self.descriptors(tiles))
 
 
 def _batch(device: str = "cpu") -> dict:
@@ -420,6 +428,12 @@ def test_miner_of_rank_zero_draws_as_today_and_other_ranks_their_own():
     assert rank1.rank == 1 and rank0.rank == 0
 
 
+def _fit_data(xy) -> SimpleNamespace:
+    """A data module of agplace.contract.TrainingData with training positions ``xy`` and nothing else."""
+    return SimpleNamespace(train_xy=xy, train_tiles=None, grid_tiles=None, grid_xy=None, loader_workers=0,
+                           grid_negatives=0)
+
+
 def test_module_gives_the_factory_its_rank_and_seeds_sensor_dropout_per_rank(caplog):
     module = AGPlaceModule(_ToyGround(), _ToyAerial(), diagnostics=False, sensor_dropout=0.5)
     seen = []
@@ -435,15 +449,15 @@ def test_module_gives_the_factory_its_rank_and_seeds_sensor_dropout_per_rank(cap
 
     xy = np.cumsum(np.ones((30, 2)) * 5, axis=0)
     for rank in (0, 1):
-        module._trainer = SimpleNamespace(global_rank=rank, world_size=2, datamodule=SimpleNamespace(train_xy=xy))
+        module._trainer = SimpleNamespace(global_rank=rank, world_size=2, datamodule=_fit_data(xy))
         module.mining = WithRank()
         module.on_fit_start()
         assert seen[-1] == rank
         gen = torch.Generator().manual_seed(rank_seed(1, rank))
         assert torch.equal(module._sensor_gen.get_state(), gen.get_state())
     module.mining = WithoutRank()
-    module._trainer = SimpleNamespace(global_rank=0, world_size=2, datamodule=SimpleNamespace(train_xy=xy))
-    with caplog.at_level(logging.WARNING, logger="agplace.module"):
+    module._trainer = SimpleNamespace(global_rank=0, world_size=2, datamodule=_fit_data(xy))
+    with caplog.at_level(logging.WARNING, logger="agplace.mining"):
         module.on_fit_start()
     assert "takes no rank" in caplog.text
     module._trainer = None
@@ -454,7 +468,7 @@ def test_a_built_miner_must_meet_the_miner_protocol():
     the start of fit, naming the class and the protocol; with the member it is taken as it is."""
     module = AGPlaceModule(_ToyGround(), _ToyAerial(), diagnostics=False)
     xy = np.cumsum(np.ones((30, 2)) * 5, axis=0)
-    module._trainer = SimpleNamespace(global_rank=0, world_size=1, datamodule=SimpleNamespace(train_xy=xy))
+    module._trainer = SimpleNamespace(global_rank=0, world_size=1, datamodule=_fit_data(xy))
 
     class NoCache:
         def mine(self, query_desc, query_xy):

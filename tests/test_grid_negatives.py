@@ -81,8 +81,7 @@ class _SpyLoss(AGPlaceLoss):
 def test_the_training_step_gives_the_loss_the_grid_tiles_with_their_positions(ag_tiny):
     pl.seed_everything(5)
     ground = GroundModel(ImageBackbone(), VoxelBackbone(4, planes=(16, 32, 64)),
-                         FusionManifold(channels_3d=(16, 32, 64), dim=64),
-                         Stage2(channels_3d=64, fusion_dim=64, out_dim=64), embedding_dim=64)
+                         FusionManifold, Stage2, embedding_dim=64)
     aerial = AerialModel({"satellite": AerialEncoder(out_dim=64), "roadmap": AerialEncoder(out_dim=64)})
     loss = _SpyLoss()
     module = AGPlaceModule(ground, aerial, loss, HardNegativeMining(n_candidates=20, refresh_every=8, n_negatives=2),

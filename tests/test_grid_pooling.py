@@ -3,6 +3,8 @@ tile's, the dense per-cell GeM, and the gridded fusion manifold / aerial encoder
 
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
 from torch import nn
@@ -99,8 +101,8 @@ def test_module_refuses_a_grid_placed_at_another_voxel_size():
     from agplace.module import AGPlaceModule
 
     img, vox = ImageBackbone(), VoxelBackbone(planes=(8, 16, 24))
-    fm = FusionManifold(img.level_channels, vox.level_channels, grid=2, grid_half_width=12.5, voxel_size=0.5)
-    ground = GroundModel(img, vox, fm, Stage2(img.out_channels, vox.out_channels))
+    fm = functools.partial(FusionManifold, grid=2, grid_half_width=12.5, voxel_size=0.5)
+    ground = GroundModel(img, vox, fm, Stage2)
     aerial = AerialModel({"roadmap": AerialEncoder(out_dim=256)})
     with pytest.raises(ValueError, match="voxel_size 0.5 but the module voxelises at 1.0"):
         AGPlaceModule(ground, aerial, voxel_size=1.0)

@@ -96,7 +96,7 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_the_walk_sees_every_kind_of_import():
     """The graph holds top-level, relative, function-local and package-attribute imports."""
-    assert "agplace.retrieval" in GRAPH["agplace.module"]  # from .retrieval import recall_at_k: the package
+    assert "agplace.retrieval" in GRAPH["agplace.split_recall"]  # from .retrieval import recall_at_k: the package
     assert "agplace.retrieval.index" in GRAPH["agplace.retrieval.metrics"]  # relative
     assert "agplace.commands.train" in GRAPH["agplace.commands.launch"]  # inside a function
     assert "agplace.data.verify" in GRAPH["datasets_tools.verify"]

@@ -245,6 +245,7 @@ class Recorder(nn.Module):
     """Reads images and points; records what it is given."""
 
     inputs = ("images", "points")
+    out_channels = 256
 
     def __init__(self) -> None:
         super().__init__()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import pytest
@@ -46,9 +47,8 @@ def images(batch: int, seed: int = 0) -> Tensor:
 
 def small_ground(fusion: bool = True, stage2: bool = True, update=ODEUpdate, **kwargs) -> GroundModel:
     img, vox = ImageBackbone(), VoxelBackbone(planes=PLANES)
-    fm = FusionManifold(img.level_channels, vox.level_channels, update) if fusion else None
-    s2 = Stage2(img.out_channels, vox.out_channels, fusion_dim=256 if fusion else None) if stage2 else None
-    return GroundModel(img, vox, fm, s2, **kwargs)
+    fm = functools.partial(FusionManifold, update=update) if fusion else None
+    return GroundModel(img, vox, fm, Stage2 if stage2 else None, **kwargs)
 
 
 def backward_all(out: GroundOutput) -> None:
@@ -320,34 +320,25 @@ def test_ablations_give_256_d_descriptors(fusion, stage2):
     assert_all_grads(model)
 
 
-def test_ground_model_wiring_errors():
-    """Each width that must match another is refused at construction, naming both values and the key."""
+def test_the_ground_model_builds_its_stages_from_the_backbones_widths():
+    """Stage 1 and stage 2 get the backbones' widths and the embedding width from the ground model (a config
+    states none of them); without stage 1, stage 2 is built without the charts that inject e_fuse."""
     img, vox = ImageBackbone(), VoxelBackbone(planes=PLANES)
-    fm = FusionManifold(img.level_channels, vox.level_channels)
-    key = "model.ground.init_args."
-    cases = [
-        ((FusionManifold((64, 128), PLANES[:2]), None), r"channels_2d \[64, 128\] .* \[64, 128, 256\]: set "
-         + key + r"fusion.init_args.channels_2d to \[64, 128, 256\]"),
-        ((FusionManifold(img.level_channels, (64, 128, 256)), None), r"channels_3d \[64, 128, 256\] .* "
-         r"\[16, 32, 64\]: set " + key + r"fusion.init_args.channels_3d to \[16, 32, 64\]"),
-        ((FusionManifold(img.level_channels, PLANES, dim=128), None), "dim 128 .* embedding_dim 256: set "
-         + key + "fusion.init_args.dim to 256"),
-        ((fm, Stage2(128, 64)), "channels_2d 128 .* out_channels 256 .*: set " + key
-         + "stage2.init_args.channels_2d to 256"),
-        ((fm, Stage2(256, 256)), "channels_3d 256 .* out_channels 64 .*: set " + key
-         + "stage2.init_args.channels_3d to 64"),
-        ((fm, Stage2(256, 64, out_dim=128)), "out_dim 128 .* embedding_dim 256: set " + key
-         + "stage2.init_args.out_dim to 256"),
-        ((None, Stage2(256, 64)), "fusion_dim is 256: set " + key + "stage2.init_args.fusion_dim to null"),
-        ((fm, Stage2(256, 64, fusion_dim=None)), "fusion_dim None .* dim 256 .*: set " + key
-         + "stage2.init_args.fusion_dim to 256"),
-    ]
-    for (fusion, stage2), message in cases:
-        with pytest.raises(ValueError, match=message):
-            GroundModel(img, vox, fusion, stage2)
-    model = GroundModel(img, vox, fm, None)
+    model = GroundModel(img, vox, FusionManifold, Stage2, embedding_dim=96)
+    assert model.fusion.channels_2d == tuple(img.level_channels) and model.fusion.channels_3d == PLANES
+    assert model.fusion.dim == 96 == model.stage2.fusion_dim == model.stage2.out_dim == model.out_channels
+    assert (model.stage2.channels_2d, model.stage2.channels_3d) == (img.out_channels, PLANES[-1])
+    plain = GroundModel(img, vox, None, Stage2)
+    assert plain.stage2.fusion_dim is None and not plain.stage2.injects
+    e = plain(images(2), voxelize([cloud(0), cloud(1)], 0.5))
+    assert e.descriptor.shape == (2, 256)
+    model = GroundModel(img, vox, FusionManifold, None)
     with pytest.raises(ValueError, match="voxels.batch_size"):
         model(images(3), voxelize([cloud(0), cloud(1)], 0.5))
+    with pytest.raises(ValueError, match=r"in_channels is 1: set model.ground.init_args.voxel_backbone.init_args."
+                                         r"in_channels to 4"):
+        model.check_voxel_input(0.5, ("ones", "position"))
+    model.check_voxel_input(0.5, ("ones",))
 
 
 @pytest.mark.parametrize("fusion,stage2", [pytest.param(True, True, marks=pytest.mark.slow),
@@ -433,7 +424,6 @@ def test_ground_model_from_config():
                 "fusion": {
                     "class_path": "agplace.models.fusion.FusionManifold",
                     "init_args": {
-                        "channels_3d": list(PLANES),
                         "update": {
                             "class_path": "agplace.models.fusion.AttentionUpdate",
                             "init_args": {"heads": 8},
@@ -441,7 +431,7 @@ def test_ground_model_from_config():
                         "direction": "first_to_last",
                     },
                 },
-                "stage2": {"class_path": "agplace.models.stage2.Stage2", "init_args": {"channels_3d": 64}},
+                "stage2": {"class_path": "agplace.models.stage2.Stage2"},
             },
         }
     }
@@ -450,6 +440,11 @@ def test_ground_model_from_config():
     assert isinstance(model, GroundModel) and model.fusion.order == (0, 1, 2)
     assert all(isinstance(u, AttentionUpdate) for u in model.fusion.updates)
     assert model.fusion.updates[0].attn.num_heads == 8
+    assert model.fusion.channels_3d == PLANES and model.stage2.channels_3d == PLANES[-1]  # from the backbone
+    # a width is the ground model's to give: a config that states one is refused, naming it
+    config["model"]["init_args"]["stage2"]["init_args"] = {"channels_3d": 64}
+    with pytest.raises((jsonargparse.ArgumentError, SystemExit)):
+        parser.parse_object(config)
 
 
 # ----- aerial model --------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ from agplace.data.io import decode_image
 from datasets_tools.build import BuildConfig, BuildError, build
 from datasets_tools.cli import _make_source, build_parser
 from datasets_tools.cli import main as cli_main
+from datasets_tools.contract import Source
 from datasets_tools.fetch import FetchPolicy
 from datasets_tools.frames import SkippedFrame
 from datasets_tools.plan import plan_build
@@ -148,6 +149,8 @@ def test_unregistered_names_are_unknown(toys):
         register_reader("toy", read_toy)
     with pytest.raises(TypeError, match="TileSource subclass"):
         register_source(dict)
+    with pytest.raises(TypeError, match="reader must be callable"):
+        register_reader("not-callable", "datasets_tools/readers/kitti360.py")
     with pytest.raises(ValueError, match="tile source 'xyz' is already registered"):
         register_source(type("OtherXYZ", (SolidSource,), {"name": "xyz"}))
 
@@ -236,6 +239,7 @@ def test_built_in_sources_from_their_options(tmp_path, monkeypatch):
         make("--source", "xyz")
 
     wms = make("--source", "wms", "--wms-url", "https://w.example.org/wms", "--layers", "{maptype}")
+    assert all(isinstance(s, Source) for s in (local, xyz, wms))  # the protocol of datasets_tools/contract.py
     assert isinstance(wms, WMSSource) and (wms.url, wms.layers, wms.styles, wms.fmt, wms.user_agent) == (
         "https://w.example.org/wms", "{maptype}", "", "image/png", "agplace")
     wms = make("--source", "wms", "--wms-url", "https://w.example.org/wms", "--layers", "o", "--wms-styles", "s",

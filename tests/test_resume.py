@@ -38,8 +38,7 @@ def _module() -> AGPlaceModule:
     """The demo recipe (sensor dropout, mining with refreshes, InfoNCE), narrow."""
     torch.manual_seed(0)
     ground = GroundModel(ImageBackbone(), VoxelBackbone(4, planes=(16, 32, 64)),
-                         FusionManifold(channels_3d=(16, 32, 64), dim=64),
-                         Stage2(channels_3d=64, fusion_dim=64, out_dim=64), embedding_dim=64)
+                         FusionManifold, Stage2, embedding_dim=64)
     aerial = AerialModel({"satellite": AerialEncoder(out_dim=64), "roadmap": AerialEncoder(out_dim=64)})
     loss = AGPlaceLoss(MVMMLoss(), TripletLoss(), contrastive=InfoNCELoss())
     return AGPlaceModule(ground, aerial, loss, HardNegativeMining(n_candidates=24, refresh_every=12, n_negatives=2),
@@ -190,7 +189,7 @@ def _killed_and_resumed_equals_straight(ag_root: Path, tmp_path: Path, workers: 
     straight run's loss at every step from the first resumed one and ends with its weights, bit for bit."""
     straight = _real(ag_root, tmp_path / "a", workers, epochs, _probe())
     hp = straight.model.hparams
-    assert hp.cosine_schedule and hp.sensor_dropout > 0 and straight.datamodule.hparams.augment_symmetry
+    assert straight.model.scheduler_factory is not None and hp.sensor_dropout > 0 and straight.datamodule.hparams.augment_symmetry
     with pytest.raises(Killed):
         _real(ag_root, tmp_path / "b", workers, epochs, _probe(kill_epoch=1, kill_batch=1))
     assert load_checkpoint(next((tmp_path / "b").rglob("last.ckpt")))["global_step"] == BATCHES

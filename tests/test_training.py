@@ -3,6 +3,7 @@ seeded reproducibility, the ablation configs."""
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import subprocess
@@ -30,6 +31,7 @@ from agplace.models import (
     VoxelBackbone,
 )
 from agplace.module import AGPlaceModule
+from agplace.optim import WarmupCosine
 
 ROOT = Path(__file__).resolve().parents[1]
 EPOCHS_TO_LEARN = 6
@@ -44,13 +46,13 @@ def _small_module(seed: int = 0) -> AGPlaceModule:
     voxel/fusion widths (the test is about training, not size)."""
     torch.manual_seed(seed)
     ground = GroundModel(ImageBackbone(), VoxelBackbone(4, planes=(32, 64, 128)),
-                         FusionManifold(channels_3d=(32, 64, 128), dim=128),
-                         Stage2(channels_3d=128, fusion_dim=128, out_dim=128), embedding_dim=128)
+                         FusionManifold, Stage2, embedding_dim=128)
     aerial = AerialModel({"satellite": AerialEncoder(out_dim=128), "roadmap": AerialEncoder(out_dim=128)})
     loss = AGPlaceLoss(MVMMLoss(), TripletLoss(), contrastive=InfoNCELoss(), modal_beta=0.5)
     return AGPlaceModule(ground, aerial, loss, HardNegativeMining(n_candidates=100, refresh_every=80, n_negatives=2),
                          voxel_features=("ones", "position"), voxel_size=1.0, lr_image=3e-4, lr_aerial=3e-4,
-                         lr_voxel=1e-3, warmup_steps=5, cosine_schedule=True, sensor_dropout=0.2)
+                         lr_voxel=1e-3, lr_scheduler=functools.partial(WarmupCosine, warmup_steps=5),
+                         sensor_dropout=0.2)
 
 
 def _datamodule(ag_tiny: Path, val_ratio: float = 0.3) -> AGDataModule:

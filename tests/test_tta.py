@@ -39,8 +39,7 @@ DIHEDRAL = TTA_SYMMETRIES["dihedral"]
 def module() -> AGPlaceModule:
     torch.manual_seed(0)
     img, vox = ImageBackbone(), VoxelBackbone(in_channels=4, planes=(8, 16, 24))
-    ground = GroundModel(img, vox, FusionManifold(img.level_channels, vox.level_channels),
-                         Stage2(img.out_channels, vox.out_channels))
+    ground = GroundModel(img, vox, FusionManifold, Stage2)
     aerial = AerialModel({m: AerialEncoder(out_dim=256) for m in ("satellite", "roadmap")})
     return AGPlaceModule(ground, aerial, voxel_size=1.0, voxel_features=("ones", "position")).eval()
 

@@ -6,7 +6,10 @@ configs, with or without ``.yaml`` and with or without a leading ``configs/`` (`
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
+
+from ..config_migration import migrated_config_text
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
@@ -34,17 +37,28 @@ def resolve_config(value: str) -> str:
                          f"{', '.join(n for n in names if '/' not in n)}, and those in {', '.join(folders)})")
 
 
+def _config_value(value: str) -> str:
+    """The file :func:`resolve_config` finds, or, for a config of an earlier version (a saved run's), its
+    text rewritten to today's keys (:mod:`agplace.config_migration`), each change said on stderr."""
+    path = resolve_config(value)
+    text, changes = migrated_config_text(path)
+    for change in changes:
+        print(f"{path} (a config of an earlier version): {change}", file=sys.stderr)
+    return path if text is None else text
+
+
 def expand_config_args(argv: list[str]) -> list[str]:
-    """``argv`` with every ``--config VALUE`` / ``--config=VALUE`` resolved by :func:`resolve_config`."""
+    """``argv`` with every ``--config VALUE`` / ``--config=VALUE`` resolved by :func:`resolve_config` (and
+    migrated, :func:`_config_value`)."""
     out, it = [], iter(argv)
     for a in it:
         if a == "--config":
             out.append(a)
             nxt = next(it, None)
             if nxt is not None:
-                out.append(resolve_config(nxt))
+                out.append(_config_value(nxt))
         elif a.startswith("--config="):
-            out.append("--config=" + resolve_config(a.split("=", 1)[1]))
+            out.append("--config=" + _config_value(a.split("=", 1)[1]))
         else:
             out.append(a)
     return out

@@ -25,9 +25,9 @@
 #     aerial encoders (3e-4) and 10x for the voxel branch (1e-3): at the paper's ratio (1e-4 / 1e-3 / 1e-4)
 #     the randomly initialised ResNets learn too little in 234 steps (three seeds: headline test R@1
 #     89.5 +- 0.6 at 1e-4, 94.5 +- 0.8 at 3e-4; docs/training.md, "Faster image and aerial branches");
-#   - the learning rates decay to zero along a cosine over the run (model.cosine_schedule; the paper keeps
-#     them constant): the last steps settle instead of leaving the checkpoint to the noise of the last
-#     batches (seed 2: test R@1 76.7 -> 89.6);
+#   - the learning rates decay to zero along a cosine over the run (model.lr_scheduler:
+#     agplace.optim.WarmupCosine; the paper keeps them constant): the last steps settle instead of leaving
+#     the checkpoint to the noise of the last batches (seed 2: test R@1 76.7 -> 89.6);
 #   - the validation split holds the test split's kinds of places: each drive's training frames within 25 m of
 #     its validation stretch are left out (data.val_gap), so no validation place was just driven the same way
 #     (docs/training.md, "What the validation split holds");
@@ -48,7 +48,7 @@ model:
   lr_voxel: 1.0e-3
   lr_aerial: 3.0e-4
   sensor_dropout: 0.2
-  cosine_schedule: true
+  lr_scheduler: {class_path: agplace.optim.WarmupCosine}
   eval_threshold: 25.0
 data:
   root: data/synthtown-demo-ag

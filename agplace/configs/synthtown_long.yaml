@@ -8,7 +8,7 @@
 # the aerial encoders; the demo's 3e-4 is tuned for its 3 epochs with the decay): the numbers in
 # docs/training.md were measured so.
 model:
-  cosine_schedule: false
+  lr_scheduler: null
   lr_image: 1.0e-4
   lr_aerial: 1.0e-4
 trainer:

@@ -168,6 +168,17 @@ class AGDataModule(pl.LightningDataModule):
                                           augment=hp.augment_symmetry)
             self.grid_xy = np.array([g.xy for g in grid], np.float64)
 
+    @property
+    def loader_workers(self) -> int:
+        """``num_workers``: the loader workers, which also decode the mined negatives' tiles in a fit
+        (agplace.contract.TrainingData)."""
+        return int(self.hparams.num_workers)
+
+    @property
+    def grid_negatives(self) -> int:
+        """Grid tiles drawn per training step as extra negatives (``grid_negatives``; agplace.contract)."""
+        return int(self.hparams.grid_negatives)
+
     def footprint_half_width(self) -> float:
         """Half the side, in metres, of the ground area a (centre-cropped) tile covers."""
         mpp = self.dataset.meta.get("metres_per_pixel")

@@ -10,13 +10,17 @@ model is built here: the checkpoint replaces them all, so evaluating needs neith
 from __future__ import annotations
 
 import argparse
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 
 from agplace.checkpoint_io import UnsafeCheckpoint, load_checkpoint
+from agplace.config_migration import migrate_config
 from agplace.data import AGDataModule
 from agplace.models import defer_pretrained_weights
 from agplace.module import AGPlaceModule
+
+logger = logging.getLogger(__name__)
 
 
 class CheckpointMismatch(ValueError):
@@ -50,14 +54,20 @@ not to the model or the data: an evaluation builds from that config without them
 
 def _config_arg(path: str | Path) -> str:
     """A ``--config`` value for ``path``: the path itself, or for a run's saved config the YAML text
-    without :data:`RUN_ONLY_KEYS` (jsonargparse takes a config as a path or as its text)."""
+    without :data:`RUN_ONLY_KEYS`, and for a config of an earlier version the text rewritten to today's
+    keys (:mod:`agplace.config_migration`, logged); jsonargparse takes a config as a path or as its text."""
     import yaml
 
     try:
         data = yaml.safe_load(Path(path).read_text())
     except (OSError, yaml.YAMLError):
         return str(path)  # the parser reports it, naming the file
-    if isinstance(data, dict) and any(k in data for k in RUN_ONLY_KEYS):
+    if not isinstance(data, dict):
+        return str(path)
+    changes = migrate_config(data)
+    for change in changes:
+        logger.warning("%s (a config of an earlier version): %s", path, change)
+    if changes or any(k in data for k in RUN_ONLY_KEYS):
         return yaml.safe_dump({k: v for k, v in data.items() if k not in RUN_ONLY_KEYS}, sort_keys=False)
     return str(path)
 

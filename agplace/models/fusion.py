@@ -193,10 +193,11 @@ class FusionManifold(nn.Module):
     Args:
         channels_2d: width of each image level, finest first (the image backbone's ``level_channels``).
         channels_3d: width of each voxel level, finest first (the voxel backbone's ``level_channels``).
+        dim: fusion width C (official: 256). The first three are the widths a :class:`GroundModel` passes
+            when it builds its stage 1 (:data:`agplace.models.ground.FusionFactory`); a config leaves them out.
         update: state updates, either a factory called once per level as ``update(dim)`` (a class such
             as :class:`ODEUpdate`, or in YAML a ``class_path`` with ``init_args`` but no ``dim``), or
             one :class:`StateUpdate` module per level, indexed like the levels (finest first).
-        dim: fusion width C (official: 256).
         direction: ``"last_to_first"`` (the paper, L -> 1) or ``"first_to_last"``; fixed into
             :attr:`order` at construction.
         grid: the 3D side's pooling: 1 (the paper's eq. 6, global average) or G > 1, the average over
@@ -216,8 +217,8 @@ class FusionManifold(nn.Module):
         self,
         channels_2d: Sequence[int] = (64, 128, 256),
         channels_3d: Sequence[int] = (64, 128, 256),
-        update: Callable[[int], StateUpdate] | Sequence[StateUpdate] = ODEUpdate,
         dim: int = 256,
+        update: Callable[[int], StateUpdate] | Sequence[StateUpdate] = ODEUpdate,
         direction: str = "last_to_first",
         grid: int = 1,
         grid_half_width: float | None = None,

@@ -19,7 +19,9 @@ Sensor failure (the paper's Table 2): :func:`drop_image` and :func:`drop_lidar` 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import fields
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -70,21 +72,36 @@ class ModalPoolHeads(nn.Module):
         return self.pool_2d(map_2d), self.proj_3d(global_3d)
 
 
+FusionFactory = Callable[[Sequence[int], Sequence[int], int], FusionManifold]
+"""How a :class:`GroundModel` gets its stage 1: ``fusion(channels_2d, channels_3d, dim)`` with the image and
+voxel backbones' level widths and the embedding width (the class :class:`FusionManifold` itself, or in a
+config a ``class_path`` whose ``init_args`` leave those three out)."""
+
+Stage2Factory = Callable[[int, int, int | None, int], Stage2]
+"""How a :class:`GroundModel` gets its stage 2: ``stage2(channels_2d, channels_3d, fusion_dim, out_dim)`` with
+the backbones' last widths, e_fuse's width (``None`` without stage 1: nothing to inject) and the embedding
+width (the class :class:`Stage2`, or a ``class_path`` whose ``init_args`` leave those four out)."""
+
+
 class GroundModel(nn.Module):
     """AGPlace's multi-modal ground model, from injected components.
+
+    The fusion manifold and stage 2 are built here, from the widths the backbones and ``embedding_dim``
+    decide: a config names their classes and their own settings, never a width (the "w/o stage 1"
+    ablation is the one key ``fusion: null``).
 
     Args:
         image_backbone: multi-level image encoder (``level_channels``, ``out_channels``), e.g.
             :class:`ImageBackbone`.
         voxel_backbone: :class:`VoxelBackbone` (``levels`` feed stage 1, ``final`` feeds stage 2).
-        fusion: stage 1, or ``None`` for the "w/o stage 1" ablation (then ``stage2`` must have been built
-            with ``fusion_dim=None``).
-        stage2: stage 2, or ``None`` for the "w/o stage 2" ablation.
+        fusion: stage 1's :data:`FusionFactory`, or ``None`` for the "w/o stage 1" ablation (stage 2 is
+            then built without the charts that inject e_fuse).
+        stage2: stage 2's :data:`Stage2Factory`, or ``None`` for the "w/o stage 2" ablation.
         lambda_fuse: weight of e_fuse in e_G (1.0).
         lambda_modal: weight lambda' of e'_2D + e'_3D in e_G (0.1).
         normalize: L2-normalise the four outputs.
         normalize_fusion: L2-normalise e_fuse before it is injected and weighted (official default).
-        embedding_dim: width D of every output (256); must match ``fusion.dim`` and ``stage2.out_dim``.
+        embedding_dim: width D of every output (256): stage 1's ``dim``, stage 2's ``out_dim``.
 
     When stage 2 is used, the voxel backbone's own GeM (``voxel_backbone.pool``) is not part of the
     descriptor; its exponent is frozen so that no parameter is left without a gradient (DDP needs that).
@@ -96,8 +113,8 @@ class GroundModel(nn.Module):
         self,
         image_backbone: nn.Module,
         voxel_backbone: VoxelBackbone,
-        fusion: FusionManifold | None,
-        stage2: Stage2 | None,
+        fusion: FusionFactory | None = FusionManifold,
+        stage2: Stage2Factory | None = Stage2,
         lambda_fuse: float = 1.0,
         lambda_modal: float = 0.1,
         normalize: bool = True,
@@ -107,74 +124,43 @@ class GroundModel(nn.Module):
         super().__init__()
         self.image_backbone = image_backbone
         self.voxel_backbone = voxel_backbone
-        self.fusion = fusion
-        self.stage2 = stage2
+        self.embedding_dim = int(embedding_dim)
+        # stage 1 before stage 2: the order their weights are drawn in (seeded runs keep their numbers)
+        self.fusion = None if fusion is None else fusion(
+            tuple(image_backbone.level_channels), tuple(voxel_backbone.level_channels), self.embedding_dim)
+        self.stage2 = None if stage2 is None else stage2(
+            image_backbone.out_channels, voxel_backbone.out_channels,
+            self.embedding_dim if self.fusion is not None else None, self.embedding_dim)
         self.lambda_fuse, self.lambda_modal = float(lambda_fuse), float(lambda_modal)
         self.normalize, self.normalize_fusion = normalize, normalize_fusion
-        self.embedding_dim = int(embedding_dim)
-        self._check_wiring()
         self.heads: ModalPoolHeads | None = None
-        if stage2 is None:
+        if self.stage2 is None:
             self.heads = ModalPoolHeads(
                 image_backbone.out_channels, voxel_backbone.out_channels, self.embedding_dim
             )
         else:
             voxel_backbone.pool.p.requires_grad_(False)
 
-    def _check_wiring(self) -> None:
-        """Widths that one part states and another must match, refused at construction: each error names
-        both values and the config key to change (under :data:`CONFIG_KEY`)."""
-        img, vox, fusion, stage2 = self.image_backbone, self.voxel_backbone, self.fusion, self.stage2
-        key = CONFIG_KEY
-        if fusion is not None:
-            if fusion.channels_2d != tuple(img.level_channels):
-                raise ValueError(
-                    f"the fusion manifold's channels_2d {list(fusion.channels_2d)} differ from the image "
-                    f"backbone's level widths {list(img.level_channels)}: set "
-                    f"{key}.fusion.init_args.channels_2d to {list(img.level_channels)}"
-                )
-            if fusion.channels_3d != tuple(vox.level_channels):
-                raise ValueError(
-                    f"the fusion manifold's channels_3d {list(fusion.channels_3d)} differ from the voxel "
-                    f"backbone's level widths (its planes) {list(vox.level_channels)}: set "
-                    f"{key}.fusion.init_args.channels_3d to {list(vox.level_channels)}"
-                )
-            if fusion.dim != self.embedding_dim:
-                raise ValueError(
-                    f"the fusion manifold's dim {fusion.dim} differs from the ground model's embedding_dim "
-                    f"{self.embedding_dim}: set {key}.fusion.init_args.dim to {self.embedding_dim} "
-                    f"(or {key}.embedding_dim to {fusion.dim})"
-                )
-        if stage2 is None:
-            return
-        if stage2.channels_2d != img.out_channels:
-            raise ValueError(
-                f"stage 2's channels_2d {stage2.channels_2d} differs from the image backbone's out_channels "
-                f"{img.out_channels} (its last level): set {key}.stage2.init_args.channels_2d to "
-                f"{img.out_channels}"
-            )
-        if stage2.channels_3d != vox.out_channels:
-            raise ValueError(
-                f"stage 2's channels_3d {stage2.channels_3d} differs from the voxel backbone's out_channels "
-                f"{vox.out_channels} (its last plane, or lateral_dim with top_down): set "
-                f"{key}.stage2.init_args.channels_3d to {vox.out_channels}"
-            )
-        if stage2.out_dim != self.embedding_dim:
-            raise ValueError(
-                f"stage 2's out_dim {stage2.out_dim} differs from the ground model's embedding_dim "
-                f"{self.embedding_dim}: set {key}.stage2.init_args.out_dim to {self.embedding_dim}"
-            )
-        if fusion is None and stage2.injects:
-            raise ValueError(
-                f"without stage 1 (fusion: null) there is no e_fuse to inject, but stage 2's fusion_dim is "
-                f"{stage2.fusion_dim}: set {key}.stage2.init_args.fusion_dim to null"
-            )
-        if fusion is not None and stage2.fusion_dim != fusion.dim:
-            raise ValueError(
-                f"stage 2's fusion_dim {stage2.fusion_dim} differs from the fusion manifold's dim "
-                f"{fusion.dim} (stage 2 injects e_fuse when stage 1 is on): set "
-                f"{key}.stage2.init_args.fusion_dim to {fusion.dim}"
-            )
+    @property
+    def out_channels(self) -> int:
+        """The descriptor width D (:class:`agplace.contract.GroundNetwork`)."""
+        return self.embedding_dim
+
+    def branch_parameters(self) -> dict[str, list[nn.Parameter]]:
+        """``{"voxel": the voxel backbone's parameters}`` (:class:`agplace.contract.BranchParameters`): the
+        module trains them at ``lr_voxel`` and the rest at ``lr_image``."""
+        return {"voxel": list(self.voxel_backbone.parameters())}
+
+    def check_voxel_input(self, voxel_size: float, features: Sequence[str]) -> None:
+        """Refuse voxels this model cannot read (:class:`agplace.contract.VoxelInput`): the voxel backbone's
+        input width against the module's voxel ``features``, and a gridded stage 1's
+        placement against the module's ``voxel_size``; each error names the config key to change."""
+        self.voxel_backbone.check_input_width(features, f"{CONFIG_KEY}.voxel_backbone")
+        fusion = self.fusion
+        if fusion is not None and fusion.grid > 1 and abs(fusion.voxel_size - voxel_size) > 1e-9:
+            raise ValueError(f"the fusion manifold's grid is placed with voxel_size {fusion.voxel_size} but the "
+                             f"module voxelises at {voxel_size} (model.voxel_size): set "
+                             f"{CONFIG_KEY}.fusion.init_args.voxel_size to {voxel_size}")
 
     def _unit(self, x: Tensor) -> Tensor:
         return F.normalize(x, dim=-1) if self.normalize else x
@@ -281,10 +267,5 @@ def build_ground_model(
     """
     image = ImageBackbone(image_weights)
     voxel = VoxelBackbone(in_channels=voxel_in_channels)
-    fusion = None
-    if stage1:
-        fusion = FusionManifold(image.level_channels, voxel.level_channels, update, 256, direction)
-    decoder = None
-    if stage2:
-        decoder = Stage2(image.out_channels, voxel.out_channels, fusion_dim=256 if stage1 else None)
-    return GroundModel(image, voxel, fusion, decoder)
+    fusion = partial(FusionManifold, update=update, direction=direction) if stage1 else None
+    return GroundModel(image, voxel, fusion, Stage2 if stage2 else None)

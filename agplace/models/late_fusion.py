@@ -13,6 +13,7 @@ MinkLoc3D's top-down path + its GeM + Linear to ``cloud_dim``; descriptor = L2-n
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -65,6 +66,14 @@ class LateFusionModel(nn.Module):
         self.image_dim, self.cloud_dim = int(image_dim), int(cloud_dim)
         self.normalize = normalize
         self.out_channels = self.image_dim + self.cloud_dim
+
+    def branch_parameters(self) -> dict[str, list[nn.Parameter]]:
+        """``{"voxel": the voxel backbone's parameters}``, trained at ``lr_voxel`` (agplace.contract)."""
+        return {"voxel": list(self.voxel_backbone.parameters())}
+
+    def check_voxel_input(self, voxel_size: float, features: Sequence[str]) -> None:
+        """The voxel backbone's input width against the module's voxel ``features`` (agplace.contract)."""
+        self.voxel_backbone.check_input_width(features, "model.ground.init_args.voxel_backbone")
 
     def embeddings(self, images: Tensor, voxels: SparseTensor) -> tuple[Tensor, Tensor]:
         """images [B, 3, H, W], voxels (batch size B) -> (e_img [B, image_dim], e_cloud [B, cloud_dim]).

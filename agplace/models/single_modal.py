@@ -14,6 +14,8 @@ the MVMM's modal terms are left out: train them with a loss that reads the descr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -82,6 +84,15 @@ class LidarOnlyModel(nn.Module):
         self.proj = nn.Linear(voxel_backbone.out_channels, int(out_channels))
         self.normalize = normalize
         self.out_channels = int(out_channels)
+
+    def branch_parameters(self) -> dict[str, list[nn.Parameter]]:
+        """Every parameter in the ``"voxel"`` group: the projection is part of the LiDAR network, trained at
+        ``lr_voxel`` with it (agplace.contract)."""
+        return {"voxel": list(self.parameters())}
+
+    def check_voxel_input(self, voxel_size: float, features: Sequence[str]) -> None:
+        """The voxel backbone's input width against the module's voxel ``features`` (agplace.contract)."""
+        self.voxel_backbone.check_input_width(features, "model.ground.init_args.voxel_backbone")
 
     def forward(self, voxels: SparseTensor) -> GroundOutput:
         """voxels: SparseTensor of batch size B (feats [N, in_channels]) -> GroundOutput with descriptor

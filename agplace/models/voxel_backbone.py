@@ -22,6 +22,7 @@ from agplace.sparse import (
     SparseConvTranspose3d,
     SparseTensor,
 )
+from agplace.sparse.voxelize import feature_width
 
 
 @dataclass
@@ -109,6 +110,15 @@ class VoxelBackbone(nn.Module):
 
     def _relu(self, x: SparseTensor) -> SparseTensor:
         return x.replace_feats(self.relu(x.feats))
+
+    def check_input_width(self, features: Sequence[str], key: str) -> None:
+        """Refuse the module's voxel ``features`` (``model.voxel_features``) at construction when their width
+        is not ``in_channels``, naming this backbone's config ``key`` (``model.ground.init_args.voxel_backbone``)."""
+        width = feature_width(features)
+        if width != self.in_channels:
+            raise ValueError(f"model.voxel_features {list(features)} give {width} channels but the voxel "
+                             f"backbone's in_channels is {self.in_channels}: set {key}.init_args.in_channels to "
+                             f"{width} (or change model.voxel_features)")
 
     def forward(self, x: SparseTensor) -> VoxelBackboneOutput:
         """x: voxelised batch, feats [N, in_channels] at tensor stride 1."""

@@ -16,21 +16,23 @@ that then runs ``datasets_tools.cli.main``).
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable
 from pathlib import Path
 
+from ..contract import Reader
 from ..frames import ReadResult
 from ..registry import Registry
 from . import kitti360, nuscenes, robotcar
-
-Reader = Callable[..., ReadResult]
 
 READERS: Registry[Reader] = Registry("dataset")
 
 
 def register_reader(name: str, reader: Reader) -> Reader:
     """Make ``reader`` (``read(root, sequences=None, **options) -> ReadResult``) the reader of ``name``:
-    :func:`read_frames` and ``build --dataset name`` find it; returns it."""
+    :func:`read_frames` and ``build --dataset name`` find it; returns it. A TypeError for a reader that is not
+    callable (:class:`datasets_tools.contract.Reader`)."""
+    if not isinstance(reader, Reader):
+        raise TypeError(f"a dataset reader must be callable as read(root, sequences=None, **options), got "
+                        f"{reader!r}")
     return READERS.register(name, reader)
 
 

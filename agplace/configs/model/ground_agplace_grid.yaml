@@ -14,9 +14,6 @@ init_args:
   fusion:
     class_path: agplace.models.FusionManifold
     init_args:
-      channels_2d: [64, 128, 256]
-      channels_3d: [64, 128, 256]
-      dim: 256
       direction: last_to_first
       grid: 2
       grid_half_width: 12.54
@@ -26,6 +23,5 @@ init_args:
         init_args: {method: euler, step_size: 0.1, t_end: 1.0, adjoint: false}
   stage2:
     class_path: agplace.models.Stage2
-    init_args: {channels_2d: 256, channels_3d: 256, fusion_dim: 256, out_dim: 256}
   lambda_fuse: 1.0
   lambda_modal: 0.1
