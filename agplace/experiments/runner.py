@@ -72,16 +72,19 @@ def git_describe(repo: Path) -> str:
 
 def town_identity(meta: dict) -> dict | None:
     """What makes the synthtown a dataset was built from (its ``source_root``'s ``synthtown.json``): seed,
-    anchor and the preset's parameters, sensors included, without the preset's name (the demo preset's
-    sensors changed under its name); None for a dataset of another source or an unreadable town."""
+    anchor, the nuisances it has and the preset's parameters, sensors included, without the preset's name (the
+    demo preset's sensors changed under its name); None for a dataset of another source or an unreadable town."""
     try:
         town = json.loads((Path(meta["source_root"]) / "synthtown.json").read_text())
         params, preset = town["params"], dict(town["preset"])
     except (KeyError, TypeError, OSError, ValueError):
         return None
     preset.pop("name", None)
-    return {"seed": params.get("seed"), "lat": params.get("lat"), "lon": params.get("lon"),
-            "gnss_noise_m": params.get("gnss_noise_m"), **preset}
+    identity = {"seed": params.get("seed"), "lat": params.get("lat"), "lon": params.get("lon"),
+                "gnss_noise_m": params.get("gnss_noise_m"), **preset}
+    if params.get("nuisances"):  # a town with the nuisances of real data (datasets_tools.synthtown.nuisances)
+        identity["nuisances"] = params["nuisances"]
+    return identity
 
 
 def header(job: TablesJob) -> dict:

@@ -110,6 +110,9 @@ class TownsJob:
     grid: float = 12.5
     epochs: int | None = None
     town_workers: int | None = None
+    town_args: tuple[str, ...] = ()
+    """Extra ``datasets_tools synthtown`` arguments (a nuisance such as ``--realism``): part of the town's
+    command, so towns made with other ones are made again."""
     config_args: tuple[str, ...] = ()
     train_args: tuple[str, ...] = ()
     eval_args: tuple[str, ...] = ()
@@ -216,7 +219,7 @@ class ToolStep:
 
 def town_step(job: TownsJob, seed: int) -> ToolStep:
     town = job.town_dir(seed)
-    cmd = ["synthtown", "--out", str(town), "--preset", job.preset, "--seed", str(seed)]
+    cmd = ["synthtown", "--out", str(town), "--preset", job.preset, "--seed", str(seed), *job.town_args]
     workers = [] if job.town_workers is None else ["--workers", str(job.town_workers)]
     return ToolStep([cmd], town / "synthtown.json", town.parent / f"{town.name}.json",
                     town.parent / f"{town.name}.log", workers)
@@ -415,6 +418,7 @@ class TownsRunner:
                             "processor": platform.processor() or platform.machine()},
                 "preset": job.preset, "tile_size": job.tile_size, "zoom": ZOOM, "grid_m": job.grid,
                 "threshold_m": THRESHOLD, "configs": list(job.configs), "epochs": job.epochs,
+                "town_args": list(job.town_args),
                 "config_args": list(job.config_args), "train_args": list(job.train_args),
                 "eval_args": list(job.eval_args), "train_seeds": list(job.train_seeds), "towns": towns,
                 "reported_seeds": list(job.seeds),
@@ -533,6 +537,9 @@ def parser(description: str = "", epilog: str = "") -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the config's)")
     p.add_argument("--town-workers", type=int, default=None,
                    help="synthtown --workers (default: synthtown's)")
+    p.add_argument("--town-args", default="", metavar="ARGS",
+                   help="extra `datasets_tools synthtown` arguments, e.g. '--realism' or '--gnss-walk 1.5' (the "
+                        "nuisances of real data; give such towns their own --root or --towns-root)")
     p.add_argument("--config-args", default="", metavar="ARGS",
                    help="--data.* / --model.* overrides for train.py and eval.py, one quoted string")
     p.add_argument("--train-args", default="", metavar="ARGS", help="extra train.py arguments (--trainer.*)")
@@ -565,6 +572,7 @@ def job_of(args: argparse.Namespace, repo: Path = REPO) -> TownsJob:
                     train_seeds=tuple(args.train_seeds), root=args.root, towns_root=args.towns_root,
                     tile_size=args.tile_size,
                     grid=args.grid, epochs=args.epochs, town_workers=args.town_workers,
+                    town_args=tuple(shlex.split(args.town_args)),
                     config_args=tuple(shlex.split(args.config_args)),
                     train_args=tuple(shlex.split(args.train_args)),
                     eval_args=tuple(shlex.split(args.eval_args)), variants=tuple(args.variants),

@@ -141,12 +141,25 @@ this use: many public tile servers forbid bulk downloads. Identify yourself in -
         return self._attribution
 
 
+def _synthtown_summary(tiles: Path) -> dict:
+    """The synthtown.json of the town whose pyramid ``tiles`` is, or {} for another pyramid."""
+    try:
+        summary = json.loads((Path(tiles).parent / "synthtown.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return summary if isinstance(summary, dict) else {}
+
+
 def _synthtown_attribution(tiles: Path) -> str:
     """A synthtown's attribution when the pyramid ``tiles`` is a synthtown's, else empty."""
-    try:
-        return json.loads((Path(tiles).parent / "synthtown.json").read_text()).get("attribution", "")
-    except (OSError, ValueError):
-        return ""
+    return _synthtown_summary(tiles).get("attribution", "")
+
+
+def synthtown_nuisances(tiles: Path) -> dict:
+    """The nuisances of real data the synthtown of pyramid ``tiles`` was made with (its synthtown.json's
+    ``params.nuisances``; datasets_tools.synthtown.nuisances), {} for a clean town or another pyramid."""
+    params = _synthtown_summary(tiles).get("params")
+    return dict(params.get("nuisances") or {}) if isinstance(params, dict) else {}
 
 
 class LocalSource(_MosaicSource):
@@ -190,7 +203,11 @@ class LocalSource(_MosaicSource):
         return path.read_bytes()
 
     def describe(self) -> dict:
-        return {"name": self.name, "tiles": str(self.tiles), "zoom": self.zoom, "tile_size": TILE_SIZE}
+        """Name, folder, zoom and tile size; for a synthtown's pyramid with nuisances, those too (a
+        misregistered or JPEG-compressed town's tiles are other imagery than the clean town's)."""
+        out = {"name": self.name, "tiles": str(self.tiles), "zoom": self.zoom, "tile_size": TILE_SIZE}
+        nuisances = synthtown_nuisances(self.tiles)
+        return dict(out, synthtown_nuisances=nuisances) if nuisances else out
 
     def identity(self) -> dict:
         return dict(super().identity(), tiles=str(self.tiles.resolve()))

@@ -26,6 +26,7 @@ from .materials import (
     ROADMAP_ROAD_CASING,
 )
 from .mesh import Scene
+from .nuisances import MisregistrationField
 from .shading import Lighting, shade
 
 STYLES = ("satellite", "roadmap")
@@ -64,21 +65,28 @@ def _pixel_grid(tile: mercantile.Tile, frame: MercatorFrame, centre_xy, pad: int
     return x - centre_xy[0], y - centre_xy[1]
 
 
-def _cast_down(scene: Scene, x: np.ndarray, y: np.ndarray):
+def _cast_down(scene: Scene, x: np.ndarray, y: np.ndarray, field: MisregistrationField | None = None):
+    """Rays straight down through the pixel centres (x [n] by y [n], rows north -> south); with a
+    misregistration ``field`` each pixel shows the world where the field displaces it from (q - d(q)), so
+    the imagery appears moved by d."""
     xx, yy = np.meshgrid(x, y)  # rows run north -> south
+    if field is not None:
+        dx, dy = field(xx, yy)
+        xx, yy = xx - dx, yy - dy
     origins = np.stack([xx.ravel(), yy.ravel(), np.full(xx.size, _CAMERA_Z)], 1)
     dirs = np.broadcast_to(np.array([0.0, 0.0, -1.0]), origins.shape)  # a read-only view, not N copies
     return origins, dirs, scene.cast(origins, dirs)
 
 
 def render_satellite(scene: Scene, tile: mercantile.Tile, frame: MercatorFrame, centre_xy, light: Lighting,
-                     seed: int) -> np.ndarray:
-    """A 256 x 256 RGB uint8 orthophoto tile: lit, shadowed, textured, with sensor noise.
+                     seed: int, field: MisregistrationField | None = None) -> np.ndarray:
+    """A 256 x 256 RGB uint8 orthophoto tile: lit, shadowed, textured, with sensor noise; displaced by a
+    misregistration ``field`` when one is given (:mod:`datasets_tools.synthtown.nuisances`).
 
     Hits are gathered once by index and the image finished in place (same operations, fewer copies).
     """
     x, y = _pixel_grid(tile, frame, centre_xy)
-    origins, dirs, hit = _cast_down(scene, x, y)
+    origins, dirs, hit = _cast_down(scene, x, y, field)
     img = np.tile(np.asarray(MATERIALS[MATERIAL_ID["field"]].colour) * 0.8, (len(origins), 1))
     hits = np.flatnonzero(hit["prim"] >= 0)
     d_hit = np.take(dirs, hits, axis=0)
@@ -93,11 +101,13 @@ def render_satellite(scene: Scene, tile: mercantile.Tile, frame: MercatorFrame, 
     return np.round(img, out=img).astype(np.uint8).reshape(TILE_SIZE, TILE_SIZE, 3)
 
 
-def render_roadmap(scene: Scene, tile: mercantile.Tile, frame: MercatorFrame, centre_xy) -> np.ndarray:
-    """A 256 x 256 RGB uint8 cartographic tile from the ground + buildings scene: flat fills, outlines."""
+def render_roadmap(scene: Scene, tile: mercantile.Tile, frame: MercatorFrame, centre_xy,
+                   field: MisregistrationField | None = None) -> np.ndarray:
+    """A 256 x 256 RGB uint8 cartographic tile from the ground + buildings scene: flat fills, outlines;
+    displaced by a misregistration ``field`` when one is given."""
     x, y = _pixel_grid(tile, frame, centre_xy, pad=_PAD)
     n = len(x)
-    _, _, hit = _cast_down(scene, x, y)
+    _, _, hit = _cast_down(scene, x, y, field)
     mat = np.where(hit["prim"] >= 0, scene.mesh.material[np.maximum(hit["prim"], 0)], 0).reshape(n, n)
     img = np.take(_ROADMAP_FILL, mat, axis=0)  # one lookup instead of a masked write per colour
     kernel = np.ones((5, 5), np.uint8)  # 2 px outlines (0.2 m at zoom 20)

@@ -60,6 +60,15 @@ from .aerial import STYLES, build_parent_tile, lower_zoom_levels, render_roadmap
 from .drive import AERIAL_LIGHTING, Drive, plan_drives
 from .geojson import world_geojson
 from .mesh import MeshArrays, Scene, cars_mesh, map_mesh, static_mesh
+from .nuisances import (
+    CLEAN,
+    MisregistrationField,
+    Nuisances,
+    apply_gains,
+    camera_gains,
+    gnss_errors,
+    jpeg_roundtrip,
+)
 from .presets import PRESETS, Preset
 from .preview import make_preview
 from .sensors import POSE_FROM_VEHICLE, Rig, render_camera, scan_lidar
@@ -84,11 +93,17 @@ class SynthtownConfig:
     seed: int = 0
     lat: float = DEFAULT_LAT
     lon: float = DEFAULT_LON
-    gnss_noise_m: float = 0.0  # std. dev. of the OXTS lat/lon noise; poses.txt stays exact
+    gnss_noise_m: float = 0.0  # std. dev. of the OXTS lat/lon noise, independent per frame; poses.txt stays exact
+    nuisances: Nuisances = CLEAN  # the nuisances of real data (datasets_tools.synthtown.nuisances)
 
     def params(self) -> dict:
-        return {"preset": self.preset, "seed": self.seed, "lat": self.lat, "lon": self.lon,
-                "gnss_noise_m": self.gnss_noise_m, "schema_version": SCHEMA_VERSION, "tool_version": __version__}
+        """What decides the town's bytes (synthtown.json's ``params``); ``nuisances`` only when one is on, so
+        a clean town keeps the parameters of towns made before nuisances existed."""
+        out = {"preset": self.preset, "seed": self.seed, "lat": self.lat, "lon": self.lon,
+               "gnss_noise_m": self.gnss_noise_m, "schema_version": SCHEMA_VERSION, "tool_version": __version__}
+        if self.nuisances.active():
+            out["nuisances"] = self.nuisances.active()
+        return out
 
 
 class SynthtownError(RuntimeError):
@@ -138,8 +153,13 @@ def _vehicle_poses_local(drive: Drive, rig: Rig) -> np.ndarray:
     return poses
 
 
-def _oxts_packets(drive: Drive, world_poses: np.ndarray, times: np.ndarray, noise_m: float, seed: int) -> list:
-    """The 30 OXTS values per frame: GNSS position (optionally noisy), attitude, rates from differences."""
+def _oxts_packets(drive: Drive, world_poses: np.ndarray, times: np.ndarray, noise_m: float, seed: int,
+                  nz: Nuisances = CLEAN) -> list:
+    """The 30 OXTS values per frame: GNSS position (optionally noisy: independent per frame with ``noise_m``,
+    and the slowly varying errors of ``nz``, :func:`~datasets_tools.synthtown.nuisances.gnss_errors`, which
+    also turn the yaw), attitude, rates from differences."""
+    drift, heading = gnss_errors(nz, times, seed, drive.index)
+    accuracy = max(math.hypot(noise_m, math.hypot(nz.gnss_bias_m, nz.gnss_walk_m)), 0.02)
     vel = np.gradient(drive.xy, times, axis=0) if len(times) > 1 else np.zeros((1, 2))
     speed = np.linalg.norm(vel, axis=1)
     yaw_rate = np.gradient(np.unwrap(drive.yaw), times) if len(times) > 1 else np.zeros(1)
@@ -147,15 +167,19 @@ def _oxts_packets(drive: Drive, world_poses: np.ndarray, times: np.ndarray, nois
     packets = []
     for k, pose in enumerate(world_poses):
         lat, lon, alt, roll, pitch, yaw = pose_to_oxts(pose, KITTI360_FRAME)
+        de, dn = drift[k]
         if noise_m > 0:
             rng = np.random.default_rng([seed, 6, drive.index, k])
-            de, dn = rng.normal(0.0, noise_m, 2)
+            e, n = rng.normal(0.0, noise_m, 2)
+            de, dn = de + e, dn + n
+        if de or dn:
             lat += math.degrees(dn / 6378137.0)
             lon += math.degrees(de / (6378137.0 * math.cos(math.radians(lat))))
+        yaw += heading[k]
         ve, vn = vel[k]
         packets.append([lat, lon, alt, roll, pitch, yaw, vn, ve, speed[k], 0.0, 0.0,
                         0.0, 0.0, 9.81, acc_f[k], 0.0, 9.81, 0.0, 0.0, yaw_rate[k], 0.0, 0.0, yaw_rate[k],
-                        max(noise_m, 0.02), 0.02, 4, 12, 4, 4, 0])
+                        accuracy, 0.02, 4, 12, 4, 4, 0])
     return packets
 
 
@@ -190,6 +214,7 @@ class _Frame:
     rng_key: tuple[int, ...]
     oxts: str
     files: tuple[Path, Path, Path]
+    gains: tuple[float, float, float] | None = None  # the camera's exposure / white balance drift (RGB)
 
 
 @dataclass(frozen=True)
@@ -209,6 +234,8 @@ class _FrameTask:
         for f in self.frames:
             rng = np.random.default_rng(list(f.rng_key))
             img = render_camera(scene, f.cam_pose, self.rig, self.lighting, self.seed, rng)
+            if f.gains is not None:
+                img = apply_gains(img, f.gains)
             pts = scan_lidar(scene, f.velo_pose, self.rig, p.lidar_beams, p.lidar_columns, p.lidar_range_m,
                              rng)
             atomic_write_bytes(f.files[0], _png_bytes(img))
@@ -230,6 +257,8 @@ class _TileTask:
     frame: MercatorFrame
     centre: tuple[float, float]
     seed: int
+    field: MisregistrationField | None = None  # the style's misregistration (nuisances)
+    jpeg_quality: int = 0  # the satellite tiles through JPEG at this quality (0: lossless)
 
     def missing(self) -> bool:
         tiles = self.children + ((self.parent,) if self.parent is not None else ())
@@ -243,10 +272,12 @@ class _TileTask:
                 continue
             if self.style == "satellite":
                 rgb = render_satellite(_scene("satellite"), tile, self.frame, self.centre, AERIAL_LIGHTING,
-                                       self.seed)
+                                       self.seed, self.field)
             else:
-                rgb = render_roadmap(_scene("roadmap"), tile, self.frame, self.centre)
+                rgb = render_roadmap(_scene("roadmap"), tile, self.frame, self.centre, self.field)
             rendered[tile] = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+            if self.jpeg_quality and self.style == "satellite":
+                rendered[tile] = jpeg_roundtrip(rendered[tile], self.jpeg_quality)
             atomic_write_bytes(path, _png_bytes_bgr(rendered[tile]))
         if self.parent is not None and not local_tile_path(self.root, self.parent).is_file():
             build_parent_tile(self.root, self.parent, rendered)
@@ -348,6 +379,7 @@ def generate(out: Path | str, cfg: SynthtownConfig, progress: bool = True, force
 
 def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, workers: int) -> dict:
     params = cfg.params()
+    nz = cfg.nuisances
     preset: Preset = PRESETS[cfg.preset]
     preset_json = json.loads(json.dumps(preset.to_dict()))
     if _check_out(out, params, preset_json, force):
@@ -390,13 +422,15 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
         stamps = "".join(format_timestamp(start + timedelta(seconds=float(t - times[0]))) + "\n" for t in times)
         # OXTS: the attitude of the vehicle frame (roll = pitch = 0 on flat ground), which the devkit's
         # convertOxtsToPose turns into a pose and its postprocessPoses (a half turn about x) into poses.txt's
-        packets = _oxts_packets(drive, world_vehicle, times, cfg.gnss_noise_m, cfg.seed)
+        packets = _oxts_packets(drive, world_vehicle, times, cfg.gnss_noise_m, cfg.seed, nz)
+        gains = camera_gains(nz, times, cfg.seed, drive.index)
         todo = []
         for k in range(len(local)):
             files = (out / image_path(seq, k), out / velodyne_path(seq, k), out / oxts_path(seq, k))
             if not all(f.is_file() for f in files):
                 todo.append(_Frame(local[k] @ rig.cam_to_vehicle, local[k] @ rig.velo_to_vehicle,
-                                   (cfg.seed, 7, drive.index, k), format_oxts(packets[k]), files))
+                                   (cfg.seed, 7, drive.index, k), format_oxts(packets[k]), files,
+                                   None if gains is None else tuple(float(g) for g in gains[k])))
         n = _FRAMES_PER_TASK
         frame_tasks += [_FrameTask(seq, rig, drive.lighting, preset, cfg.seed, tuple(todo[i:i + n]))
                         for i in range(0, len(todo), n)]
@@ -418,8 +452,11 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
     groups: dict[mercantile.Tile, list[mercantile.Tile]] = {}
     for t in tiles[zmax]:
         groups.setdefault(mercantile.parent(t) if zparent is not None else t, []).append(t)
+    fields = {style: MisregistrationField(nz.misregistration_m, cfg.seed, i) if nz.misregistration_m else None
+              for i, style in enumerate(STYLES)}
     tile_tasks = [_TileTask(style, out / "tiles" / style, tuple(children),
-                            key if zparent is not None else None, frame, (cx, cy), cfg.seed)
+                            key if zparent is not None else None, frame, (cx, cy), cfg.seed, fields[style],
+                            nz.tile_jpeg_quality)
                   for style in STYLES for key, children in groups.items()]
     tile_tasks = [t for t in tile_tasks if t.missing()]
     n_frames = sum(s["frames"] for s in sequences)

@@ -1,0 +1,163 @@
+"""synthtown's nuisances of real data: the processes' statistics, the misregistration field, and a tiny town
+made with --realism against the clean one (what changes, what must not, and what is recorded)."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+from pathlib import Path
+
+import cv2
+import mercantile
+import numpy as np
+import pytest
+
+from datasets_tools.geodesy import KITTI360_FRAME
+from datasets_tools.synthtown.aerial import _pixel_grid
+from datasets_tools.synthtown.generate import SynthtownConfig, generate
+from datasets_tools.synthtown.nuisances import (
+    CLEAN,
+    REALISM,
+    MisregistrationField,
+    Nuisances,
+    camera_gains,
+    gauss_markov,
+    gnss_errors,
+    jpeg_roundtrip,
+)
+
+generate_module = importlib.import_module("datasets_tools.synthtown.generate")  # the package exports a function
+
+
+def test_gauss_markov_has_its_standard_deviation_and_correlation_time():
+    times = np.arange(200_000) * 0.5  # seconds
+    x = gauss_markov(times, 1.5, 30.0, np.random.default_rng(0))[:, 0]
+    assert abs(x.std() - 1.5) < 0.1
+    lag = 60  # 30 s
+    r = np.corrcoef(x[:-lag], x[lag:])[0, 1]
+    assert abs(r - math.exp(-1)) < 0.05
+    assert not gauss_markov(times[:10], 0.0, 30.0, np.random.default_rng(0)).any()
+
+
+def test_gnss_errors_are_a_bias_per_drive_plus_a_slow_walk():
+    times = np.arange(600) * 0.3
+    assert not any(a.any() for a in gnss_errors(CLEAN, times, 0, 0))
+    bias_only = Nuisances(gnss_bias_m=2.0)
+    a, heading = gnss_errors(bias_only, times, 0, 0)
+    b, _ = gnss_errors(bias_only, times, 0, 1)
+    assert np.allclose(a, a[0]) and not np.allclose(a[0], b[0]) and not heading.any()  # constant, per drive
+    drift, heading = gnss_errors(REALISM, times, 3, 0)
+    again, _ = gnss_errors(REALISM, times, 3, 0)
+    assert np.array_equal(drift, again)  # the seed decides
+    steps = np.linalg.norm(np.diff(drift, axis=0), axis=1)
+    size = np.linalg.norm(drift, axis=1).mean()
+    assert 0.3 < size < 8 and steps.mean() < 0.25 * size  # metres, slowly varying: 0.3 s steps move it little
+    assert 0 < np.abs(heading).max() < math.radians(5)
+    gains = camera_gains(REALISM, times, 3, 0)
+    assert gains.shape == (600, 3) and gains.min() > 0.4 and gains.max() < 2.5
+    assert camera_gains(CLEAN, times, 3, 0) is None
+
+
+def test_the_misregistration_field_is_smooth_about_its_amplitude_and_per_map_type():
+    x, y = np.meshgrid(np.linspace(-400, 400, 161), np.linspace(-400, 400, 161))
+    sat, road = MisregistrationField(2.0, 5, 0), MisregistrationField(2.0, 5, 1)
+    dx, dy = sat(x, y)
+    mag = np.hypot(dx, dy)
+    assert 1.0 < math.sqrt((mag ** 2).mean()) < 2.8 and mag.max() <= 1.8 * 2.0 + 1e-9
+    rx, _ = road(x, y)
+    assert np.abs(dx - rx).mean() > 0.3  # satellite and road map are not displaced alike
+    # smooth: 5 m apart, the field changes by little
+    assert np.abs(np.diff(dx, axis=1)).max() < 0.35 and np.abs(np.diff(dy, axis=0)).max() < 0.35
+    with pytest.raises(ValueError, match="misregistration_m must be a finite number >= 0"):
+        Nuisances(misregistration_m=-1.0)
+    with pytest.raises(ValueError, match="tile_jpeg_quality must be an integer 0-100"):
+        Nuisances(tile_jpeg_quality=101)
+
+
+def _tile_shift(clean: Path, other: Path) -> tuple[float, float]:
+    """(dx, dy) pixels by which ``other``'s tile content is moved against ``clean``'s (phase correlation)."""
+    a = cv2.cvtColor(cv2.imread(str(clean)), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    b = cv2.cvtColor(cv2.imread(str(other)), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    (sx, sy), _ = cv2.phaseCorrelate(a, b)
+    return sx, sy
+
+
+@pytest.fixture(scope="module")
+def realism_tiny(synthtown_tiny_config, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("realism") / "tiny"
+    generate(out, SynthtownConfig(**{**synthtown_tiny_config.__dict__, "nuisances": REALISM}), progress=False,
+             workers=2)
+    return out
+
+
+def test_a_realism_town_changes_what_each_nuisance_touches_and_nothing_else(synthtown_tiny, realism_tiny,
+                                                                          synthtown_tiny_config):
+    clean_params = json.loads((synthtown_tiny / "synthtown.json").read_text())["params"]
+    params = json.loads((realism_tiny / "synthtown.json").read_text())["params"]
+    assert "nuisances" not in clean_params  # a clean town keeps the parameters towns had before
+    assert params["nuisances"] == REALISM.active() and params["nuisances"]["tile_jpeg_quality"] == 80
+    seq = "synthtown_drive_0000_sync"
+    # the LiDAR scans and the true poses are untouched
+    for rel in (f"data_3d_raw/{seq}/velodyne_points/data/0000000003.bin", f"data_poses/{seq}/poses.txt"):
+        assert (synthtown_tiny / rel).read_bytes() == (realism_tiny / rel).read_bytes(), rel
+    # the OXTS positions and headings carry a slowly varying error of a few metres
+    oxts = sorted((realism_tiny / f"data_poses/{seq}/oxts/data").glob("*.txt"))
+    err = []
+    for path in oxts:
+        a = [float(v) for v in path.read_text().split()]
+        b = [float(v) for v in (synthtown_tiny / f"data_poses/{seq}/oxts/data" / path.name).read_text().split()]
+        dn = math.radians(a[0] - b[0]) * 6378137.0
+        de = math.radians(a[1] - b[1]) * 6378137.0 * math.cos(math.radians(b[0]))
+        err.append((de, dn, a[5] - b[5]))
+    err = np.array(err)
+    assert 0.2 < np.linalg.norm(err[:, :2], axis=1).mean() < 8 and np.abs(err[:, 2]).max() > 0
+    size = np.linalg.norm(err[:, :2], axis=1).mean()
+    assert np.linalg.norm(np.diff(err[:, :2], axis=0), axis=1).mean() < 0.5 * size  # slowly varying
+    # the camera's exposure and white balance drift: same scene, other gains
+    img = f"data_2d_raw/{seq}/image_00/data_rect/0000000003.png"
+    a = cv2.imread(str(synthtown_tiny / img)).astype(np.float64)
+    b = cv2.imread(str(realism_tiny / img)).astype(np.float64)
+    assert not np.array_equal(a, b)
+    ratio = b[a > 40].mean() / a[a > 40].mean()
+    assert 0.5 < ratio < 2.0
+    # the road map is displaced by its field: a deepest-zoom tile moved by the field at its centre
+    summary = json.loads((synthtown_tiny / "synthtown.json").read_text())
+    zmax = max(summary["tiles"]["zooms"])
+    tiles = sorted((synthtown_tiny / f"tiles/roadmap/{zmax}").rglob("*.png"))
+
+    def structure(path: Path) -> float:  # edges across both axes: a tile whose shift both axes can show
+        g = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2GRAY).astype(np.float32)
+        return min(float(np.abs(np.diff(g, axis=0)).sum()), float(np.abs(np.diff(g, axis=1)).sum()))
+
+    centre = summary["world_frame"]["town_centre_xy"]
+    field = MisregistrationField(REALISM.misregistration_m, synthtown_tiny_config.seed, 1)  # roadmap: style 1
+    errors = []
+    for tile_path in sorted(tiles, key=structure)[-3:]:
+        sx, sy = _tile_shift(tile_path, realism_tiny / tile_path.relative_to(synthtown_tiny))
+        tile = mercantile.Tile(int(tile_path.parent.name), int(tile_path.stem), zmax)
+        x, y = _pixel_grid(tile, KITTI360_FRAME, centre)  # the pixel centres in the town's frame, as rendered
+        metres_per_px = float(x[1] - x[0])
+        fx, fy = (float(v) for v in field(np.array((x[127] + x[128]) / 2), np.array((y[127] + y[128]) / 2)))
+        assert math.hypot(fx, fy) > 0.5  # a shift the check can see
+        errors.append(math.hypot(sx * metres_per_px - fx, -sy * metres_per_px - fy))  # image rows run south
+    assert float(np.median(errors)) < 0.3, errors
+
+
+def test_satellite_tiles_go_through_jpeg_and_road_maps_stay_lossless(monkeypatch, tmp_path):
+    """A tile task with a JPEG quality writes the satellite render as JPEG gives it back, the road map as
+    rendered."""
+    rgb = np.random.default_rng(0).integers(0, 256, (256, 256, 3), dtype=np.uint8)
+    monkeypatch.setattr(generate_module, "_scene", lambda key: None)
+    monkeypatch.setattr(generate_module, "render_satellite", lambda *a, **k: rgb)
+    monkeypatch.setattr(generate_module, "render_roadmap", lambda *a, **k: rgb)
+    tile = mercantile.Tile(1000, 1000, 20)
+    for style in ("satellite", "roadmap"):
+        task = generate_module._TileTask(style, tmp_path / style, (tile,), None, KITTI360_FRAME, (0.0, 0.0), 0,
+                                         None, 80)
+        task()
+        written = cv2.imread(str(tmp_path / style / "20/1000/1000.png"))
+        bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+        expected = jpeg_roundtrip(bgr, 80) if style == "satellite" else bgr
+        assert np.array_equal(written, expected), style
+        assert style == "roadmap" or not np.array_equal(written, bgr)
