@@ -18,9 +18,11 @@ from datasets_tools.synthtown.aerial import _pixel_grid
 from datasets_tools.synthtown.generate import SynthtownConfig, generate
 from datasets_tools.synthtown.nuisances import (
     CLEAN,
+    OFF_NADIR_STRIP_M,
     REALISM,
     MisregistrationField,
     Nuisances,
+    OffNadirView,
     camera_gains,
     gauss_markov,
     gnss_errors,
@@ -73,6 +75,25 @@ def test_the_misregistration_field_is_smooth_about_its_amplitude_and_per_map_typ
         Nuisances(misregistration_m=-1.0)
     with pytest.raises(ValueError, match="tile_jpeg_quality must be an integer 0-100"):
         Nuisances(tile_jpeg_quality=101)
+
+
+def test_an_off_nadir_view_leans_what_stands_above_the_ground_towards_the_satellite():
+    view = OffNadirView(30.0, 4)
+    x = np.array([10.0, 20.0, 10.0 + OFF_NADIR_STRIP_M, -5.0])
+    y = np.array([0.0, 50.0, 0.0, 0.0])
+    theta, phi = view.angles(np.floor(x / OFF_NADIR_STRIP_M))
+    assert np.all((theta >= math.radians(10) - 1e-12) & (theta <= math.radians(30) + 1e-12))
+    assert theta[0] == theta[1] and phi[0] == phi[1]  # one strip, one view
+    assert theta[0] != theta[2] and theta[0] != theta[3]  # the next strips east and west have their own
+    origins, dirs = view.rays(x, y, 500.0)
+    np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0)
+    for h in (0.0, 12.0):  # where each ray is h above the ground: h tan(angle) from (x, y), towards the satellite
+        t = (origins[:, 2] - h) / -dirs[:, 2]
+        at = origins + t[:, None] * dirs
+        expected = np.stack([x, y], 1) + h * np.tan(theta)[:, None] * np.stack([np.cos(phi), np.sin(phi)], 1)
+        np.testing.assert_allclose(at[:, :2], expected, atol=1e-9)
+    with pytest.raises(ValueError, match="off_nadir_deg must be below 60"):
+        Nuisances(off_nadir_deg=70.0)
 
 
 def _tile_shift(clean: Path, other: Path) -> tuple[float, float]:
@@ -146,18 +167,21 @@ def test_a_realism_town_changes_what_each_nuisance_touches_and_nothing_else(synt
 
 def test_satellite_tiles_go_through_jpeg_and_road_maps_stay_lossless(monkeypatch, tmp_path):
     """A tile task with a JPEG quality writes the satellite render as JPEG gives it back, the road map as
-    rendered."""
+    rendered; the off-nadir view goes to the satellite renderer only."""
     rgb = np.random.default_rng(0).integers(0, 256, (256, 256, 3), dtype=np.uint8)
+    calls = {}
     monkeypatch.setattr(generate_module, "_scene", lambda key: None)
-    monkeypatch.setattr(generate_module, "render_satellite", lambda *a, **k: rgb)
-    monkeypatch.setattr(generate_module, "render_roadmap", lambda *a, **k: rgb)
+    monkeypatch.setattr(generate_module, "render_satellite", lambda *a, **k: calls.setdefault("satellite", a) and rgb)
+    monkeypatch.setattr(generate_module, "render_roadmap", lambda *a, **k: calls.setdefault("roadmap", a) and rgb)
     tile = mercantile.Tile(1000, 1000, 20)
+    view = OffNadirView(30.0, 0)
     for style in ("satellite", "roadmap"):
         task = generate_module._TileTask(style, tmp_path / style, (tile,), None, KITTI360_FRAME, (0.0, 0.0), 0,
-                                         None, 80)
+                                         None, 80, view if style == "satellite" else None)
         task()
         written = cv2.imread(str(tmp_path / style / "20/1000/1000.png"))
         bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
         expected = jpeg_roundtrip(bgr, 80) if style == "satellite" else bgr
         assert np.array_equal(written, expected), style
         assert style == "roadmap" or not np.array_equal(written, bgr)
+    assert calls["satellite"][-1] is view and view not in calls["roadmap"]  # the road map stays planimetric

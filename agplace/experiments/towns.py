@@ -538,8 +538,9 @@ def parser(description: str = "", epilog: str = "") -> argparse.ArgumentParser:
     p.add_argument("--town-workers", type=int, default=None,
                    help="synthtown --workers (default: synthtown's)")
     p.add_argument("--town-args", default="", metavar="ARGS",
-                   help="extra `datasets_tools synthtown` arguments, e.g. '--realism' or '--gnss-walk 1.5' (the "
-                        "nuisances of real data; give such towns their own --root or --towns-root)")
+                   help="extra `datasets_tools synthtown` arguments, given with '=' (--town-args=--realism, "
+                        "--town-args='--gnss-walk 1.5'): the nuisances of real data; give such towns their own "
+                        "--root or --towns-root")
     p.add_argument("--config-args", default="", metavar="ARGS",
                    help="--data.* / --model.* overrides for train.py and eval.py, one quoted string")
     p.add_argument("--train-args", default="", metavar="ARGS", help="extra train.py arguments (--trainer.*)")

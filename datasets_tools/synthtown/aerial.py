@@ -26,7 +26,7 @@ from .materials import (
     ROADMAP_ROAD_CASING,
 )
 from .mesh import Scene
-from .nuisances import MisregistrationField
+from .nuisances import MisregistrationField, OffNadirView
 from .shading import Lighting, shade
 
 STYLES = ("satellite", "roadmap")
@@ -65,28 +65,35 @@ def _pixel_grid(tile: mercantile.Tile, frame: MercatorFrame, centre_xy, pad: int
     return x - centre_xy[0], y - centre_xy[1]
 
 
-def _cast_down(scene: Scene, x: np.ndarray, y: np.ndarray, field: MisregistrationField | None = None):
-    """Rays straight down through the pixel centres (x [n] by y [n], rows north -> south); with a
-    misregistration ``field`` each pixel shows the world where the field displaces it from (q - d(q)), so
-    the imagery appears moved by d."""
+def _cast_down(scene: Scene, x: np.ndarray, y: np.ndarray, field: MisregistrationField | None = None,
+               view: OffNadirView | None = None):
+    """Rays through the pixel centres (x [n] by y [n], rows north -> south), straight down (an orthophoto),
+    or with an off-nadir ``view`` along the satellite's line of sight to the ground point (an orthorectified
+    off-nadir image); with a misregistration ``field`` each pixel shows the world where the field displaces
+    it from (q - d(q)), so the imagery appears moved by d."""
     xx, yy = np.meshgrid(x, y)  # rows run north -> south
     if field is not None:
         dx, dy = field(xx, yy)
         xx, yy = xx - dx, yy - dy
+    if view is not None:
+        origins, dirs = view.rays(xx.ravel(), yy.ravel(), _CAMERA_Z)
+        return origins, dirs, scene.cast(origins, dirs)
     origins = np.stack([xx.ravel(), yy.ravel(), np.full(xx.size, _CAMERA_Z)], 1)
     dirs = np.broadcast_to(np.array([0.0, 0.0, -1.0]), origins.shape)  # a read-only view, not N copies
     return origins, dirs, scene.cast(origins, dirs)
 
 
 def render_satellite(scene: Scene, tile: mercantile.Tile, frame: MercatorFrame, centre_xy, light: Lighting,
-                     seed: int, field: MisregistrationField | None = None) -> np.ndarray:
+                     seed: int, field: MisregistrationField | None = None,
+                     view: OffNadirView | None = None) -> np.ndarray:
     """A 256 x 256 RGB uint8 orthophoto tile: lit, shadowed, textured, with sensor noise; displaced by a
-    misregistration ``field`` when one is given (:mod:`datasets_tools.synthtown.nuisances`).
+    misregistration ``field`` and seen off nadir (``view``) when they are given
+    (:mod:`datasets_tools.synthtown.nuisances`).
 
     Hits are gathered once by index and the image finished in place (same operations, fewer copies).
     """
     x, y = _pixel_grid(tile, frame, centre_xy)
-    origins, dirs, hit = _cast_down(scene, x, y, field)
+    origins, dirs, hit = _cast_down(scene, x, y, field, view)
     img = np.tile(np.asarray(MATERIALS[MATERIAL_ID["field"]].colour) * 0.8, (len(origins), 1))
     hits = np.flatnonzero(hit["prim"] >= 0)
     d_hit = np.take(dirs, hits, axis=0)

@@ -60,6 +60,8 @@ _NUISANCE_OPTIONS = (
     ("--gnss-heading", "gnss_heading_deg", float, "DEGREES", "std. dev. of the GNSS heading error"),
     ("--misregistration", "misregistration_m", float, "METRES",
      "RMS displacement of each map type's tiles from the truth (a smooth field per map type)"),
+    ("--off-nadir", "off_nadir_deg", float, "DEGREES",
+     "largest view angle of the satellite's capture strips (each strip's drawn from a third of it up to it)"),
     ("--exposure", "exposure_ev", float, "EV", "std. dev. of the camera's exposure drift along a drive"),
     ("--white-balance", "white_balance", float, "SD", "std. dev. of each colour channel's log gain drift"),
     ("--tile-jpeg", "tile_jpeg_quality", int, "QUALITY", "satellite tiles through JPEG at this quality (0: PNG)"),

@@ -64,6 +64,7 @@ from .nuisances import (
     CLEAN,
     MisregistrationField,
     Nuisances,
+    OffNadirView,
     apply_gains,
     camera_gains,
     gnss_errors,
@@ -259,6 +260,7 @@ class _TileTask:
     seed: int
     field: MisregistrationField | None = None  # the style's misregistration (nuisances)
     jpeg_quality: int = 0  # the satellite tiles through JPEG at this quality (0: lossless)
+    view: OffNadirView | None = None  # the satellite's off-nadir view (nuisances; the road map has none)
 
     def missing(self) -> bool:
         tiles = self.children + ((self.parent,) if self.parent is not None else ())
@@ -272,7 +274,7 @@ class _TileTask:
                 continue
             if self.style == "satellite":
                 rgb = render_satellite(_scene("satellite"), tile, self.frame, self.centre, AERIAL_LIGHTING,
-                                       self.seed, self.field)
+                                       self.seed, self.field, self.view)
             else:
                 rgb = render_roadmap(_scene("roadmap"), tile, self.frame, self.centre, self.field)
             rendered[tile] = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
@@ -452,11 +454,12 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
     groups: dict[mercantile.Tile, list[mercantile.Tile]] = {}
     for t in tiles[zmax]:
         groups.setdefault(mercantile.parent(t) if zparent is not None else t, []).append(t)
+    view = OffNadirView(nz.off_nadir_deg, cfg.seed) if nz.off_nadir_deg else None
     fields = {style: MisregistrationField(nz.misregistration_m, cfg.seed, i) if nz.misregistration_m else None
               for i, style in enumerate(STYLES)}
     tile_tasks = [_TileTask(style, out / "tiles" / style, tuple(children),
                             key if zparent is not None else None, frame, (cx, cy), cfg.seed, fields[style],
-                            nz.tile_jpeg_quality)
+                            nz.tile_jpeg_quality, view if style == "satellite" else None)
                   for style in STYLES for key, children in groups.items()]
     tile_tasks = [t for t in tile_tasks if t.missing()]
     n_frames = sum(s["frames"] for s in sequences)

@@ -14,6 +14,12 @@ Real drives and real tiles disagree in ways synthtown's exact world does not; ea
   a smooth field of its own (:class:`MisregistrationField`: a constant offset and three long waves), about
   ``misregistration_m`` RMS; published checks of commercial satellite imagery in cities report one to a
   few metres. Satellite and road map are displaced by different fields.
+- **Off-nadir satellite imagery** (``off_nadir_deg``): the satellite pyramid is an orthorectified
+  off-nadir view (:class:`OffNadirView`): each 250 m capture strip (north-south) is seen from its own view
+  angle, drawn between a third of ``off_nadir_deg`` and ``off_nadir_deg``, and azimuth, and rectified to the
+  ground, so roofs lean away from their footprints by height x tan(angle) and the facades facing the
+  satellite show; the road map stays planimetric. Commercial city imagery is typically captured 10-30
+  degrees off nadir.
 - **Camera exposure and white balance** (``exposure_ev``, ``white_balance``): the camera image scaled by a
   gain that drifts along the drive (Gauss-Markov, ``exposure_ev`` EV standard deviation, 20 s) and each
   colour channel by its own drifting gain (log standard deviation ``white_balance``, 60 s), as auto
@@ -33,7 +39,8 @@ from dataclasses import asdict, dataclass, fields
 import cv2
 import numpy as np
 
-_GNSS_TAG, _HEADING_TAG, _FIELD_TAG, _CAMERA_TAG = 8, 9, 10, 11
+_GNSS_TAG, _HEADING_TAG, _FIELD_TAG, _CAMERA_TAG, _VIEW_TAG = 8, 9, 10, 11, 12
+OFF_NADIR_STRIP_M = 250.0  # the width of a capture strip (strips run north-south)
 EXPOSURE_TAU_S = 20.0
 WHITE_BALANCE_TAU_S = 60.0
 
@@ -48,6 +55,7 @@ class Nuisances:
         gnss_tau_s: its correlation time, seconds (also the heading error's).
         gnss_heading_deg: standard deviation of the Gauss-Markov heading error, degrees.
         misregistration_m: RMS of each map type's displacement field, metres.
+        off_nadir_deg: the largest view angle of the satellite's capture strips, degrees (below 60).
         exposure_ev: standard deviation of the camera's exposure drift, EV (stops).
         white_balance: standard deviation of each colour channel's log gain drift.
         tile_jpeg_quality: JPEG quality the satellite tiles pass through (1-100; 0: lossless).
@@ -58,6 +66,7 @@ class Nuisances:
     gnss_tau_s: float = 30.0
     gnss_heading_deg: float = 0.0
     misregistration_m: float = 0.0
+    off_nadir_deg: float = 0.0
     exposure_ev: float = 0.0
     white_balance: float = 0.0
     tile_jpeg_quality: int = 0
@@ -69,6 +78,8 @@ class Nuisances:
                 raise ValueError(f"nuisance {f.name} must be a finite number >= 0, got {v!r}")
         if self.gnss_tau_s <= 0:
             raise ValueError(f"gnss_tau_s must be > 0 seconds, got {self.gnss_tau_s}")
+        if self.off_nadir_deg >= 60:
+            raise ValueError(f"off_nadir_deg must be below 60 degrees, got {self.off_nadir_deg}")
         if self.tile_jpeg_quality > 100 or self.tile_jpeg_quality != int(self.tile_jpeg_quality):
             raise ValueError(f"tile_jpeg_quality must be an integer 0-100, got {self.tile_jpeg_quality}")
 
@@ -89,7 +100,7 @@ CLEAN = Nuisances()
 """No nuisance: synthtown's exact world (the default)."""
 
 REALISM = Nuisances(gnss_bias_m=1.0, gnss_walk_m=1.5, gnss_tau_s=30.0, gnss_heading_deg=1.0,
-                    misregistration_m=2.0, exposure_ev=0.3, white_balance=0.05, tile_jpeg_quality=80)
+                    misregistration_m=2.0, off_nadir_deg=30.0, exposure_ev=0.3, white_balance=0.05, tile_jpeg_quality=80)
 """Every nuisance at its documented default strength (``--realism``)."""
 
 
@@ -173,3 +184,37 @@ class MisregistrationField:
             dx = dx + s * math.cos(dd)
             dy = dy + s * math.sin(dd)
         return dx, dy
+
+
+@dataclass(frozen=True)
+class OffNadirView:
+    """The satellite's view per capture strip: strips of :data:`OFF_NADIR_STRIP_M` along x (east) in the
+    town's frame, each with a view angle from nadir drawn uniformly in [max_deg / 3, max_deg] and an azimuth
+    (the direction from the ground towards the satellite) uniformly in [0, 360) degrees, from (seed, the
+    strip's index)."""
+
+    max_deg: float
+    seed: int
+
+    def angles(self, strip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(view angle, azimuth) in radians of each strip index in ``strip`` (integers, any shape)."""
+        strip = np.asarray(strip, np.int64)
+        theta, phi = np.zeros(strip.shape), np.zeros(strip.shape)
+        for s in np.unique(strip):
+            rng = np.random.default_rng([self.seed, _VIEW_TAG, int(s) + 2**20])
+            t = math.radians(rng.uniform(self.max_deg / 3, self.max_deg))
+            theta[strip == s], phi[strip == s] = t, rng.uniform(0, 2 * math.pi)
+        return theta, phi
+
+    def rays(self, x: np.ndarray, y: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
+        """Rays that reach the ground (z = 0) at (x, y) [N] from the satellite, starting ``height`` above the
+        ground: (origins [N, 3], unit directions [N, 3]). A point h above the ground on a ray meets it
+        h x tan(angle) from (x, y), towards the satellite: what an orthorectified off-nadir image shows at
+        (x, y) is the first surface along that ray."""
+        theta, phi = self.angles(np.floor(np.asarray(x) / OFF_NADIR_STRIP_M))
+        tan = np.tan(theta)
+        toward = np.stack([np.cos(phi), np.sin(phi)], -1)  # horizontal direction to the satellite
+        origins = np.concatenate([np.stack([x, y], -1) + height * tan[:, None] * toward,
+                                  np.full((len(x), 1), height)], 1)
+        dirs = np.concatenate([-np.sin(theta)[:, None] * toward, -np.cos(theta)[:, None]], 1)
+        return origins, dirs
