@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -15,19 +16,25 @@ import pytest
 
 from datasets_tools.geodesy import KITTI360_FRAME
 from datasets_tools.synthtown.aerial import _pixel_grid
-from datasets_tools.synthtown.generate import SynthtownConfig, generate
+from datasets_tools.synthtown.generate import generate
+from datasets_tools.synthtown.materials import MATERIAL_ID
 from datasets_tools.synthtown.nuisances import (
     CLEAN,
+    DRY,
     OFF_NADIR_STRIP_M,
     REALISM,
     MisregistrationField,
     Nuisances,
     OffNadirView,
     camera_gains,
+    capture_worlds,
     gauss_markov,
     gnss_errors,
     jpeg_roundtrip,
+    season_colours,
 )
+from datasets_tools.synthtown.presets import PRESETS
+from datasets_tools.synthtown.world import generate_world
 
 generate_module = importlib.import_module("datasets_tools.synthtown.generate")  # the package exports a function
 
@@ -96,6 +103,28 @@ def test_an_off_nadir_view_leans_what_stands_above_the_ground_towards_the_satell
         Nuisances(off_nadir_deg=70.0)
 
 
+def test_another_capture_time_changes_buildings_and_the_season_of_the_aerial_world():
+    world = generate_world(PRESETS["tiny"], 0)
+    assert capture_worlds(world, CLEAN, 0) == (world, world)
+    n = len(world.buildings)
+    aerial, drive = capture_worlds(world, Nuisances(changed_buildings=0.2), 0)
+    k = round(0.2 * n)
+    ids = {id(b) for b in world.buildings}
+    a, d = {id(b) for b in aerial.buildings}, {id(b) for b in drive.buildings}
+    assert a | d == ids and len(a & d) == n - k and len(a - d) == k // 2 and len(d - a) == k - k // 2
+    assert aerial.trees is world.trees and drive.trees is world.trees  # no foliage change asked for
+    assert capture_worlds(world, Nuisances(changed_buildings=0.2), 1)[0].buildings != aerial.buildings  # seeded
+    leaf_off, same = capture_worlds(world, Nuisances(foliage=0.5), 0)
+    assert [t.canopy_radius for t in leaf_off.trees] == pytest.approx([0.7 * t.canopy_radius for t in world.trees])
+    assert same.trees is world.trees and len(leaf_off.buildings) == n
+    material = np.array([MATERIAL_ID["grass"], MATERIAL_ID["roof"], MATERIAL_ID["canopy"]])
+    colour = np.array([[0.3, 0.47, 0.2], [0.5, 0.5, 0.5], [0.2, 0.4, 0.1]])
+    out = season_colours(colour, material, [MATERIAL_ID["grass"], MATERIAL_ID["canopy"]], 1.0)
+    assert np.array_equal(out[1], colour[1]) and np.allclose(out[0], 0.4 * colour[0] + 0.6 * np.array(DRY))
+    with pytest.raises(ValueError, match="changed_buildings and foliage must lie in"):
+        Nuisances(foliage=1.5)
+
+
 def _tile_shift(clean: Path, other: Path) -> tuple[float, float]:
     """(dx, dy) pixels by which ``other``'s tile content is moved against ``clean``'s (phase correlation)."""
     a = cv2.cvtColor(cv2.imread(str(clean)), cv2.COLOR_BGR2GRAY).astype(np.float32)
@@ -104,11 +133,14 @@ def _tile_shift(clean: Path, other: Path) -> tuple[float, float]:
     return sx, sy
 
 
+# every nuisance of --realism but the changed buildings, which change the drives' world too (so the LiDAR)
+AERIAL_AND_SENSORS = replace(REALISM, changed_buildings=0.0)
+
+
 @pytest.fixture(scope="module")
 def realism_tiny(synthtown_tiny_config, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("realism") / "tiny"
-    generate(out, SynthtownConfig(**{**synthtown_tiny_config.__dict__, "nuisances": REALISM}), progress=False,
-             workers=2)
+    generate(out, replace(synthtown_tiny_config, nuisances=AERIAL_AND_SENSORS), progress=False, workers=2)
     return out
 
 
@@ -117,7 +149,7 @@ def test_a_realism_town_changes_what_each_nuisance_touches_and_nothing_else(synt
     clean_params = json.loads((synthtown_tiny / "synthtown.json").read_text())["params"]
     params = json.loads((realism_tiny / "synthtown.json").read_text())["params"]
     assert "nuisances" not in clean_params  # a clean town keeps the parameters towns had before
-    assert params["nuisances"] == REALISM.active() and params["nuisances"]["tile_jpeg_quality"] == 80
+    assert params["nuisances"] == AERIAL_AND_SENSORS.active() and params["nuisances"]["tile_jpeg_quality"] == 80
     seq = "synthtown_drive_0000_sync"
     # the LiDAR scans and the true poses are untouched
     for rel in (f"data_3d_raw/{seq}/velodyne_points/data/0000000003.bin", f"data_poses/{seq}/poses.txt"):

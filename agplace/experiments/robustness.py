@@ -28,6 +28,7 @@ CONDITIONS: dict[str, str] = {
     "gnss": "--gnss-bias 1.0 --gnss-walk 1.5 --gnss-heading 1.0",
     "misregistration": "--misregistration 2.0",
     "off-nadir": "--off-nadir 30",
+    "capture-time": "--changed-buildings 0.04 --foliage 0.5",
     "sensors": "--exposure 0.3 --white-balance 0.05 --tile-jpeg 80",
     "realism": "--realism",
 }

@@ -23,7 +23,7 @@ import multiprocessing
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from pathlib import Path
 
@@ -59,16 +59,20 @@ from ..tiles import local_tile_path
 from .aerial import STYLES, build_parent_tile, lower_zoom_levels, render_roadmap, render_satellite, tile_set
 from .drive import AERIAL_LIGHTING, Drive, plan_drives
 from .geojson import world_geojson
+from .materials import MATERIAL_ID
 from .mesh import MeshArrays, Scene, cars_mesh, map_mesh, static_mesh
 from .nuisances import (
     CLEAN,
+    SEASON_MATERIALS,
     MisregistrationField,
     Nuisances,
     OffNadirView,
     apply_gains,
     camera_gains,
+    capture_worlds,
     gnss_errors,
     jpeg_roundtrip,
+    season_colours,
 )
 from .presets import PRESETS, Preset
 from .preview import make_preview
@@ -393,7 +397,15 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     world = generate_world(preset, cfg.seed)
-    static = static_mesh(world, cfg.seed)
+    aerial_world, drive_world = capture_worlds(world, nz, cfg.seed)  # another capture time (nuisances)
+    static = static_mesh(drive_world, cfg.seed)
+    aerial_static = static
+    if aerial_world is not drive_world:
+        aerial_static = static_mesh(aerial_world, cfg.seed)
+        if nz.foliage:
+            aerial_static = replace(aerial_static, colour=season_colours(
+                aerial_static.colour, aerial_static.material, [MATERIAL_ID[m] for m in SEASON_MATERIALS],
+                nz.foliage))
     frame = KITTI360_FRAME
     cx, cy = (float(v) for v in frame.to_xy(cfg.lat, cfg.lon))
     to_world = np.eye(4)
@@ -408,8 +420,8 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
     aerial_cars_seed = cfg.seed * 1000 + 999
     _SCENES.clear()
     _MESHES.clear()
-    _MESHES["satellite"] = MeshArrays.concat([static, cars_mesh(parked_cars(world, aerial_cars_seed))])
-    _MESHES["roadmap"] = map_mesh(world)
+    _MESHES["satellite"] = MeshArrays.concat([aerial_static, cars_mesh(parked_cars(world, aerial_cars_seed))])
+    _MESHES["roadmap"] = map_mesh(aerial_world)
 
     t0 = time.perf_counter()
     sequences = []
@@ -490,7 +502,7 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
     _SCENES.clear()
 
     atomic_write_text(out / "world.geojson",
-                      world_geojson(world, lambda x, y: tuple(reversed(frame.to_latlon(x + cx, y + cy)))))
+                      world_geojson(drive_world, lambda x, y: tuple(reversed(frame.to_latlon(x + cx, y + cy)))))
     write_previews(out, drives, rig, to_world, max(preset.zooms) - 1 if len(preset.zooms) > 1 else preset.zooms[0])
 
     lat0, lon0 = frame.to_latlon(cx - half, cy - half)

@@ -20,6 +20,12 @@ Real drives and real tiles disagree in ways synthtown's exact world does not; ea
   ground, so roofs lean away from their footprints by height x tan(angle) and the facades facing the
   satellite show; the road map stays planimetric. Commercial city imagery is typically captured 10-30
   degrees off nadir.
+- **Another capture time** (``changed_buildings``, ``foliage``): the aerial capture (tiles and road map) is
+  of another time than the drives: besides its own parked cars (always), a fraction ``changed_buildings`` of
+  the buildings differs, half demolished since the capture (in the tiles only) and half built since (in
+  the drives only), and with ``foliage`` the capture's season differs: tree crowns thinner by up to 60 %
+  (leaf-off) and grass, fields and crowns turned towards dry colours by up to 60 %. REALISM: 4 % of the
+  buildings (a few years between capture and drive) and foliage 0.5.
 - **Camera exposure and white balance** (``exposure_ev``, ``white_balance``): the camera image scaled by a
   gain that drifts along the drive (Gauss-Markov, ``exposure_ev`` EV standard deviation, 20 s) and each
   colour channel by its own drifting gain (log standard deviation ``white_balance``, 60 s), as auto
@@ -34,12 +40,14 @@ the same seed gives the same bytes, and switching one nuisance on changes nothin
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import cv2
 import numpy as np
 
-_GNSS_TAG, _HEADING_TAG, _FIELD_TAG, _CAMERA_TAG, _VIEW_TAG = 8, 9, 10, 11, 12
+_GNSS_TAG, _HEADING_TAG, _FIELD_TAG, _CAMERA_TAG, _VIEW_TAG, _CHANGE_TAG = 8, 9, 10, 11, 12, 13
+DRY = (0.55, 0.50, 0.32)  # the colour grass, fields and crowns turn towards in another season
+SEASON_MATERIALS = ("grass", "field", "canopy")
 OFF_NADIR_STRIP_M = 250.0  # the width of a capture strip (strips run north-south)
 EXPOSURE_TAU_S = 20.0
 WHITE_BALANCE_TAU_S = 60.0
@@ -56,6 +64,8 @@ class Nuisances:
         gnss_heading_deg: standard deviation of the Gauss-Markov heading error, degrees.
         misregistration_m: RMS of each map type's displacement field, metres.
         off_nadir_deg: the largest view angle of the satellite's capture strips, degrees (below 60).
+        changed_buildings: the fraction of buildings that differ between the aerial capture and the drives.
+        foliage: how far the capture's season differs (0: the same; 1: leaf-off crowns, dry grass).
         exposure_ev: standard deviation of the camera's exposure drift, EV (stops).
         white_balance: standard deviation of each colour channel's log gain drift.
         tile_jpeg_quality: JPEG quality the satellite tiles pass through (1-100; 0: lossless).
@@ -67,6 +77,8 @@ class Nuisances:
     gnss_heading_deg: float = 0.0
     misregistration_m: float = 0.0
     off_nadir_deg: float = 0.0
+    changed_buildings: float = 0.0
+    foliage: float = 0.0
     exposure_ev: float = 0.0
     white_balance: float = 0.0
     tile_jpeg_quality: int = 0
@@ -78,6 +90,9 @@ class Nuisances:
                 raise ValueError(f"nuisance {f.name} must be a finite number >= 0, got {v!r}")
         if self.gnss_tau_s <= 0:
             raise ValueError(f"gnss_tau_s must be > 0 seconds, got {self.gnss_tau_s}")
+        if self.changed_buildings > 1 or self.foliage > 1:
+            raise ValueError(f"changed_buildings and foliage must lie in [0, 1], got {self.changed_buildings} and "
+                             f"{self.foliage}")
         if self.off_nadir_deg >= 60:
             raise ValueError(f"off_nadir_deg must be below 60 degrees, got {self.off_nadir_deg}")
         if self.tile_jpeg_quality > 100 or self.tile_jpeg_quality != int(self.tile_jpeg_quality):
@@ -100,7 +115,7 @@ CLEAN = Nuisances()
 """No nuisance: synthtown's exact world (the default)."""
 
 REALISM = Nuisances(gnss_bias_m=1.0, gnss_walk_m=1.5, gnss_tau_s=30.0, gnss_heading_deg=1.0,
-                    misregistration_m=2.0, off_nadir_deg=30.0, exposure_ev=0.3, white_balance=0.05, tile_jpeg_quality=80)
+                    misregistration_m=2.0, off_nadir_deg=30.0, changed_buildings=0.04, foliage=0.5, exposure_ev=0.3, white_balance=0.05, tile_jpeg_quality=80)
 """Every nuisance at its documented default strength (``--realism``)."""
 
 
@@ -218,3 +233,32 @@ class OffNadirView:
                                   np.full((len(x), 1), height)], 1)
         dirs = np.concatenate([-np.sin(theta)[:, None] * toward, -np.cos(theta)[:, None]], 1)
         return origins, dirs
+
+
+def capture_worlds(world, nz: Nuisances, seed: int):
+    """(the world the aerial capture shows, the world the drives see) of a town: ``world`` itself for both
+    without a capture-time nuisance; otherwise copies with ``changed_buildings`` of the buildings (drawn from
+    (seed, a tag of its own)) split into demolished (aerial only) and built (drives only), and the aerial
+    trees' crowns thinner by 0.6 ``foliage``."""
+    if not (nz.changed_buildings or nz.foliage):
+        return world, world
+    n = len(world.buildings)
+    k = int(round(nz.changed_buildings * n))
+    changed = np.random.default_rng([seed, _CHANGE_TAG]).choice(n, k, replace=False) if k else np.zeros(0, int)
+    demolished, built = set(changed[: k // 2].tolist()), set(changed[k // 2:].tolist())
+    trees = world.trees
+    if nz.foliage:
+        trees = [replace(t, canopy_radius=t.canopy_radius * (1 - 0.6 * nz.foliage)) for t in world.trees]
+    aerial = replace(world, buildings=[b for i, b in enumerate(world.buildings) if i not in built], trees=trees)
+    drive = replace(world, buildings=[b for i, b in enumerate(world.buildings) if i not in demolished])
+    return aerial, drive
+
+
+def season_colours(colour: np.ndarray, material: np.ndarray, ids: list[int], foliage: float) -> np.ndarray:
+    """Per-triangle colours [T, 3] with the triangles of materials ``ids`` turned 0.6 ``foliage`` of the way
+    towards :data:`DRY` (another season's grass, fields and crowns)."""
+    out = np.array(colour, np.float64, copy=True)
+    mask = np.isin(material, ids)
+    a = 0.6 * foliage
+    out[mask] = (1 - a) * out[mask] + a * np.asarray(DRY)
+    return out
