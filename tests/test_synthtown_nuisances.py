@@ -1,5 +1,6 @@
-"""synthtown's nuisances of real data: the processes' statistics, the misregistration field, and a tiny town
-made with --realism against the clean one (what changes, what must not, and what is recorded)."""
+"""synthtown's nuisances of real data: the processes' statistics, the misregistration field, the off-nadir
+view, another capture time, a living street, and tiny towns made with them against the clean one (what
+changes, what must not, and what is recorded)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from datasets_tools.geodesy import KITTI360_FRAME
 from datasets_tools.synthtown.aerial import _pixel_grid
 from datasets_tools.synthtown.generate import generate
 from datasets_tools.synthtown.materials import MATERIAL_ID
+from datasets_tools.synthtown.mesh import MeshBuilder, Scene
 from datasets_tools.synthtown.nuisances import (
     CLEAN,
     DRY,
@@ -34,7 +36,8 @@ from datasets_tools.synthtown.nuisances import (
     season_colours,
 )
 from datasets_tools.synthtown.presets import PRESETS
-from datasets_tools.synthtown.world import generate_world
+from datasets_tools.synthtown.traffic import Mover, SceneWithMovers, movers_mesh, plan_movers
+from datasets_tools.synthtown.world import LANE_OFFSET, ROAD_WIDTH, SIDEWALK_WIDTH, generate_world
 
 generate_module = importlib.import_module("datasets_tools.synthtown.generate")  # the package exports a function
 
@@ -133,8 +136,8 @@ def _tile_shift(clean: Path, other: Path) -> tuple[float, float]:
     return sx, sy
 
 
-# every nuisance of --realism but the changed buildings, which change the drives' world too (so the LiDAR)
-AERIAL_AND_SENSORS = replace(REALISM, changed_buildings=0.0)
+# every nuisance of --realism but those that change what the drives' sensors see (changed buildings, traffic)
+AERIAL_AND_SENSORS = replace(REALISM, changed_buildings=0.0, cars_per_km=0.0, people_per_km=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -217,3 +220,73 @@ def test_satellite_tiles_go_through_jpeg_and_road_maps_stay_lossless(monkeypatch
         assert np.array_equal(written, expected), style
         assert style == "roadmap" or not np.array_equal(written, bgr)
     assert calls["satellite"][-1] is view and view not in calls["roadmap"]  # the road map stays planimetric
+
+
+# ----------------------------------------------------------------------------------- a living street
+def test_a_mover_follows_its_path_at_its_speed_and_comes_back():
+    path = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 50.0]])
+    m = Mover(path, 10.0, 5.0, (4.3, 1.8, 1.5), (0.5, 0.5, 0.5), True)
+    assert m.pose(0.0) == pytest.approx((10.0, 0.0, 0.0))
+    x, y, yaw = m.pose(20.0)  # 110 m along: 10 m up the second leg
+    assert (x, y) == pytest.approx((100.0, 10.0)) and yaw == pytest.approx(math.pi / 2)
+    assert m.pose(30.0)[:2] == pytest.approx((10.0, 0.0))  # 160 m: the path is 150 m, back to 10 m along
+
+
+def test_movers_keep_to_lanes_and_sidewalks_and_leave_the_vehicle_room():
+    world = generate_world(PRESETS["tiny"], 0)
+    km = sum(e.length for e in world.edges if len(e.points) >= 2 and e.length > 1.0) / 1000
+    movers = plan_movers(world, 20.0, 30.0, 0, 1)
+    cars = [m for m in movers if m.car]
+    assert len(cars) == round(20 * km) and len(movers) - len(cars) == round(30 * km)
+    assert plan_movers(world, 0.0, 0.0, 0, 1) == []
+    assert [m.start_m for m in plan_movers(world, 20.0, 30.0, 0, 1)] == [m.start_m for m in movers]  # seeded
+    assert [m.start_m for m in plan_movers(world, 20.0, 30.0, 0, 2)] != [m.start_m for m in movers]  # per drive
+    for m in movers[:: max(1, len(movers) // 12)]:  # each path point at its offset from its road's centreline
+        dists = [np.linalg.norm(m.path - pts, axis=1) for e in world.edges if len(e.points) == len(m.path)
+                 for pts in (np.asarray(e.points), np.asarray(e.points)[::-1])]
+        best = min(dists, key=lambda d: d.max())
+        expected = LANE_OFFSET if m.car else ROAD_WIDTH / 2 + SIDEWALK_WIDTH / 2
+        assert best == pytest.approx(np.full(len(best), expected), abs=1e-6)
+    x, y, _ = movers[0].pose(3.0)
+    near = movers_mesh(movers[:1], 3.0, np.array([x + 1.0, y]))
+    far = movers_mesh(movers[:1], 3.0, np.array([x + 200.0, y]))
+    assert near is None and far is None  # too near the vehicle, beyond what it sees
+    seen = movers_mesh(movers[:1], 3.0, np.array([x + 20.0, y]))
+    assert seen is not None and len(seen.triangles) == 24  # a car: body and cabin, 12 triangles each
+
+
+def test_a_scene_with_movers_returns_the_nearer_hit_and_their_attributes():
+    mb = MeshBuilder()
+    mb.add_box(0.0, 0.0, 0.0, 40.0, 40.0, -1.0, 0.0, "asphalt")  # the town: a slab, its top at z = 0
+    town = Scene(mb.build())
+    person = MeshBuilder()
+    person.add_box(5.0, 0.0, 0.0, 0.5, 0.5, 0.0, 1.75, "car_body", (0.9, 0.1, 0.1))
+    scene = SceneWithMovers(town, person.build())
+    origins = np.array([[5.0, 0.0, 10.0], [-5.0, 0.0, 10.0]])
+    dirs = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
+    hit = scene.cast(origins, dirs)
+    assert hit["t"] == pytest.approx([10.0 - 1.75, 10.0], abs=1e-4)
+    n = len(town.mesh.triangles)
+    assert hit["prim"][0] >= n and 0 <= hit["prim"][1] < n
+    assert list(scene.mesh.material[hit["prim"]]) == [MATERIAL_ID["car_body"], MATERIAL_ID["asphalt"]]
+    assert scene.mesh.colour[hit["prim"][:1]][0] == pytest.approx((0.9, 0.1, 0.1))
+    sun = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    assert list(scene.occluded(np.array([[5.0, 0.0, 0.5], [-5.0, 0.0, 0.5]]), sun)) == [True, False]
+
+
+def test_a_street_with_traffic_changes_the_drives_and_never_the_tiles(synthtown_tiny, synthtown_tiny_config,
+                                                                   tmp_path):
+    out = tmp_path / "traffic"
+    generate(out, replace(synthtown_tiny_config, nuisances=Nuisances(cars_per_km=30.0, people_per_km=60.0)),
+             progress=False, workers=2)
+    for style in ("satellite", "roadmap"):  # the movers are never in the capture
+        for tile in sorted((synthtown_tiny / "tiles" / style).rglob("*.png"))[::7]:
+            assert tile.read_bytes() == (out / tile.relative_to(synthtown_tiny)).read_bytes()
+    seq = "synthtown_drive_0000_sync"
+    scans = sorted((synthtown_tiny / f"data_3d_raw/{seq}/velodyne_points/data").glob("*.bin"))
+    changed = [p.name for p in scans
+               if p.read_bytes() != (out / p.relative_to(synthtown_tiny)).read_bytes()]
+    assert len(changed) > len(scans) // 2  # at this density most frames see a mover
+    img = f"data_2d_raw/{seq}/image_00/data_rect"
+    assert any((synthtown_tiny / img / n).read_bytes() != (out / img / n).read_bytes()
+               for n in (p.stem + ".png" for p in scans))

@@ -29,6 +29,7 @@ CONDITIONS: dict[str, str] = {
     "misregistration": "--misregistration 2.0",
     "off-nadir": "--off-nadir 30",
     "capture-time": "--changed-buildings 0.04 --foliage 0.5",
+    "living-street": "--traffic 3 --pedestrians 10",
     "sensors": "--exposure 0.3 --white-balance 0.05 --tile-jpeg 80",
     "realism": "--realism",
 }

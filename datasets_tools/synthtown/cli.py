@@ -65,6 +65,8 @@ _NUISANCE_OPTIONS = (
     ("--changed-buildings", "changed_buildings", float, "FRACTION",
      "buildings that differ between the aerial capture and the drives (half demolished, half built since)"),
     ("--foliage", "foliage", float, "F", "how far the capture's season differs (thinner crowns, dry grass; 0-1)"),
+    ("--traffic", "cars_per_km", float, "PER_KM", "moving cars per km of road during the drives (not in the tiles)"),
+    ("--pedestrians", "people_per_km", float, "PER_KM", "walking pedestrians per km of road during the drives"),
     ("--exposure", "exposure_ev", float, "EV", "std. dev. of the camera's exposure drift along a drive"),
     ("--white-balance", "white_balance", float, "SD", "std. dev. of each colour channel's log gain drift"),
     ("--tile-jpeg", "tile_jpeg_quality", int, "QUALITY", "satellite tiles through JPEG at this quality (0: PNG)"),

@@ -78,6 +78,7 @@ from .presets import PRESETS, Preset
 from .preview import make_preview
 from .sensors import POSE_FROM_VEHICLE, Rig, render_camera, scan_lidar
 from .shading import Lighting
+from .traffic import SceneWithMovers, movers_mesh, plan_movers
 from .world import generate_world, parked_cars
 
 SCHEMA_VERSION = 2
@@ -220,6 +221,7 @@ class _Frame:
     oxts: str
     files: tuple[Path, Path, Path]
     gains: tuple[float, float, float] | None = None  # the camera's exposure / white balance drift (RGB)
+    movers: MeshArrays | None = None  # the frame's moving cars and pedestrians (a living street)
 
 
 @dataclass(frozen=True)
@@ -234,10 +236,11 @@ class _FrameTask:
     frames: tuple[_Frame, ...]
 
     def __call__(self) -> None:
-        scene = _scene(self.scene)
+        town = _scene(self.scene)
         p = self.preset
         for f in self.frames:
             rng = np.random.default_rng(list(f.rng_key))
+            scene = town if f.movers is None else SceneWithMovers(town, f.movers)
             img = render_camera(scene, f.cam_pose, self.rig, self.lighting, self.seed, rng)
             if f.gains is not None:
                 img = apply_gains(img, f.gains)
@@ -438,13 +441,15 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
         # convertOxtsToPose turns into a pose and its postprocessPoses (a half turn about x) into poses.txt's
         packets = _oxts_packets(drive, world_vehicle, times, cfg.gnss_noise_m, cfg.seed, nz)
         gains = camera_gains(nz, times, cfg.seed, drive.index)
+        movers = plan_movers(drive_world, nz.cars_per_km, nz.people_per_km, cfg.seed, drive.index)
         todo = []
         for k in range(len(local)):
             files = (out / image_path(seq, k), out / velodyne_path(seq, k), out / oxts_path(seq, k))
             if not all(f.is_file() for f in files):
                 todo.append(_Frame(local[k] @ rig.cam_to_vehicle, local[k] @ rig.velo_to_vehicle,
                                    (cfg.seed, 7, drive.index, k), format_oxts(packets[k]), files,
-                                   None if gains is None else tuple(float(g) for g in gains[k])))
+                                   None if gains is None else tuple(float(g) for g in gains[k]),
+                                   movers_mesh(movers, float(times[k]), drive.xy[k]) if movers else None))
         n = _FRAMES_PER_TASK
         frame_tasks += [_FrameTask(seq, rig, drive.lighting, preset, cfg.seed, tuple(todo[i:i + n]))
                         for i in range(0, len(todo), n)]

@@ -26,6 +26,9 @@ Real drives and real tiles disagree in ways synthtown's exact world does not; ea
   the drives only), and with ``foliage`` the capture's season differs: tree crowns thinner by up to 60 %
   (leaf-off) and grass, fields and crowns turned towards dry colours by up to 60 %. REALISM: 4 % of the
   buildings (a few years between capture and drive) and foliage 0.5.
+- **A living street** (``cars_per_km``, ``people_per_km``): cars driving in the lanes and pedestrians
+  walking on the sidewalks during the drives, occluding camera and LiDAR, never in the tiles
+  (:mod:`datasets_tools.synthtown.traffic`). REALISM: 3 cars and 10 pedestrians per km of road.
 - **Camera exposure and white balance** (``exposure_ev``, ``white_balance``): the camera image scaled by a
   gain that drifts along the drive (Gauss-Markov, ``exposure_ev`` EV standard deviation, 20 s) and each
   colour channel by its own drifting gain (log standard deviation ``white_balance``, 60 s), as auto
@@ -66,6 +69,7 @@ class Nuisances:
         off_nadir_deg: the largest view angle of the satellite's capture strips, degrees (below 60).
         changed_buildings: the fraction of buildings that differ between the aerial capture and the drives.
         foliage: how far the capture's season differs (0: the same; 1: leaf-off crowns, dry grass).
+        cars_per_km, people_per_km: moving cars and pedestrians per km of road during the drives.
         exposure_ev: standard deviation of the camera's exposure drift, EV (stops).
         white_balance: standard deviation of each colour channel's log gain drift.
         tile_jpeg_quality: JPEG quality the satellite tiles pass through (1-100; 0: lossless).
@@ -79,6 +83,8 @@ class Nuisances:
     off_nadir_deg: float = 0.0
     changed_buildings: float = 0.0
     foliage: float = 0.0
+    cars_per_km: float = 0.0
+    people_per_km: float = 0.0
     exposure_ev: float = 0.0
     white_balance: float = 0.0
     tile_jpeg_quality: int = 0
@@ -115,7 +121,8 @@ CLEAN = Nuisances()
 """No nuisance: synthtown's exact world (the default)."""
 
 REALISM = Nuisances(gnss_bias_m=1.0, gnss_walk_m=1.5, gnss_tau_s=30.0, gnss_heading_deg=1.0,
-                    misregistration_m=2.0, off_nadir_deg=30.0, changed_buildings=0.04, foliage=0.5, exposure_ev=0.3, white_balance=0.05, tile_jpeg_quality=80)
+                    misregistration_m=2.0, off_nadir_deg=30.0, changed_buildings=0.04, foliage=0.5,
+                    cars_per_km=3.0, people_per_km=10.0, exposure_ev=0.3, white_balance=0.05, tile_jpeg_quality=80)
 """Every nuisance at its documented default strength (``--realism``)."""
 
 
