@@ -153,6 +153,13 @@ def test_a_realism_town_changes_what_each_nuisance_touches_and_nothing_else(synt
     params = json.loads((realism_tiny / "synthtown.json").read_text())["params"]
     assert "nuisances" not in clean_params  # a clean town keeps the parameters towns had before
     assert params["nuisances"] == AERIAL_AND_SENSORS.active() and params["nuisances"]["tile_jpeg_quality"] == 80
+    # the pyramid reaches as far as the GNSS positions may (4 sd), so every frame's tile exists
+    margin = AERIAL_AND_SENSORS.position_margin_m()
+    assert margin == pytest.approx(4 * math.hypot(1.0, 1.5))
+    clean_bounds = json.loads((synthtown_tiny / "synthtown.json").read_text())["tiles"]["bounds_lonlat"]
+    bounds = json.loads((realism_tiny / "synthtown.json").read_text())["tiles"]["bounds_lonlat"]
+    south_m = (clean_bounds[1] - bounds[1]) * 111_320.0
+    assert south_m == pytest.approx(margin, rel=0.02)  # the pyramid's area reaches that much farther
     seq = "synthtown_drive_0000_sync"
     # the LiDAR scans and the true poses are untouched
     for rel in (f"data_3d_raw/{seq}/velodyne_points/data/0000000003.bin", f"data_poses/{seq}/poses.txt"):

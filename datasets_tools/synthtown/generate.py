@@ -418,7 +418,8 @@ def _generate(out: Path, cfg: SynthtownConfig, progress: bool, force: bool, work
     drives = plan_drives(world, preset.n_sequences, preset.route_m, preset.frame_spacing_m, cfg.seed)
     timings["world_s"] = time.perf_counter() - t_start
 
-    half = preset.extent_m / 2 + preset.tile_margin_m
+    # the pyramid reaches as far as the GNSS positions do (datasets_tools.synthtown.nuisances)
+    half = preset.extent_m / 2 + preset.tile_margin_m + nz.position_margin_m(cfg.gnss_noise_m)
     tiles = tile_set(frame, (cx, cy), half, preset.zooms)
     aerial_cars_seed = cfg.seed * 1000 + 999
     _SCENES.clear()

@@ -116,6 +116,12 @@ class Nuisances:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def position_margin_m(self, gnss_noise_m: float = 0.0) -> float:
+        """How much farther than the true positions the GNSS positions reach (4 standard deviations of the
+        GNSS error, ``gnss_noise_m`` included): the tile pyramid is widened by it, so that every frame's
+        tile and the grid around the frames stay inside it (0 for exact GNSS)."""
+        return 4.0 * math.hypot(gnss_noise_m, self.gnss_bias_m, self.gnss_walk_m)
+
 
 CLEAN = Nuisances()
 """No nuisance: synthtown's exact world (the default)."""
