@@ -66,9 +66,9 @@ def migrate_config(data: dict) -> list[str]:
     return changes
 
 
-def migrated_config_text(path: str | Path) -> tuple[str | None, list[str]]:
-    """(the YAML text of ``path`` rewritten by :func:`migrate_config`, the changes), or (None, []) when the
-    file needs no change or is not a YAML mapping (the parser then reads the file itself and reports it)."""
+def read_migrated(path: str | Path) -> tuple[dict | None, list[str]]:
+    """(the YAML mapping in ``path`` rewritten by :func:`migrate_config`, the changes), or (None, []) for a
+    file that cannot be read or is not a YAML mapping (the parser then reads it itself and reports it)."""
     import yaml
 
     try:
@@ -77,5 +77,13 @@ def migrated_config_text(path: str | Path) -> tuple[str | None, list[str]]:
         return None, []
     if not isinstance(data, dict):
         return None, []
-    changes = migrate_config(data)
+    return data, migrate_config(data)
+
+
+def migrated_config_text(path: str | Path) -> tuple[str | None, list[str]]:
+    """(the YAML text of ``path`` rewritten by :func:`migrate_config`, the changes), or (None, []) when the
+    file needs no change (or is not a readable YAML mapping)."""
+    import yaml
+
+    data, changes = read_migrated(path)
     return (yaml.safe_dump(data, sort_keys=False), changes) if changes else (None, [])

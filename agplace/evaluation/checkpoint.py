@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from agplace.checkpoint_io import UnsafeCheckpoint, load_checkpoint
-from agplace.config_migration import migrate_config
+from agplace.config_migration import read_migrated
 from agplace.data import AGDataModule
 from agplace.models import defer_pretrained_weights
 from agplace.module import AGPlaceModule
@@ -58,13 +58,9 @@ def _config_arg(path: str | Path) -> str:
     keys (:mod:`agplace.config_migration`, logged); jsonargparse takes a config as a path or as its text."""
     import yaml
 
-    try:
-        data = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError):
+    data, changes = read_migrated(path)
+    if data is None:
         return str(path)  # the parser reports it, naming the file
-    if not isinstance(data, dict):
-        return str(path)
-    changes = migrate_config(data)
     for change in changes:
         logger.warning("%s (a config of an earlier version): %s", path, change)
     if changes or any(k in data for k in RUN_ONLY_KEYS):

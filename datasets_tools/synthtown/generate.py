@@ -165,7 +165,7 @@ def _oxts_packets(drive: Drive, world_poses: np.ndarray, times: np.ndarray, nois
     and the slowly varying errors of ``nz``, :func:`~datasets_tools.synthtown.nuisances.gnss_errors`, which
     also turn the yaw), attitude, rates from differences."""
     drift, heading = gnss_errors(nz, times, seed, drive.index)
-    accuracy = max(math.hypot(noise_m, math.hypot(nz.gnss_bias_m, nz.gnss_walk_m)), 0.02)
+    accuracy = max(math.hypot(noise_m, nz.gnss_bias_m, nz.gnss_walk_m), 0.02)
     vel = np.gradient(drive.xy, times, axis=0) if len(times) > 1 else np.zeros((1, 2))
     speed = np.linalg.norm(vel, axis=1)
     yaw_rate = np.gradient(np.unwrap(drive.yaw), times) if len(times) > 1 else np.zeros(1)

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields, replace
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -192,7 +193,10 @@ class MisregistrationField:
     seed: int
     style_index: int
 
+    @cached_property
     def _waves(self):
+        """(offset [2], wave directions [3], wavelengths [3], displacement directions [3], phases [3]),
+        drawn once per field."""
         rng = np.random.default_rng([self.seed, _FIELD_TAG, self.style_index])
         theta = rng.uniform(0, 2 * math.pi)
         offset = 0.75 * self.amplitude_m * np.array([math.cos(theta), math.sin(theta)])
@@ -204,7 +208,7 @@ class MisregistrationField:
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The displacement (dx, dy) in metres at local positions x, y (metres, any equal shapes)."""
-        offset, k_dir, wavelength, d_dir, phase = self._waves()
+        offset, k_dir, wavelength, d_dir, phase = self._waves
         dx = np.full(np.shape(x), offset[0])
         dy = np.full(np.shape(y), offset[1])
         for kd, lam, dd, ph in zip(k_dir, wavelength, d_dir, phase):

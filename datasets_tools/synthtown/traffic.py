@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -37,10 +38,15 @@ class Mover:
     colour: tuple[float, float, float]
     car: bool
 
+    @cached_property
+    def _lengths(self) -> tuple[np.ndarray, np.ndarray]:
+        """(segment lengths [K-1], cumulative length at each point [K]), computed once per mover."""
+        seg = np.linalg.norm(np.diff(self.path, axis=0), axis=1)
+        return seg, np.concatenate([[0.0], np.cumsum(seg)])
+
     def pose(self, t: float) -> tuple[float, float, float]:
         """(x, y, yaw) at ``t`` seconds: ``speed * t`` metres along the path from its start, wrapping."""
-        seg = np.linalg.norm(np.diff(self.path, axis=0), axis=1)
-        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        seg, cum = self._lengths
         s = (self.start_m + self.speed * t) % cum[-1]
         k = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1))
         a, b = self.path[k], self.path[k + 1]
