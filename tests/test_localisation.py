@@ -228,7 +228,8 @@ def test_eval_grid_stride_rerank_and_offset_curve(ag_wide, tmp_path):
                           "--rerank-k", "5", "--out", str(tmp_path / "grid")])
     meta = json.loads((ag_wide / "meta.json").read_text())
     n12 = len((ag_wide / "aerial_grid.csv").read_text().splitlines()) - 1
-    assert grid["grid"] == {"built_stride_m": 12.5, "stride_m": 25.0}
+    assert grid["grid"] == {"built_stride_m": 12.5, "stride_m": 25.0, "entries": grid["counts"]["database"],
+                            "on_roads": False}
     assert 0 < grid["counts"]["database"] < n12 / 3  # about a quarter of the 12.5 m lattice
     plain = [r for r in grid["results"] if r.get("method") != "rerank-geometric"]
     reranked = [r for r in grid["results"] if r.get("method") == "rerank-geometric"]
@@ -243,6 +244,15 @@ def test_eval_grid_stride_rerank_and_offset_curve(ag_wide, tmp_path):
     text = (tmp_path / "grid/table.txt").read_text()
     assert "camera+LiDAR+rr" in text and "position error" in text
     assert meta["size_px"] == 512
+    # the road grid: entries along synthtown's white roads, 5 m apart, each where its crop is centred
+    roads = agp_eval.main([*common, "--database", "grid", "--grid-on-roads", "--road-spacing", "5", "--rerank",
+                           "geometric", "--rerank-k", "5", "--rerank-search", "3", "--out", str(tmp_path / "roads")])
+    info = roads["grid"]
+    assert info["on_roads"] and info["road_spacing_m"] == 5.0 and info["road_style"]["colour"] == [255, 255, 255]
+    assert info["entries"] == roads["counts"]["database"] > 0
+    counts = roads["counts"]
+    assert counts["queries_with_positive"]["25"] == counts["queries"]  # every test place: a road entry within 25 m
+    assert "database grid on roads" in (tmp_path / "roads/table.txt").read_text()
     frames = agp_eval.main([*common, "--offset-curve", "0", "2.5", "5", "10", "20",
                             "--out", str(tmp_path / "fr")])
     curve = frames["offset_curve"]

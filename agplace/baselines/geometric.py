@@ -53,7 +53,7 @@ from tqdm import tqdm
 
 from agplace.common.kitti360_calibration import read_lidar_to_vehicle
 from agplace.data.io import load_points, load_rgb
-from agplace.data.manifest import load_ag_dataset, load_grid
+from agplace.data.manifest import load_ag_dataset, load_grid, tile_shift
 from agplace.retrieval.metrics import recall_table_from_scores
 
 BOTH = "both"  # the fused label: mean of the per-type scores
@@ -224,19 +224,22 @@ def edge_map(tile: np.ndarray, params: GeometricParams) -> np.ndarray:
     return np.sqrt((gx * gx + gy * gy).sum(axis=2))
 
 
-def edge_image(tile: np.ndarray, grid: Grid, params: GeometricParams) -> np.ndarray:
+def edge_image(tile: np.ndarray, grid: Grid, params: GeometricParams, shift: tuple[int, int] = (0, 0)
+               ) -> np.ndarray:
     """[m, m] float32 edge image of the tile's centre (footprint + search margin), block-averaged to the
-    raster's cells. Where the search margin reaches past the tile, the border is zero (no edges)."""
+    raster's cells; ``shift`` (right, down) tile pixels moves that centre (a road grid's entry). Where the
+    search margin reaches past the tile, the border is zero (no edges)."""
     e = edge_map(tile, params)
     h, w = e.shape
     if h != grid.tile_size or w != grid.tile_size:
         raise ValueError(f"tile is {w}x{h} px, the dataset's tiles are {grid.tile_size}x{grid.tile_size}")
     side = grid.m * grid.downsample
-    pad = max(0, -(-(side - grid.tile_size) // 2))
+    dx, dy = int(shift[0]), int(shift[1])
+    pad = max(0, -(-(side - grid.tile_size) // 2) + max(abs(dx), abs(dy)))
     if pad:
         e = np.pad(e, pad)
     start = (grid.tile_size + 2 * pad - side) // 2
-    e = e[start:start + side, start:start + side]
+    e = e[start + dy:start + dy + side, start + dx:start + dx + side]
     return e.reshape(grid.m, grid.downsample, grid.m, grid.downsample).mean(axis=(1, 3))
 
 
@@ -472,7 +475,7 @@ def tile_edges(items: Sequence, maptype: str, grid: Grid, params: GeometricParam
     for i, it in enumerate(tqdm(items, desc=desc or f"{maptype} edges", disable=not progress, leave=False)):
         path = Path(it.tiles[maptype])
         try:
-            out[i] = edge_image(load_rgb(path), grid, params)
+            out[i] = edge_image(load_rgb(path), grid, params, tile_shift(it))
         except ValueError as e:
             raise ValueError(f"{path}: {e}") from None
     return out

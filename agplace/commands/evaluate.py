@@ -3,7 +3,8 @@
     agplace-eval --ckpt_path runs/synthtown/.../best.ckpt      (the run's own config.yaml; or python eval.py)
     agplace-eval --config synthtown --ckpt_path runs/synthtown/.../best.ckpt \
         [--split test] [--maptype satellite roadmap both] [--drop none image lidar] \
-        [--thresholds 5 10 25] [--database frames|grid [--grid-stride M]] [--rerank geometric [--rerank-k K]]
+        [--thresholds 5 10 25] [--database frames|grid [--grid-stride M] [--grid-on-roads]]
+        [--rerank geometric [--rerank-k K]]
         [--offset-curve 0 2.5 5 10] [--whiten [--whiten-dims D]] [--out DIR]
     agplace-eval --baseline geometric --config synthtown --data.root DIR [--split test] ...
     agplace-eval --config CFG --ckpt_path CKPT --data.root DIR --protocol ground-ground \
@@ -21,6 +22,9 @@ the descriptor extraction. A query is found at K when one of its top-K tiles lie
 
 Places off the tile's centre. ``--grid-stride M`` keeps the grid points of a lattice M metres apart (a whole
 multiple of the stride the grid was built with: a 12.5 m build gives the 12.5 m and the 25 m databases).
+``--grid-on-roads`` keeps the lattice cells whose road-map tile shows a road (``--road-colour``), each entry
+moved onto the road's centreline: a database made from the map alone, before any query, for a vehicle
+on a road (agplace.data.road_grid).
 ``--rerank geometric`` re-ranks each model row's top ``--rerank-k`` tiles (default 10) by the geometric
 baseline's LiDAR-to-tile check with a shift search of half the grid stride (``--rerank-search``), which
 also says where in the tile the vehicle is: re-ranked rows (sensors ``+rr``) join the table, and every row
@@ -85,6 +89,7 @@ from agplace.baselines.geometric import EDGE_MODES, RASTER_MODES, GeometricParam
 from agplace.common.conditions import DROPS, TTA_SYMMETRIES
 from agplace.common.files import disk_full
 from agplace.data import DatasetError, SampleError, error_line
+from agplace.data.road_grid import RoadStyle
 from agplace.evaluation.request import (
     BACKENDS,
     BASELINES,
@@ -129,6 +134,17 @@ def run_config(ckpt: Path | None) -> list[str]:
     return [str(saved)]
 
 
+def _rgb(text: str) -> tuple[int, int, int]:
+    """``R,G,B`` (0-255 each) as a tuple; argparse reports the ValueError as a bad value."""
+    parts = [int(v) for v in text.split(",")]
+    if len(parts) != 3 or any(not 0 <= v <= 255 for v in parts):
+        raise ValueError(text)
+    return parts[0], parts[1], parts[2]
+
+
+_rgb.__name__ = "R,G,B colour"
+
+
 def parse_args(argv=None, prog: str = "eval.py") -> EvalRequest:
     """The command line as an :class:`EvalRequest`; ``--data.*`` / ``--model.*`` arguments go to the config, as
     in train.py."""
@@ -170,6 +186,18 @@ def parse_args(argv=None, prog: str = "eval.py") -> EvalRequest:
     p.add_argument("--grid-stride", type=float, default=None, metavar="M",
                    help="with --database grid: keep the grid points of a lattice M metres apart (a whole multiple of "
                         "the built stride; default: the grid as built)")
+    p.add_argument("--grid-on-roads", action="store_true",
+                   help="with --database grid: keep the lattice cells whose road map shows a road, each entry moved "
+                        "onto the road's centreline (the crop cut from the stored tile there): a database made from "
+                        "the map alone for a vehicle on a road; needs road-map tiles of at least crop + stride px")
+    p.add_argument("--road-spacing", type=float, default=None, metavar="M",
+                   help="with --grid-on-roads: entries along every road centreline M metres apart, at most the "
+                        "stride (default: one per lattice cell, the centreline pixel nearest the lattice point)")
+    p.add_argument("--road-colour", type=_rgb, default=RoadStyle().colour, metavar="R,G,B",
+                   help="with --grid-on-roads: the road map style's road fill (default: 255,255,255, white: "
+                        "OpenStreetMap's and Google's minor roads, synthtown's roads)")
+    p.add_argument("--road-tolerance", type=int, default=RoadStyle().tolerance, metavar="T",
+                   help="with --grid-on-roads: per-channel colour tolerance (default: %(default)s)")
     p.add_argument("--rerank", choices=RERANKERS, default=None,
                    help="geometric: re-rank the model's top --rerank-k tiles by the LiDAR-to-tile check, which also "
                         "estimates the position (tile centre + best shift); adds re-ranked rows and the position "
@@ -240,6 +268,10 @@ def parse_args(argv=None, prog: str = "eval.py") -> EvalRequest:
     except ValueError as e:
         p.error(f"geometric baseline: {e}")
     try:
+        road_style = RoadStyle(colour=args.road_colour, tolerance=args.road_tolerance)
+    except ValueError as e:
+        p.error(f"--road-colour / --road-tolerance: {e}")
+    try:
         return EvalRequest(
             config=args.config, ckpt=args.ckpt, baseline=args.baseline, overrides=rest, split=args.split,
             maptype=args.maptype, drop=args.drop, tta=args.tta, thresholds=args.thresholds, ks=args.ks,
@@ -249,6 +281,7 @@ def parse_args(argv=None, prog: str = "eval.py") -> EvalRequest:
             geometric=geometric, geo_lidar_offset=args.geo_lidar_offset, protocol=args.protocol,
             query_drives=args.query_drives, db_drives=args.db_drives, whiten=args.whiten,
             whiten_dims=args.whiten_dims, whiten_shrinkage=args.whiten_shrinkage, grid_stride=args.grid_stride,
+            grid_roads=args.grid_on_roads, road_style=road_style, road_spacing=args.road_spacing,
             rerank=args.rerank, rerank_k=args.rerank_k, rerank_search=args.rerank_search,
             offset_curve=args.offset_curve)
     except EvalError as e:

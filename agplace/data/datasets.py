@@ -17,7 +17,7 @@ from agplace.contract import Batch
 
 from .ground_plane import GroundPlaneTransform
 from .io import SampleError, load_points, load_rgb
-from .manifest import Frame, GridTile
+from .manifest import Frame, GridTile, tile_shift
 from .transforms import ImageTransform, PointTransform, TileTransform, window
 
 
@@ -108,7 +108,8 @@ class TileDataset(Dataset):
     (:meth:`TileTransform.widened`, cached so) and :meth:`tiles` cuts the window at a given offset from it,
     so a positive need not be centred on its query; offset 0 is the centre crop, pixel for pixel.
     ``shifts`` (evaluation): one fixed (right, down) tile-pixel shift of the crop per item, the database of a
-    place that far off each tile's centre (:mod:`agplace.evaluation.offsets`)."""
+    place that far off each tile's centre (:mod:`agplace.evaluation.offsets`); without them, a grid entry's
+    own ``shift`` (a road grid's, :mod:`agplace.data.road_grid`)."""
 
     def __init__(self, frames: list[Frame] | list[GridTile], maptypes: list[str], tile_tf: TileTransform,
                  cache: bool = False, augment: bool = False, margin: int = 0,
@@ -136,7 +137,7 @@ class TileDataset(Dataset):
         if self._cache is not None and i in self._cache:
             return self._cache[i]
         item = self.frames[i]
-        shift = self.shifts[i] if self.shifts is not None else (0, 0)
+        shift = self.shifts[i] if self.shifts is not None else tile_shift(item)
         out = _loading(item, lambda: {m: self._load_tf(load_rgb(item.tiles[m]), shift) for m in self.maptypes})
         if self._cache is not None:
             self._cache[i] = out

@@ -264,12 +264,20 @@ class GridTile:
     xy: tuple[float, float]  # UTM easting, northing in metres
     tiles: dict[str, Path] = field(hash=False)  # maptype -> absolute tile path
     line: int = 0  # its line in aerial_grid.csv, for error messages
+    shift: tuple[int, int] = (0, 0)
+    """(right, down) tile pixels from the stored tile's centre to where the entry's crop is centred (a road
+    grid's entry moved onto the road, :mod:`agplace.data.road_grid`); ``xy`` is that place."""
 
 
-def load_grid(dataset: AGDataset) -> list[GridTile]:
-    """The grid database of ``dataset`` (meta.json ``grid``), for its selected map types: the points that have
-    a tile of each (a point whose tile the build could not fetch, e.g. past the edge of a local pyramid, has an
-    empty tile column and is left out).
+def tile_shift(item) -> tuple[int, int]:
+    """The crop shift of a database entry: a grid tile's own, (0, 0) for a frame's tile."""
+    return item.shift if isinstance(item, GridTile) else (0, 0)
+
+
+def load_grid(dataset: AGDataset, maptypes: list[str] | None = None) -> list[GridTile]:
+    """The grid database of ``dataset`` (meta.json ``grid``), for ``maptypes`` (default: its selected map
+    types): the points that have a tile of each (a point whose tile the build could not fetch, e.g. past the
+    edge of a local pyramid, has an empty tile column and is left out).
 
     Raises :class:`DatasetError` naming the file when the dataset was built without ``--grid`` or the grid
     file lacks a map type's column."""
@@ -284,7 +292,8 @@ def load_grid(dataset: AGDataset) -> list[GridTile]:
     with path.open(newline="") as f:
         reader = csv.DictReader(f)
         cols = reader.fieldnames or []
-        need = ("id", "utm_e", "utm_n", *(aerial_column(m) for m in dataset.maptypes))
+        types = list(maptypes or dataset.maptypes)
+        need = ("id", "utm_e", "utm_n", *(aerial_column(m) for m in types))
         missing = [c for c in need if c not in cols]
         if missing:
             raise DatasetError(f"{path}: columns missing: {', '.join(missing)}")
@@ -294,13 +303,12 @@ def load_grid(dataset: AGDataset) -> list[GridTile]:
                 xy = (float(r["utm_e"]), float(r["utm_n"]))
             except ValueError as e:
                 raise DatasetError(f"{path}:{line}: bad number ({e})") from None
-            if any(not (r[aerial_column(m)] or "").strip() for m in dataset.maptypes):
+            if any(not (r[aerial_column(m)] or "").strip() for m in types):
                 continue  # the build could not fetch this point's tile (its report lists it): not in the database
-            tiles = {m: _inside(path, line, dataset.root, r[aerial_column(m)], aerial_column(m))
-                     for m in dataset.maptypes}
+            tiles = {m: _inside(path, line, dataset.root, r[aerial_column(m)], aerial_column(m)) for m in types}
             out.append(GridTile(r["id"], xy, tiles, line))
     if not out:
-        raise DatasetError(f"{path}: no grid points with tiles of every map type {dataset.maptypes}")
+        raise DatasetError(f"{path}: no grid points with tiles of every map type {types}")
     return out
 
 

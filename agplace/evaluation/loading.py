@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from agplace.data import AGDataModule, load_grid
+from agplace.data.road_grid import ROAD_MAPTYPE, road_grid
 
 from .checkpoint import CheckpointMismatch, build_from_config, load_weights, parse_cli
 from .request import EvalError, EvalRequest
@@ -92,16 +93,30 @@ def database_items(req: EvalRequest, dm: AGDataModule, queries: list) -> list:
     ``req.grid_stride`` when given."""
     if req.database != "grid":
         return queries
+    ds = dm.dataset
+    meta_path = ds.root / "meta.json"
+    types = list(dm.maptypes)
+    if req.grid_roads and ROAD_MAPTYPE not in types:
+        types.append(ROAD_MAPTYPE)  # the roads are found on the road map, whichever map types are searched
     try:
-        grid = load_grid(dm.dataset)
+        grid = load_grid(ds, types)
     except ValueError as e:
-        raise EvalError(str(e)) from None
-    if req.grid_stride is None:
-        return grid
+        hint = f" (--grid-on-roads finds the roads on the {ROAD_MAPTYPE} tiles)" if req.grid_roads else ""
+        raise EvalError(f"{e}{hint}") from None
+    built = float(ds.meta["grid"]["stride_m"])
+    stride = req.grid_stride or built
     try:
-        return subsample_grid(grid, float(dm.dataset.meta["grid"]["stride_m"]), req.grid_stride)
+        if req.grid_stride is not None:
+            grid = subsample_grid(grid, built, req.grid_stride)
+        if req.grid_roads:
+            grid = road_grid(grid, stride, float(ds.meta["metres_per_pixel"]), int(ds.meta["size_px"]),
+                             int(dm.tile_tf.crop), req.road_style, req.road_spacing, req.progress)
     except ValueError as e:
-        raise EvalError(f"{dm.dataset.root / 'meta.json'}: {e}") from None
+        raise EvalError(f"{meta_path}: {e}") from None
+    if not grid:
+        raise EvalError(f"{meta_path}: --grid-on-roads: no grid cell's road map shows the road colour "
+                        f"{req.road_style.colour} (+-{req.road_style.tolerance}); give the style's own with --road-colour")
+    return grid
 
 
 def subsample_grid(points: list, built: float, stride: float) -> list:

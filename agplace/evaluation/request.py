@@ -14,6 +14,7 @@ from pathlib import Path
 
 from agplace.baselines.geometric import GeometricParams
 from agplace.common.conditions import DROPS, TTA_SYMMETRIES
+from agplace.data.road_grid import RoadStyle
 from agplace.retrieval.index import INDEXES, check_index
 from agplace.retrieval.whitening import DEFAULT_SHRINKAGE
 
@@ -83,6 +84,12 @@ class EvalRequest:
         grid_stride: with ``database="grid"``, keep every grid point of a lattice this many metres apart (a
             whole multiple of the stride the grid was built with, anchored at its north-west corner; None:
             the grid as built), so one build at 12.5 m gives the 12.5 m and 25 m databases.
+        grid_roads: with ``database="grid"``, keep the lattice's cells whose road map shows a road, each
+            entry moved onto the road's centreline (:mod:`agplace.data.road_grid`): a database built from
+            the map alone for a vehicle on a road. Needs road-map tiles in the grid.
+        road_style: the road map's road colour and tolerance for ``grid_roads``.
+        road_spacing: with ``grid_roads``, entries along every road centreline this many metres apart (None:
+            one per lattice cell).
         rerank: ``"geometric"`` re-ranks each model row's top ``rerank_k`` tiles by the geometric check and
             estimates the position (:mod:`agplace.evaluation.rerank`): extra rows, and the position error of
             every row.
@@ -125,6 +132,9 @@ class EvalRequest:
     whiten_dims: int | None = None
     whiten_shrinkage: float = DEFAULT_SHRINKAGE
     grid_stride: float | None = None
+    grid_roads: bool = False
+    road_style: RoadStyle = field(default_factory=RoadStyle)
+    road_spacing: float | None = None
     rerank: str | None = None
     rerank_k: int = 10
     rerank_search: float | None = None
@@ -206,6 +216,13 @@ class EvalRequest:
                 raise EvalError("--grid-stride subsamples the grid database: it needs --database grid")
             if not self.grid_stride > 0:
                 raise EvalError(f"--grid-stride must be a positive number of metres, got {self.grid_stride}")
+        if self.grid_roads and self.database != "grid":
+            raise EvalError("--grid-on-roads keeps the grid cells that hold a road: it needs --database grid")
+        if self.road_spacing is not None:
+            if not self.grid_roads:
+                raise EvalError("--road-spacing spaces the entries of the road grid: it needs --grid-on-roads")
+            if not self.road_spacing > 0:
+                raise EvalError(f"--road-spacing must be a positive number of metres, got {self.road_spacing}")
         if self.rerank is not None:
             _choice("--rerank", self.rerank, RERANKERS)
             if self.ckpt is None or self.protocol != "aerial-ground":
@@ -221,6 +238,11 @@ class EvalRequest:
             if self.ckpt is None or self.protocol != "aerial-ground" or self.database != "frames" or self.whiten:
                 raise EvalError("--offset-curve cuts each query's own tile off its position: it needs --ckpt and "
                                 "--database frames (without --whiten)")
+
+    @property
+    def database_label(self) -> str:
+        """The database as reports name it: ``frames``, ``grid`` or ``grid on roads``."""
+        return "grid on roads" if self.grid_roads else self.database
 
     @property
     def symmetries(self) -> tuple[int, ...]:

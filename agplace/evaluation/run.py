@@ -79,11 +79,23 @@ def _loader(ds, batch_size: int, workers: int) -> DataLoader:
     return DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=workers)
 
 
+def grid_info(req: EvalRequest, meta: dict, entries: int) -> dict:
+    """metrics.json's ``grid``: the strides, how many entries, and the road grid's style when it is one."""
+    built = meta["grid"].get("stride_m")
+    info = {"built_stride_m": built, "stride_m": req.grid_stride or built, "entries": entries,
+            "on_roads": req.grid_roads}
+    if req.grid_roads:
+        style = dataclasses.asdict(req.road_style)
+        info["road_style"] = {**style, "colour": list(style["colour"])}  # as metrics.json holds it
+        info["road_spacing_m"] = req.road_spacing
+    return info
+
+
 def default_out(req: EvalRequest, dataset_root: Path) -> Path:
     """``reports_root/<run>-<checkpoint stem>/<split>-<database>`` for a checkpoint
     (runs/<run>/logs/version_0/checkpoints/best.ckpt), ``reports_root/geometric-<dataset>/...`` for the
     baseline alone."""
-    leaf = f"{req.split}-{'ground-ground' if req.protocol == 'ground-ground' else req.database}"
+    leaf = f"{req.split}-{'ground-ground' if req.protocol == 'ground-ground' else req.database_label.replace(' on ', '-')}"
     if req.whiten:  # never the raw report's folder
         leaf += "-whitened"
     if req.ckpt is None:
@@ -159,10 +171,10 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
     main_t = proto.main_threshold
 
     log(f"{req.split} split of {ds.root}: {len(queries)} queries in {len(seqs)} drives; database "
-        f"{req.database}: {len(proto.db_items)} tiles; device {module.device}")
+        f"{req.database_label}: {len(proto.db_items)} tiles; device {module.device}")
     whitenings = _fit_whitenings(req, module, dm, needed, sets, log) if req.whiten else None
     aerial = aerial_descriptors(module, _loader(TileDataset(proto.db_items, needed, dm.tile_tf), bs, workers), needed,
-                                req.progress, desc=f"aerial ({req.database})", symmetries=symmetries)
+                                req.progress, desc=f"aerial ({req.database_label})", symmetries=symmetries)
     ground = _describe_ground(module, dm, req, queries, tuple(req.drop),
                               f"ground ({', '.join(SENSORS[d] for d in req.drop)})")
     rows, csv_rows, tables = _score(req, module, proto, aerial, ground, sets, whitenings)
@@ -186,7 +198,7 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
 
     out = req.out or default_out(req, ds.root)
     out.mkdir(parents=True, exist_ok=True)
-    title = f"{ds.meta.get('dataset', ds.root.name)} {req.split}, database {req.database} ({len(proto.db_items)} tiles)"
+    title = f"{ds.meta.get('dataset', ds.root.name)} {req.split}, database {req.database_label} ({len(proto.db_items)} tiles)"
     if len(symmetries) > 1:
         title += f", test-time symmetries: {req.tta} ({len(symmetries)})"
     if whitenings:
@@ -247,8 +259,7 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
         offset_curve_plot(out / "offset_curve.png", curve, f"{title}: {SENSORS[curve['drop']]}")
         metrics["files"].append("offset_curve.png")
     if req.database == "grid":
-        metrics["grid"] = {"built_stride_m": ds.meta["grid"].get("stride_m"), "stride_m": req.grid_stride
-                           or ds.meta["grid"].get("stride_m")}
+        metrics["grid"] = grid_info(req, ds.meta, len(proto.db_items))
     if whitenings:
         metrics["whitening"] = whiten_eval.describe(whitenings, len(dm.frames["train"]), req.tta, req.whiten_dims)
         metrics["files"] += whiten_eval.save_all(out, whitenings)
@@ -329,13 +340,13 @@ def _evaluate_baseline(req: EvalRequest, log: Callable[[str], None]) -> EvalResu
     main_t = proto.main_threshold
     crop = int(dm.hparams.tile_crop)
     log(f"{req.split} split of {ds.root}: {len(queries)} queries in {len(np.unique(proto.q_seq))} drives; database "
-        f"{req.database}: {len(proto.db_items)} tiles; geometric baseline (no model)")
+        f"{req.database_label}: {len(proto.db_items)} tiles; geometric baseline (no model)")
     geo = geometric_rows(req, proto, labels, available, crop, ds.meta, ds.source_root, log)
     first = geo.tables[labels[0]]
     chance, chance_row = proto.chance(first)
     out = req.out or default_out(req, ds.root)
     out.mkdir(parents=True, exist_ok=True)
-    title = (f"{ds.meta.get('dataset', ds.root.name)} {req.split}, database {req.database} ({len(proto.db_items)} "
+    title = (f"{ds.meta.get('dataset', ds.root.name)} {req.split}, database {req.database_label} ({len(proto.db_items)} "
              f"tiles), geometric baseline (search +-{geo.info['grid']['search_m_used']:.1f} m)")
     text = "\n\n".join(recall_table_text([*table_rows(geo.rows), chance_row], proto.ks, t, title)
                        for t in proto.thresholds)
@@ -357,6 +368,8 @@ def _evaluate_baseline(req: EvalRequest, log: Callable[[str], None]) -> EvalResu
         "seconds": round(time.time() - t0, 1),
         "files": ["metrics.json", "per_query.csv", "recall_curve.png", "retrieval_examples.png", "table.txt"],
     }
+    if req.database == "grid":
+        metrics["grid"] = grid_info(req, ds.meta, len(proto.db_items))
     write_json(out / "metrics.json", metrics)
     atomic_write_text(out / "table.txt", text + "\n")
     return EvalResult(metrics, text, out)

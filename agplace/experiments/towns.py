@@ -87,6 +87,11 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("grid-tta", ("--tta", "dihedral"), needs=("--grid-stride", "--tta"), grid_multiple=1),
     Variant("grid2x", RERANK, baseline=True, needs=("--grid-stride", "--rerank"), grid_multiple=2),
     Variant("grid2x-tta", ("--tta", "dihedral"), needs=("--grid-stride", "--tta"), grid_multiple=2),
+    # the grid's road cells, entries along every road centreline 2.5 m apart (agplace.data.road_grid): each
+    # place on a road has one within ~2 m, so the re-ranking and the floor search +-3 m
+    Variant("roads", ("--database", "grid", "--grid-on-roads", "--road-spacing", "2.5", *RERANK,
+                      "--rerank-search", "3", "--geo-search", "3"), baseline=True,
+            needs=("--grid-on-roads", "--road-spacing", "--rerank")),
 )
 VARIANT_NAMES = tuple(v.name for v in VARIANTS)
 CROSS_VARIANTS = ("frames", "frames-tta")
