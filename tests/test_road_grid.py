@@ -14,7 +14,15 @@ import torch
 
 from agplace.baselines.geometric import GeometricParams, edge_image, edge_map, grid_for
 from agplace.data import GridTile, TileDataset, TileTransform
-from agplace.data.road_grid import RoadStyle, centreline, centreline_shifts, road_grid, road_mask, thin
+from agplace.data.road_grid import (
+    RoadStyle,
+    centreline,
+    centreline_shifts,
+    lane_lines,
+    road_grid,
+    road_mask,
+    thin,
+)
 from agplace.evaluation.request import EvalError, EvalRequest
 
 SIZE, CROP, MPP = 512, 256, 0.1  # 51.2 m tiles; a 12.5 m cell is 125 px, within the 128 px a crop may move
@@ -60,6 +68,19 @@ def test_centreline_is_the_middle_of_each_road():
     assert not line[~mask].any()
     # a road narrower than the narrowest that counts has no centreline
     assert not centreline(road_mask(_tile([(0, 300, 511, 303)]), RoadStyle()), 5.0).any()
+
+
+def test_lane_lines_are_a_quarter_of_the_width_off_the_centreline():
+    mask = road_mask(_tile([(0, 300, 511, 339)]), RoadStyle())  # 40 px wide: lanes 10 px either side of 319.5
+    lanes = lane_lines(mask, 5.0, 100.0)
+    rows = set(np.nonzero(lanes[:, 100])[0])
+    assert rows and rows <= {308, 309, 310, 311, 328, 329, 330, 331}
+    assert rows & {308, 309, 310, 311} and rows & {328, 329, 330, 331}  # both directions
+    assert not lanes[~mask].any()
+    d = centreline_shifts(_tile([(0, 300, 511, 339)]), 250, RoadStyle(), MPP, lanes=True)
+    assert set(np.abs(d[:, 1] + 256 - 319.5)) <= {8.5, 9.5, 10.5, 11.5}
+    with pytest.raises(ValueError, match="narrowest < widest"):
+        RoadStyle(min_width_m=5.0, max_width_m=4.0)
 
 
 def test_centreline_shifts_nearest_first_within_the_window():
@@ -153,6 +174,8 @@ def test_request_refuses_road_options_without_a_grid():
         EvalRequest(config=["c.yaml"], ckpt=Path("x.ckpt"), grid_roads=True)
     with pytest.raises(EvalError, match="needs --grid-on-roads"):
         EvalRequest(config=["c.yaml"], ckpt=Path("x.ckpt"), database="grid", road_spacing=2.5)
+    with pytest.raises(EvalError, match="needs --grid-on-roads"):
+        EvalRequest(config=["c.yaml"], ckpt=Path("x.ckpt"), database="grid", road_lanes=True)
     with pytest.raises(EvalError, match="positive"):
         EvalRequest(config=["c.yaml"], ckpt=Path("x.ckpt"), database="grid", grid_roads=True, road_spacing=0.0)
     req = EvalRequest(config=["c.yaml"], ckpt=Path("x.ckpt"), database="grid", grid_roads=True)

@@ -193,6 +193,10 @@ def parse_args(argv=None, prog: str = "eval.py") -> EvalRequest:
     p.add_argument("--road-spacing", type=float, default=None, metavar="M",
                    help="with --grid-on-roads: entries along every road centreline M metres apart, at most the "
                         "stride (default: one per lattice cell, the centreline pixel nearest the lattice point)")
+    p.add_argument("--road-lanes", action="store_true",
+                   help="with --grid-on-roads: entries in the middle of each lane of a two-lane road (a quarter of "
+                        "its width off the centreline, either side), where vehicles drive, instead of on the "
+                        "centreline")
     p.add_argument("--road-colour", type=_rgb, default=RoadStyle().colour, metavar="R,G,B",
                    help="with --grid-on-roads: the road map style's road fill (default: 255,255,255, white: "
                         "OpenStreetMap's and Google's minor roads, synthtown's roads)")
@@ -282,6 +286,7 @@ def parse_args(argv=None, prog: str = "eval.py") -> EvalRequest:
             query_drives=args.query_drives, db_drives=args.db_drives, whiten=args.whiten,
             whiten_dims=args.whiten_dims, whiten_shrinkage=args.whiten_shrinkage, grid_stride=args.grid_stride,
             grid_roads=args.grid_on_roads, road_style=road_style, road_spacing=args.road_spacing,
+            road_lanes=args.road_lanes,
             rerank=args.rerank, rerank_k=args.rerank_k, rerank_search=args.rerank_search,
             offset_curve=args.offset_curve)
     except EvalError as e:

@@ -38,19 +38,22 @@ ROAD_MAPTYPE = "roadmap"
 @dataclass(frozen=True)
 class RoadStyle:
     """How roads are drawn on the road map: a fill colour (RGB) and a per-channel tolerance (JPEG and
-    resampling blur colours by a few levels), and the narrowest road (metres) that counts."""
+    resampling blur colours by a few levels), the narrowest road (metres) that counts and the widest one
+    (how far a lane looks for its road's middle)."""
 
     colour: tuple[int, int, int] = (255, 255, 255)
     tolerance: int = 12
     min_width_m: float = 2.0
+    max_width_m: float = 20.0
 
     def __post_init__(self) -> None:
         if len(self.colour) != 3 or any(not 0 <= int(c) <= 255 for c in self.colour):
             raise ValueError(f"road colour must be three values 0-255, got {self.colour}")
         if not 0 <= self.tolerance <= 255:
             raise ValueError(f"road colour tolerance must be 0-255, got {self.tolerance}")
-        if self.min_width_m < 0:
-            raise ValueError(f"narrowest road must be >= 0 m, got {self.min_width_m}")
+        if not 0 <= self.min_width_m < self.max_width_m:
+            raise ValueError(f"road widths must satisfy 0 <= narrowest < widest, got {self.min_width_m} and "
+                             f"{self.max_width_m} m")
 
 
 def road_mask(tile: np.ndarray, style: RoadStyle) -> np.ndarray:
@@ -68,11 +71,24 @@ def centreline(mask: np.ndarray, min_half_width_px: float) -> np.ndarray:
     return ridge & mask & (dist >= max(min_half_width_px, 1.0))
 
 
-def centreline_shifts(tile: np.ndarray, window_px: int, style: RoadStyle, mpp: float) -> np.ndarray:
-    """[P, 2] (right, down) pixels from the tile's centre to each road centreline pixel within the centred
-    ``window_px`` square, nearest the centre first; [0, 2] when no road runs through that window."""
+def lane_lines(mask: np.ndarray, min_half_width_px: float, max_half_width_px: float) -> np.ndarray:
+    """[H, W] bool: the middle of each half of each road (a quarter of its width off the centreline, where
+    the distance to the road's edge is half its largest value within ``max_half_width_px`` east and north): where a
+    vehicle drives on a road of two lanes, in either direction."""
+    dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    r = max(1, int(round(max_half_width_px)))
+    local = cv2.dilate(dist, np.ones((2 * r + 1, 2 * r + 1), np.uint8))  # a square: separable, 100x a disc's speed
+    return mask & (np.abs(dist - 0.5 * local) <= 0.5) & (local >= max(min_half_width_px, 1.0))
+
+
+def centreline_shifts(tile: np.ndarray, window_px: int, style: RoadStyle, mpp: float,
+                      lanes: bool = False) -> np.ndarray:
+    """[P, 2] (right, down) pixels from the tile's centre to each road centreline pixel (``lanes``: each
+    lane's middle, :func:`lane_lines`) within the centred ``window_px`` square, nearest the centre first;
+    [0, 2] when no road runs through that window."""
     h, w = tile.shape[:2]
-    line = centreline(road_mask(tile, style), 0.5 * style.min_width_m / mpp)
+    mask, min_half = road_mask(tile, style), 0.5 * style.min_width_m / mpp
+    line = lane_lines(mask, min_half, 0.5 * style.max_width_m / mpp) if lanes else centreline(mask, min_half)
     half = window_px // 2
     cy, cx = h // 2, w // 2
     y0, x0 = max(0, cy - half), max(0, cx - half)
@@ -82,11 +98,11 @@ def centreline_shifts(tile: np.ndarray, window_px: int, style: RoadStyle, mpp: f
 
 
 def road_grid(points: Sequence[GridTile], stride_m: float, mpp: float, tile_px: int, crop_px: int,
-              style: RoadStyle = RoadStyle(), spacing_m: float | None = None,
+              style: RoadStyle = RoadStyle(), spacing_m: float | None = None, lanes: bool = False,
               progress: bool = False) -> list[GridTile]:
     """The road entries of ``points`` (a lattice ``stride_m`` metres apart, with road-map tiles of ``tile_px``
-    pixels at ``mpp`` metres per pixel), each at a road centreline pixel with the crop's shift there
-    (:class:`GridTile` ``shift``, ``xy`` moved with it).
+    pixels at ``mpp`` metres per pixel), each at a road centreline pixel (``lanes``: a lane's middle, on
+    either side) with the crop's shift there (:class:`GridTile` ``shift``, ``xy`` moved with it).
 
     ``spacing_m`` None (or the stride): one entry per cell that holds a road, at the centreline pixel nearest
     the lattice point, dropping those within half a stride of one kept before. A smaller spacing: entries
@@ -108,7 +124,7 @@ def road_grid(points: Sequence[GridTile], stride_m: float, mpp: float, tile_px: 
     for p in tqdm(points, desc="road grid", disable=not progress, leave=False):
         if ROAD_MAPTYPE not in p.tiles:
             raise ValueError(f"grid point {p.id} (line {p.line}): no {ROAD_MAPTYPE} tile to find roads on")
-        shifts = centreline_shifts(load_rgb(p.tiles[ROAD_MAPTYPE]), window, style, mpp)
+        shifts = centreline_shifts(load_rgb(p.tiles[ROAD_MAPTYPE]), window, style, mpp, lanes)
         for dx, dy in shifts[:1] if per_cell else shifts:
             xy = (p.xy[0] + int(dx) * mpp, p.xy[1] - int(dy) * mpp)
             found.append(replace(p, xy=xy, shift=(int(dx), int(dy))))

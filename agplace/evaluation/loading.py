@@ -110,7 +110,8 @@ def database_items(req: EvalRequest, dm: AGDataModule, queries: list) -> list:
             grid = subsample_grid(grid, built, req.grid_stride)
         if req.grid_roads:
             grid = road_grid(grid, stride, float(ds.meta["metres_per_pixel"]), int(ds.meta["size_px"]),
-                             int(dm.tile_tf.crop), req.road_style, req.road_spacing, req.progress)
+                             int(dm.tile_tf.crop), req.road_style, req.road_spacing, req.road_lanes,
+                             req.progress)
     except ValueError as e:
         raise EvalError(f"{meta_path}: {e}") from None
     if not grid:

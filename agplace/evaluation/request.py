@@ -90,6 +90,8 @@ class EvalRequest:
         road_style: the road map's road colour and tolerance for ``grid_roads``.
         road_spacing: with ``grid_roads``, entries along every road centreline this many metres apart (None:
             one per lattice cell).
+        road_lanes: with ``grid_roads``, entries in the middle of each lane of a two-lane road (a quarter of
+            its width off the centreline, on either side) instead of on the centreline.
         rerank: ``"geometric"`` re-ranks each model row's top ``rerank_k`` tiles by the geometric check and
             estimates the position (:mod:`agplace.evaluation.rerank`): extra rows, and the position error of
             every row.
@@ -135,6 +137,7 @@ class EvalRequest:
     grid_roads: bool = False
     road_style: RoadStyle = field(default_factory=RoadStyle)
     road_spacing: float | None = None
+    road_lanes: bool = False
     rerank: str | None = None
     rerank_k: int = 10
     rerank_search: float | None = None
@@ -218,6 +221,8 @@ class EvalRequest:
                 raise EvalError(f"--grid-stride must be a positive number of metres, got {self.grid_stride}")
         if self.grid_roads and self.database != "grid":
             raise EvalError("--grid-on-roads keeps the grid cells that hold a road: it needs --database grid")
+        if self.road_lanes and not self.grid_roads:
+            raise EvalError("--road-lanes places the entries of the road grid: it needs --grid-on-roads")
         if self.road_spacing is not None:
             if not self.grid_roads:
                 raise EvalError("--road-spacing spaces the entries of the road grid: it needs --grid-on-roads")

@@ -88,6 +88,7 @@ def grid_info(req: EvalRequest, meta: dict, entries: int) -> dict:
         style = dataclasses.asdict(req.road_style)
         info["road_style"] = {**style, "colour": list(style["colour"])}  # as metrics.json holds it
         info["road_spacing_m"] = req.road_spacing
+        info["road_lanes"] = req.road_lanes
     return info
 
 
