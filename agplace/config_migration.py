@@ -77,7 +77,23 @@ def read_migrated(path: str | Path) -> tuple[dict | None, list[str]]:
         return None, []
     if not isinstance(data, dict):
         return None, []
-    return data, migrate_config(data)
+    changes = migrate_config(data)
+    if changes:  # the rewritten text is parsed from no folder: its includes must not depend on one
+        _absolute_includes(data, Path(path).resolve().parent)
+    return data, changes
+
+
+def _absolute_includes(node, folder: Path) -> None:
+    """Every relative ``*.yaml`` / ``*.yml`` value of ``node`` naming a file beside ``folder`` (a config's
+    includes, e.g. ``model: model/ground.yaml``) made absolute, in place: the parser resolves an include
+    against the including file's folder, and a config given as text has none."""
+    items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
+    for key, value in list(items):
+        if isinstance(value, str) and value.endswith((".yaml", ".yml")) and not Path(value).is_absolute():
+            if (folder / value).is_file():
+                node[key] = str((folder / value).resolve())
+        else:
+            _absolute_includes(value, folder)
 
 
 def migrated_config_text(path: str | Path) -> tuple[str | None, list[str]]:

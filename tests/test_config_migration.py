@@ -67,6 +67,31 @@ def test_train_py_reads_a_saved_config_of_an_earlier_version(capsys):
     assert "a config of an earlier version" in capsys.readouterr().err
 
 
+def test_an_earlier_config_with_relative_includes_builds_from_its_text(tmp_path):
+    """A config file of an earlier version that includes others by relative path (as configs/synthtown.yaml
+    does): its rewritten text, parsed from no folder, still finds them."""
+    old = yaml.safe_load((CONFIGS / "synthtown.yaml").read_text())
+    model = old["model"]
+    del model["lr_scheduler"]
+    model.update(weight_decay=0.0, warmup_steps=0, cosine_schedule=True)
+    (tmp_path / "model").mkdir()
+    for key in ("ground", "aerial", "loss"):
+        (tmp_path / model[key]).write_text((CONFIGS / model[key]).read_text())
+    (tmp_path / "trainer").mkdir()
+    (tmp_path / old["trainer"]["callbacks"]).write_text((CONFIGS / old["trainer"]["callbacks"]).read_text())
+    path = tmp_path / "old.yaml"
+    path.write_text(yaml.safe_dump(old, sort_keys=False))
+    text, changes = migrated_config_text(path)
+    assert changes and text is not None
+    data = yaml.safe_load(text)
+    assert data["model"]["ground"] == str(tmp_path / "model/ground_agplace_position.yaml")
+    assert data["trainer"]["callbacks"] == str(tmp_path / "trainer/checkpoint.yaml")
+    assert data["data"]["root"] == old["data"]["root"]  # not a file beside it: as it was
+    module, _ = build_from_config([str(path)], ["--data.root", "nowhere"])
+    built, _ = build_from_config([str(CONFIGS / "synthtown.yaml")], ["--data.root", "nowhere"])
+    assert state_digest(module) == state_digest(built)
+
+
 def test_warmup_cosine_factors():
     params = [{"params": [pytest.importorskip("torch").zeros(1, requires_grad=True)], "lr": 2.0}]
     s = WarmupCosine(Adam(params), total_steps=10, warmup_steps=2)
