@@ -5,8 +5,9 @@ A vehicle localises on a road, and the map says where the roads are: a database 
 a block, a yard or a field, which no query can be at and which the model never saw in training (most of a
 regular grid's tiles; ``docs/training.md``, "Why the grid database is hard"). The database is built from the
 map alone, before any query is known: for each point of the lattice, the pixels of its road-map tile drawn
-in the style's road colour are the road; their centreline (the ridge of the distance to the road's edge) is
-where a vehicle drives; the centreline pixel nearest the point within the point's own lattice cell
+in the style's road colour are the road; their centreline (the ridge of the distance to the road's edge)
+runs beside a vehicle's lane (``lanes`` puts the entries in the middle of each lane instead); the
+centreline pixel nearest the point within the point's own lattice cell
 (``stride`` metres square) is the database entry, and its tile is the stored tile's crop moved there
 (:class:`agplace.data.manifest.GridTile` ``shift``). A cell without a road holds no entry; entries closer
 than half a stride to one already kept (a road along a cell's edge, seen from both cells) are dropped.
