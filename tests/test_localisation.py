@@ -246,13 +246,22 @@ def test_eval_grid_stride_rerank_and_offset_curve(ag_wide, tmp_path):
     assert meta["size_px"] == 512
     # the road grid: entries along synthtown's white roads, 5 m apart, each where its crop is centred
     roads = agp_eval.main([*common, "--database", "grid", "--grid-on-roads", "--road-spacing", "5", "--rerank",
-                           "geometric", "--rerank-k", "5", "--rerank-search", "3", "--out", str(tmp_path / "roads")])
+                           "geometric", "--rerank-k", "5", "--rerank-search", "3", "--baseline", "geometric",
+                           "--geo-search", "3", "--fuse-floor", "0", "--out", str(tmp_path / "roads")])
     info = roads["grid"]
     assert info["on_roads"] and info["road_spacing_m"] == 5.0 and info["road_style"]["colour"] == [255, 255, 255]
     assert info["entries"] == roads["counts"]["database"] > 0
     counts = roads["counts"]
     assert counts["queries_with_positive"]["25"] == counts["queries"]  # every test place: a road entry within 25 m
     assert "database grid on roads" in (tmp_path / "roads/table.txt").read_text()
+    # fused with weight 0 the floor's ranking is the fused one: the same recall as the floor's row
+    fused = {(r["maptype"], r["drop"]): r for r in roads["results"] if r.get("method") == "fused-geometric"}
+    assert set(fused) == {("roadmap", "none"), ("both", "none")}  # not with the LiDAR failing
+    floor = {r["maptype"]: r for r in roads["baseline_results"]}
+    for (label, _), r in fused.items():
+        assert r["thresholds"]["25"]["recall"] == floor[label]["thresholds"]["25"]["recall"]
+        assert r["position_error_m"]["n"] > 0
+    assert "camera+LiDAR+geo" in (tmp_path / "roads/table.txt").read_text()
     frames = agp_eval.main([*common, "--offset-curve", "0", "2.5", "5", "10", "20",
                             "--out", str(tmp_path / "fr")])
     curve = frames["offset_curve"]

@@ -207,6 +207,9 @@ def parse_args(argv=None, prog: str = "eval.py") -> EvalRequest:
                         "estimates the position (tile centre + best shift); adds re-ranked rows and the position "
                         "error of every row (default: none)")
     p.add_argument("--rerank-k", type=int, default=10, metavar="K", help="tiles re-ranked (default: %(default)s)")
+    p.add_argument("--fuse-floor", type=float, default=None, metavar="W",
+                   help="with --baseline geometric: add rows (sensors +geo) that rank the whole database by "
+                        "z(floor) + W z(model), each score standardised per query (default: none)")
     p.add_argument("--rerank-search", type=float, default=None, metavar="M",
                    help="re-ranking shift search, +- metres (default: half the grid stride on a grid, else "
                         "--geo-search)")
@@ -287,7 +290,7 @@ def parse_args(argv=None, prog: str = "eval.py") -> EvalRequest:
             whiten_dims=args.whiten_dims, whiten_shrinkage=args.whiten_shrinkage, grid_stride=args.grid_stride,
             grid_roads=args.grid_on_roads, road_style=road_style, road_spacing=args.road_spacing,
             road_lanes=args.road_lanes,
-            rerank=args.rerank, rerank_k=args.rerank_k, rerank_search=args.rerank_search,
+            rerank=args.rerank, rerank_k=args.rerank_k, fuse_floor=args.fuse_floor, rerank_search=args.rerank_search,
             offset_curve=args.offset_curve)
     except EvalError as e:
         p.error(str(e))

@@ -20,3 +20,18 @@ RERANKED = "rerank-geometric"
 
 RERANK_SUFFIX = "+rr"
 """What the text table's sensors column adds for a re-ranked row."""
+
+FUSED = "fused-geometric"
+"""The ``method`` of a metrics row ranked by the model's and the geometric floor's scores together
+(:mod:`agplace.evaluation.fusion`)."""
+
+FUSED_SUFFIX = "+geo"
+"""What the text table's sensors column adds for a fused row."""
+
+METHOD_SUFFIXES = {RERANKED: RERANK_SUFFIX, FUSED: FUSED_SUFFIX}
+"""A metrics row's ``method`` -> the suffix its sensors (and its cell key) carry; a plain row has none."""
+
+
+def method_suffix(row: dict) -> str:
+    """The suffix of a metrics row's sensors: ``+rr`` re-ranked, ``+geo`` fused, empty otherwise."""
+    return METHOD_SUFFIXES.get(row.get("method"), "")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -27,12 +27,14 @@ GEO_USES = "LiDAR scan + heading (manifest yaw) vs tile edges; no camera, no tra
 
 @dataclass
 class BaselineResult:
-    """rows: metrics.json rows; csv_rows: per-query rows; tables: {label: RecallTable}; info: what it used."""
+    """rows: metrics.json rows; csv_rows: per-query rows; tables: {label: RecallTable}; info: what it used;
+    scores: {label: [Nq, Nd] scores} (what :mod:`agplace.evaluation.fusion` fuses with the model's)."""
 
     rows: list[dict]
     csv_rows: list[list]
     tables: dict[str, RecallTable]
     info: dict
+    scores: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def lidar_offset(spec, source_root, frames=()):
@@ -117,4 +119,4 @@ def geometric_rows(req: EvalRequest, proto: Protocol, labels: list[str], availab
                              "what": "magnitude of the best shift (metres) of each query's top-1 tile per label "
                                      "and map type, and of its own tile (frames database)"},
             "seconds": round(seconds, 1)}
-    return BaselineResult(rows, csv_rows, tables, info)
+    return BaselineResult(rows, csv_rows, tables, info, res.scores)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agplace.common.conditions import RERANK_SUFFIX, RERANKED
+from agplace.common.conditions import method_suffix
 from agplace.common.files import atomic_write_text
 from agplace.contract import reads_sensors
 
@@ -91,7 +91,7 @@ def recall_table_text(rows: Sequence[dict], ks: Sequence[int], threshold: float,
     lines = [f"{title} (positives within {threshold:g} m)", head, "-" * len(head)]
     for r in rows:
         t = r["thresholds"][key]
-        sensors = SENSORS.get(r["drop"], r["drop"]) + (RERANK_SUFFIX if r.get("method") == RERANKED else "")
+        sensors = SENSORS.get(r["drop"], r["drop"]) + method_suffix(r)
         lines.append(f"{r['maptype']:<10} {sensors:<14}"
                      + "".join(f" {_fmt(t['recall'][int(k)])}" for k in ks) + f" {_fmt(t['R@1%'])} {t['queries']:>5}")
     return "\n".join(lines)

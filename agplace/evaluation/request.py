@@ -96,6 +96,8 @@ class EvalRequest:
             estimates the position (:mod:`agplace.evaluation.rerank`): extra rows, and the position error of
             every row.
         rerank_k: how many of the model's top tiles are re-ranked.
+        fuse_floor: with ``baseline="geometric"``, add rows ranked by ``z(floor) + fuse_floor z(model)`` over the
+            whole database (:mod:`agplace.evaluation.fusion`); None: no fused rows.
         rerank_search: the re-ranking's shift search, +- metres (None: half the grid stride for a grid
             database, else the geometric parameters' ``search_m``).
         offset_curve: query-to-tile offsets in metres for the recall-against-offset curve (frames database:
@@ -140,6 +142,7 @@ class EvalRequest:
     road_lanes: bool = False
     rerank: str | None = None
     rerank_k: int = 10
+    fuse_floor: float | None = None
     rerank_search: float | None = None
     offset_curve: list[float] = field(default_factory=list)
 
@@ -232,6 +235,12 @@ class EvalRequest:
             _choice("--rerank", self.rerank, RERANKERS)
             if self.ckpt is None or self.protocol != "aerial-ground":
                 raise EvalError("--rerank re-ranks a model's aerial retrieval: it needs --ckpt (aerial-ground)")
+        if self.fuse_floor is not None:
+            if self.ckpt is None or self.baseline != "geometric" or self.protocol != "aerial-ground" or self.whiten:
+                raise EvalError("--fuse-floor fuses a model's scores with the geometric floor's: it needs --ckpt and "
+                                "--baseline geometric (aerial-ground, without --whiten)")
+            if not self.fuse_floor >= 0:
+                raise EvalError(f"--fuse-floor must be a weight >= 0, got {self.fuse_floor}")
         if self.rerank_k < 1:
             raise EvalError(f"--rerank-k must be >= 1, got {self.rerank_k}")
         if self.rerank_search is not None and not self.rerank_search >= 0:

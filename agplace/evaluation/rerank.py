@@ -20,7 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from agplace.baselines.geometric import GeometricParams, Grid, frame_rasters, ncc_surfaces, tile_edges
-from agplace.common.conditions import RERANK_SUFFIX, RERANKED
+from agplace.common.conditions import RERANK_SUFFIX, RERANKED, method_suffix
 from agplace.retrieval.metrics import recall_table_from_ranking
 
 from .report import SENSORS
@@ -150,6 +150,6 @@ def position_lines(rows: Sequence[dict]) -> str:
     for r in rows:
         pe = r.get("position_error_m")
         if pe:
-            name = SENSORS.get(r["drop"], r["drop"]) + (RERANK_SUFFIX if r.get("method") == RERANKED else "")
+            name = SENSORS.get(r["drop"], r["drop"]) + method_suffix(r)
             lines.append(f"  {r['maptype']:<10} {name:<18} {pe['median_m']:7.2f} / {pe['p90_m']:7.2f}")
     return "\n".join(lines)

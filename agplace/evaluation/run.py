@@ -34,6 +34,7 @@ from . import ground_ground as gg
 from . import whiten_eval
 from .baseline import check_baseline_drops, geometric_rows, lidar_offset, table_rows
 from .extract import aerial_descriptors, fuse_aerial, ground_descriptors_by_drop
+from .fusion import fused_rows
 from .loading import database_items, load_data, load_model, model_maptype_sets, split_queries
 from .offsets import curve_line, offset_curve
 from .plots import embed_2d, embedding_plot, offset_curve_plot, recall_curve, retrieval_examples
@@ -196,6 +197,12 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
     if req.baseline == "geometric":  # the non-learned floor on the same queries and database
         geo = geometric_rows(req, proto, list(sets), list(dm.maptypes), int(dm.hparams.tile_crop), ds.meta,
                              ds.source_root, log)
+        if req.fuse_floor is not None:  # every entry scored by both (agplace.evaluation.fusion)
+            f_rows, f_csv, f_tables = fused_rows(proto, module, aerial, ground, sets, geo.scores, req.drop,
+                                                 req.fuse_floor)
+            for row, tab in zip(f_rows, f_tables.values()):
+                row["position_error_m"] = centre_position_error(tab, proto)
+            rows, csv_rows = rows + f_rows, csv_rows + f_csv
 
     out = req.out or default_out(req, ds.root)
     out.mkdir(parents=True, exist_ok=True)

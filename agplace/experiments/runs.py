@@ -27,7 +27,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from agplace.common.conditions import RERANK_SUFFIX, RERANKED
+from agplace.common.conditions import method_suffix
 from agplace.common.files import atomic_write_text
 
 from .executor import Executor
@@ -294,8 +294,9 @@ class Run:
 
 
 def cell_key(row: dict) -> str:
-    """``<maptype>|<drop>`` of a metrics.json row, ``+rr`` appended for a re-ranked row (eval.py --rerank)."""
-    return f"{row['maptype']}|{row['drop']}" + (RERANK_SUFFIX if row.get("method") == RERANKED else "")
+    """``<maptype>|<drop>`` of a metrics.json row, ``+rr`` appended for a re-ranked row (eval.py --rerank),
+    ``+geo`` for one fused with the geometric floor (eval.py --fuse-floor)."""
+    return f"{row['maptype']}|{row['drop']}" + method_suffix(row)
 
 
 def read_cells(metrics_json: Path, threshold: float) -> dict[str, dict[str, float]]:

@@ -89,10 +89,11 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("grid2x-tta", ("--tta", "dihedral"), needs=("--grid-stride", "--tta"), grid_multiple=2),
     # the grid's road cells, entries along every road centreline 2.5 m apart (agplace.data.road_grid): each
     # place on a road has one within ~2 m, so the re-ranking and the floor search +-3 m; the top 30 are
-    # re-ranked (chosen on tuning town 1: 13.0 at 10, 23.5 at 30, 23.1 at 100; docs/training.md)
+    # re-ranked (chosen on tuning town 1: 13.0 at 10, 23.5 at 30, 23.1 at 100; docs/training.md); the floor's
+    # and the model's scores fused at weight 1 (tuning town 1, road map: the floor 43.7, fused 50.2)
     Variant("roads", ("--database", "grid", "--grid-on-roads", "--road-spacing", "2.5", *RERANK,
-                      "--rerank-k", "30", "--rerank-search", "3", "--geo-search", "3"), baseline=True,
-            needs=("--grid-on-roads", "--road-spacing", "--rerank")),
+                      "--rerank-k", "30", "--rerank-search", "3", "--geo-search", "3", "--fuse-floor", "1"),
+            baseline=True, needs=("--grid-on-roads", "--road-spacing", "--rerank", "--fuse-floor")),
 )
 VARIANT_NAMES = tuple(v.name for v in VARIANTS)
 CROSS_VARIANTS = ("frames", "frames-tta")

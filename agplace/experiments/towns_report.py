@@ -10,7 +10,7 @@ import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from agplace.common.conditions import DROPS, RERANK_SUFFIX
+from agplace.common.conditions import DROPS, FUSED_SUFFIX, RERANK_SUFFIX
 
 from .claims import mean_sd
 from .plan import DROP_LABELS
@@ -20,6 +20,8 @@ SCHEMA = 1
 MAPTYPES = ("satellite", "roadmap", "both")
 FLOOR_LABEL = "geometric floor (LiDAR + heading)"
 RERANKED_LABEL = ", re-ranked"
+SUFFIX_LABELS = {RERANK_SUFFIX: RERANKED_LABEL, FUSED_SUFFIX: ", fused with the floor"}
+"""The sensors label a row's method suffix adds (eval.py --rerank, --fuse-floor)."""
 
 Recall = Mapping[str, float]
 """{"R@1": %, "R@5": %, "R@10": %}."""
@@ -102,10 +104,12 @@ def _position(own: Mapping[tuple[int, int], dict], key: str) -> dict | None:
 
 def _row(own: Mapping[tuple[int, int], dict], mt: str, d: str, suffix: str = "") -> dict:
     key = f"{mt}|{d}{suffix}"
-    row = {"maptype": mt, "drop": d, "sensors": DROP_LABELS[d] + (RERANKED_LABEL if suffix else ""),
+    row = {"maptype": mt, "drop": d, "sensors": DROP_LABELS[d] + SUFFIX_LABELS.get(suffix, ""),
            **aggregate(_per_town(own, lambda m: m["cells"].get(key)))}
-    if suffix:
+    if suffix == RERANK_SUFFIX:
         row["reranked"] = True
+    elif suffix == FUSED_SUFFIX:
+        row["fused"] = True
     position = _position(own, key)
     if position:
         row["position_m"] = position
@@ -133,8 +137,8 @@ def _variant_block(variant: dict, evals: Mapping[tuple[str, int, int], dict],
                    cross: Mapping[tuple[str, int, int, int], dict]) -> dict:
     own = {(town, ts): m for (name, town, ts), m in evals.items() if name == variant["name"]}
     rows = [_row(own, mt, d) for mt in MAPTYPES for d in DROPS]
-    rows += [_row(own, mt, d, RERANK_SUFFIX) for mt in MAPTYPES for d in DROPS
-             if any(f"{mt}|{d}{RERANK_SUFFIX}" in m["cells"] for m in own.values())]
+    rows += [_row(own, mt, d, suffix) for suffix in SUFFIX_LABELS for mt in MAPTYPES for d in DROPS
+             if any(f"{mt}|{d}{suffix}" in m["cells"] for m in own.values())]
     floor = [{"maptype": mt, "sensors": FLOOR_LABEL,
               **aggregate(_per_town(own, lambda m, mt=mt: (m.get("floor") or {}).get(mt),
                                     first_seed_only=True))}
