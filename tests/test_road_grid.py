@@ -145,8 +145,9 @@ def test_road_grid_refuses_a_cell_the_crop_cannot_reach_and_a_point_without_a_ro
 
 
 def test_thin_keeps_the_first_of_each_close_group():
-    pts = [GridTile(str(i), xy, {}) for i, xy in enumerate([(0, 0), (1, 0), (3, 0), (3.5, 0), (10, 0)])]
-    assert [p.id for p in thin(pts, 2.0)] == ["0", "2", "4"]
+    xy = np.array([(0, 0), (1, 0), (3, 0), (3.5, 0), (10, 0)], np.float64)
+    assert thin(xy, 2.0) == [0, 2, 4]
+    assert thin(xy[:1], 2.0) == [0] and thin(xy[:0], 2.0) == []
 
 
 def test_shifted_entries_load_and_match_where_their_crop_is_centred(tmp_path):

@@ -135,9 +135,10 @@ def run_config(ckpt: Path | None) -> list[str]:
 
 
 def _rgb(text: str) -> tuple[int, int, int]:
-    """``R,G,B`` (0-255 each) as a tuple; argparse reports the ValueError as a bad value."""
+    """``R,G,B`` as a tuple of three whole numbers (their range is :class:`RoadStyle`'s to check); argparse
+    reports the ValueError as a bad value."""
     parts = [int(v) for v in text.split(",")]
-    if len(parts) != 3 or any(not 0 <= v <= 255 for v in parts):
+    if len(parts) != 3:
         raise ValueError(text)
     return parts[0], parts[1], parts[2]
 

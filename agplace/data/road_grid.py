@@ -121,28 +121,35 @@ def road_grid(points: Sequence[GridTile], stride_m: float, mpp: float, tile_px: 
     if spacing_m is not None and not 0 < spacing_m <= stride_m:
         raise ValueError(f"road entry spacing must be in (0, {stride_m:g}] m (the stride), got {spacing_m:g}")
     per_cell = spacing_m is None or spacing_m >= stride_m
-    found: list[GridTile] = []
-    for p in tqdm(points, desc="road grid", disable=not progress, leave=False):
+    owner, shifts = [], []  # per candidate: its lattice point, its (right, down) shift
+    for i, p in enumerate(tqdm(points, desc="road grid", disable=not progress, leave=False)):
         if ROAD_MAPTYPE not in p.tiles:
             raise ValueError(f"grid point {p.id} (line {p.line}): no {ROAD_MAPTYPE} tile to find roads on")
-        shifts = centreline_shifts(load_rgb(p.tiles[ROAD_MAPTYPE]), window, style, mpp, lanes)
-        for dx, dy in shifts[:1] if per_cell else shifts:
-            xy = (p.xy[0] + int(dx) * mpp, p.xy[1] - int(dy) * mpp)
-            found.append(replace(p, xy=xy, shift=(int(dx), int(dy))))
-    return thin(found, 0.5 * stride_m if per_cell else spacing_m)
+        d = centreline_shifts(load_rgb(p.tiles[ROAD_MAPTYPE]), window, style, mpp, lanes)
+        d = d[:1] if per_cell else d
+        owner += [i] * len(d)
+        shifts.append(d)
+    if not owner:
+        return []
+    shift = np.concatenate(shifts)
+    base = np.array([points[i].xy for i in owner], np.float64)
+    xy = base + np.stack([shift[:, 0], -shift[:, 1]], axis=1) * mpp  # right is east, down is south
+    return [replace(points[owner[k]], xy=(float(xy[k, 0]), float(xy[k, 1])),
+                    shift=(int(shift[k, 0]), int(shift[k, 1])))
+            for k in thin(xy, 0.5 * stride_m if per_cell else spacing_m)]
 
 
-def thin(points: list[GridTile], min_gap_m: float) -> list[GridTile]:
-    """``points`` in order, without each one closer than ``min_gap_m`` to a point kept before it."""
-    if len(points) < 2:
-        return list(points)
-    xy = np.array([p.xy for p in points], np.float64)
+def thin(xy: np.ndarray, min_gap_m: float) -> list[int]:
+    """The indices of the points ``xy`` [N, 2] kept, in order, when each one closer than ``min_gap_m`` to a
+    point kept before it is dropped."""
+    if len(xy) < 2:
+        return list(range(len(xy)))
     tree = cKDTree(xy)
-    dropped = np.zeros(len(points), bool)
-    for i in range(len(points)):
+    dropped = np.zeros(len(xy), bool)
+    for i in range(len(xy)):
         if dropped[i]:
             continue
         for j in tree.query_ball_point(xy[i], min_gap_m - 1e-9):
             if j > i:
                 dropped[j] = True
-    return [p for p, d in zip(points, dropped) if not d]
+    return [int(i) for i in np.flatnonzero(~dropped)]

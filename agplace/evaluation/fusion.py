@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agplace.common.conditions import FUSED
+from agplace.common.conditions import FUSED, FUSED_SUFFIX
 from agplace.retrieval.metrics import recall_table_from_scores
 
 from .extract import fuse_aerial
@@ -51,5 +51,5 @@ def fused_rows(proto, module, aerial: dict, ground: dict, sets: dict, floor_scor
             rows.append({"maptype": label, "maptypes": list(types), "drop": drop, "method": FUSED,
                          "fusion": {"weight": float(weight), "score": "z(floor) + weight z(model), per query"},
                          "thresholds": proto.recall_fields(tab)})
-            csv_rows += proto.csv_rows(tab, label, f"{drop}+geo")
+            csv_rows += proto.csv_rows(tab, label, f"{drop}{FUSED_SUFFIX}")
     return rows, csv_rows, tables

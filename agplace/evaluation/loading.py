@@ -90,7 +90,8 @@ def load_data(req: EvalRequest) -> AGDataModule:
 
 def database_items(req: EvalRequest, dm: AGDataModule, queries: list) -> list:
     """The database: the split's own frames (``frames``) or the dataset's grid (``grid``), subsampled to
-    ``req.grid_stride`` when given."""
+    ``req.grid_stride`` when given and kept to its road cells with ``req.grid_roads``
+    (:func:`agplace.data.road_grid.road_grid`)."""
     if req.database != "grid":
         return queries
     ds = dm.dataset
@@ -114,7 +115,7 @@ def database_items(req: EvalRequest, dm: AGDataModule, queries: list) -> list:
                              req.progress)
     except ValueError as e:
         raise EvalError(f"{meta_path}: {e}") from None
-    if not grid:
+    if req.grid_roads and not grid:
         raise EvalError(f"{meta_path}: --grid-on-roads: no grid cell's road map shows the road colour "
                         f"{req.road_style.colour} (+-{req.road_style.tolerance}); give the style's own with --road-colour")
     return grid
