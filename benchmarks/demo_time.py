@@ -32,6 +32,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from agplace.experiments.runner import cpu_model
+
 ROOT = Path(__file__).resolve().parents[1]
 TOWN_LINE = re.compile(r"time: ([\d.]+) s \(world ([\d.]+) s, drives ([\d.]+) s, tiles ([\d.]+) s\)")
 TARGETS_S = {"town": 90, "dataset_and_verify": 45, "total": 600}
@@ -39,18 +41,6 @@ TARGETS_S = {"town": 90, "dataset_and_verify": 45, "total": 600}
 
 def _git(*args: str, cwd: Path = ROOT) -> str:
     return subprocess.run(["git", *args], cwd=cwd, check=True, capture_output=True, text=True).stdout.strip()
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or platform.machine()
 
 
 def town_split(log: str) -> dict | None:

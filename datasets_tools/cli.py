@@ -194,6 +194,8 @@ def _run_build(args) -> int:
 
 
 def _add_verify(sub) -> None:
+    from .verify import SHIFT_PENALTY, TRACK_M
+
     p = sub.add_parser("verify", help="check an aerial-ground dataset (non-zero exit on problems)",
                        description="Check that every file the manifest lists is present and decodable, that "
                                    "meta.json and manifest.csv follow the schema and that coordinates are plausible; "
@@ -210,7 +212,9 @@ def _add_verify(sub) -> None:
                      "baseline's shift search (agplace.baselines.geometric) and reports, per sequence, the "
                      "median and 90th percentile of the best shift: how far GNSS + tile are from where the "
                      "LiDAR says the vehicle is. A sequence whose median exceeds --max-offset is a problem; "
-                     "one with fewer than --min-frames placed frames is reported as not judged.")
+                     "one with fewer than --min-frames placed frames is reported as not judged. Each frame's "
+                     "offset is the peak of the NCC surfaces summed over --track-window metres of its drive "
+                     "(GNSS errors and tile misregistration vary slowly; one frame's false peaks do not).")
     a.add_argument("--alignment", action="store_true", help="run the LiDAR-to-tile alignment check")
     a.add_argument("--search", type=float, default=8.0, metavar="M",
                    help="shift search, +- metres east and north (default: %(default)s)")
@@ -222,6 +226,15 @@ def _add_verify(sub) -> None:
     a.add_argument("--min-frames", type=int, default=10, metavar="N",
                    help="sequences with fewer placed frames are not judged: said, never flagged (default: "
                         "%(default)s)")
+    a.add_argument("--track-window", type=float, default=TRACK_M, metavar="M",
+                   help="each frame's offset sums the NCC surfaces of the frames within this many metres of track "
+                        "around it; 0: each frame alone (default: %(default)s)")
+    a.add_argument("--shift-penalty", type=float, default=SHIFT_PENALTY, metavar="NCC",
+                   help="NCC per metre of shift taken off each frame's surface before the sum: a prior for small "
+                        "offsets against look-alike placements metres away; 0: none (default: %(default)s)")
+    a.add_argument("--offsets-csv", type=Path, default=None, metavar="FILE",
+                   help="also write every placed frame's offset (seq,frame,east_m,north_m, the frame's own best "
+                        "shift and NCC) to FILE")
     a.add_argument("--downsample", type=int, default=2, metavar="N",
                    help="raster cell = N tile pixels (default: %(default)s)")
     a.add_argument("--min-structure", type=float, default=30.0, metavar="M",
@@ -234,6 +247,8 @@ def _add_verify(sub) -> None:
 
 
 def _run_verify(args) -> int:
+    from agplace.common.files import atomic_write_text
+
     from .verify import alignment, verify
 
     progress = sys.stderr.isatty()
@@ -250,11 +265,19 @@ def _run_verify(args) -> int:
                     raise ValueError(f"--lidar-offset {args.lidar_offset}: expected auto, none or FWD,LEFT")
             al = alignment(args.out, search_m=args.search, max_median_m=args.max_offset, maptype=args.maptype,
                            downsample=args.downsample, every=args.every, min_structure_m=args.min_structure,
-                           lidar_to_vehicle=offset, progress=progress, min_frames=args.min_frames)
+                           lidar_to_vehicle=offset, progress=progress, min_frames=args.min_frames,
+                           track_m=args.track_window, shift_penalty=args.shift_penalty)
         except (ValueError, OSError) as e:  # agplace's DatasetError names the file
             rep.add(f"alignment: {e}")
         else:
             print(al.text())
+            if args.offsets_csv is not None:
+                try:
+                    atomic_write_text(args.offsets_csv, al.offsets_csv())
+                except OSError as e:
+                    rep.add(f"{args.offsets_csv}: cannot write the offsets: {e}")
+                else:
+                    print(f"offsets of {sum(s.frames for s in al.sequences)} frames written to {args.offsets_csv}")
             for s in al.unjudged:
                 rep.warnings.append(f"{args.out}: sequence {s.seq}: {s.frames} frames placed ({s.low_structure} with "
                                     f"too little structure), fewer than --min-frames {args.min_frames}: too few to "

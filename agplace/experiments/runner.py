@@ -70,6 +70,19 @@ def git_describe(repo: Path) -> str:
         return "?"
 
 
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo), else what the platform module knows: benchmarks record it."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
 def town_identity(meta: dict) -> dict | None:
     """What makes the synthtown a dataset was built from (its ``source_root``'s ``synthtown.json``): seed,
     anchor, the nuisances it has and the preset's parameters, sensors included, without the preset's name (the

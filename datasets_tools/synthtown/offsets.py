@@ -1,0 +1,88 @@
+"""Where synthtown put each frame's vehicle in its own tile: the offsets its nuisances injected.
+
+A dataset built from a synthtown town centres each frame's tile on the frame's GNSS (OXTS) position. The
+vehicle really is at its ``poses.txt`` position (exact), and a misregistered map type shows the world
+displaced by its field (:class:`~datasets_tools.synthtown.nuisances.MisregistrationField`: the pixel at
+q shows the world at q - d(q), so a place appears moved by d). So the vehicle appears in its tile at
+
+    (true position - GNSS position) + d(true position)    metres east, north of the tile's centre,
+
+which is what ``verify --alignment`` should recover (``benchmarks/alignment_recovery.py`` compares them).
+A clean town's offsets are 0. The GNSS error is measured in a local tangent plane at the true position
+(WGS-84 radii of curvature): exact to well under a millimetre for errors of metres.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..readers import kitti360
+from .aerial import STYLES
+from .nuisances import MisregistrationField
+
+WGS84_A = 6378137.0
+WGS84_E2 = 6.69437999014e-3
+
+
+def _radii(lat_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Metres per radian of longitude (along the parallel) and of latitude at ``lat_deg``."""
+    s = np.sin(np.radians(lat_deg))
+    w = np.sqrt(1.0 - WGS84_E2 * s * s)
+    n = WGS84_A / w  # prime vertical
+    m = WGS84_A * (1.0 - WGS84_E2) / w ** 3  # meridian
+    return n * np.cos(np.radians(lat_deg)), m
+
+
+def injected_offsets(town: Path | str, maptype: str = "roadmap") -> dict[tuple[str, int], tuple[float, float]]:
+    """{(seq, frame): (east, north)} metres: where each frame's vehicle appears in its own ``maptype`` tile
+    relative to the tile's centre, by construction of the town at ``town`` (its synthtown.json, OXTS
+    packets and poses.txt). Frames the reader skips are absent."""
+    town = Path(town)
+    summary_path = town / "synthtown.json"
+    try:
+        summary = json.loads(summary_path.read_text())
+        params, world = summary["params"], summary["world_frame"]
+        centre = np.asarray(world["town_centre_xy"], dtype=np.float64)
+        per_unit = float(world["metres_per_unit_at_anchor"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{summary_path}: not a synthtown summary with a world frame ({e})") from None
+    if maptype not in STYLES:
+        raise ValueError(f"maptype {maptype!r}: synthtown renders {STYLES}")
+    amp = float(params.get("nuisances", {}).get("misregistration_m", 0.0))
+    field = MisregistrationField(amp, int(params["seed"]), STYLES.index(maptype)) if amp else None
+    truth = {(r.seq, r.frame): r for r in kitti360.read(town, prefer="poses", check_files=False).frames}
+    gnss = {(r.seq, r.frame): r for r in kitti360.read(town, prefer="oxts", check_files=False).frames}
+    keys = sorted(truth.keys() & gnss.keys())
+    if not keys:
+        return {}
+    lat_t = np.array([truth[k].lat for k in keys])
+    lon_t = np.array([truth[k].lon for k in keys])
+    lat_g = np.array([gnss[k].lat for k in keys])
+    lon_g = np.array([gnss[k].lon for k in keys])
+    per_lon, per_lat = _radii(lat_t)
+    east = np.radians(lon_t - lon_g) * per_lon
+    north = np.radians(lat_t - lat_g) * per_lat
+    if field is not None:
+        xy = _local_xy(town, keys, centre)
+        dx, dy = field(xy[:, 0], xy[:, 1])
+        east, north = east + dx * per_unit, north + dy * per_unit
+    return {k: (float(e), float(n)) for k, e, n in zip(keys, east, north)}
+
+
+def _local_xy(town: Path, keys: list[tuple[str, int]], centre: np.ndarray) -> np.ndarray:
+    """[len(keys), 2] the frames' exact positions in the town's local frame (world units, as the aerial
+    renderer's fields take them): poses.txt's translation minus the town's centre."""
+    from ..kitti360_format import poses_path, read_poses
+
+    out = np.zeros((len(keys), 2))
+    cache: dict[str, dict[int, np.ndarray]] = {}
+    for i, (seq, frame) in enumerate(keys):
+        if seq not in cache:
+            frames, poses = read_poses(town / poses_path(seq))
+            cache[seq] = {int(f): np.asarray(p)[:2, 3] for f, p in zip(frames.tolist(), poses)}
+        out[i] = cache[seq][frame] - centre
+    return out
+
