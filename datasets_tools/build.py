@@ -84,6 +84,8 @@ class BuildConfig:
     recommended_crop: int = 256  # what agplace.data centre-crops from each tile
     force: bool = False  # rebuild a folder holding a dataset built with other parameters, rewriting what differs
     workers: int = 0  # threads making the reader's ground files (0: one per core, up to 8)
+    # the per-frame offsets the positions were moved by (datasets_tools.position_offsets: file, sha256, frames)
+    position_offsets: dict | None = None
 
 
 @dataclass
@@ -367,6 +369,8 @@ def build_params(cfg: BuildConfig, source: TileSource, result: ReadResult | None
         params["split"] = cfg.split
     if result is not None and result.derived:
         params["derived"] = {c: d.describe() for c, d in sorted(result.derived.items())}
+    if cfg.position_offsets:
+        params["position_offsets"] = dict(cfg.position_offsets)
     return params
 
 

@@ -109,6 +109,10 @@ def _add_build(sub) -> None:
     p.add_argument("--grid", type=float, metavar="STRIDE_M",
                    help="also a database of tiles on a regular metric grid over the drives (aerial_grid.csv)")
     p.add_argument("--grid-margin", type=float, default=50.0, help="metres around the drives for --grid")
+    p.add_argument("--position-offsets", type=Path, default=None, metavar="CSV",
+                   help="move each frame's position by its offset first (seq,frame,east_m,north_m; what verify "
+                        "--alignment --offsets-csv writes): tiles are cut where the LiDAR fits them; frames not "
+                        "listed take their drive's interpolated offset (docs/datasets.md)")
     p.add_argument("--allow-missing", action="store_true", help="exit 0 even when some tiles could not be fetched")
     p.add_argument("--dry-run", action="store_true",
                    help="only plan: read the frames, lay out the grid, list the crops and the distinct source "
@@ -155,13 +159,24 @@ def _run_build(args) -> int:
     try:
         source = _make_source(args)
         maptypes = [m.strip() for m in args.maptypes.split(",") if m.strip()]
+        offsets = None
+        if args.position_offsets is not None:
+            from .position_offsets import read_offsets
+
+            offsets = read_offsets(args.position_offsets)
         cfg = BuildConfig(dataset=args.dataset, root=args.root, out=args.out, maptypes=maptypes, zoom=args.zoom,
                           size=args.size, train_ratio=args.train_ratio, split=args.split, every=args.every,
                           grid_stride=args.grid, grid_margin=args.grid_margin, allow_missing=args.allow_missing,
-                          force=args.force, workers=args.workers)
+                          force=args.force, workers=args.workers,
+                          position_offsets=offsets.describe() if offsets else None)
         check_folders(cfg, source)  # before the log is read: refused whatever it holds
         result = read_frames(args.dataset, args.root, args.sequences, **dict(args.reader_opt))
         print(f"{args.dataset} at {args.root}: {result.summary()}")
+        if offsets is not None:
+            from .position_offsets import apply_offsets
+
+            result, moved = apply_offsets(result, offsets)
+            print(moved.text())
         if args.dry_run:
             from .plan import plan_build
 

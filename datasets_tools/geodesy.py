@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 EARTH_RADIUS_M = 6378137.0
+WGS84_E2 = 6.69437999014e-3  # the WGS-84 ellipsoid's first eccentricity squared
 KITTI360_ORIGIN_LAT = 48.9843445
 KITTI360_ORIGIN_LON = 8.4295857
 
@@ -91,6 +92,15 @@ class MercatorFrame:
 
 
 KITTI360_FRAME = MercatorFrame()
+
+
+def metres_per_radian(lat_deg):
+    """(metres per radian of longitude along the parallel, metres per radian of latitude) at ``lat_deg``
+    on the WGS-84 ellipsoid: a local tangent plane's east and north scales, exact to well under a
+    millimetre for offsets of metres."""
+    s = np.sin(np.radians(lat_deg))
+    w = np.sqrt(1.0 - WGS84_E2 * s * s)
+    return EARTH_RADIUS_M / w * np.cos(np.radians(lat_deg)), EARTH_RADIUS_M * (1.0 - WGS84_E2) / w ** 3
 
 
 def rotation_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:

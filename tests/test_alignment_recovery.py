@@ -5,6 +5,7 @@ with a GNSS error and with a misregistered road map."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -152,3 +153,67 @@ def test_a_negative_track_window_is_refused(ag_tiny, capsys):
         alignment(ag_tiny, progress=False, track_m=-5)
     assert dt_main(["verify", str(ag_tiny), "--alignment", "--no-raw", "--track-window", "-5"]) == 1
     assert "track_m must be >= 0" in capsys.readouterr().out
+
+
+def _position_errors(town: Path, ag: Path) -> np.ndarray:
+    """[frames] metres between each manifest position and the frame's true (poses.txt) position."""
+    import csv as csv_mod
+
+    truth = {(r.seq, r.frame): r for r in kitti360.read(town, prefer="poses", check_files=False).frames}
+    out = []
+    for row in csv_mod.DictReader((ag / "manifest.csv").open()):
+        t = truth[(row["seq"], int(row["frame"]))]
+        out.append(np.hypot(float(row["utm_e"]) - t.utm_e, float(row["utm_n"]) - t.utm_n))
+    return np.array(out)
+
+
+def test_a_build_with_the_offsets_puts_the_frames_where_they_are(gnss_town, tmp_path, capsys):
+    """verify --alignment --offsets-csv, then build --position-offsets: the positions move to within a
+    fraction of the GNSS error of the truth, every tile is cut there (the check finds ~0 offsets), and
+    meta.json records the file; a rebuild without it is refused as another build."""
+    town, ag = gnss_town
+    csv_path = tmp_path / "offsets.csv"
+    dt_main(["verify", str(ag), "--alignment", "--no-raw", "--offsets-csv", str(csv_path)])
+    fixed = tmp_path / "fixed"
+    args = ["build", "--dataset", "synthtown", "--root", str(town), "--out", str(fixed), "--source", "local",
+            "--tiles", str(town / "tiles"), "--maptypes", "roadmap", "--zoom", "20", "--size", "320", "--rate", "0",
+            "--quiet"]
+    capsys.readouterr()
+    assert dt_main([*args, "--position-offsets", str(csv_path)]) == 0
+    assert "position offsets:" in capsys.readouterr().out
+    before, after = _position_errors(town, ag), _position_errors(town, fixed)
+    print(np.median(before), np.median(after), np.percentile(after, 90))
+    assert np.median(before) > 0.8 and np.median(after) < 0.4 * np.median(before)
+    params = json.loads((fixed / "meta.json").read_text())["fingerprint"]["params"]
+    assert params["position_offsets"]["file"] == "offsets.csv" and len(params["position_offsets"]["sha256"]) == 64
+    rep = alignment(fixed, progress=False, min_frames=1)
+    assert all(s.median_m < 0.4 for s in rep.sequences if s.frames >= 20)
+    assert dt_main(args) == 2 and "position_offsets" in capsys.readouterr().err  # another build: refused
+
+
+def test_bad_position_offsets_are_refused_naming_the_file_and_line(tmp_path, synthtown_tiny):
+    from datasets_tools.position_offsets import apply_offsets, read_offsets
+
+    bad = tmp_path / "off.csv"
+    for text, match in (("seq,frame,east\n", "no column east_m, north_m"), ("seq,frame,east_m,north_m\n", "no offsets"),
+                        ("seq,frame,east_m,north_m\na,1,x,0\n", r"off.csv:2: .* must be numbers"),
+                        ("seq,frame,east_m,north_m\na,1,nan,0\n", r"off.csv:2: .* not finite"),
+                        ("seq,frame,east_m,north_m\na,1,0,0\na,1,1,1\n", r"off.csv:3: frame a/1 listed twice")):
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=match):
+            read_offsets(bad)
+    with pytest.raises(ValueError, match="cannot read"):
+        read_offsets(tmp_path / "nowhere.csv")
+    # interpolation between listed frames, held at the ends; a drive not listed stays
+    result = kitti360.read(synthtown_tiny, check_files=False)
+    seqs = sorted({f.seq for f in result.frames})
+    bad.write_text(f"seq,frame,east_m,north_m\n{seqs[0]},10,2.0,0.0\n{seqs[0]},20,4.0,-2.0\nnope,1,0,0\n")
+    moved, summary = apply_offsets(result, read_offsets(bad))
+    assert summary.listed == 2 and summary.unused_sequences == ["nope"] and summary.unmoved_sequences == seqs[1:]
+    old = {(f.seq, f.frame): f for f in result.frames}
+    for f in moved.frames:
+        o = old[(f.seq, f.frame)]
+        want = (0.0, 0.0) if f.seq != seqs[0] else (2.0, 0.0) if f.frame <= 10 else (
+            (4.0, -2.0) if f.frame >= 20 else (2.0 + 0.2 * (f.frame - 10), -0.2 * (f.frame - 10)))
+        # east/north offsets seen in UTM: the grid's north is 0.4 degrees off true north here
+        assert (f.utm_e - o.utm_e, f.utm_n - o.utm_n) == pytest.approx(want, abs=0.05)

@@ -306,3 +306,17 @@ def test_bad_arguments_are_one_error_line(tmp_path, capsys):
     assert main(["--seeds", "1", *base], executor=Broken(), tools=tools) == 2
     assert "eval.py --help printed no usage" in capsys.readouterr().err
     assert ex.calls == [] and tools.calls == [] and not (tmp_path / "root").exists()
+
+
+def test_build_args_join_the_dataset_command_and_its_identity(tmp_path):
+    """--build-args: appended to the build command, so a dataset built without them is built again (another
+    hash); recorded in the report's header only when given."""
+    from agplace.experiments.towns import dataset_step, job_of, parser
+
+    base = ["--seeds", "1", "--root", str(tmp_path)]
+    plain = job_of(parser().parse_args(base))
+    moved = job_of(parser().parse_args([*base, "--build-args=--position-offsets /x/off.csv"]))
+    cmd = dataset_step(moved, 1).commands[0]
+    assert cmd[0] == "build" and cmd[-2:] == ["--position-offsets", "/x/off.csv"]
+    assert dataset_step(plain, 1).hash() != dataset_step(moved, 1).hash()
+    assert plain.build_args == () and dataset_step(plain, 1).commands[0][-1] != "/x/off.csv"

@@ -120,6 +120,9 @@ class TownsJob:
     town_args: tuple[str, ...] = ()
     """Extra ``datasets_tools synthtown`` arguments (a nuisance such as ``--realism``): part of the town's
     command, so towns made with other ones are made again."""
+    build_args: tuple[str, ...] = ()
+    """Extra ``datasets_tools build`` arguments (``--position-offsets FILE``): part of the dataset's
+    command, so datasets built with other ones are built again."""
     config_args: tuple[str, ...] = ()
     train_args: tuple[str, ...] = ()
     eval_args: tuple[str, ...] = ()
@@ -236,7 +239,7 @@ def dataset_step(job: TownsJob, seed: int) -> ToolStep:
     town, ag = job.town_dir(seed), job.ag_dir(seed)
     build = ["build", "--dataset", "synthtown", "--root", str(town), "--out", str(ag), "--source", "local",
              "--tiles", str(town / "tiles"), "--maptypes", "satellite,roadmap", "--zoom", str(ZOOM),
-             "--size", str(job.tile_size), "--rate", "0", "--grid", f"{job.grid:g}"]
+             "--size", str(job.tile_size), "--rate", "0", "--grid", f"{job.grid:g}", *job.build_args]
     return ToolStep([build, ["verify", str(ag)]], ag / "meta.json", ag.parent / f"{ag.name}.json",
                     ag.parent / f"{ag.name}.log")
 
@@ -425,7 +428,7 @@ class TownsRunner:
                             "processor": platform.processor() or platform.machine()},
                 "preset": job.preset, "tile_size": job.tile_size, "zoom": ZOOM, "grid_m": job.grid,
                 "threshold_m": THRESHOLD, "configs": list(job.configs), "epochs": job.epochs,
-                "town_args": list(job.town_args),
+                "town_args": list(job.town_args), **({"build_args": list(job.build_args)} if job.build_args else {}),
                 "config_args": list(job.config_args), "train_args": list(job.train_args),
                 "eval_args": list(job.eval_args), "train_seeds": list(job.train_seeds), "towns": towns,
                 "reported_seeds": list(job.seeds),
@@ -548,6 +551,10 @@ def parser(description: str = "", epilog: str = "") -> argparse.ArgumentParser:
                    help="extra `datasets_tools synthtown` arguments, given with '=' (--town-args=--realism, "
                         "--town-args='--gnss-walk 1.5'): the nuisances of real data; give such towns their own "
                         "--root or --towns-root")
+    p.add_argument("--build-args", default="", metavar="ARGS",
+                   help="extra `datasets_tools build` arguments, given with '=' (--build-args='--position-offsets "
+                        "offsets.csv': positions corrected by verify --alignment's offsets); give such datasets "
+                        "their own --towns-root")
     p.add_argument("--config-args", default="", metavar="ARGS",
                    help="--data.* / --model.* overrides for train.py and eval.py, one quoted string")
     p.add_argument("--train-args", default="", metavar="ARGS", help="extra train.py arguments (--trainer.*)")
@@ -580,7 +587,7 @@ def job_of(args: argparse.Namespace, repo: Path = REPO) -> TownsJob:
                     train_seeds=tuple(args.train_seeds), root=args.root, towns_root=args.towns_root,
                     tile_size=args.tile_size,
                     grid=args.grid, epochs=args.epochs, town_workers=args.town_workers,
-                    town_args=tuple(shlex.split(args.town_args)),
+                    town_args=tuple(shlex.split(args.town_args)), build_args=tuple(shlex.split(args.build_args)),
                     config_args=tuple(shlex.split(args.config_args)),
                     train_args=tuple(shlex.split(args.train_args)),
                     eval_args=tuple(shlex.split(args.eval_args)), variants=tuple(args.variants),

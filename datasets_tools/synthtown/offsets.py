@@ -9,7 +9,7 @@ q shows the world at q - d(q), so a place appears moved by d). So the vehicle ap
 
 which is what ``verify --alignment`` should recover (``benchmarks/alignment_recovery.py`` compares them).
 A clean town's offsets are 0. The GNSS error is measured in a local tangent plane at the true position
-(WGS-84 radii of curvature): exact to well under a millimetre for errors of metres.
+(:func:`~datasets_tools.geodesy.metres_per_radian`): exact to well under a millimetre for errors of metres.
 """
 
 from __future__ import annotations
@@ -19,21 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geodesy import metres_per_radian
 from ..readers import kitti360
 from .aerial import STYLES
 from .nuisances import MisregistrationField
-
-WGS84_A = 6378137.0
-WGS84_E2 = 6.69437999014e-3
-
-
-def _radii(lat_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Metres per radian of longitude (along the parallel) and of latitude at ``lat_deg``."""
-    s = np.sin(np.radians(lat_deg))
-    w = np.sqrt(1.0 - WGS84_E2 * s * s)
-    n = WGS84_A / w  # prime vertical
-    m = WGS84_A * (1.0 - WGS84_E2) / w ** 3  # meridian
-    return n * np.cos(np.radians(lat_deg)), m
 
 
 def injected_offsets(town: Path | str, maptype: str = "roadmap") -> dict[tuple[str, int], tuple[float, float]]:
@@ -62,7 +51,7 @@ def injected_offsets(town: Path | str, maptype: str = "roadmap") -> dict[tuple[s
     lon_t = np.array([truth[k].lon for k in keys])
     lat_g = np.array([gnss[k].lat for k in keys])
     lon_g = np.array([gnss[k].lon for k in keys])
-    per_lon, per_lat = _radii(lat_t)
+    per_lon, per_lat = metres_per_radian(lat_t)
     east = np.radians(lon_t - lon_g) * per_lon
     north = np.radians(lat_t - lat_g) * per_lat
     if field is not None:
