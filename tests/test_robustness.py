@@ -58,3 +58,42 @@ def test_a_town_with_nuisances_has_them_in_its_identity(tmp_path):
     assert town_identity({"source_root": str(town)})["nuisances"] == {"misregistration_m": 2.0}
     (town / "synthtown.json").write_text(json.dumps({"params": {"seed": 3}, "preset": {"name": "demo"}}))
     assert "nuisances" not in town_identity({"source_root": str(town)})
+
+
+def test_a_baseline_trains_on_each_conditions_towns_and_joins_the_table(tmp_path):
+    """--methods: the baseline's runs get its config after the demo config, a root of their own and the
+    condition's towns (a clean condition read from another report: --clean-towns-root); its one-pass row
+    joins the table after AGPlace's."""
+    seen = []
+
+    def run_towns(argv: list[str]) -> int:
+        seen.append(argv)
+        return towns.main(argv, executor=Scripted(), tools=FakeTools())
+
+    out_json, out_md = tmp_path / "rob.json", tmp_path / "rob.md"
+    root = tmp_path / "robust"
+    argv = ["--seeds", "1", "--conditions", "gnss", "--methods", "lidar_range", "--root", str(root),
+            "--towns-args", "--preset tiny", "--out-json", str(out_json), "--out-md", str(out_md)]
+    assert robustness.main(argv, run_towns=run_towns) == 0
+    agp, rng = seen
+    assert "--config" not in agp and Path(agp[agp.index("--root") + 1]).name == "robust-gnss"
+    configs = [rng[i + 1] for i, a in enumerate(rng) if a == "--config"]
+    assert configs == ["configs/synthtown.yaml", "configs/baselines/lidar_range.yaml"]
+    assert Path(rng[rng.index("--root") + 1]).name == "robust-lidar_range-gnss"
+    assert Path(rng[rng.index("--towns-root") + 1]) == root.parent / "robust-gnss" / "towns"
+    table = json.loads(out_json.read_text())
+    assert table["methods"] == ["lidar_range"]
+    rows = table["conditions"][0]["rows"]
+    assert "LiDAR range image, one pass" in rows and rows["AGPlace, one pass"]["R@1"] == 10.0
+    header = next(line for line in out_md.read_text().splitlines() if line.startswith("| condition"))
+    assert header.index("AGPlace, one pass") < header.index("LiDAR range image, one pass") < header.index(
+        "AGPlace, re-ranked")
+    # a clean condition borrowed from another report: its baselines need to know where its towns are
+    clean = ["--seeds", "1", "--conditions", "clean", "--methods", "lidar_range", "--root", str(root),
+             "--clean-json", str(root.parent / "robust-gnss/towns.json"), "--out-json", str(out_json),
+             "--out-md", str(out_md)]
+    assert robustness.main(clean, run_towns=lambda a: pytest.fail("ran without its towns")) == 2
+    seen.clear()
+    assert robustness.main([*clean, "--clean-towns-root", str(tmp_path / "elsewhere"), "--towns-args",
+                            "--preset tiny"], run_towns=run_towns) == 0
+    assert len(seen) == 1 and seen[0][seen[0].index("--towns-root") + 1] == str(tmp_path / "elsewhere")
