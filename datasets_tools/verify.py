@@ -6,8 +6,12 @@ off the tile's centre the scan fits (median, 90th percentile, along and across t
 One frame's best shift is noisy: a street that looks the same a few metres along gives a false peak, and
 the magnitude of a noisy vector is biased upwards. GNSS errors and tile misregistration vary slowly along
 a drive (tens of seconds, hundreds of metres), so each frame's offset is the peak of the NCC surfaces
-summed over the frames within ``track_m`` metres of track around it, refined below one raster cell by a
-parabola through the peak and its neighbours. On synthtown (exact GNSS) the medians are 0.
+summed over the frames within ``track_m`` metres of track around it, each surface less ``shift_penalty``
+NCC per metre of shift (a prior for small offsets against look-alike placements metres away), refined
+below one raster cell by a parabola through the peak and its neighbours. On synthtown (exact GNSS) the
+medians are about 0.03 m. :func:`place_frames` is the costly half (the NCC surfaces) and
+:func:`summarise_alignment` the cheap one, so several windows can be compared on one placement
+(``benchmarks/alignment_recovery.py``).
 """
 
 from __future__ import annotations
@@ -183,7 +187,9 @@ class Placements:
 def place_frames(out: Path | str, search_m: float = 8.0, maptype: str | None = None, downsample: int = 2,
                  every: int = 1, min_structure_m: float = 30.0, footprint_px: int | None = None,
                  lidar_to_vehicle="auto", batch: int = 64, progress: bool = True) -> Placements:
-    """Each frame's NCC surface against its own tile (see :func:`alignment` for the arguments)."""
+    """Each frame's NCC surface against its own tile (see :func:`alignment` for the arguments). Every placed
+    frame's surface is kept: (2 x search / cell + 1)^2 float32, 28 KB at the defaults (zoom 20, +-8 m), so
+    2.7 GB for 100,000 frames; ``every`` thins a long log."""
     from agplace.baselines.geometric import (
         GeometricParams,
         Grid,
