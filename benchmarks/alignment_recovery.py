@@ -157,7 +157,7 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[11, 12, 13],
                    help="town seeds (default: the reporting towns 11 12 13; 0 and 1 are the tuning towns)")
     p.add_argument("--conditions", nargs="+", default=list(DEFAULT_CONDITIONS),
-                   choices=[c for c in CONDITIONS if c != "clean"] + ["clean"],
+                   choices=list(CONDITIONS),
                    help="robustness conditions whose towns to check (default: %(default)s)")
     p.add_argument("--settings", nargs="+", default=["0:0", f"{TRACK_M:g}:0", f"{TRACK_M:g}:{SHIFT_PENALTY:g}"],
                    metavar="W:P", help="track window (metres) : shift penalty (NCC per metre) pairs to compare "

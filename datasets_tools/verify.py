@@ -124,8 +124,8 @@ class AlignmentReport:
 
     def offsets_csv(self) -> str:
         """Every placed frame's offset, one row each (``seq,frame,east_m,north_m,raw_east_m,raw_north_m,ncc``):
-        the correction a drive's positions need to fit the tiles (subtract it from a GNSS position whose
-        tiles are right; add it to a tile's centre whose GNSS is right)."""
+        added to the frame's position, the tile centre that fits its LiDAR (what ``build --position-offsets``
+        does with the file, :mod:`datasets_tools.position_offsets`)."""
         rows = ["seq,frame,east_m,north_m,raw_east_m,raw_north_m,ncc"]
         rows += [f"{o.seq},{o.frame},{o.east:.3f},{o.north:.3f},{o.raw_east:.3f},{o.raw_north:.3f},{o.score:.4f}"
                  for s in self.sequences for o in s.offsets]
@@ -268,8 +268,8 @@ def _check_summary(min_frames: int, track_m: float, shift_penalty: float) -> Non
         raise ValueError(f"shift_penalty must be >= 0 (NCC per metre), got {shift_penalty}")
 
 
-def summarise_alignment(pl: Placements, max_median_m: float = 2.0, min_frames: int = 10, track_m: float = 40.0,
-                        shift_penalty: float = 0.0) -> AlignmentReport:
+def summarise_alignment(pl: Placements, max_median_m: float = 2.0, min_frames: int = 10, track_m: float = TRACK_M,
+                        shift_penalty: float = SHIFT_PENALTY) -> AlignmentReport:
     """The report of :func:`alignment` from the placements (see there for the arguments)."""
     _check_summary(min_frames, track_m, shift_penalty)
     g = pl.grid

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geodesy import metres_per_radian
+from ..geodesy import MercatorFrame, metres_per_radian
 from ..readers import kitti360
 from .aerial import STYLES
 from .nuisances import MisregistrationField
@@ -54,24 +54,9 @@ def injected_offsets(town: Path | str, maptype: str = "roadmap") -> dict[tuple[s
     per_lon, per_lat = metres_per_radian(lat_t)
     east = np.radians(lon_t - lon_g) * per_lon
     north = np.radians(lat_t - lat_g) * per_lat
-    if field is not None:
-        xy = _local_xy(town, keys, centre)
-        dx, dy = field(xy[:, 0], xy[:, 1])
+    if field is not None:  # the field takes the town's local frame: the world frame less the town's centre
+        wx, wy = MercatorFrame(float(world["origin_lat"]), float(world["origin_lon"])).to_xy(lat_t, lon_t)
+        dx, dy = field(wx - centre[0], wy - centre[1])
         east, north = east + dx * per_unit, north + dy * per_unit
     return {k: (float(e), float(n)) for k, e, n in zip(keys, east, north)}
-
-
-def _local_xy(town: Path, keys: list[tuple[str, int]], centre: np.ndarray) -> np.ndarray:
-    """[len(keys), 2] the frames' exact positions in the town's local frame (world units, as the aerial
-    renderer's fields take them): poses.txt's translation minus the town's centre."""
-    from ..kitti360_format import poses_path, read_poses
-
-    out = np.zeros((len(keys), 2))
-    cache: dict[str, dict[int, np.ndarray]] = {}
-    for i, (seq, frame) in enumerate(keys):
-        if seq not in cache:
-            frames, poses = read_poses(town / poses_path(seq))
-            cache[seq] = {int(f): np.asarray(p)[:2, 3] for f, p in zip(frames.tolist(), poses)}
-        out[i] = cache[seq][frame] - centre
-    return out
 
