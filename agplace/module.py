@@ -20,6 +20,7 @@ from pytorch_lightning.trainer.states import TrainerFn
 from torch import nn
 
 from .batch_device import check_batch_device
+from .common.conditions import N_DIHEDRAL
 from .contract import (
     AerialNetwork,
     Batch,
@@ -38,18 +39,19 @@ from .contract import (
     reads_sensors,
 )
 from .data.candidate_tiles import CandidateTiles
-from .data.datasets import TileDataset
+from .data.datasets import TileDataset, dihedral_tile
 from .diagnostics import TrainingDiagnostics
 from .ground_pass import describe_ground, describe_ground_drops
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
 from .mining import HardNegativeMining, build_miner, rank_seed
 from .optim import Adam, OptimizerFactory, SchedulerFactory, parameter_groups
-from .precision import autocast_off, float32_fields
+from .precision import at_least_float32, autocast_off, float32_fields
 from .resume import KEY as RESUME_KEY
 from .resume import apply_rng_state, apply_training_state, training_state
 from .sensor_dropout import camera_only_term, drop_sensors
 from .sparse import voxelize
 from .split_recall import SplitRecall
+from .symmetry_pair import consistency, split_ground, turn_batch
 
 logger = logging.getLogger(__name__)
 
@@ -102,6 +104,12 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
         diagnostics: attach :class:`agplace.diagnostics.TrainingDiagnostics` (triplet activity, descriptor
             spread, distinct top-1 tiles, chance recall, a warning when the descriptors collapse); a
             ``TrainingDiagnostics`` in the trainer's callbacks takes its place with its own settings.
+        symmetry_consistency: None (off), or the weight of :mod:`agplace.symmetry_pair`'s term: every step
+            also trains the batch turned by one more random symmetry of the square (cloud, camera raster,
+            positives and mined negatives alike; the two symmetries' losses averaged) and adds this weight x
+            the symmetric KL divergence between the two symmetries' softmax scores over the step's tiles,
+            so that one pass scores as the test-time symmetries' mean does (0: the second symmetry without
+            the term). Needs north-up clouds (``data.north_up``). About doubles a step's time.
     """
 
     def __init__(self, ground: nn.Module, aerial: nn.Module, loss: nn.Module | None = None,
@@ -110,7 +118,8 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
                  lr_aerial: float = 1e-5, optimizer: OptimizerFactory = Adam,
                  lr_scheduler: SchedulerFactory | None = None, eval_threshold: float = 25.0,
                  ks: tuple[int, ...] = (1, 5, 10), sensor_dropout: float = 0.0, sensor_dropout_seed: int = 1,
-                 diagnostics: bool = True, camera_only_weight: float = 0.0) -> None:
+                 diagnostics: bool = True, camera_only_weight: float = 0.0,
+                 symmetry_consistency: float | None = None) -> None:
         super().__init__()
         loss = loss if loss is not None else AGPlaceLoss(MVMMLoss(), TripletLoss())
         miner = miner if miner is not None else HardNegativeMining()
@@ -119,6 +128,8 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
             raise ValueError(f"sensor_dropout must lie in [0, 1], got {sensor_dropout}")
         if camera_only_weight < 0:
             raise ValueError(f"camera_only_weight must be >= 0, got {camera_only_weight}")
+        if symmetry_consistency is not None and not symmetry_consistency >= 0:
+            raise ValueError(f"symmetry_consistency must be None (off) or >= 0, got {symmetry_consistency}")
         if camera_only_weight and not (isinstance(loss, ContrastiveTerm) and loss.contrastive is not None):
             raise ValueError("camera_only_weight needs a loss with a contrastive term "
                              "(e.g. configs/model/loss_agplace_infonce.yaml)")
@@ -140,6 +151,7 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
         self._candidates: CandidateTiles | None = None  # the miner's candidates' tiles, during fit
         # grid-database tiles drawn as extra contrastive negatives (data.grid_negatives), during fit
         self._grid_tiles, self._grid_xy, self._grid_count = None, None, 0
+        self._bird_eye = False  # the camera images are bird's-eye rasters (data.camera_view: bev), set in fit
         self._val: dict[int, list] = {0: [], 1: []}  # agplace.split_recall: one split's descriptors
         self.last_eval: dict | None = None  # the last validation's descriptors and recall, for diagnostics
 
@@ -229,6 +241,11 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
         if dm.grid_tiles is not None:
             self._grid_tiles, self._grid_count = dm.grid_tiles, dm.grid_negatives
             self._grid_xy = torch.as_tensor(dm.grid_xy, dtype=torch.float64)
+        self._bird_eye = bool(getattr(getattr(dm, "image_tf", None), "bird_eye", False))
+        if self.hparams.symmetry_consistency is not None and not getattr(getattr(dm, "point_tf", None), "north_up",
+                                                                         False):
+            raise ValueError("model.symmetry_consistency needs north-up clouds (data.north_up: true): turning a "
+                             "cloud in the vehicle frame and a north-up tile alike changes how they correspond")
         self.miner = self._build_miner(dm.train_xy)
         if not isinstance(self.miner, Miner):
             raise TypeError(f"{type(self.mining).__name__}.build returned {type(self.miner).__name__}, which lacks "
@@ -275,9 +292,19 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
         camera_dropped = torch.zeros(len(batch["points"]), dtype=torch.bool, device=self.device)
         if hp.sensor_dropout > 0:
             batch, camera_dropped = drop_sensors(batch, hp.sensor_dropout, self._sensor_gen, self.device)
-        camera_only = None
+        b = len(batch["points"])
+        turn = None  # the second symmetry (model.symmetry_consistency), drawn from the global generator
+        if hp.symmetry_consistency is not None:
+            turn = int(torch.randint(1, N_DIHEDRAL, (1,)))
+            t_images, t_points, t_tiles = turn_batch(batch, turn, self._bird_eye)
+        camera_only, g2 = None, None
         if hp.camera_only_weight:
             g, camera_only = self.ground.forward_with_camera_only(batch["images"], self.voxelize(batch["points"]))
+            if turn is not None:
+                g2 = self.describe_ground(t_images, t_points)
+        elif turn is not None:  # both symmetries in one ground pass: one set of batch statistics
+            g, g2 = split_ground(self.describe_ground(torch.cat([batch["images"], t_images]),
+                                                      list(batch["points"]) + t_points), b)
         else:
             g = self.ground_descriptors(batch)
         xy = batch["xy"].to(torch.float64)
@@ -286,11 +313,16 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
         neg_idx = self.miner.mine(g.descriptor.detach(), xy.cpu())  # [B, K] training-frame indices
         uniq, inverse = torch.unique(neg_idx.cpu(), return_inverse=True)
         grid_tiles, grid_xy = self._grid_negatives()  # extra contrastive negatives (data.grid_negatives)
-        # positives, negatives (and grid tiles) in ONE aerial forward: separate passes would give BatchNorm
-        # different batch statistics for each, a shortcut that tells them apart without looking at the place
-        b, u = len(xy), len(uniq)
+        # positives, negatives (and grid tiles), in both symmetries, in ONE aerial forward: separate passes
+        # would give BatchNorm different batch statistics for each, a shortcut that tells them apart without
+        # looking at the place
+        u = len(uniq)
         parts = [batch["tiles"], self._train_tiles(uniq)] + ([grid_tiles] if grid_tiles is not None else [])
-        aerial = self.aerial({m: torch.cat([p[m] for p in parts]) for m in batch["tiles"]})
+        if turn is not None:
+            parts += [t_tiles] + [{m: dihedral_tile(t, turn) for m, t in p.items()} for p in parts[1:]]
+        aerial_all = self.aerial({m: torch.cat([p[m] for p in parts]) for m in batch["tiles"]})
+        n_tiles = len(aerial_all) // (1 if turn is None else 2)
+        aerial, aerial2 = aerial_all[:n_tiles], aerial_all[n_tiles:]
         positive, negatives = aerial[:b], aerial[b:b + u][inverse.to(self.device)]  # [B, C], [B, K, C]
         neg_xy = self._train_xy[neg_idx.cpu()].to(xy.device)
         pool_xy = self._train_xy[uniq] if grid_xy is None else torch.cat([self._train_xy[uniq], grid_xy])
@@ -299,11 +331,16 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
         with autocast_off(self.device.type):
             # a positive cut off its query's centre (data.train_offset) sits at the query's position + offset
             pos_xy = xy + batch["offset"].to(xy) if "offset" in batch else None
-            out = self.loss(float32_fields(LossBatch(g, xy, positive, negatives, neg_xy, pool=aerial[b:],
-                                                     pool_xy=pool_xy, positive_xy=pos_xy)))
-            if not isinstance(out, dict) or "loss" not in out:
-                raise TypeError(f"loss {type(self.loss).__name__} returned {type(out).__name__}; a loss returns "
-                                "{'loss': total, <term>: value, ...} (agplace.contract)")
+            out = self._loss(LossBatch(g, xy, positive, negatives, neg_xy, pool=aerial[b:], pool_xy=pool_xy,
+                                       positive_xy=pos_xy))
+            if turn is not None:  # the second symmetry's loss, the two averaged, and their agreement
+                out2 = self._loss(LossBatch(g2, xy, aerial2[:b], aerial2[b:b + u][inverse.to(self.device)], neg_xy,
+                                            pool=aerial2[b:], pool_xy=pool_xy, positive_xy=pos_xy))
+                out = {k: 0.5 * (v + out2[k]) for k, v in out.items() if k in out2}
+                term = consistency(*(at_least_float32(t) for t in (g.descriptor, aerial, g2.descriptor, aerial2)),
+                                   temperature=self._consistency_temperature)
+                out["symmetry_consistency"] = term
+                out["loss"] = out["loss"] + hp.symmetry_consistency * term
             if camera_only is not None:
                 term = camera_only_term(self.loss.contrastive, camera_only.descriptor, ~camera_dropped, xy,
                                         positive, xy if pos_xy is None else pos_xy, aerial[b:], pool_xy)
@@ -315,6 +352,21 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
         # what the diagnostics callback reads (agplace.diagnostics): the terms and the batch's descriptors
         return {"loss": out["loss"], "terms": {k: v.detach() for k, v in out.items() if k != "loss"},
                 "ground": g.descriptor.detach(), "positive": positive.detach(), "negatives": negatives.detach()}
+
+    def _loss(self, batch: LossBatch) -> dict[str, torch.Tensor]:
+        """The configured loss on one symmetry's batch (float32 fields), its result checked."""
+        out = self.loss(float32_fields(batch))
+        if not isinstance(out, dict) or "loss" not in out:
+            raise TypeError(f"loss {type(self.loss).__name__} returned {type(out).__name__}; a loss returns "
+                            "{'loss': total, <term>: value, ...} (agplace.contract)")
+        return out
+
+    @property
+    def _consistency_temperature(self) -> float:
+        """The contrastive term's temperature where the loss has one (:class:`~agplace.contract.ContrastiveTerm`),
+        else 0.1: the symmetry consistency compares the softmaxes the contrastive term trains."""
+        term = self.loss.contrastive if isinstance(self.loss, ContrastiveTerm) else None
+        return float(getattr(term, "temperature", 0.1))
 
     @property
     def triplet_margin(self) -> float:

@@ -192,17 +192,22 @@ def test_tta_adds_agplaces_symmetries_to_its_runs_and_a_column_to_the_frames_tab
         return towns.main(argv, executor=TtaScripted(), tools=FakeTools())
 
     out_md = tmp_path / "rob.md"
-    argv = ["--seeds", "1", "--conditions", "realism", "--tta", "--methods", "lidar_range", "--root",
-            str(tmp_path / "robust"), "--towns-args", "--preset tiny", "--out-json", str(tmp_path / "rob.json"),
-            "--out-md", str(out_md)]
+    argv = ["--seeds", "1", "--conditions", "realism", "--tta", "--methods", "lidar_range", "agplace_symmetry",
+            "--root", str(tmp_path / "robust"), "--towns-args", "--preset tiny", "--out-json",
+            str(tmp_path / "rob.json"), "--out-md", str(out_md)]
     assert robustness.main(argv, run_towns=run_towns) == 0
-    agp, rng = (a[a.index("--variants") + 1:a.index("--root")] for a in seen)
+    agp, rng, sym = (a[a.index("--variants") + 1:a.index("--root")] for a in seen)
     assert agp == ["frames", "frames-tta"] and rng == ["frames"]  # the baselines in one pass
+    assert sym == ["frames", "frames-tta"]  # AGPlace with the consistency term: both, after its config
+    assert seen[2][seen[2].index("--config", seen[2].index("--config") + 1) + 1] == (
+        "configs/ablations/symmetry_consistency.yaml")
     rows = json.loads((tmp_path / "rob.json").read_text())["conditions"][0]["rows"]
     assert rows["AGPlace, symmetries"]["R@1"] == 10.0
+    assert rows["AGPlace + symmetry consistency, symmetries"]["R@1"] == 10.0
     header = next(line for line in out_md.read_text().splitlines() if line.startswith("| condition"))
-    assert header.index("LiDAR range image, one pass") < header.index("AGPlace, symmetries") < header.index(
-        "AGPlace, re-ranked")
+    assert header.index("LiDAR range image, one pass") < header.index(
+        "AGPlace + symmetry consistency, one pass") < header.index("AGPlace, symmetries") < header.index(
+        "AGPlace + symmetry consistency, symmetries") < header.index("AGPlace, re-ranked")
 
 
 class TtaScripted(Scripted):

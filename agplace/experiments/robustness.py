@@ -8,7 +8,8 @@ can instead be read from an existing multi-town report (``--clean-json``) holdin
 puts, per condition, AGPlace's rows (both map types; camera + LiDAR, each sensor failing, re-ranked, and
 the satellite alone) beside the floor and chance of the same town.
 
-Baselines (``--methods``, :data:`METHODS`: the strongest of the paper tables) train on the same towns:
+Baselines (``--methods``, :data:`METHODS`: the strongest of the paper tables, and AGPlace with the
+symmetry-consistency term) train on the same towns:
 each method's runs go to ``<root>-<method>-<condition>`` with the condition's towns shared
 (``--towns-root <root>-<condition>/towns``, or ``--clean-towns-root`` for a clean condition read from
 another report), its config after the dataset config, and the table adds its one-pass row (both map
@@ -91,8 +92,14 @@ METHODS: dict[str, tuple[str, str]] = {
     "lidar_range": ("configs/baselines/lidar_range.yaml", "LiDAR range image"),
     "late_fusion": ("configs/baselines/late_fusion.yaml", "late fusion"),
     "image_gem": ("configs/baselines/image_gem.yaml", "camera GeM"),
+    "agplace_symmetry": ("configs/ablations/symmetry_consistency.yaml", "AGPlace + symmetry consistency"),
 }
-"""Baseline -> (its config, passed after configs/synthtown.yaml; its label in the table)."""
+"""Method -> (its config, passed after configs/synthtown.yaml; its label in the table): the baselines, and
+AGPlace trained with the symmetry-consistency term (:mod:`agplace.symmetry_pair`)."""
+
+TTA_METHODS = ("agplace_symmetry",)
+"""The methods that ``--tta`` also evaluates under the 8 test-time symmetries (AGPlace's variants; a
+baseline stays one pass)."""
 
 TUNING_SEEDS = (0, 1)
 """The towns the demo recipe's choices were made on (docs/training.md): never reported here."""
@@ -214,6 +221,10 @@ def method_label(method: str) -> str:
     return f"{METHODS[method][1]}, one pass"
 
 
+def method_tta_label(method: str) -> str:
+    return f"{METHODS[method][1]}, symmetries"
+
+
 def condition_label(key: str) -> str:
     name = base_condition(key)
     return name if key == name else f"{name}, positions corrected"
@@ -244,6 +255,9 @@ def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Pat
             if mrow is not None:  # a method not run on this condition shows as "-"
                 entry["method_reports"][m] = str(mpath)
                 entry["rows"][method_label(m)] = mrow
+            trow = rows_of(mreport, seeds, TTA_VARIANT, TTA_ROWS).get("AGPlace, symmetries")
+            if trow is not None:
+                entry["rows"][method_tta_label(m)] = trow
             grow = rows_of(mreport, seeds, GRID_VARIANT, GRID_ROWS).get("AGPlace, one pass")
             if grow is not None:
                 entry["grid_rows"][method_label(m)] = grow
@@ -280,7 +294,8 @@ def _table(conditions: list[dict], key: str, labels: list[str]) -> list[str]:
 def render(table: dict) -> str:
     methods = [method_label(m) for m in table.get("methods", [])]
     labels = [label for *_, label in ROWS]
-    tta = [label for *_, label in TTA_ROWS if any(label in c["rows"] for c in table["conditions"])]
+    tta = [label for *_, label in TTA_ROWS] + [method_tta_label(m) for m in table.get("methods", [])]
+    tta = [label for label in tta if any(label in c["rows"] for c in table["conditions"])]
     labels[1:1] = methods + tta  # after AGPlace's one pass
     lines = ["# Robustness: the demo recipe on towns with the nuisances of real data", "",
              f"Generated {table['generated']} by `benchmarks/robustness.py`. Town seeds "
@@ -339,8 +354,9 @@ def parser() -> argparse.ArgumentParser:
                    help="evaluate the 25 m grid database too (one pass, re-ranked, the floor and chance; about 2 "
                         "minutes per run), in a second table")
     p.add_argument("--tta", action="store_true",
-                   help="evaluate AGPlace's frames database under the 8 test-time symmetries too (eval.py --tta "
-                        "dihedral; about a minute per run), a column of the frames table")
+                   help="evaluate AGPlace's frames database (and that of --methods agplace_symmetry) under the 8 "
+                        "test-time symmetries too (eval.py --tta dihedral; about a minute per run), a column of the "
+                        "frames table")
     p.add_argument("--correct-positions", action="store_true",
                    help="also run each condition (but clean) again on a dataset built with the offsets that "
                         "`datasets_tools verify --alignment` finds on the condition's own dataset, as a user would "
@@ -386,7 +402,7 @@ def main(argv: list[str] | None = None, run_towns: Callable[[list[str]], int] = 
                 print(f"[robustness] {condition_label(key)}: {CONDITIONS[name] or 'no nuisance'}"
                       + (f", {METHODS[method][1]}" if method else ""), file=sys.stderr)
                 rc = run_towns(towns_argv(key, args.seeds, args.root, extra, method, towns_root, args.grid,
-                                          args.tta and method is None))
+                                          args.tta and (method is None or method in TTA_METHODS)))
                 if rc == 2:
                     return 2
                 status = max(status, rc)
