@@ -1,95 +1,17 @@
-"""How much of the test-time symmetries' gain is an ensemble: R@1 of a trained model under each of the 8
-symmetries of the square alone, and of the mean score over the first n of them (n = 1, 2, 4, 8).
-
-Each symmetry k turns the north-up cloud, its camera raster and every tile alike (``eval.py --tta dihedral``
-averages the 8 scores). A model whose single-symmetry recalls are all near the single pass's, while the
-mean over them is far above, is noisy in a way the ensemble averages out (not worse in one orientation);
-and the agreement of the symmetries' top-1 tiles says how different their errors are.
+"""R@1 of a trained model under each of the 8 test-time symmetries alone, and of the mean over the first 1, 2,
+4, 8 of them: how much of ``--tta dihedral``'s gain is an ensemble (agplace/experiments/symmetry_spread.py).
 
     python benchmarks/symmetry_spread.py --ckpt runs/.../best.ckpt [--split val] [--out results/x.json]
-
-Satellite + road map fused, camera + LiDAR, the frames database of the split, R@K at 25 m.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
-from torch.utils.data import DataLoader
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from agplace.commands.evaluate import parse_args
-from agplace.common.conditions import N_DIHEDRAL
-from agplace.common.files import atomic_write_text
-from agplace.data.datasets import GroundDataset, TileDataset, collate
-from agplace.evaluation.extract import aerial_descriptors, fuse_aerial, ground_descriptors
-from agplace.evaluation.loading import load_model, split_queries
-
-
-def recall(scores: np.ndarray, q_xy: np.ndarray, d_xy: np.ndarray, ks=(1, 5, 10), threshold: float = 25.0
-           ) -> dict[int, float]:
-    """R@K in % of a score matrix [Nq, Nd] (higher = closer): a query is found when one of its K best
-    entries lies within ``threshold`` metres."""
-    order = np.argsort(-scores, axis=1)[:, :max(ks)]
-    near = np.linalg.norm(d_xy[order] - q_xy[:, None], axis=2) <= threshold  # [Nq, K]
-    return {k: float(100 * near[:, :k].any(axis=1).mean()) for k in ks}
-
-
-def spread(ground: np.ndarray, aerial: np.ndarray, q_xy: np.ndarray, d_xy: np.ndarray) -> dict:
-    """Per-symmetry and ensemble recalls of descriptors joined over the 8 symmetries ([N, 8 D] each, the
-    layout of :func:`agplace.evaluation.extract.ground_descriptors`)."""
-    width = ground.shape[1] // N_DIHEDRAL
-    g = ground.reshape(len(ground), N_DIHEDRAL, width)
-    a = aerial.reshape(len(aerial), N_DIHEDRAL, width)
-    per_k = np.einsum("qkc,dkc->kqd", g, a) * N_DIHEDRAL  # [8, Nq, Nd], each a plain inner product
-    single = [recall(per_k[k], q_xy, d_xy) for k in range(N_DIHEDRAL)]
-    top1 = per_k.argmax(axis=2)  # [8, Nq]
-    agree = float(np.mean([(top1[i] == top1[j]).mean() for i in range(N_DIHEDRAL) for j in range(i)]))
-    ensembles = {n: recall(per_k[:n].mean(axis=0), q_xy, d_xy) for n in (1, 2, 4, 8)}
-    r1 = [s[1] for s in single]
-    return {"single": single, "single_r1_mean": float(np.mean(r1)), "single_r1_sd": float(np.std(r1)),
-            "ensemble": ensembles, "top1_agreement": agree}
-
-
-def _loader(ds, batch_size: int, workers: int) -> DataLoader:
-    return DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=workers)
-
-
-def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--ckpt", required=True, help="a training run's checkpoint (its config.yaml is read)")
-    p.add_argument("--split", default="val", choices=["val", "test", "train"], help="query split (default val)")
-    p.add_argument("--out", type=Path, help="write the numbers here as JSON")
-    args = p.parse_args(argv)
-    req = parse_args(["--ckpt", args.ckpt, "--split", args.split, "--tta", "dihedral", "--quiet"])
-    t0 = time.time()
-    module, dm, _ = load_model(req)
-    queries = split_queries(req, dm)
-    maptypes = list(module.aerial.maptypes)
-    bs, workers = dm.hparams.eval_batch_size, dm.hparams.num_workers
-    syms = tuple(range(N_DIHEDRAL))
-    per_type = aerial_descriptors(module, _loader(TileDataset(queries, maptypes, dm.tile_tf), bs, workers), maptypes,
-                                  False, symmetries=syms)
-    aerial = fuse_aerial(module, per_type, maptypes)
-    ground = ground_descriptors(module, _loader(GroundDataset(queries, dm.image_tf, dm.point_tf), bs, workers),
-                                progress=False, symmetries=syms, bird_eye=dm.image_tf.bird_eye)
-    xy = np.array([f.xy for f in queries], np.float64)
-    out = {"ckpt": str(args.ckpt), "split": args.split, "queries": len(queries), "maptypes": maptypes,
-           **spread(ground, aerial, xy, xy), "seconds": round(time.time() - t0, 1)}
-    text = json.dumps(out, indent=2)
-    if args.out:
-        atomic_write_text(args.out, text + "\n")
-    print(text)
-    return out
-
+from agplace.experiments.symmetry_spread import main
 
 if __name__ == "__main__":
     main()
