@@ -98,8 +98,10 @@ demo: setup
 	  --rate 0 --concurrency 8 --grid 25; \
 	echo "dataset $$(( $$(date +%s) - t0 ))" >> $(DEMO_TIMES)
 	@set -e; $(call timed,verify,$(PY) -m datasets_tools verify $(DEMO_AG))
-	@# training on the demo dataset; a finished run (marker file) newer than the town is reused
-	@t0=$$(date +%s); if [ -f $(DEMO_RUN)/done ] && [ $(DEMO_RUN)/done -nt $(DEMO_DIR)/synthtown.json ]; then echo "[demo] training already done: $$(cat $(DEMO_RUN)/done)"; else \
+	@# training on the demo dataset; a finished run (marker file) newer than the town and than every shipped
+	@# config (the recipe) is reused
+	@t0=$$(date +%s); if [ -f $(DEMO_RUN)/done ] && [ $(DEMO_RUN)/done -nt $(DEMO_DIR)/synthtown.json ] && \
+	  [ -z "$$(find agplace/configs -name '*.yaml' -newer $(DEMO_RUN)/done | head -n 1)" ]; then echo "[demo] training already done: $$(cat $(DEMO_RUN)/done)"; else \
 	  echo "[demo] training AGPlace on $(DEMO_AG) with configs/synthtown.yaml (runs in $(DEMO_RUN))"; \
 	  mkdir -p $(DEMO_RUN); \
 	  $(PY) train.py fit --config configs/synthtown.yaml --data.root $(DEMO_AG) \

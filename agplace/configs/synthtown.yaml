@@ -16,6 +16,11 @@
 #   - a symmetric InfoNCE term over the batch and the mined negatives next to MVMM + triplet
 #     (configs/model/loss_agplace_infonce.yaml): every other place in the batch pushes back from the first
 #     step, where the triplet's few mined negatives leave most of the batch without gradient;
+#   - every step also trains the batch under a second random symmetry of the square and asks both to score
+#     the step's tiles alike (model.symmetry_consistency: 1.0, agplace/symmetry_pair.py): without it one
+#     pass was one noisy member of the 8 symmetries' ensemble (tuning town 1, test R@1 in one pass 58.7 ->
+#     76.9 clean and 36.8 -> 49.4 with --realism; docs/training.md, "One pass that scores as the symmetries
+#     do");
 #   - sensor dropout 0.2 (model.sensor_dropout): a fifth of the training queries lose the camera or the
 #     LiDAR, so each branch must carry the place on its own;
 #   - CPU sizes: 64 px camera rasters (paper: 256 px images), tiles centre-cropped 256 of 320 then resized to
@@ -48,6 +53,7 @@ model:
   lr_voxel: 1.0e-3
   lr_aerial: 3.0e-4
   sensor_dropout: 0.2
+  symmetry_consistency: 1.0
   lr_scheduler: {class_path: agplace.optim.WarmupCosine}
   eval_threshold: 25.0
 data:

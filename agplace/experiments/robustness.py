@@ -300,16 +300,17 @@ def render(table: dict) -> str:
     lines = ["# Robustness: the demo recipe on towns with the nuisances of real data", "",
              f"Generated {table['generated']} by `benchmarks/robustness.py`. Town seeds "
              f"{', '.join(map(str, table['seeds']))} (reporting towns: nothing was chosen on them); demo preset, "
-             "`configs/synthtown.yaml`, training seed 0; test split, R@1 / R@5 / R@10 at 25 m in percent, one "
-             "forward pass unless the row says re-ranked, each cell the mean over the condition's towns (a cell "
-             "over fewer names its towns); the floor is the non-learned geometric baseline (LiDAR + heading "
+             "`configs/synthtown.yaml` as it was at each report's commit (the reports' `git`), training seed 0; "
+             "test split, R@1 / R@5 / R@10 at 25 m in percent, one forward pass unless the row says re-ranked "
+             "or symmetries, each cell the mean over the condition's towns (a cell over fewer names its towns); "
+             "the floor is the non-learned geometric baseline (LiDAR + heading "
              "against each tile, with its shift search), chance a random ranking. Each condition is a town of the "
              "same seed made with those synthtown options (docs/datasets.md, \"Nuisances of real data\"); a "
              "condition with its positions corrected is the same town, its dataset built with the offsets "
              "`datasets_tools verify --alignment` found on the condition's own dataset (its evaluation's positions "
              "are the corrected ones). The median position error is the re-ranked rows' own. A baseline's "
-             "one-pass row (its config from configs/baselines/ after the demo config, the same towns, budget and "
-             "training seed) uses the sensors it has. CPU: "
+             "one-pass row (its config from configs/baselines/ or configs/ablations/ after the demo config, the "
+             "same towns, budget and training seed) uses the sensors it has. CPU: "
              + (", ".join(sorted({cpu for c in table["conditions"] for cpu in c.get("cpus", [])})) or "not recorded")
              + ".", "", "## Frames database (a tile centred on every test "
              "frame)", ""]
