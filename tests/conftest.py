@@ -56,7 +56,10 @@ def ag_tiny(synthtown_tiny: Path, tmp_path_factory) -> Path:
 
 TINY_TRAIN_CLI = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--data.batch_size", "4",
                   "--data.num_workers", "0", "--model.miner.init_args.n_candidates", "50",
-                  "--model.miner.init_args.n_negatives", "2"]
+                  "--model.miner.init_args.n_negatives", "2",
+                  # the losses and descriptors these tests check by hand are one symmetry's (the second
+                  # symmetry and its term: tests/test_symmetry_pair.py)
+                  "--model.symmetry_consistency", "null"]
 
 
 @pytest.fixture(scope="session")

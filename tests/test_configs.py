@@ -171,7 +171,13 @@ def _at(cfg: dict, dotted: str):
     return cfg
 
 
-@pytest.mark.parametrize("configs", [c for c in combinations() if len(c) == 2], ids="+".join)
+ADOPTED = {("synthtown.yaml", "ablations/symmetry_consistency.yaml")}
+"""(dataset config, ablation) pairs where the dataset config has taken the ablation over: there the file
+restates its config by design (it is for the other dataset configs)."""
+
+
+@pytest.mark.parametrize("configs", [c for c in combinations() if len(c) == 2 and c not in ADOPTED],
+                         ids="+".join)
 def test_an_override_file_states_only_what_differs(configs):
     """An ablation or override restates nothing its config already resolves to (no_stage1.yaml once
     restated all of stage 2's arguments to change one)."""

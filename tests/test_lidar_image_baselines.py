@@ -348,7 +348,8 @@ def test_pdpr_steps_and_evaluation_pass_the_device_audit(ag_tiny):
 
 # --------------------------------------------------------------------------------- the overlay configs
 TINY = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--data.batch_size", "4",
-        "--data.num_workers", "0", "--model.miner.init_args.n_candidates", "50"]
+        "--data.num_workers", "0", "--model.miner.init_args.n_candidates", "50",
+        "--model.symmetry_consistency", "null"]  # the hand-computed losses are one symmetry's
 
 
 POINTS_OVERLAYS = ("lidar_range", "pdpr")
