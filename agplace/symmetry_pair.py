@@ -12,6 +12,8 @@ at the contrastive temperature, so that it weighs the top of the ranking, which 
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 import torch.nn.functional as F
 
@@ -31,11 +33,10 @@ def turn_batch(batch: Batch, k: int, bird_eye: bool) -> tuple[torch.Tensor, list
 
 def split_ground(out: GroundOutput, b: int) -> tuple[GroundOutput, GroundOutput]:
     """A ground model's output on two stacked batches [2B, D] -> the first B rows and the last B rows."""
-    def part(t, s):
-        return None if t is None else t[s]
-    first, second = slice(0, b), slice(b, None)
-    return (GroundOutput(*(part(t, first) for t in (out.descriptor, out.emb_2d, out.emb_3d, out.emb_fuse))),
-            GroundOutput(*(part(t, second) for t in (out.descriptor, out.emb_2d, out.emb_3d, out.emb_fuse))))
+    def rows(s: slice) -> GroundOutput:
+        return GroundOutput(**{f.name: None if (t := getattr(out, f.name)) is None else t[s]
+                               for f in dataclasses.fields(out)})
+    return rows(slice(0, b)), rows(slice(b, None))
 
 
 def consistency(ground_a: torch.Tensor, tiles_a: torch.Tensor, ground_b: torch.Tensor, tiles_b: torch.Tensor,

@@ -6,19 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agplace.experiments.symmetry_spread import recall, spread
+from agplace.experiments.symmetry_spread import spread
 
 
 def _joined(parts: list[np.ndarray]) -> np.ndarray:
     """[N, D] per symmetry -> [N, 8 D] / sqrt(8), as agplace.evaluation.extract joins them."""
     return np.concatenate(parts, axis=1) / np.sqrt(len(parts))
-
-
-def test_recall_counts_a_query_found_when_a_top_k_entry_is_near():
-    q_xy = np.array([[0.0, 0.0], [100.0, 0.0]])
-    d_xy = np.array([[0.0, 0.0], [100.0, 0.0], [50.0, 0.0]])
-    scores = np.array([[0.9, 0.1, 0.5], [0.9, 0.1, 0.5]])  # query 1's right entry is its third
-    assert recall(scores, q_xy, d_xy, ks=(1, 2, 3)) == {1: 50.0, 2: 50.0, 3: 100.0}
 
 
 def test_one_noisy_symmetry_each_and_their_mean():

@@ -28,19 +28,16 @@ from agplace.common.files import atomic_write_text
 from agplace.data.datasets import GroundDataset, TileDataset, collate
 from agplace.evaluation.extract import aerial_descriptors, fuse_aerial, ground_descriptors
 from agplace.evaluation.loading import load_model, split_queries
+from agplace.retrieval.metrics import recall_table_from_scores
+
+KS = (1, 5, 10)
+"""The K of the recalls reported."""
 
 
-def found(scores: np.ndarray, q_xy: np.ndarray, d_xy: np.ndarray, k: int, threshold: float = 25.0) -> np.ndarray:
-    """[Nq] bool: one of the query's ``k`` best entries of a score matrix [Nq, Nd] (higher = closer) lies within
-    ``threshold`` metres of it."""
-    order = np.argsort(-scores, axis=1, kind="stable")[:, :k]
-    return (np.linalg.norm(d_xy[order] - q_xy[:, None], axis=2) <= threshold).any(axis=1)
-
-
-def recall(scores: np.ndarray, q_xy: np.ndarray, d_xy: np.ndarray, ks=(1, 5, 10), threshold: float = 25.0
-           ) -> dict[int, float]:
-    """R@K in % of a score matrix [Nq, Nd] (:func:`found`)."""
-    return {k: float(100 * found(scores, q_xy, d_xy, k, threshold).mean()) for k in ks}
+def _table(scores: np.ndarray, q_xy: np.ndarray, d_xy: np.ndarray, threshold: float = 25.0):
+    """The recall at ``threshold`` of a score matrix [Nq, Nd] (higher = closer), ranked as every evaluation
+    ranks precomputed scores (:func:`agplace.retrieval.metrics.recall_table_from_scores`)."""
+    return recall_table_from_scores(scores, q_xy, d_xy, KS, (threshold,)).results[threshold]
 
 
 def spread(ground: np.ndarray, aerial: np.ndarray, q_xy: np.ndarray, d_xy: np.ndarray) -> dict:
@@ -51,9 +48,10 @@ def spread(ground: np.ndarray, aerial: np.ndarray, q_xy: np.ndarray, d_xy: np.nd
     g = ground.reshape(len(ground), N_DIHEDRAL, width)
     a = aerial.reshape(len(aerial), N_DIHEDRAL, width)
     per_k = np.einsum("qkc,dkc->kqd", g, a) * N_DIHEDRAL  # [8, Nq, Nd], each a plain inner product
-    single = [recall(per_k[k], q_xy, d_xy) for k in range(N_DIHEDRAL)]
-    hits = np.stack([found(per_k[k], q_xy, d_xy, 1) for k in range(N_DIHEDRAL)]).sum(axis=0)  # [Nq] 0..8
-    ensembles = {n: recall(per_k[:n].mean(axis=0), q_xy, d_xy) for n in (1, 2, 4, 8)}
+    tables = [_table(per_k[k], q_xy, d_xy) for k in range(N_DIHEDRAL)]
+    single = [t.recall for t in tables]
+    hits = np.stack([t.first_match_rank == 1 for t in tables]).sum(axis=0)  # [Nq]: symmetries finding it, 0..8
+    ensembles = {n: _table(per_k[:n].mean(axis=0), q_xy, d_xy).recall for n in (1, 2, 4, 8)}
     r1 = [s[1] for s in single]
     return {"single": single, "single_r1_mean": float(np.mean(r1)), "single_r1_sd": float(np.std(r1)),
             "ensemble": ensembles,
