@@ -227,6 +227,10 @@ class TrainingData(Protocol):
         grid_tiles: grid-database tiles drawn as extra contrastive negatives, or None; ``grid_xy`` [G, 2].
         loader_workers: the loader workers that also decode the mined negatives' tiles (0: in the step).
         grid_negatives: grid tiles drawn per training step (0 without ``grid_tiles``).
+
+    Optional: ``mined_xy`` [M, 2] and ``mined_tiles``, the miner's database when it holds more than the
+    training frames (their M >= N items first, then other places: ``data.road_negatives``); without them
+    the miner's database is ``train_xy`` / ``train_tiles``.
     """
 
     train_xy: np.ndarray

@@ -40,6 +40,7 @@ from .contract import (
 )
 from .data.candidate_tiles import CandidateTiles
 from .data.datasets import TileDataset, dihedral_tile
+from .data.road_negatives import MinedTiles
 from .diagnostics import TrainingDiagnostics
 from .ground_pass import describe_ground, describe_ground_drops
 from .losses import AGPlaceLoss, MVMMLoss, TripletLoss
@@ -197,7 +198,7 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
         otherwise (a probe outside fit) loaded here. Either way the same tensors and the same symmetry draws."""
         if self._candidates is not None:
             return self._candidates.get(indices, self.device)
-        ds = self.trainer.datamodule.train_tiles
+        ds = self._mined_database(self.trainer.datamodule)[0]
         items = [ds.tiles(int(i)) for i in indices.tolist()]
         return {m: torch.stack([it[m] for it in items]).to(self.device) for m in ds.maptypes}
 
@@ -224,6 +225,14 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
         self.aerial.train(was_training)
         return torch.cat(out)
 
+    @staticmethod
+    def _mined_database(dm: TrainingData) -> tuple:
+        """(tiles, positions [N, 2]) of the miner's database: the data module's ``mined_tiles`` and ``mined_xy``
+        where it has them (the training frames, then the town's road places with ``data.road_negatives``),
+        else its training frames'."""
+        tiles, xy = getattr(dm, "mined_tiles", None), getattr(dm, "mined_xy", None)
+        return (dm.train_tiles, dm.train_xy) if tiles is None or xy is None else (tiles, xy)
+
     def on_fit_start(self) -> None:
         dm = self.trainer.datamodule
         if not isinstance(dm, TrainingData):
@@ -233,10 +242,11 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
         # the mined negatives' tiles are decoded in loader workers, as the batches are (data.num_workers);
         # training tiles that are not a TileDataset are loaded in the step
         self._close_candidates()
-        if isinstance(dm.train_tiles, TileDataset):
-            self._candidates = CandidateTiles(dm.train_tiles, num_workers=dm.loader_workers)
+        mined_tiles, mined_xy = self._mined_database(dm)
+        if isinstance(mined_tiles, (TileDataset, MinedTiles)):
+            self._candidates = CandidateTiles(mined_tiles, num_workers=dm.loader_workers)
         # CPU, float64: indexed on the CPU with the mined indices (training_step), never with device tensors
-        self._train_xy = torch.as_tensor(dm.train_xy, dtype=torch.float64)
+        self._train_xy = torch.as_tensor(mined_xy, dtype=torch.float64)
         self._grid_tiles, self._grid_xy, self._grid_count = None, None, 0  # a fit without them draws none
         if dm.grid_tiles is not None:
             self._grid_tiles, self._grid_count = dm.grid_tiles, dm.grid_negatives
@@ -246,7 +256,7 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
                                                                          False):
             raise ValueError("model.symmetry_consistency needs north-up clouds (data.north_up: true): turning a "
                              "cloud in the vehicle frame and a north-up tile alike changes how they correspond")
-        self.miner = self._build_miner(dm.train_xy)
+        self.miner = self._build_miner(mined_xy)
         if not isinstance(self.miner, Miner):
             raise TypeError(f"{type(self.mining).__name__}.build returned {type(self.miner).__name__}, which lacks "
                             "mine, state_dict, load_state_dict or candidate_indices (agplace.contract.Miner)")

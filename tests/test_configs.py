@@ -171,9 +171,10 @@ def _at(cfg: dict, dotted: str):
     return cfg
 
 
-ADOPTED = {("synthtown.yaml", "ablations/symmetry_consistency.yaml")}
+ADOPTED: set[tuple[str, str]] = set()
 """(dataset config, ablation) pairs where the dataset config has taken the ablation over: there the file
-restates its config by design (it is for the other dataset configs)."""
+restates its config by design (it is for the other dataset configs). None now: the demo config trains the
+second symmetry at weight 0, symmetry_consistency.yaml at weight 1."""
 
 
 @pytest.mark.parametrize("configs", [c for c in combinations() if len(c) == 2 and c not in ADOPTED],

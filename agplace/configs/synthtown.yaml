@@ -16,11 +16,12 @@
 #   - a symmetric InfoNCE term over the batch and the mined negatives next to MVMM + triplet
 #     (configs/model/loss_agplace_infonce.yaml): every other place in the batch pushes back from the first
 #     step, where the triplet's few mined negatives leave most of the batch without gradient;
-#   - every step also trains the batch under a second random symmetry of the square and asks both to score
-#     the step's tiles alike (model.symmetry_consistency: 1.0, agplace/symmetry_pair.py): without it one
-#     pass was one noisy member of the 8 symmetries' ensemble (tuning town 1, test R@1 in one pass 58.7 ->
-#     76.9 clean and 36.8 -> 49.4 with --realism; docs/training.md, "One pass that scores as the symmetries
-#     do");
+#   - every step also trains the batch under a second random symmetry of the square, in the same ground and
+#     aerial passes (model.symmetry_consistency: 0.0, agplace/symmetry_pair.py): without it one pass was one
+#     noisy member of the 8 symmetries' ensemble (tuning town 1, test R@1 in one pass 58.7 -> 76.9 with
+#     weight 1, clean); the term that asks both symmetries to score the tiles alike (weight 1) is left at 0:
+#     on tuning town 1 the second symmetry alone did as well in one pass (79.8 against 77.3) and better with
+#     the 8 symmetries (91.5 against 80.6; docs/training.md, "The second symmetry without the term");
 #   - sensor dropout 0.2 (model.sensor_dropout): a fifth of the training queries lose the camera or the
 #     LiDAR, so each branch must carry the place on its own;
 #   - CPU sizes: 64 px camera rasters (paper: 256 px images), tiles centre-cropped 256 of 320 then resized to
@@ -53,7 +54,7 @@ model:
   lr_voxel: 1.0e-3
   lr_aerial: 3.0e-4
   sensor_dropout: 0.2
-  symmetry_consistency: 1.0
+  symmetry_consistency: 0.0
   lr_scheduler: {class_path: agplace.optim.WarmupCosine}
   eval_threshold: 25.0
 data:

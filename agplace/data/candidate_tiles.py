@@ -23,6 +23,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from .datasets import TileDataset
+from .road_negatives import MinedTiles
 
 __all__ = ["CandidateTiles"]
 
@@ -59,10 +60,12 @@ def _collate(items: list[tuple[int, dict[str, Tensor]]]) -> tuple[list[int], dic
 
 
 class CandidateTiles:
-    """Transformed tiles of training frames held in memory, loaded by ``num_workers`` worker processes.
+    """Transformed tiles of the miner's database (the training frames, and the road places of
+    ``data.road_negatives``) held in memory, loaded by ``num_workers`` worker processes.
 
     Args:
-        tiles: the training tiles (:attr:`AGDataModule.train_tiles`); its ``augment`` decides whether
+        tiles: the miner's database tiles (:attr:`AGDataModule.mined_tiles`: a :class:`TileDataset` or
+            :class:`~agplace.data.road_negatives.MinedTiles`); its ``augment`` decides whether
             :meth:`get` turns each tile by a random symmetry, as :meth:`TileDataset.tiles` does.
         num_workers: worker processes of the loader (kept alive between passes); 0 loads in this process.
         batch_size: tiles per worker batch.
@@ -72,7 +75,7 @@ class CandidateTiles:
     ``data.cache_tiles`` is on.
     """
 
-    def __init__(self, tiles: TileDataset, num_workers: int = 0, batch_size: int = 32) -> None:
+    def __init__(self, tiles: TileDataset | MinedTiles, num_workers: int = 0, batch_size: int = 32) -> None:
         if num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
         self.tiles = tiles

@@ -25,6 +25,7 @@ from .check import check_dataset
 from .datasets import GroundDataset, TileDataset, TrainPairDataset, collate
 from .ground_plane import GroundPlaneTransform, kitti360_camera
 from .manifest import AGDataset, DatasetError, grid_negative_points, load_ag_dataset, load_grid
+from .road_negatives import MinedTiles, road_negative_points
 from .shuffle import KeyedShuffle
 from .transforms import ImageTransform, PointTransform, TileTransform
 
@@ -79,7 +80,13 @@ class AGDataModule(pl.LightningDataModule):
             been asked to rank such a tile below the road a query sees. Grid points within
             ``grid_negative_margin`` metres of any validation or test frame are left out, so no tile of the
             places the model is judged on is seen in training; InfoNCE masks those near each query.
-        grid_negative_margin: metres (25, the positives' threshold).
+        grid_negative_margin: metres (25, the positives' threshold); also the margin of ``road_negatives``.
+        road_negatives: a spacing in metres (at most the grid's stride), or null (off): places along every road
+            centreline of the grid database's road map, that far apart, join the training frames in the
+            hard-negative miner's database (:mod:`agplace.data.road_negatives`), so the mined negatives are the
+            road places, anywhere in the town, that the model confuses with the query (a database of the town's
+            roads holds thousands no training frame passes). Those within ``grid_negative_margin`` of a
+            validation or test frame are left out. Needs a dataset built with ``--grid`` and a road map.
         cache_tiles: keep the transformed training tiles in memory (positives and mined negatives are read
             many times; about 2 x 3 x tile_resize^2 x 4 bytes per frame per process).
         batch_size: training queries per batch (AGPlace: 16).
@@ -97,7 +104,8 @@ class AGDataModule(pl.LightningDataModule):
                  max_range: float = 100.0, remove_ground: bool = False, north_up: bool = False,
                  crop_to_tile: bool = False, crop_margin: float = 0.0, grid_downsample: float | None = None,
                  cache_tiles: bool = False, augment_symmetry: bool = False, train_offset: float = 0.0,
-                 grid_negatives: int = 0, grid_negative_margin: float = 25.0, batch_size: int = 16,
+                 grid_negatives: int = 0, grid_negative_margin: float = 25.0,
+                 road_negatives: float | None = None, batch_size: int = 16,
                  eval_batch_size: int = 32, num_workers: int = 2, source_root: str | None = None,
                  check_files: bool = True) -> None:
         super().__init__()
@@ -120,6 +128,8 @@ class AGDataModule(pl.LightningDataModule):
         if grid_negatives < 0 or not grid_negative_margin >= 0:
             raise ValueError(f"data.grid_negatives must be >= 0 and data.grid_negative_margin >= 0 metres, got "
                              f"{grid_negatives}, {grid_negative_margin}")
+        if road_negatives is not None and not road_negatives > 0:
+            raise ValueError(f"data.road_negatives is a spacing in metres > 0 (or null: off), got {road_negatives}")
         if tile_resize is not None and tile_resize < 1:
             raise ValueError(f"data.tile_resize must be >= 1 (or null), got {tile_resize}")
         self.save_hyperparameters()
@@ -131,6 +141,7 @@ class AGDataModule(pl.LightningDataModule):
         self.dataset: AGDataset | None = None
         self.train_order: KeyedShuffle | None = None  # built in setup, on the training frames
         self._order_state: dict | None = None  # a checkpoint's, when it is loaded before setup
+        self._mined: tuple | None = None  # the miner's database with road places (road_negatives), on first use
 
     def setup(self, stage: str | None = None) -> None:
         if self.dataset is not None:
@@ -167,6 +178,31 @@ class AGDataModule(pl.LightningDataModule):
             self.grid_tiles = TileDataset(grid, self.maptypes, self.tile_tf, cache=hp.cache_tiles,
                                           augment=hp.augment_symmetry)
             self.grid_xy = np.array([g.xy for g in grid], np.float64)
+
+    @property
+    def mined_tiles(self) -> TileDataset | MinedTiles:
+        """The miner's database tiles: :attr:`train_tiles`, then (``road_negatives``) the town's road places'
+        (agplace.contract.TrainingData); the road places are found on first use, in a fit only."""
+        return self._mined_database()[0]
+
+    @property
+    def mined_xy(self) -> np.ndarray:
+        """[M, 2] float64 positions of :attr:`mined_tiles`' items (the training frames' first)."""
+        return self._mined_database()[1]
+
+    def _mined_database(self) -> tuple[TileDataset | MinedTiles, np.ndarray]:
+        if self.dataset is None:
+            raise RuntimeError("the data module is not set up: call setup('fit') first")
+        hp = self.hparams
+        if hp.road_negatives is None:
+            return self.train_tiles, self.train_xy
+        if self._mined is None:
+            roads = road_negative_points(self.dataset, self.maptypes, self.tile_tf.crop, hp.road_negatives,
+                                         self.frames["val"] + self.frames["test"], hp.grid_negative_margin,
+                                         progress=sys.stderr.isatty())
+            extra = TileDataset(roads, self.maptypes, self.tile_tf, cache=hp.cache_tiles, augment=hp.augment_symmetry)
+            self._mined = (MinedTiles(self.train_tiles, extra), MinedTiles.positions(self.train_xy, roads))
+        return self._mined
 
     @property
     def loader_workers(self) -> int:
