@@ -37,21 +37,26 @@ def synthtown_tiny(tmp_path_factory) -> Path:
     return out
 
 
-@pytest.fixture(scope="session")
-def ag_tiny(synthtown_tiny: Path, tmp_path_factory) -> Path:
-    """The aerial-ground dataset of synthtown tiny (satellite + roadmap, zoom 20, 320 px, a 25 m grid
-    database), from its local pyramid."""
+def build_ag(town: Path, out: Path, size: int = 320, grid_stride: float = 25.0) -> Path:
+    """The aerial-ground dataset of a synthtown at ``out`` (satellite + roadmap, zoom 20, ``size`` px tiles, a
+    grid database every ``grid_stride`` m), from the town's local pyramid."""
     from datasets_tools.build import BuildConfig, build
     from datasets_tools.fetch import FetchPolicy
     from datasets_tools.readers import read_frames
     from datasets_tools.sources import LocalSource
 
-    out = tmp_path_factory.mktemp("ag") / "tiny"
-    cfg = BuildConfig(dataset="synthtown", root=synthtown_tiny, out=out, maptypes=["satellite", "roadmap"],
-                       grid_stride=25.0)
-    build(cfg, read_frames("synthtown", synthtown_tiny), LocalSource(20, 320, synthtown_tiny / "tiles"),
-          FetchPolicy(), None, progress=False, log=lambda *a: None)
+    cfg = BuildConfig(dataset="synthtown", root=town, out=out, maptypes=["satellite", "roadmap"],
+                      grid_stride=grid_stride, size=size)
+    build(cfg, read_frames("synthtown", town), LocalSource(20, size, town / "tiles"), FetchPolicy(), None,
+          progress=False, log=lambda *a: None)
     return out
+
+
+@pytest.fixture(scope="session")
+def ag_tiny(synthtown_tiny: Path, tmp_path_factory) -> Path:
+    """The aerial-ground dataset of synthtown tiny (satellite + roadmap, zoom 20, 320 px, a 25 m grid
+    database), from its local pyramid."""
+    return build_ag(synthtown_tiny, tmp_path_factory.mktemp("ag") / "tiny")
 
 
 TINY_TRAIN_CLI = ["--data.image_short_side", "48", "--data.tile_resize", "64", "--data.batch_size", "4",

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import pytorch_lightning as pl
 import torch
+from conftest import build_ag
 
 from agplace.data import AGDataModule, DatasetError, TileDataset
 from agplace.data.datasets import dihedral_tile
@@ -34,17 +35,7 @@ from agplace.module import AGPlaceModule
 def ag_roads(synthtown_tiny: Path, tmp_path_factory) -> Path:
     """synthtown tiny's aerial-ground dataset with 512 px tiles and a 12.5 m grid: a 256 px crop may move
     anywhere in a grid cell, as a road grid needs."""
-    from datasets_tools.build import BuildConfig, build
-    from datasets_tools.fetch import FetchPolicy
-    from datasets_tools.readers import read_frames
-    from datasets_tools.sources import LocalSource
-
-    out = tmp_path_factory.mktemp("ag") / "tiny512"
-    cfg = BuildConfig(dataset="synthtown", root=synthtown_tiny, out=out, maptypes=["satellite", "roadmap"],
-                      grid_stride=12.5, size=512)
-    build(cfg, read_frames("synthtown", synthtown_tiny), LocalSource(20, 512, synthtown_tiny / "tiles"),
-          FetchPolicy(), None, progress=False, log=lambda *a: None)
-    return out
+    return build_ag(synthtown_tiny, tmp_path_factory.mktemp("ag") / "tiny512", size=512, grid_stride=12.5)
 
 
 def _datamodule(ag: Path, **kw) -> AGDataModule:
