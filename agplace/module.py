@@ -111,6 +111,11 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
             the symmetric KL divergence between the two symmetries' softmax scores over the step's tiles,
             so that one pass scores as the test-time symmetries' mean does (0: the second symmetry without
             the term). Needs north-up clouds (``data.north_up``). About doubles a step's time.
+        maptype_weight: with several map types, the weight of the loss computed again with each map type's
+            own descriptors in the fused descriptors' place (the same queries, positives and mined
+            negatives; the map types' losses averaged, each logged as ``train/maptype_<name>``), so that
+            each map type alone (``eval.py --maptype satellite``) is trained as a database, not only
+            through the fused mean (0: off). It adds only loss computations, no network pass.
     """
 
     def __init__(self, ground: nn.Module, aerial: nn.Module, loss: nn.Module | None = None,
@@ -120,7 +125,7 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
                  lr_scheduler: SchedulerFactory | None = None, eval_threshold: float = 25.0,
                  ks: tuple[int, ...] = (1, 5, 10), sensor_dropout: float = 0.0, sensor_dropout_seed: int = 1,
                  diagnostics: bool = True, camera_only_weight: float = 0.0,
-                 symmetry_consistency: float | None = None) -> None:
+                 symmetry_consistency: float | None = None, maptype_weight: float = 0.0) -> None:
         super().__init__()
         loss = loss if loss is not None else AGPlaceLoss(MVMMLoss(), TripletLoss())
         miner = miner if miner is not None else HardNegativeMining()
@@ -131,6 +136,8 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
             raise ValueError(f"camera_only_weight must be >= 0, got {camera_only_weight}")
         if symmetry_consistency is not None and not symmetry_consistency >= 0:
             raise ValueError(f"symmetry_consistency must be None (off) or >= 0, got {symmetry_consistency}")
+        if not maptype_weight >= 0:
+            raise ValueError(f"maptype_weight must be >= 0, got {maptype_weight}")
         if camera_only_weight and not (isinstance(loss, ContrastiveTerm) and loss.contrastive is not None):
             raise ValueError("camera_only_weight needs a loss with a contrastive term "
                              "(e.g. configs/model/loss_agplace_infonce.yaml)")
@@ -330,27 +337,42 @@ class AGPlaceModule(SplitRecall, pl.LightningModule):
         parts = [batch["tiles"], self._train_tiles(uniq)] + ([grid_tiles] if grid_tiles is not None else [])
         if turn is not None:
             parts += [t_tiles] + [{m: dihedral_tile(t, turn) for m, t in p.items()} for p in parts[1:]]
-        aerial_all = self.aerial({m: torch.cat([p[m] for p in parts]) for m in batch["tiles"]})
+        per_type = self.aerial.descriptors({m: torch.cat([p[m] for p in parts]) for m in batch["tiles"]})
+        aerial_all = self.aerial.combine(per_type)
         n_tiles = len(aerial_all) // (1 if turn is None else 2)
         aerial, aerial2 = aerial_all[:n_tiles], aerial_all[n_tiles:]
         positive, negatives = aerial[:b], aerial[b:b + u][inverse.to(self.device)]  # [B, C], [B, K, C]
         neg_xy = self._train_xy[neg_idx.cpu()].to(xy.device)
         pool_xy = self._train_xy[uniq] if grid_xy is None else torch.cat([self._train_xy[uniq], grid_xy])
         pool_xy = pool_xy.to(xy.device)
+        # a positive cut off its query's centre (data.train_offset) sits at the query's position + offset
+        pos_xy = xy + batch["offset"].to(xy) if "offset" in batch else None
+
+        def symmetries_loss(tiles: torch.Tensor) -> dict[str, torch.Tensor]:
+            """The loss with these aerial descriptors [n_tiles (x 2 with the second symmetry), C] in the
+            tiles' place, averaged over the two symmetries where there are two."""
+            first, second = tiles[:n_tiles], tiles[n_tiles:]
+            out = self._loss(LossBatch(g, xy, first[:b], first[b:b + u][inverse.to(self.device)], neg_xy,
+                                       pool=first[b:], pool_xy=pool_xy, positive_xy=pos_xy))
+            if turn is None:
+                return out
+            out2 = self._loss(LossBatch(g2, xy, second[:b], second[b:b + u][inverse.to(self.device)], neg_xy,
+                                        pool=second[b:], pool_xy=pool_xy, positive_xy=pos_xy))
+            return {k: 0.5 * (v + out2[k]) for k, v in out.items() if k in out2}
+
         # the loss in float32 with autocast off (agplace.precision): the identity in a float32 run
         with autocast_off(self.device.type):
-            # a positive cut off its query's centre (data.train_offset) sits at the query's position + offset
-            pos_xy = xy + batch["offset"].to(xy) if "offset" in batch else None
-            out = self._loss(LossBatch(g, xy, positive, negatives, neg_xy, pool=aerial[b:], pool_xy=pool_xy,
-                                       positive_xy=pos_xy))
-            if turn is not None:  # the second symmetry's loss, the two averaged, and their agreement
-                out2 = self._loss(LossBatch(g2, xy, aerial2[:b], aerial2[b:b + u][inverse.to(self.device)], neg_xy,
-                                            pool=aerial2[b:], pool_xy=pool_xy, positive_xy=pos_xy))
-                out = {k: 0.5 * (v + out2[k]) for k, v in out.items() if k in out2}
+            out = symmetries_loss(aerial_all)
+            if turn is not None:  # the agreement of the two symmetries
                 term = consistency(*(at_least_float32(t) for t in (g.descriptor, aerial, g2.descriptor, aerial2)),
                                    temperature=self._consistency_temperature)
                 out["symmetry_consistency"] = term
                 out["loss"] = out["loss"] + hp.symmetry_consistency * term
+            if hp.maptype_weight and len(per_type) > 1:  # each map type's own descriptor in the fused one's place
+                alone = {m: symmetries_loss(d)["loss"] for m, d in per_type.items()}
+                for m, value in alone.items():
+                    out[f"maptype_{m}"] = value
+                out["loss"] = out["loss"] + hp.maptype_weight * torch.stack(list(alone.values())).mean()
             if camera_only is not None:
                 term = camera_only_term(self.loss.contrastive, camera_only.descriptor, ~camera_dropped, xy,
                                         positive, xy if pos_xy is None else pos_xy, aerial[b:], pool_xy)

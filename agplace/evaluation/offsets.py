@@ -55,10 +55,13 @@ def offset_database(queries: list, offset_m: float, mpp: float,
 
 def offset_curve(module, dm, queries: list, ground: np.ndarray, sets: dict[str, tuple[str, ...]],
                  offsets_m: list[float], thresholds: list[float], symmetries: tuple[int, ...],
-                 index_args: dict, progress: bool, log) -> dict:
+                 index_args: dict, progress: bool, log, own_aerial: dict | None = None) -> dict:
     """{"offsets_m", "R@1": {label: [...]}, "skipped_m", ...}: per label of ``sets`` (label -> map types
     fused), R@1 at the largest threshold of ``ground`` [Nq, C] (the queries' descriptors) against their own
-    tiles cut each offset off their positions. Offsets the stored tiles cannot hold are skipped and listed."""
+    tiles cut each offset off their positions. Offsets the stored tiles cannot hold are skipped and listed.
+    ``own_aerial`` ({maptype: descriptors} of the queries' own tiles, in query order, as
+    :func:`aerial_descriptors` gives them: the frames database's) serves the 0 m point, whose crops are those
+    tiles' own, instead of extracting them again."""
     meta = dm.dataset.meta
     mpp, size, crop = float(meta["metres_per_pixel"]), int(meta["size_px"]), int(dm.tile_tf.crop)
     limit = max_offset_m(size, crop, mpp)
@@ -72,11 +75,14 @@ def offset_curve(module, dm, queries: list, ground: np.ndarray, sets: dict[str, 
     done, recall = [], {label: [] for label in sets}
     for d in (d for d in offsets_m if d <= limit + 1e-9):
         items, shifts = offset_database(queries, d, mpp)
-        loader = DataLoader(TileDataset(items, needed, dm.tile_tf, shifts=shifts),
-                            batch_size=dm.hparams.eval_batch_size, shuffle=False, collate_fn=collate,
-                            num_workers=dm.hparams.num_workers)
-        aerial = aerial_descriptors(module, loader, needed, progress, desc=f"aerial (offset {d:g} m)",
-                                    symmetries=symmetries)
+        if d == 0 and own_aerial is not None and all(m in own_aerial for m in needed):
+            aerial = own_aerial
+        else:
+            loader = DataLoader(TileDataset(items, needed, dm.tile_tf, shifts=shifts),
+                                batch_size=dm.hparams.eval_batch_size, shuffle=False, collate_fn=collate,
+                                num_workers=dm.hparams.num_workers)
+            aerial = aerial_descriptors(module, loader, needed, progress, desc=f"aerial (offset {d:g} m)",
+                                        symmetries=symmetries)
         d_xy = np.array([it.xy for it in items])
         for label, types in sets.items():
             db = DescriptorIndex(fuse_aerial(module, aerial, types), **index_args)

@@ -191,7 +191,8 @@ def _evaluate_model(req: EvalRequest, log: Callable[[str], None]) -> EvalResult:
     curve = None
     if req.offset_curve:
         curve = offset_curve(module, dm, queries, ground[first_drop], sets, req.offset_curve, proto.thresholds,
-                             symmetries, {"kind": "flat", "backend": req.backend}, req.progress, log)
+                             symmetries, {"kind": "flat", "backend": req.backend}, req.progress, log,
+                             own_aerial=aerial if proto.own_tiles else None)
         curve["drop"] = first_drop
     geo = None
     if req.baseline == "geometric":  # the non-learned floor on the same queries and database
