@@ -323,3 +323,22 @@ def test_build_args_join_the_dataset_command_and_its_identity(tmp_path):
     # {seed}: each town its own file
     per_town = job_of(parser().parse_args([*base, "--build-args=--position-offsets /x/demo-{seed}.csv"]))
     assert [dataset_step(per_town, s).commands[0][-1] for s in (1, 12)] == ["/x/demo-1.csv", "/x/demo-12.csv"]
+
+
+def test_a_towns_root_through_a_link_is_the_same_towns(tmp_path):
+    """--towns-root and --root reached through a symbolic link name the real folders: a benchmark that shares
+    another's towns through a link finds their town and dataset steps finished instead of making them again
+    (their identity is their commands, which hold these paths)."""
+    from agplace.experiments.towns import dataset_step, job_of, parser, town_step
+
+    real = tmp_path / "real"
+    (real / "towns").mkdir(parents=True)
+    (tmp_path / "link").symlink_to(real, target_is_directory=True)
+    own = job_of(parser().parse_args(["--seeds", "1", "--root", str(real)]))
+    shared = job_of(parser().parse_args(["--seeds", "1", "--root", str(tmp_path / "other"),
+                                         "--towns-root", str(tmp_path / "link" / "towns")]))
+    linked = job_of(parser().parse_args(["--seeds", "1", "--root", str(tmp_path / "link")]))
+    for job in (shared, linked):
+        assert job.town_dir(1) == own.town_dir(1) == real.resolve() / "towns" / "demo-1"
+        assert town_step(job, 1).hash() == town_step(own, 1).hash()
+        assert dataset_step(job, 1).hash() == dataset_step(own, 1).hash()

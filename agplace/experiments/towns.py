@@ -138,8 +138,10 @@ class TownsJob:
     benchmarks of other recipes can share them."""
 
     def __post_init__(self) -> None:
-        self.root = Path(self.root).resolve()  # the tools run in the repository root, train.py here
-        self.towns_root = Path(self.towns_root).absolute() if self.towns_root else self.root / "towns"
+        # Both resolved: the tools run in the repository root, train.py here, and a step's commands (its
+        # identity) name these paths, so a towns folder reached through a link is the same folder.
+        self.root = Path(self.root).resolve()
+        self.towns_root = Path(self.towns_root).resolve() if self.towns_root else self.root / "towns"
 
     def town_dir(self, seed: int) -> Path:
         return self.towns_root / f"{self.preset}-{seed}"
