@@ -15,6 +15,8 @@ QUIET_PIP := 2>&1 | { grep -v 'is ignored: it is neither a file nor a directory'
 # are those of constraints.txt (the ones the README's numbers were measured with).
 DEPS_HASH := $(shell cat pyproject.toml constraints.txt Makefile 2>/dev/null | sha1sum | cut -c1-12)
 STAMP  := $(VENV)/.agplace-deps-$(DEPS_HASH)
+# a fresh .venv with torch and the dependencies (measured 7.2 GB) plus pip's unpacking room
+VENV_NEEDS_GIB ?= 8
 
 # DEMO_PRESET=demo-full: the same town with KITTI-360-like sensors (the paper tables' town), in its own folders
 DEMO_PRESET ?= demo
@@ -55,6 +57,11 @@ $(STAMP):
 	@test -x $(PY) || { echo "[setup] creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
 	@$(PY) -c 'import sys; assert sys.version_info[:2] == (3, 11), sys.version' \
 	  || { echo "$(VENV) is not Python 3.11: remove it (make clean-venv) and rerun"; exit 1; }
+	@# torch is a CUDA build: a fresh .venv takes 7.2 GB; a full disk half-way through breaks it in odd places
+	@$(PY) -c 'import torch' 2>/dev/null || $(PY) -c 'import shutil, sys; \
+	  free = shutil.disk_usage("$(VENV)").free / 2**30; need = $(VENV_NEEDS_GIB); \
+	  sys.exit(0 if free >= need else f"[setup] only {free:.1f} GiB free for $(abspath $(VENV)), " \
+	  f"which needs about {need} GiB (torch is a CUDA build): free some space and rerun")'
 	@echo "[setup] torch 2.14.1 + torchvision 0.29.1"
 	@set -o pipefail; $(PIP) install -q torch==2.14.1 torchvision==0.29.1 $(QUIET_PIP)
 	@# the wheel test builds agplace without build isolation: the build backend comes from here

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -10,6 +13,76 @@ from datasets_tools.synthtown import SynthtownConfig, generate
 
 TINY = SynthtownConfig(preset="tiny", seed=0)
 REPO = Path(__file__).resolve().parents[1]
+
+# The suite writes towns, datasets and checkpoints under pytest's temporary folder: 2.5 GiB at its peak
+# (`make test`, two workers, 2026-12-25). With less free space there, tests fail at random places with
+# "No space left on device" and a run can go on for an hour (a CI run did). AGPLACE_TEST_MIN_FREE_GIB
+# overrides the need.
+MIN_FREE_GIB = float(os.environ.get("AGPLACE_TEST_MIN_FREE_GIB", "4"))
+FIRST_FAILURES_SHOWN = 10
+_config: pytest.Config | None = None
+_failures_shown = 0
+
+
+def _temp_folder(config: pytest.Config) -> Path:
+    """The nearest existing folder of pytest's basetemp (``--basetemp`` or the system's temp folder)."""
+    path = Path(config.option.basetemp or tempfile.gettempdir()).resolve()
+    while not path.exists():
+        path = path.parent
+    return path
+
+
+def _machine_line(config: pytest.Config) -> str:
+    folder = _temp_folder(config)
+    free = shutil.disk_usage(folder).free / 2**30
+    try:
+        meminfo = dict(line.split(":", 1) for line in Path("/proc/meminfo").read_text().splitlines())
+        memory = f", {int(meminfo['MemAvailable'].split()[0]) / 2**20:.1f} GiB memory available"
+    except (OSError, KeyError, ValueError):
+        memory = ""
+    return f"machine: {os.cpu_count()} CPUs{memory}, {free:.1f} GiB free in {folder}"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    global _config
+    _config = config
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    """The machine's state in the header, so a CI log that ends early still says what the run had."""
+    return _machine_line(config)
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Refuse to start without the disk space the suite needs, naming the folder (the controller checks
+    once; xdist's workers share its folder)."""
+    config = session.config
+    if hasattr(config, "workerinput"):
+        return
+    folder = _temp_folder(config)
+    free = shutil.disk_usage(folder).free / 2**30
+    if free < MIN_FREE_GIB:
+        pytest.exit(f"only {free:.1f} GiB free in {folder}, where the tests write their towns and "
+                    f"checkpoints; the suite needs about {MIN_FREE_GIB:g} GiB: free some space (or point "
+                    "--basetemp / TMPDIR at a disk that has it)", returncode=3)
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """Print the first failures' one-line causes as they happen (the summary comes only at the end, which a
+    run killed by a time limit never reaches)."""
+    global _failures_shown
+    if not report.failed or _config is None or hasattr(_config, "workerinput"):
+        return
+    _failures_shown += 1
+    if _failures_shown > FIRST_FAILURES_SHOWN:
+        return
+    crash = getattr(report.longrepr, "reprcrash", None)
+    cause = crash.message if crash is not None else (report.longreprtext.strip().splitlines() or [""])[-1]
+    cause = cause.splitlines()[0][:300] if cause else "(no message)"
+    reporter = _config.pluginmanager.get_plugin("terminalreporter")
+    more = " (the next ones in the summary)" if _failures_shown == FIRST_FAILURES_SHOWN else ""
+    if reporter is not None:
+        reporter.write_line(f"\n[failed {report.when}] {report.nodeid}: {cause}{more}")
 
 
 @pytest.fixture(scope="module")
