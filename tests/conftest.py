@@ -24,17 +24,17 @@ _config: pytest.Config | None = None
 _failures_shown = 0
 
 
-def _temp_folder(config: pytest.Config) -> Path:
-    """The nearest existing folder of pytest's basetemp (``--basetemp`` or the system's temp folder)."""
-    path = Path(config.option.basetemp or tempfile.gettempdir()).resolve()
-    while not path.exists():
-        path = path.parent
-    return path
+def _temp_space(config: pytest.Config) -> tuple[Path, float]:
+    """The nearest existing folder of pytest's basetemp (``--basetemp`` or the system's temp folder) and the
+    GiB free there."""
+    folder = Path(config.option.basetemp or tempfile.gettempdir()).resolve()
+    while not folder.exists():
+        folder = folder.parent
+    return folder, shutil.disk_usage(folder).free / 2**30
 
 
 def _machine_line(config: pytest.Config) -> str:
-    folder = _temp_folder(config)
-    free = shutil.disk_usage(folder).free / 2**30
+    folder, free = _temp_space(config)
     try:
         meminfo = dict(line.split(":", 1) for line in Path("/proc/meminfo").read_text().splitlines())
         memory = f", {int(meminfo['MemAvailable'].split()[0]) / 2**20:.1f} GiB memory available"
@@ -59,8 +59,7 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     config = session.config
     if hasattr(config, "workerinput"):
         return
-    folder = _temp_folder(config)
-    free = shutil.disk_usage(folder).free / 2**30
+    folder, free = _temp_space(config)
     if free < MIN_FREE_GIB:
         pytest.exit(f"only {free:.1f} GiB free in {folder}, where the tests write their towns and "
                     f"checkpoints; the suite needs about {MIN_FREE_GIB:g} GiB: free some space (or point "
