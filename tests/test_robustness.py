@@ -226,3 +226,69 @@ def test_the_table_records_the_cpu_of_its_reports(tmp_path):
                             "--towns-args", "--preset tiny", "--out-json", str(tmp_path / "rob.json"),
                             "--out-md", str(out_md)], run_towns=run_towns) == 0
     assert "CPU: Test CPU 9000." in out_md.read_text()  # Scripted's eval.py environment
+
+
+def test_baselines_alone_join_an_earlier_table_whose_runs_are_gone(tmp_path):
+    """--no-agplace runs only the baselines; --keep-json takes from an earlier table the cells no report
+    holds (AGPlace's rows, another condition, its report's provenance) and records them, while a cell a
+    report holds replaces the earlier one."""
+    def run_towns(argv: list[str]) -> int:
+        return towns.main(argv, executor=GridScripted(), tools=FakeTools())
+
+    first, root = tmp_path / "first", tmp_path / "robust"
+    common = ["--seeds", "1", "--towns-args", "--preset tiny", "--grid"]
+    assert robustness.main([*common, "--conditions", "clean", "gnss", "--root", str(first), "--out-json",
+                            str(tmp_path / "a.json"), "--out-md", str(tmp_path / "a.md")], run_towns=run_towns) == 0
+    earlier = json.loads((tmp_path / "a.json").read_text())
+    earlier["conditions"][1]["rows"]["LiDAR range image, one pass"] = {"R@1": 1.0, "R@5": 2.0, "R@10": 3.0,
+                                                                     "seeds": [1], "towns": {}}
+    earlier["conditions"][1]["method_reports"]["lidar_range"] = "gone/towns.json"
+    earlier["methods"] = ["lidar_range"]
+    (tmp_path / "a.json").write_text(json.dumps(earlier))
+    seen = []
+
+    def run_baselines(argv: list[str]) -> int:
+        seen.append(argv)
+        return run_towns(argv)
+
+    out_json, out_md = tmp_path / "b.json", tmp_path / "b.md"
+    argv = [*common, "--conditions", "clean", "gnss", "--root", str(root), "--out-json", str(out_json),
+            "--out-md", str(out_md), "--keep-json", str(tmp_path / "a.json")]
+    assert robustness.main([*argv, "--no-agplace"], run_towns=run_baselines) == 2  # nothing to run
+    assert robustness.main([*argv, "--no-agplace", "--methods", "late_fusion"], run_towns=run_baselines) == 0
+    assert [Path(a[a.index("--root") + 1]).name for a in seen] == ["robust-late_fusion-clean",
+                                                                    "robust-late_fusion-gnss"]
+    assert (root.parent / "robust-gnss/towns/tiny-1").is_dir()  # the condition's towns, made again
+    table = json.loads(out_json.read_text())
+    assert table["methods"] == ["late_fusion", "lidar_range"]
+    clean, gnss = table["conditions"]
+    assert "late fusion, one pass" in clean["rows"] and "kept" in clean  # AGPlace's clean rows kept
+    assert gnss["rows"]["AGPlace, one pass"] == earlier["conditions"][1]["rows"]["AGPlace, one pass"]
+    assert gnss["rows"]["LiDAR range image, one pass"]["R@1"] == 1.0
+    assert "late fusion, one pass" in gnss["rows"] and "late fusion, one pass" in gnss["grid_rows"]
+    assert gnss["report"] == earlier["conditions"][1]["report"] and gnss["git"] == earlier["conditions"][1]["git"]
+    assert gnss["method_reports"]["lidar_range"] == "gone/towns.json"
+    assert gnss["method_reports"]["late_fusion"].endswith("robust-late_fusion-gnss/towns.json")
+    assert "AGPlace, one pass" in gnss["kept"]["rows"] and "late fusion, one pass" not in gnss["kept"]["rows"]
+    assert gnss["kept"]["from"] == str(tmp_path / "a.json") and gnss["seeds"] == [1]
+    assert "Cells kept from an earlier table" in out_md.read_text()
+    # a report's own cell replaces the earlier one
+    earlier["conditions"][1]["rows"]["late fusion, one pass"] = {"R@1": 99.0, "R@5": 99.0, "R@10": 99.0,
+                                                               "seeds": [1], "towns": {}}
+    (tmp_path / "a.json").write_text(json.dumps(earlier))
+    assert robustness.main([*argv, "--report-only", "--methods", "late_fusion"], run_towns=run_towns) == 0
+    again = json.loads(out_json.read_text())["conditions"][1]["rows"]["late fusion, one pass"]
+    assert again["R@1"] == gnss["rows"]["late fusion, one pass"]["R@1"] != 99.0
+    # an earlier table that is not one is refused before anything runs
+    (tmp_path / "bad.json").write_text("{}")
+    assert robustness.main([*argv[:-1], str(tmp_path / "bad.json"), "--methods", "late_fusion"],
+                           run_towns=lambda a: pytest.fail("ran with a bad --keep-json")) == 2
+    # AGPlace's grid alone: its frames rows stay the earlier table's, its grid rows are the new run's
+    seen.clear()
+    assert robustness.main([*argv, "--grid-only", "--tta"], run_towns=run_baselines) == 2
+    assert robustness.main([*argv, "--grid-only", "--conditions", "gnss"], run_towns=run_baselines) == 0
+    (grid_argv,) = seen
+    assert grid_argv[grid_argv.index("--variants") + 1:grid_argv.index("--root")] == ["grid2x"]
+    (gnss,) = json.loads(out_json.read_text())["conditions"]
+    assert "AGPlace, one pass" in gnss["kept"]["rows"] and "grid_rows" not in gnss["kept"]
+    assert gnss["report"].endswith("robust-gnss/towns.json") and "report" not in gnss["kept"]

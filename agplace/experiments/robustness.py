@@ -23,6 +23,9 @@ but clean a twin, ``<condition>-corrected``: ``datasets_tools verify --alignment
 offset on the condition's own dataset, and the twin's datasets are built from the same towns with
 ``build --position-offsets`` (what a user with GNSS errors or a misregistered map would do). Several town
 seeds: each cell is the mean over the towns its condition was run on, and says so when they are fewer.
+``--grid-only`` evaluates only the grid database, ``--no-agplace`` runs only the baselines (on towns made again where the condition's are gone);
+``--keep-json`` fills the cells this run's reports lack from an earlier table (runs made on another machine,
+whose folders are gone), recording which cells were kept.
 """
 
 from __future__ import annotations
@@ -121,16 +124,19 @@ def offsets_file(root: Path, name: str, stem: str) -> Path:
 
 
 def towns_argv(key: str, seeds: list[int], root: Path, extra: list[str], method: str | None = None,
-               towns_root: Path | None = None, grid: bool = False, tta: bool = False) -> list[str]:
+               towns_root: Path | None = None, grid: bool = False, tta: bool = False,
+               frames: bool = True) -> list[str]:
     """The multi-town runner's arguments for condition ``key`` (AGPlace, or baseline ``method`` on the
     condition's towns: ``towns_root``, default AGPlace's ``<root>-<key>/towns``). ``grid`` adds the 25 m grid
-    database (:data:`GRID_VARIANT`), ``tta`` the frames database under the symmetries (:data:`TTA_VARIANT`).
+    database (:data:`GRID_VARIANT`), ``tta`` the frames database under the symmetries (:data:`TTA_VARIANT`);
+    ``frames`` false leaves out the frames database (the grid alone).
     A corrected twin (``<condition>-corrected``) builds its datasets with
     the offsets :func:`correct_positions` wrote (``--build-args``, one file per town)."""
     r = condition_root(root, key, method)
     name = base_condition(key)
     argv = ["--seeds", *map(str, seeds), "--tuning-seeds", *map(str, TUNING_SEEDS),
-            "--variants", "frames", *([TTA_VARIANT] if tta else []), *([GRID_VARIANT] if grid else []),
+            "--variants", *(["frames"] if frames else []), *([TTA_VARIANT] if tta else []),
+            *([GRID_VARIANT] if grid else []),
             "--root", str(r),
             "--out-json", str(r / "towns.json"), "--out-md", str(r / "towns.md"), *extra]
     if method is not None:
@@ -230,18 +236,49 @@ def condition_label(key: str) -> str:
     return name if key == name else f"{name}, positions corrected"
 
 
+def keep_cells(entry: dict, earlier: dict | None, source: Path, own_report: bool) -> None:
+    """Fill ``entry`` (a condition of :func:`collect`) with the cells of the same condition in an earlier
+    table (``earlier``, read from ``source``) that its own reports lack: its frames and grid rows, its
+    baselines' reports and, without its own report (``own_report`` false), that report's path, commit, CPU and
+    build arguments. A cell a report holds is never replaced. What was kept is recorded under ``kept``."""
+    if not earlier:
+        return
+    kept: dict[str, list[str]] = {}
+    for key in ("rows", "grid_rows"):
+        labels = [label for label in earlier.get(key, {}) if label not in entry[key]]
+        entry[key].update({label: earlier[key][label] for label in labels})
+        if labels:
+            kept[key] = labels
+    methods = [m for m in earlier.get("method_reports", {}) if m not in entry["method_reports"]]
+    entry["method_reports"].update({m: earlier["method_reports"][m] for m in methods})
+    if methods:
+        kept["method_reports"] = methods
+    if not own_report and earlier.get("report"):
+        for k in ("report", "git", "cpus", "build_args"):
+            entry[k] = earlier.get(k, entry[k])
+        kept["report"] = [entry["report"]]
+    if kept:
+        entry["kept"] = {"from": str(source), **kept}
+
+
 def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Path | None,
-            methods: list[str] = ()) -> dict:
+            methods: list[str] = (), keep_json: Path | None = None) -> dict:
     """The table's data: per condition (a name of :data:`CONDITIONS`, or one with :data:`CORRECTED`) its
     options, where its reports are, its towns, its frames-database rows (AGPlace's, the floor, chance, each
     baseline method's one-pass row) and its 25 m grid rows where it was run with them. A corrected twin
-    without a report is left out."""
-    table = {"generated": time.strftime("%Y-%m-%d %H:%M:%S %z"), "seeds": seeds, "methods": list(methods),
+    without a report is left out. ``keep_json``: an earlier table whose cells fill what this run's reports
+    lack (:func:`keep_cells`; its runs' folders may be gone)."""
+    earlier = _read(keep_json) if keep_json else {}
+    if keep_json and not earlier.get("conditions"):
+        raise ValueError(f"{keep_json}: not a robustness table (missing, unreadable or without conditions)")
+    earlier_by_key = {c["key"]: c for c in earlier.get("conditions", [])}
+    methods = list(methods) + [m for m in earlier.get("methods", []) if m not in methods]
+    table = {"generated": time.strftime("%Y-%m-%d %H:%M:%S %z"), "seeds": seeds, "methods": methods,
              "conditions": []}
     for key in conditions:
         path = clean_json if key == "clean" and clean_json else condition_root(root, key) / "towns.json"
         report = _read(path)
-        if key != base_condition(key) and not report:
+        if key != base_condition(key) and not report and key not in earlier_by_key:
             continue  # a corrected twin never run: no row (a condition never run shows its "-" row)
         entry = {"name": condition_label(key), "key": key, "town_args": CONDITIONS[base_condition(key)],
                  "build_args": report.get("build_args", []), "report": str(path), "git": report.get("git"),
@@ -261,6 +298,7 @@ def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Pat
             grow = rows_of(mreport, seeds, GRID_VARIANT, GRID_ROWS).get("AGPlace, one pass")
             if grow is not None:
                 entry["grid_rows"][method_label(m)] = grow
+        keep_cells(entry, earlier_by_key.get(key), keep_json, bool(report))
         first = entry["rows"].get("AGPlace, one pass") or next(iter(entry["rows"].values()), None)
         entry["seeds"] = first["seeds"] if first else []
         table["conditions"].append(entry)
@@ -323,6 +361,12 @@ def render(table: dict) -> str:
                   "The conditions run with the grid database (`--grid`); the floor's shift search is widened to "
                   "+-12.5 m, the stride's half.", ""]
         lines += _table(gridded, "grid_rows", glabels)
+    kept = [c for c in table["conditions"] if c.get("kept")]
+    if kept:
+        lines += ["", "Cells kept from an earlier table (`--keep-json`; their runs were not on this machine): "
+                  + "; ".join(f"{c['name']}: " + ", ".join(c["kept"].get("rows", []) + [
+                      f"{label} (grid)" for label in c["kept"].get("grid_rows", [])]) for c in kept)
+                  + f", from `{kept[0]['kept']['from']}`."]
     lines += ["", "Reports per condition: " + ", ".join(f"{c['name']}: `{c['report']}`" for c in table["conditions"])]
     if table.get("methods"):
         lines.append("Baselines' reports: " + ", ".join(f"`{p}`" for c in table["conditions"]
@@ -354,6 +398,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", action="store_true",
                    help="evaluate the 25 m grid database too (one pass, re-ranked, the floor and chance; about 2 "
                         "minutes per run), in a second table")
+    p.add_argument("--grid-only", action="store_true",
+                   help="evaluate only the 25 m grid database (the frames rows then come from earlier reports or "
+                        "--keep-json)")
     p.add_argument("--tta", action="store_true",
                    help="evaluate AGPlace's frames database (and that of --methods agplace_symmetry) under the 8 "
                         "test-time symmetries too (eval.py --tta dihedral; about a minute per run), a column of the "
@@ -363,6 +410,12 @@ def parser() -> argparse.ArgumentParser:
                         "`datasets_tools verify --alignment` finds on the condition's own dataset, as a user would "
                         "correct their positions: <root>-<condition>-corrected, the table's row '<condition>, "
                         "positions corrected'")
+    p.add_argument("--no-agplace", action="store_true",
+                   help="run only the --methods on each condition's towns (made if missing), not AGPlace: its rows "
+                        "come from its reports or --keep-json")
+    p.add_argument("--keep-json", type=Path, default=None,
+                   help="an earlier table (e.g. benchmarks/results/robustness.json) whose cells fill what this "
+                        "run's reports lack (runs whose folders are gone); a cell a report holds replaces it")
     p.add_argument("--report-only", action="store_true", help="only gather the reports into the table")
     p.add_argument("--out-json", type=Path, default=Path("benchmarks/results/robustness.json"))
     p.add_argument("--out-md", type=Path, default=Path("benchmarks/results/robustness.md"))
@@ -381,6 +434,16 @@ def main(argv: list[str] | None = None, run_towns: Callable[[list[str]], int] = 
     condition's runner reported failures (or its offsets could not be found), 2 for bad arguments."""
     args = parser().parse_args(argv)
     status = 0
+    if args.no_agplace and not args.methods:
+        print("error: --no-agplace needs --methods (there is nothing else to run)", file=sys.stderr)
+        return 2
+    if args.grid_only and args.tta:
+        print("error: --grid-only leaves out the frames database that --tta evaluates", file=sys.stderr)
+        return 2
+    if args.keep_json and not _read(args.keep_json).get("conditions"):
+        print(f"error: --keep-json {args.keep_json}: not a robustness table (missing, unreadable or without "
+              "conditions)", file=sys.stderr)
+        return 2
     if not args.report_only:
         extra = shlex.split(args.towns_args)
         if args.methods and args.clean_json and "clean" in args.conditions and args.clean_towns_root is None:
@@ -397,18 +460,24 @@ def main(argv: list[str] | None = None, run_towns: Callable[[list[str]], int] = 
                     status = 1
                     continue
             borrowed = key == "clean" and args.clean_json
-            jobs = [] if borrowed else [(None, None)]
+            jobs = [] if borrowed or args.no_agplace else [(None, None)]
             jobs += [(m, args.clean_towns_root if borrowed else None) for m in args.methods]
             for method, towns_root in jobs:
                 print(f"[robustness] {condition_label(key)}: {CONDITIONS[name] or 'no nuisance'}"
                       + (f", {METHODS[method][1]}" if method else ""), file=sys.stderr)
-                rc = run_towns(towns_argv(key, args.seeds, args.root, extra, method, towns_root, args.grid,
-                                          args.tta and (method is None or method in TTA_METHODS)))
+                rc = run_towns(towns_argv(key, args.seeds, args.root, extra, method, towns_root,
+                                          args.grid or args.grid_only,
+                                          args.tta and (method is None or method in TTA_METHODS),
+                                          frames=not args.grid_only))
                 if rc == 2:
                     return 2
                 status = max(status, rc)
-    table = collect(table_keys(args.conditions, args.correct_positions), args.seeds, args.root, args.clean_json,
-                    args.methods)
+    try:
+        table = collect(table_keys(args.conditions, args.correct_positions), args.seeds, args.root,
+                        args.clean_json, args.methods, args.keep_json)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     atomic_write_text(args.out_json, json.dumps(table, indent=1) + "\n")
     atomic_write_text(args.out_md, render(table))
     print(f"wrote {args.out_json} and {args.out_md}")
