@@ -244,6 +244,7 @@ def test_baselines_alone_join_an_earlier_table_whose_runs_are_gone(tmp_path):
                                                                      "seeds": [1], "towns": {}}
     earlier["conditions"][1]["method_reports"]["lidar_range"] = "gone/towns.json"
     earlier["methods"] = ["lidar_range"]
+    earlier["conditions"][1]["cpus"] = ["Old CPU"]
     (tmp_path / "a.json").write_text(json.dumps(earlier))
     seen = []
 
@@ -268,6 +269,7 @@ def test_baselines_alone_join_an_earlier_table_whose_runs_are_gone(tmp_path):
     assert "late fusion, one pass" in gnss["rows"] and "late fusion, one pass" in gnss["grid_rows"]
     assert gnss["report"] == earlier["conditions"][1]["report"] and gnss["git"] == earlier["conditions"][1]["git"]
     assert gnss["method_reports"]["lidar_range"] == "gone/towns.json"
+    assert gnss["cpus"] == ["Old CPU", "Test CPU 9000"]  # the kept report's and the baseline's
     assert gnss["method_reports"]["late_fusion"].endswith("robust-late_fusion-gnss/towns.json")
     assert "AGPlace, one pass" in gnss["kept"]["rows"] and "late fusion, one pass" not in gnss["kept"]["rows"]
     assert gnss["kept"]["from"] == str(tmp_path / "a.json") and gnss["seeds"] == [1]

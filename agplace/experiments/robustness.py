@@ -254,8 +254,9 @@ def keep_cells(entry: dict, earlier: dict | None, source: Path, own_report: bool
     if methods:
         kept["method_reports"] = methods
     if not own_report and earlier.get("report"):
-        for k in ("report", "git", "cpus", "build_args"):
+        for k in ("report", "git", "build_args"):
             entry[k] = earlier.get(k, entry[k])
+        entry["cpus"] = earlier.get("cpus", []) + [c for c in entry["cpus"] if c not in earlier.get("cpus", [])]
         kept["report"] = [entry["report"]]
     if kept:
         entry["kept"] = {"from": str(source), **kept}
@@ -288,6 +289,7 @@ def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Pat
         for m in methods:
             mpath = condition_root(root, key, m) / "towns.json"
             mreport = _read(mpath)
+            entry["cpus"] += [cpu for cpu in mreport.get("cpus", []) if cpu not in entry["cpus"]]
             mrow = rows_of(mreport, seeds).get("AGPlace, one pass")
             if mrow is not None:  # a method not run on this condition shows as "-"
                 entry["method_reports"][m] = str(mpath)
