@@ -285,6 +285,14 @@ def test_baselines_alone_join_an_earlier_table_whose_runs_are_gone(tmp_path):
     (tmp_path / "bad.json").write_text("{}")
     assert robustness.main([*argv[:-1], str(tmp_path / "bad.json"), "--methods", "late_fusion"],
                            run_towns=lambda a: pytest.fail("ran with a bad --keep-json")) == 2
+    # a condition neither AGPlace nor the earlier table ran: the floor and chance from the baseline's runs
+    assert robustness.main([*argv, "--no-agplace", "--methods", "late_fusion", "--conditions", "realism"],
+                           run_towns=run_towns) == 0
+    (realism,) = json.loads(out_json.read_text())["conditions"]
+    assert "AGPlace, one pass" not in realism["rows"] and "late fusion, one pass" in realism["grid_rows"]
+    assert realism["rows"]["floor, road map"]["R@1"] == 30.0 and "chance" in realism["grid_rows"]
+    assert realism["non_learned_from"]["grid_rows: floor, road map"].endswith("robust-late_fusion-realism/towns.json")
+    assert "non_learned_from" not in gnss  # AGPlace's report (kept) had them
     # AGPlace's grid alone: its frames rows stay the earlier table's, its grid rows are the new run's
     seen.clear()
     assert robustness.main([*argv, "--grid-only", "--tta"], run_towns=run_baselines) == 2

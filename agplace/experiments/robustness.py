@@ -268,7 +268,9 @@ def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Pat
     options, where its reports are, its towns, its frames-database rows (AGPlace's, the floor, chance, each
     baseline method's one-pass row) and its 25 m grid rows where it was run with them. A corrected twin
     without a report is left out. ``keep_json``: an earlier table whose cells fill what this run's reports
-    lack (:func:`keep_cells`; its runs' folders may be gone)."""
+    lack (:func:`keep_cells`; its runs' folders may be gone). The floor's rows and chance, which need no
+    model, come from a baseline's report where neither AGPlace's nor the earlier table has them (recorded
+    under ``non_learned_from``)."""
     earlier = _read(keep_json) if keep_json else {}
     if keep_json and not earlier.get("conditions"):
         raise ValueError(f"{keep_json}: not a robustness table (missing, unreadable or without conditions)")
@@ -286,9 +288,14 @@ def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Pat
                  "cpus": report.get("cpus", []),
                  "rows": {**rows_of(report, seeds), **rows_of(report, seeds, TTA_VARIANT, TTA_ROWS)},
                  "grid_rows": rows_of(report, seeds, GRID_VARIANT, GRID_ROWS), "method_reports": {}}
+        non_learned: dict[str, dict] = {"rows": {}, "grid_rows": {}}
         for m in methods:
             mpath = condition_root(root, key, m) / "towns.json"
             mreport = _read(mpath)
+            for part, variant, rows in (("rows", "frames", ROWS), ("grid_rows", GRID_VARIANT, GRID_ROWS)):
+                found = rows_of(mreport, seeds, variant, tuple(r for r in rows if r[1] in (FLOOR, CHANCE)))
+                for label, cell in found.items():
+                    non_learned[part].setdefault(label, (cell, str(mpath)))
             entry["cpus"] += [cpu for cpu in mreport.get("cpus", []) if cpu not in entry["cpus"]]
             mrow = rows_of(mreport, seeds).get("AGPlace, one pass")
             if mrow is not None:  # a method not run on this condition shows as "-"
@@ -301,6 +308,11 @@ def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Pat
             if grow is not None:
                 entry["grid_rows"][method_label(m)] = grow
         keep_cells(entry, earlier_by_key.get(key), keep_json, bool(report))
+        for part, found in non_learned.items():  # the floor and chance need no model: any run of the towns has them
+            for label, (cell, mpath) in found.items():
+                if label not in entry[part]:
+                    entry[part][label] = cell
+                    entry.setdefault("non_learned_from", {})[f"{part}: {label}"] = mpath
         first = entry["rows"].get("AGPlace, one pass") or next(iter(entry["rows"].values()), None)
         entry["seeds"] = first["seeds"] if first else []
         table["conditions"].append(entry)
