@@ -23,9 +23,9 @@ but clean a twin, ``<condition>-corrected``: ``datasets_tools verify --alignment
 offset on the condition's own dataset, and the twin's datasets are built from the same towns with
 ``build --position-offsets`` (what a user with GNSS errors or a misregistered map would do). Several town
 seeds: each cell is the mean over the towns its condition was run on, and says so when they are fewer.
-``--grid-only`` evaluates only the grid database, ``--no-agplace`` runs only the baselines (on towns made again where the condition's are gone);
-``--keep-json`` fills the cells this run's reports lack from an earlier table (runs made on another machine,
-whose folders are gone), recording which cells were kept.
+``--grid-only`` evaluates only the grid database, ``--no-agplace`` runs only the baselines (on towns made
+again where the condition's are gone), and ``--keep-json`` fills the cells this run's reports lack from an
+earlier table (runs whose folders are not here), recording which cells were kept.
 """
 
 from __future__ import annotations
@@ -377,7 +377,7 @@ def render(table: dict) -> str:
         lines += _table(gridded, "grid_rows", glabels)
     kept = [c for c in table["conditions"] if c.get("kept")]
     if kept:
-        lines += ["", "Cells kept from an earlier table (`--keep-json`; their runs were not on this machine): "
+        lines += ["", "Cells kept from an earlier table (`--keep-json`; their runs' folders were not at hand): "
                   + "; ".join(f"{c['name']}: " + ", ".join(c["kept"].get("rows", []) + [
                       f"{label} (grid)" for label in c["kept"].get("grid_rows", [])]) for c in kept)
                   + f", from `{kept[0]['kept']['from']}`."]
