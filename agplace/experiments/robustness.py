@@ -223,6 +223,14 @@ def _read(path: Path) -> dict:
         return {}
 
 
+def read_table(path: Path) -> dict:
+    """An earlier robustness table (``--keep-json``); ValueError naming the file when it is not one."""
+    table = _read(path)
+    if not table.get("conditions"):
+        raise ValueError(f"{path}: not a robustness table (missing, unreadable or without conditions)")
+    return table
+
+
 def method_label(method: str) -> str:
     return f"{METHODS[method][1]}, one pass"
 
@@ -263,17 +271,16 @@ def keep_cells(entry: dict, earlier: dict | None, source: Path, own_report: bool
 
 
 def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Path | None,
-            methods: list[str] = (), keep_json: Path | None = None) -> dict:
+            methods: list[str] = (), keep_json: Path | None = None, earlier: dict | None = None) -> dict:
     """The table's data: per condition (a name of :data:`CONDITIONS`, or one with :data:`CORRECTED`) its
     options, where its reports are, its towns, its frames-database rows (AGPlace's, the floor, chance, each
     baseline method's one-pass row) and its 25 m grid rows where it was run with them. A corrected twin
     without a report is left out. ``keep_json``: an earlier table whose cells fill what this run's reports
-    lack (:func:`keep_cells`; its runs' folders may be gone). The floor's rows and chance, which need no
+    lack (:func:`keep_cells`; its runs' folders may be gone), ``earlier`` that table when already read. The floor's rows and chance, which need no
     model, come from a baseline's report where neither AGPlace's nor the earlier table has them (recorded
     under ``non_learned_from``)."""
-    earlier = _read(keep_json) if keep_json else {}
-    if keep_json and not earlier.get("conditions"):
-        raise ValueError(f"{keep_json}: not a robustness table (missing, unreadable or without conditions)")
+    if earlier is None:
+        earlier = read_table(keep_json) if keep_json else {}
     earlier_by_key = {c["key"]: c for c in earlier.get("conditions", [])}
     methods = list(methods) + [m for m in earlier.get("methods", []) if m not in methods]
     table = {"generated": time.strftime("%Y-%m-%d %H:%M:%S %z"), "seeds": seeds, "methods": methods,
@@ -377,10 +384,10 @@ def render(table: dict) -> str:
         lines += _table(gridded, "grid_rows", glabels)
     kept = [c for c in table["conditions"] if c.get("kept")]
     if kept:
-        lines += ["", "Cells kept from an earlier table (`--keep-json`; their runs' folders were not at hand): "
-                  + "; ".join(f"{c['name']}: " + ", ".join(c["kept"].get("rows", []) + [
-                      f"{label} (grid)" for label in c["kept"].get("grid_rows", [])]) for c in kept)
-                  + f", from `{kept[0]['kept']['from']}`."]
+        lines += ["", f"Cells kept from an earlier table, `{kept[0]['kept']['from']}` (`--keep-json`; their runs' "
+                  "folders were not at hand; each condition's `kept` in the JSON names them), frames + grid: "
+                  + ", ".join(f"{c['name']} {len(c['kept'].get('rows', []))} + {len(c['kept'].get('grid_rows', []))}"
+                              for c in kept) + "."]
     lines += ["", "Reports per condition: " + ", ".join(f"{c['name']}: `{c['report']}`" for c in table["conditions"])]
     if table.get("methods"):
         lines.append("Baselines' reports: " + ", ".join(f"`{p}`" for c in table["conditions"]
@@ -454,9 +461,10 @@ def main(argv: list[str] | None = None, run_towns: Callable[[list[str]], int] = 
     if args.grid_only and args.tta:
         print("error: --grid-only leaves out the frames database that --tta evaluates", file=sys.stderr)
         return 2
-    if args.keep_json and not _read(args.keep_json).get("conditions"):
-        print(f"error: --keep-json {args.keep_json}: not a robustness table (missing, unreadable or without "
-              "conditions)", file=sys.stderr)
+    try:
+        earlier = read_table(args.keep_json) if args.keep_json else {}
+    except ValueError as e:
+        print(f"error: --keep-json {e}", file=sys.stderr)
         return 2
     if not args.report_only:
         extra = shlex.split(args.towns_args)
@@ -486,12 +494,8 @@ def main(argv: list[str] | None = None, run_towns: Callable[[list[str]], int] = 
                 if rc == 2:
                     return 2
                 status = max(status, rc)
-    try:
-        table = collect(table_keys(args.conditions, args.correct_positions), args.seeds, args.root,
-                        args.clean_json, args.methods, args.keep_json)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    table = collect(table_keys(args.conditions, args.correct_positions), args.seeds, args.root,
+                    args.clean_json, args.methods, args.keep_json, earlier)
     atomic_write_text(args.out_json, json.dumps(table, indent=1) + "\n")
     atomic_write_text(args.out_md, render(table))
     print(f"wrote {args.out_json} and {args.out_md}")
