@@ -299,19 +299,20 @@ def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Pat
         for m in methods:
             mpath = condition_root(root, key, m) / "towns.json"
             mreport = _read(mpath)
-            for part, variant, rows in (("rows", "frames", ROWS), ("grid_rows", GRID_VARIANT, GRID_ROWS)):
-                found = rows_of(mreport, seeds, variant, tuple(r for r in rows if r[1] in (FLOOR, CHANCE)))
-                for label, cell in found.items():
-                    non_learned[part].setdefault(label, (cell, str(mpath)))
+            found = {"rows": rows_of(mreport, seeds), "grid_rows": rows_of(mreport, seeds, GRID_VARIANT, GRID_ROWS)}
+            for part, rows in (("rows", ROWS), ("grid_rows", GRID_ROWS)):
+                for *_, label in (r for r in rows if r[1] in (FLOOR, CHANCE)):
+                    if label in found[part]:
+                        non_learned[part].setdefault(label, (found[part][label], str(mpath)))
             entry["cpus"] += [cpu for cpu in mreport.get("cpus", []) if cpu not in entry["cpus"]]
-            mrow = rows_of(mreport, seeds).get("AGPlace, one pass")
+            mrow = found["rows"].get("AGPlace, one pass")
             if mrow is not None:  # a method not run on this condition shows as "-"
                 entry["method_reports"][m] = str(mpath)
                 entry["rows"][method_label(m)] = mrow
             trow = rows_of(mreport, seeds, TTA_VARIANT, TTA_ROWS).get("AGPlace, symmetries")
             if trow is not None:
                 entry["rows"][method_tta_label(m)] = trow
-            grow = rows_of(mreport, seeds, GRID_VARIANT, GRID_ROWS).get("AGPlace, one pass")
+            grow = found["grid_rows"].get("AGPlace, one pass")
             if grow is not None:
                 entry["grid_rows"][method_label(m)] = grow
         keep_cells(entry, earlier_by_key.get(key), keep_json, bool(report))
