@@ -295,10 +295,49 @@ def test_baselines_alone_join_an_earlier_table_whose_runs_are_gone(tmp_path):
     assert "non_learned_from" not in gnss  # AGPlace's report (kept) had them
     # AGPlace's grid alone: its frames rows stay the earlier table's, its grid rows are the new run's
     seen.clear()
-    assert robustness.main([*argv, "--grid-only", "--tta"], run_towns=run_baselines) == 2
     assert robustness.main([*argv, "--grid-only", "--conditions", "gnss"], run_towns=run_baselines) == 0
     (grid_argv,) = seen
     assert grid_argv[grid_argv.index("--variants") + 1:grid_argv.index("--root")] == ["grid2x"]
     (gnss,) = json.loads(out_json.read_text())["conditions"]
     assert "AGPlace, one pass" in gnss["kept"]["rows"] and "grid_rows" not in gnss["kept"]
     assert gnss["report"].endswith("robust-gnss/towns.json") and "report" not in gnss["kept"]
+
+
+class GridTtaScripted(GridScripted):
+    """GridScripted with an eval.py that has the test-time symmetries too."""
+
+    def help_text(self, script: str) -> str:
+        return super().help_text(script) + " [--tta {none,dihedral}]"
+
+
+def test_grid_with_tta_adds_agplaces_symmetries_on_the_grid_to_its_runs_and_the_grid_table(tmp_path):
+    """--grid --tta: AGPlace's runs (and AGPlace + symmetry consistency's) evaluate the 25 m grid under the
+    symmetries too, the baselines stay one pass; --grid-only --tta evaluates the grid alone, both ways."""
+    seen = []
+
+    def run_towns(argv: list[str]) -> int:
+        seen.append(argv)
+        return towns.main(argv, executor=GridTtaScripted(), tools=FakeTools())
+
+    out_json, out_md = tmp_path / "rob.json", tmp_path / "rob.md"
+    common = ["--seeds", "1", "--conditions", "gnss", "--tta", "--root", str(tmp_path / "robust"), "--towns-args",
+              "--preset tiny", "--out-json", str(out_json), "--out-md", str(out_md)]
+    assert robustness.main([*common, "--grid", "--methods", "lidar_range", "agplace_symmetry"],
+                           run_towns=run_towns) == 0
+    agp, rng, sym = (a[a.index("--variants") + 1:a.index("--root")] for a in seen)
+    assert agp == sym == ["frames", "frames-tta", "grid2x", "grid2x-tta"] and rng == ["frames", "grid2x"]
+    grid = json.loads(out_json.read_text())["conditions"][0]["grid_rows"]
+    assert grid["AGPlace, symmetries"]["R@1"] == 10.0  # Scripted: 10 x town + training seed
+    assert grid["AGPlace + symmetry consistency, symmetries"]["R@1"] == 10.0
+    assert "LiDAR range image, symmetries" not in grid
+    md = out_md.read_text()
+    header = next(line for line in md[md.index("## 25 m grid database"):].splitlines()
+                  if line.startswith("| condition"))
+    assert header.index("AGPlace, one pass") < header.index("LiDAR range image, one pass") < header.index(
+        "AGPlace, symmetries") < header.index("AGPlace + symmetry consistency, symmetries") < header.index(
+        "AGPlace, re-ranked")
+    # the grid alone, both ways: no frames database, no frames-tta
+    seen.clear()
+    assert robustness.main([*common, "--grid-only"], run_towns=run_towns) == 0
+    (variants,) = (a[a.index("--variants") + 1:a.index("--root")] for a in seen)
+    assert variants == ["grid2x", "grid2x-tta"]

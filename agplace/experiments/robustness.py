@@ -17,7 +17,8 @@ types, the sensors it has) per condition.
 
 ``--grid`` adds the 25 m grid database (the runner's ``grid2x`` variant, the deployment setting: the
 query's position unknown) to every run, in a second table; ``--tta`` AGPlace's frames database under the 8
-test-time symmetries (a rerun gives the same flags: a run's report holds the variants it was asked for).
+test-time symmetries, and with ``--grid`` its grid database under them too (``grid2x-tta``; a rerun gives
+the same flags: a run's report holds the variants it was asked for).
 ``--correct-positions`` gives each condition
 but clean a twin, ``<condition>-corrected``: ``datasets_tools verify --alignment`` finds each frame's
 offset on the condition's own dataset, and the twin's datasets are built from the same towns with
@@ -86,7 +87,11 @@ TTA_VARIANT = "frames-tta"
 """The runner's variant of the frames database under the 8 test-time symmetries (``--tta``)."""
 
 TTA_ROWS: tuple[tuple[str, str, str], ...] = (("both", "camera + LiDAR", "AGPlace, symmetries"),)
-"""Its row in the frames table, after AGPlace's one pass and the baselines."""
+"""Its row in the frames table (and the grid's), after AGPlace's one pass and the baselines."""
+
+GRID_TTA_VARIANT = "grid2x-tta"
+"""The runner's variant of the 25 m grid database under the 8 test-time symmetries (``--grid --tta``: every
+query and grid tile described 8 times; no re-ranking, no floor)."""
 
 CORRECTED = "-corrected"
 """Suffix of a condition's twin whose positions were corrected (``--correct-positions``)."""
@@ -128,15 +133,16 @@ def towns_argv(key: str, seeds: list[int], root: Path, extra: list[str], method:
                frames: bool = True) -> list[str]:
     """The multi-town runner's arguments for condition ``key`` (AGPlace, or baseline ``method`` on the
     condition's towns: ``towns_root``, default AGPlace's ``<root>-<key>/towns``). ``grid`` adds the 25 m grid
-    database (:data:`GRID_VARIANT`), ``tta`` the frames database under the symmetries (:data:`TTA_VARIANT`);
-    ``frames`` false leaves out the frames database (the grid alone).
+    database (:data:`GRID_VARIANT`), ``tta`` the frames database under the symmetries (:data:`TTA_VARIANT`)
+    and, with ``grid``, the grid's (:data:`GRID_TTA_VARIANT`); ``frames`` false leaves out the frames
+    database (the grid alone).
     A corrected twin (``<condition>-corrected``) builds its datasets with
     the offsets :func:`correct_positions` wrote (``--build-args``, one file per town)."""
     r = condition_root(root, key, method)
     name = base_condition(key)
     argv = ["--seeds", *map(str, seeds), "--tuning-seeds", *map(str, TUNING_SEEDS),
-            "--variants", *(["frames"] if frames else []), *([TTA_VARIANT] if tta else []),
-            *([GRID_VARIANT] if grid else []),
+            "--variants", *(["frames"] if frames else []), *([TTA_VARIANT] if tta and frames else []),
+            *([GRID_VARIANT] if grid else []), *([GRID_TTA_VARIANT] if grid and tta else []),
             "--root", str(r),
             "--out-json", str(r / "towns.json"), "--out-md", str(r / "towns.md"), *extra]
     if method is not None:
@@ -294,7 +300,8 @@ def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Pat
                  "build_args": report.get("build_args", []), "report": str(path), "git": report.get("git"),
                  "cpus": report.get("cpus", []),
                  "rows": {**rows_of(report, seeds), **rows_of(report, seeds, TTA_VARIANT, TTA_ROWS)},
-                 "grid_rows": rows_of(report, seeds, GRID_VARIANT, GRID_ROWS), "method_reports": {}}
+                 "grid_rows": {**rows_of(report, seeds, GRID_VARIANT, GRID_ROWS),
+                               **rows_of(report, seeds, GRID_TTA_VARIANT, TTA_ROWS)}, "method_reports": {}}
         non_learned: dict[str, dict] = {"rows": {}, "grid_rows": {}}
         for m in methods:
             mpath = condition_root(root, key, m) / "towns.json"
@@ -315,6 +322,9 @@ def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Pat
             grow = found["grid_rows"].get("AGPlace, one pass")
             if grow is not None:
                 entry["grid_rows"][method_label(m)] = grow
+            gtrow = rows_of(mreport, seeds, GRID_TTA_VARIANT, TTA_ROWS).get("AGPlace, symmetries")
+            if gtrow is not None:
+                entry["grid_rows"][method_tta_label(m)] = gtrow
         keep_cells(entry, earlier_by_key.get(key), keep_json, bool(report))
         for part, found in non_learned.items():  # the floor and chance need no model: any run of the towns has them
             for label, (cell, mpath) in found.items():
@@ -355,8 +365,7 @@ def render(table: dict) -> str:
     methods = [method_label(m) for m in table.get("methods", [])]
     labels = [label for *_, label in ROWS]
     tta = [label for *_, label in TTA_ROWS] + [method_tta_label(m) for m in table.get("methods", [])]
-    tta = [label for label in tta if any(label in c["rows"] for c in table["conditions"])]
-    labels[1:1] = methods + tta  # after AGPlace's one pass
+    labels[1:1] = methods + [label for label in tta if any(label in c["rows"] for c in table["conditions"])]
     lines = ["# Robustness: the demo recipe on towns with the nuisances of real data", "",
              f"Generated {table['generated']} by `benchmarks/robustness.py`. Town seeds "
              f"{', '.join(map(str, table['seeds']))} (reporting towns: nothing was chosen on them); demo preset, "
@@ -378,7 +387,7 @@ def render(table: dict) -> str:
     gridded = [c for c in table["conditions"] if c.get("grid_rows")]
     if gridded:
         glabels = [label for *_, label in GRID_ROWS]
-        glabels[1:1] = [m for m in methods if any(m in c["grid_rows"] for c in gridded)]
+        glabels[1:1] = [m for m in methods + tta if any(m in c["grid_rows"] for c in gridded)]
         lines += ["", "## 25 m grid database (the town's tiles on a 25 m grid: the query's position unknown)", "",
                   "The conditions run with the grid database (`--grid`); the floor's shift search is widened to "
                   "+-12.5 m, the stride's half.", ""]
@@ -426,7 +435,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--tta", action="store_true",
                    help="evaluate AGPlace's frames database (and that of --methods agplace_symmetry) under the 8 "
                         "test-time symmetries too (eval.py --tta dihedral; about a minute per run), a column of the "
-                        "frames table")
+                        "frames table; with --grid or --grid-only its grid database too, a column of the grid "
+                        "table")
     p.add_argument("--correct-positions", action="store_true",
                    help="also run each condition (but clean) again on a dataset built with the offsets that "
                         "`datasets_tools verify --alignment` finds on the condition's own dataset, as a user would "
@@ -458,9 +468,6 @@ def main(argv: list[str] | None = None, run_towns: Callable[[list[str]], int] = 
     status = 0
     if args.no_agplace and not args.methods:
         print("error: --no-agplace needs --methods (there is nothing else to run)", file=sys.stderr)
-        return 2
-    if args.grid_only and args.tta:
-        print("error: --grid-only leaves out the frames database that --tta evaluates", file=sys.stderr)
         return 2
     try:
         earlier = read_table(args.keep_json) if args.keep_json else {}
