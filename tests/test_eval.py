@@ -48,6 +48,7 @@ def test_eval_writes_every_artifact(full_report, ag_tiny, tiny_checkpoint):
     import torch
     env = saved["environment"]  # where a seeded table is expected to repeat: same CPU and builds
     assert env["packages"]["torch"] == torch.__version__.split("+")[0] and env["cpu"] and env["cpu_count"] >= 1
+    assert env["cpu_capability"] == torch.backends.cpu.get_cpu_capability() != ""  # e.g. AVX2 vs AVX512
     assert saved["model_selection"]["val_ratio"] == 0.1
     combos = {(r["maptype"], r["drop"]) for r in saved["results"]}
     assert combos == {(m, d) for m in ("satellite", "roadmap", "both") for d in ("none", "image", "lidar")}

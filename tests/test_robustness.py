@@ -225,7 +225,7 @@ def test_the_table_records_the_cpu_of_its_reports(tmp_path):
     assert robustness.main(["--seeds", "1", "--conditions", "clean", "--root", str(tmp_path / "robust"),
                             "--towns-args", "--preset tiny", "--out-json", str(tmp_path / "rob.json"),
                             "--out-md", str(out_md)], run_towns=run_towns) == 0
-    assert "CPU: Test CPU 9000." in out_md.read_text()  # Scripted's eval.py environment
+    assert "CPU: Test CPU 9000 (AVX2)." in out_md.read_text()  # Scripted's eval.py environment
 
 
 def test_baselines_alone_join_an_earlier_table_whose_runs_are_gone(tmp_path):
@@ -269,7 +269,7 @@ def test_baselines_alone_join_an_earlier_table_whose_runs_are_gone(tmp_path):
     assert "late fusion, one pass" in gnss["rows"] and "late fusion, one pass" in gnss["grid_rows"]
     assert gnss["report"] == earlier["conditions"][1]["report"] and gnss["git"] == earlier["conditions"][1]["git"]
     assert gnss["method_reports"]["lidar_range"] == "gone/towns.json"
-    assert gnss["cpus"] == ["Old CPU", "Test CPU 9000"]  # the kept report's and the baseline's
+    assert gnss["cpus"] == ["Old CPU", "Test CPU 9000 (AVX2)"]  # the kept report's and the baseline's
     assert gnss["method_reports"]["late_fusion"].endswith("robust-late_fusion-gnss/towns.json")
     assert "AGPlace, one pass" in gnss["kept"]["rows"] and "late fusion, one pass" not in gnss["kept"]["rows"]
     assert gnss["kept"]["from"] == str(tmp_path / "a.json") and gnss["seeds"] == [1]

@@ -220,7 +220,7 @@ class Scripted:
         rows = [{"maptype": m, "drop": d, "thresholds": rec} for m in ("satellite", "roadmap", "both")
                 for d in ("none", "image", "lidar")]
         metrics = {"results": rows, "chance": {"25": {"recall": {"1": 5.0, "5": 20.0, "10": 35.0}}},
-                   "environment": {"cpu": "Test CPU 9000"}}
+                   "environment": {"cpu": "Test CPU 9000", "cpu_capability": "AVX2"}}
         if "--baseline" in args:
             metrics["baseline_results"] = [{"maptype": m, "thresholds": {"25": {"recall": {"1": 30.0,
                                                                                           "5": 50.0,
@@ -266,7 +266,9 @@ def test_a_missing_eval_option_skips_its_variant_and_a_failure_stops_only_its_to
     err = capsys.readouterr().err
     assert "variant frames-tta: not run (eval.py --help does not list --tta)" in err
     assert "cross tiny-1 seed 0 on tiny-2 frames: not run (dataset tiny-2 did not finish)" in err
-    assert {r["cpu"] for r in rep["runs"] if r["state"] == "evaluated"} == {"Test CPU 9000"}
+    # the instruction set beside the model name (one name covers AVX-512 and AVX2 machines); the
+    # paper-tables test's reports, which lack it, give the name alone
+    assert {r["cpu"] for r in rep["runs"] if r["state"] == "evaluated"} == {"Test CPU 9000 (AVX2)"}
 
     # the build works now: only town 2 and the cross row run; other eval arguments redo the evals,
     # not the training

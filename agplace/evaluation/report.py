@@ -54,7 +54,9 @@ def environment() -> dict:
     """The machine and library builds an evaluation ran on. Seeded training is repeatable on the same CPU
     and builds, but float results of the convolution kernels differ between CPU types (e.g. AVX-512 and
     AVX2 code paths) and library versions, and training amplifies those last bits: a table is only
-    expected to repeat where these fields agree."""
+    expected to repeat where these fields agree. ``cpu_capability`` is the vector instruction set torch's
+    kernels dispatch to on this CPU ("AVX512", "AVX2", "DEFAULT", ...), which the model name alone does not
+    tell (two "AMD EPYC" machines differed in it)."""
     import importlib.metadata as md
     import os
     import platform
@@ -73,7 +75,8 @@ def environment() -> dict:
             versions[name] = md.version(name)
         except md.PackageNotFoundError:
             versions[name] = None
-    return {"cpu": cpu, "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(), "packages": versions}
 
 

@@ -126,12 +126,15 @@ def dataset_block(job: TablesJob) -> dict:
 
 
 def cpu_of(status: RunStatus) -> str | None:
-    """The CPU an eval of the run ran on (its metrics.json's ``environment``): seeded training repeats only
-    on the same CPU and releases, so the report says where each run was made."""
+    """The CPU an eval of the run ran on (its metrics.json's ``environment``), with the instruction set
+    torch dispatched to where the report records it ("AMD EPYC (AVX2)"): seeded training repeats only on
+    the same CPU type and releases, and one model name covers machines with and without AVX-512."""
     for ev in status.evals.values():
         try:
-            return json.loads(Path(ev.report).read_text())["environment"]["cpu"]
-        except (OSError, ValueError, KeyError, TypeError):
+            env = json.loads(Path(ev.report).read_text())["environment"]
+            cap = env.get("cpu_capability")
+            return f"{env['cpu']} ({cap})" if cap else env["cpu"]
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
             continue
     return None
 
