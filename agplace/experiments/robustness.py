@@ -237,6 +237,14 @@ def read_table(path: Path) -> dict:
     return table
 
 
+def cells_of(report: dict, seeds: list[int]) -> dict[str, dict]:
+    """A runner report's rows: ``rows`` the frames database's (one pass, and under the symmetries where
+    run), ``grid_rows`` the 25 m grid's (the same two)."""
+    return {"rows": {**rows_of(report, seeds), **rows_of(report, seeds, TTA_VARIANT, TTA_ROWS)},
+            "grid_rows": {**rows_of(report, seeds, GRID_VARIANT, GRID_ROWS),
+                          **rows_of(report, seeds, GRID_TTA_VARIANT, TTA_ROWS)}}
+
+
 def method_label(method: str) -> str:
     return f"{METHODS[method][1]}, one pass"
 
@@ -282,9 +290,9 @@ def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Pat
     options, where its reports are, its towns, its frames-database rows (AGPlace's, the floor, chance, each
     baseline method's one-pass row) and its 25 m grid rows where it was run with them. A corrected twin
     without a report is left out. ``keep_json``: an earlier table whose cells fill what this run's reports
-    lack (:func:`keep_cells`; its runs' folders may be gone), ``earlier`` that table when already read. The floor's rows and chance, which need no
-    model, come from a baseline's report where neither AGPlace's nor the earlier table has them (recorded
-    under ``non_learned_from``)."""
+    lack (:func:`keep_cells`; its runs' folders may be gone), ``earlier`` that table when already read. The
+    floor's rows and chance, which need no model, come from a baseline's report where neither AGPlace's nor
+    the earlier table has them (recorded under ``non_learned_from``)."""
     if earlier is None:
         earlier = read_table(keep_json) if keep_json else {}
     earlier_by_key = {c["key"]: c for c in earlier.get("conditions", [])}
@@ -299,32 +307,24 @@ def collect(conditions: list[str], seeds: list[int], root: Path, clean_json: Pat
         entry = {"name": condition_label(key), "key": key, "town_args": CONDITIONS[base_condition(key)],
                  "build_args": report.get("build_args", []), "report": str(path), "git": report.get("git"),
                  "cpus": report.get("cpus", []),
-                 "rows": {**rows_of(report, seeds), **rows_of(report, seeds, TTA_VARIANT, TTA_ROWS)},
-                 "grid_rows": {**rows_of(report, seeds, GRID_VARIANT, GRID_ROWS),
-                               **rows_of(report, seeds, GRID_TTA_VARIANT, TTA_ROWS)}, "method_reports": {}}
+                 **cells_of(report, seeds), "method_reports": {}}
         non_learned: dict[str, dict] = {"rows": {}, "grid_rows": {}}
         for m in methods:
             mpath = condition_root(root, key, m) / "towns.json"
             mreport = _read(mpath)
-            found = {"rows": rows_of(mreport, seeds), "grid_rows": rows_of(mreport, seeds, GRID_VARIANT, GRID_ROWS)}
+            found = cells_of(mreport, seeds)
             for part, rows in (("rows", ROWS), ("grid_rows", GRID_ROWS)):
                 for *_, label in (r for r in rows if r[1] in (FLOOR, CHANCE)):
                     if label in found[part]:
                         non_learned[part].setdefault(label, (found[part][label], str(mpath)))
             entry["cpus"] += [cpu for cpu in mreport.get("cpus", []) if cpu not in entry["cpus"]]
-            mrow = found["rows"].get("AGPlace, one pass")
-            if mrow is not None:  # a method not run on this condition shows as "-"
+            if "AGPlace, one pass" in found["rows"]:  # a method not run on this condition shows as "-"
                 entry["method_reports"][m] = str(mpath)
-                entry["rows"][method_label(m)] = mrow
-            trow = rows_of(mreport, seeds, TTA_VARIANT, TTA_ROWS).get("AGPlace, symmetries")
-            if trow is not None:
-                entry["rows"][method_tta_label(m)] = trow
-            grow = found["grid_rows"].get("AGPlace, one pass")
-            if grow is not None:
-                entry["grid_rows"][method_label(m)] = grow
-            gtrow = rows_of(mreport, seeds, GRID_TTA_VARIANT, TTA_ROWS).get("AGPlace, symmetries")
-            if gtrow is not None:
-                entry["grid_rows"][method_tta_label(m)] = gtrow
+            for part, cells in found.items():  # the runner names a method's rows as AGPlace's
+                for own, label in (("AGPlace, one pass", method_label(m)),
+                                   ("AGPlace, symmetries", method_tta_label(m))):
+                    if own in cells:
+                        entry[part][label] = cells[own]
         keep_cells(entry, earlier_by_key.get(key), keep_json, bool(report))
         for part, found in non_learned.items():  # the floor and chance need no model: any run of the towns has them
             for label, (cell, mpath) in found.items():
